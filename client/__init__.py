@@ -1,0 +1,1 @@
+"""The stbn command line."""

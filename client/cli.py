@@ -1,0 +1,192 @@
+"""The `stbn` command: generate masks locally, analyse masks, list devices.
+
+Exit codes: 0 ok, 1 the work failed, 2 bad usage or input (one line on stderr).
+"""
+import argparse
+import json
+import pathlib
+import sys
+
+from stbn import spec as specs
+
+
+class UsageError(Exception):
+    """Bad command line: printed as one line, exit code 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):
+        raise UsageError(message)
+
+
+def _lenient_number(text):
+    """Flags arrive as text; numbers become numbers, anything else stays text so that
+    the spec check reports it with the field name and the allowed range."""
+    for convert in (int, float):
+        try:
+            return convert(text)
+        except ValueError:
+            pass
+    return text
+
+
+def _flag(name):
+    return "--" + name.replace("_", "-")
+
+
+def add_spec_flags(parser, kind):
+    """One flag per spec field of `kind` (plus aliases such as --sigma)."""
+    fields = specs.fields_of(kind)
+    names = {f.name for f in fields}
+    for f in fields:
+        parser.add_argument(_flag(f.name), dest=f.name, default=None, metavar="V",
+                            help=f"{f.help} (default {f.default})")
+    for alias, targets in specs.ALIASES.items():
+        if all(t in names for t in targets):
+            parser.add_argument(_flag(alias), dest=alias, default=None, metavar="V",
+                                help=f"sets {' and '.join(targets)}")
+
+
+def spec_from_args(kind, args):
+    """The raw spec dict from parsed flags (only those given)."""
+    raw = {"kind": kind}
+    names = [f.name for f in specs.fields_of(kind)] + list(specs.ALIASES)
+    for name in names:
+        value = getattr(args, name, None)
+        if value is not None:
+            raw[name] = value if name == "size" else _lenient_number(value)
+    return raw
+
+
+class ProgressBar:
+    """One tqdm bar on stderr per phase."""
+
+    def __init__(self, enabled=True):
+        self.enabled, self.bar, self.phase = enabled, None, None
+
+    def __call__(self, phase, done, total):
+        if not self.enabled:
+            return
+        from tqdm import tqdm
+        if phase != self.phase:
+            self.close()
+            self.phase = phase
+            self.bar = tqdm(total=total, desc=f"{phase:>10}", file=sys.stderr, unit="",
+                            unit_scale=True, mininterval=0.25, leave=False,
+                            disable=None)   # None: only on a terminal
+        self.bar.total = max(total, done)
+        self.bar.n = done
+        self.bar.refresh()
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
+
+
+def print_report(record, out=sys.stdout):
+    """Phase times and quality figures: the error against run time."""
+    t, q = record.get("timings", {}), record.get("quality", {})
+    spec = record.get("spec", {})
+    if spec:
+        size = "x".join(str(v) for v in spec.get("size", []))
+        print(f"mask      {spec.get('kind')} {size}  key {record.get('key', '')[:16]}", file=out)
+    if record.get("device"):
+        print(f"device    {record['device']}", file=out)
+    for name, seconds in t.items():
+        print(f"  {name:<16} {seconds:9.3f} s", file=out)
+    for name in ("lf_xy", "lf_z", "fast_error_last", "histogram_deviation"):
+        if name in q:
+            print(f"  {name:<16} {q[name]:9.3e}", file=out)
+
+
+def _cmd_generate(args):
+    from stbn.generate import generate
+    raw = spec_from_args(args.kind, args)
+    spec = specs.normalize(raw)              # fail before any work or file
+    bar = ProgressBar(enabled=not args.quiet)
+    try:
+        record = generate(spec, args.output, device=args.device, progress=bar)
+    finally:
+        bar.close()
+    print(f"wrote {len(record['files'])} file(s) to {args.output} "
+          f"in {record['timings']['engine_wall'] + record['timings']['writing']:.2f} s", file=sys.stderr)
+    if args.report:
+        print_report(record)
+    return 0
+
+
+def _cmd_analyze(args):
+    from stbn import analysis, masks
+    path = pathlib.Path(args.path)
+    if not path.exists():
+        raise UsageError(f"path: {path} does not exist")
+    try:
+        mask = masks.load_mask(path)
+    except OSError as e:
+        raise UsageError(f"path: {e}") from None
+    record = {"quality": analysis.quality(mask), "shape": list(mask.shape)}
+    meta = path / "mask.json" if path.is_dir() else path.parent / "mask.json"
+    if meta.exists():                         # our own mask: show its run time too
+        saved = json.loads(meta.read_text())
+        record.update(spec=saved.get("spec"), key=saved.get("key"), timings=saved.get("timings"))
+    if args.json:
+        json.dump(record, sys.stdout, indent=2)
+        print()
+    else:
+        print(f"shape     {tuple(record['shape'])}")
+        print_report(record)
+    return 0
+
+
+def _cmd_devices(args):
+    from stbn.kernels.device import list_devices
+    for index, name in list_devices():
+        print(f"{index}  {name}")
+    return 0
+
+
+def build_parser():
+    parser = _Parser(prog="stbn", description="Spatiotemporal blue-noise masks.")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    gen = sub.add_parser("generate", help="make a mask on this machine")
+    kinds = gen.add_subparsers(dest="kind", required=True, parser_class=_Parser)
+    for kind in specs.KINDS:
+        p = kinds.add_parser(kind, help=f"{kind} mask")
+        add_spec_flags(p, kind)
+        p.add_argument("-o", "--output", required=True, help="output folder")
+        p.add_argument("--report", action="store_true", help="print phase times and quality")
+        p.add_argument("--device", default=None,
+                       help="OpenCL device: 'P:D', 'cpu', 'gpu' or part of its name")
+        p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+        p.set_defaults(func=_cmd_generate)
+
+    ana = sub.add_parser("analyze", help="quality figures of a mask (ours or another tool's)")
+    ana.add_argument("path", help="mask folder, .npy or image file")
+    ana.add_argument("--json", action="store_true", help="print JSON")
+    ana.set_defaults(func=_cmd_analyze)
+
+    dev = sub.add_parser("devices", help="list OpenCL devices")
+    dev.set_defaults(func=_cmd_devices)
+    return parser
+
+
+def main(argv=None):
+    from stbn.kernels.device import DeviceError
+    try:
+        args = build_parser().parse_args(argv)
+        return args.func(args)
+    except (UsageError, specs.SpecError, DeviceError) as e:
+        print(f"stbn: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("stbn: interrupted", file=sys.stderr)
+        return 130
+    except Exception as e:   # one line, not a traceback; the work failed
+        print(f"stbn: failed: {type(e).__name__}: {e}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

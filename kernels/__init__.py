@@ -1,0 +1,1 @@
+"""OpenCL engines: kernel sources (*.cl), their host drivers and NumPy references."""

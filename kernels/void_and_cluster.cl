@@ -1,0 +1,238 @@
+// Void and cluster with the STBN energy, on one OpenCL device.
+//
+// Every voxel has a 64-bit key: (score << 32) | linear index, with NONE for voxels that
+// are out of the search. The search always wants the smallest key, so ties go to the
+// lowest index for free:
+//   ones  (tightest cluster): score = BIAS - energy   (most energy first)
+//   zeros (largest void):     score = energy          (least energy first)
+// Energies are integers (host-built taps), so adding and removing them is exact.
+//
+// Searches use a min-tree over the keys with FAN children per node (levels 1..L, all
+// in one buffer). During the rank phases keys only grow, so the tree is kept lazily:
+// a node holds a lower bound of its subtree. The root's candidate is checked against
+// its key; if stale, its path is rescanned and the search repeats. Only popped paths
+// are ever rescanned, which keeps a step at a few hundred memory reads.
+//
+// The step kernels run as one work-group looping over many steps (no per-step launch
+// or host round trip); the work-group's items share the splats and the rescans.
+//
+// `plan` (built by the host) holds the geometry and the taps:
+//   [0..2] W, H, D   [3] levels   [4..11] nodes per level (level 0 = voxels)
+//   [12..19] offset of each level in the tree buffer   [20] tap count
+//   [PLAN_HEADER..] dx[n], dy[n], dz[n], weight[n]   (offsets in [0, size))
+
+// GROUP (the work-group size, a power of two) is set by the host at build time. With
+// GROUP 1, as on CPUs, the barriers vanish and each step is plain serial code.
+#ifndef GROUP
+#define GROUP 1
+#endif
+#if GROUP == 1
+#define BARRIER(flags)
+#else
+#define BARRIER(flags) barrier(flags)
+#endif
+
+#ifndef FAN_BITS
+#define FAN_BITS 6
+#endif
+#define FAN (1 << FAN_BITS)
+#define NONE 0xFFFFFFFFFFFFFFFFUL
+#define BIAS 0x80000000U
+#define PLAN_HEADER 24
+
+#define P_W (plan[0])
+#define P_H (plan[1])
+#define P_D (plan[2])
+#define P_LEVELS (plan[3])
+#define P_COUNT(l) (plan[4 + (l)])
+#define P_OFFSET(l) (plan[12 + (l)])
+#define P_TAPS (plan[20])
+#define P_DX (plan + PLAN_HEADER)
+#define P_DY (plan + PLAN_HEADER + P_TAPS)
+#define P_DZ (plan + PLAN_HEADER + 2 * P_TAPS)
+#define P_WEIGHT (plan + PLAN_HEADER + 3 * P_TAPS)
+
+typedef __global const int *plan_t;
+
+inline ulong pack(uint score, uint index) { return ((ulong)score << 32) | index; }
+inline ulong one_key(uchar bit, int e, uint q) { return bit ? pack(BIAS - (uint)e, q) : NONE; }
+inline ulong zero_key(uchar bit, int e, uint q) { return bit ? NONE : pack((uint)e, q); }
+
+// Minimum of v over the work-group.
+ulong group_min(ulong v, __local ulong *scratch)
+{
+#if GROUP == 1
+    return v;
+#else
+    int lid = get_local_id(0);
+    scratch[lid] = v;
+    BARRIER(CLK_LOCAL_MEM_FENCE);
+    for (int k = GROUP >> 1; k > 0; k >>= 1) {
+        if (lid < k) scratch[lid] = min(scratch[lid], scratch[lid + k]);
+        BARRIER(CLK_LOCAL_MEM_FENCE);
+    }
+    ulong r = scratch[0];
+    BARRIER(CLK_LOCAL_MEM_FENCE);
+    return r;
+#endif
+}
+
+// Minimum over the children of `node` at `level` (>= 1), shared by the work-group.
+ulong children_min(__global const ulong *keys, __global const ulong *tree, plan_t plan,
+                   int level, int node, __local ulong *scratch)
+{
+    __global const ulong *src = level == 1 ? keys : tree + P_OFFSET(level - 1);
+    int first = node << FAN_BITS;
+    int last = min(first + FAN, P_COUNT(level - 1));
+    ulong m = NONE;
+    for (int j = first + (int)get_local_id(0); j < last; j += GROUP)
+        m = min(m, src[j]);
+    return group_min(m, scratch);
+}
+
+// Index of the smallest key; the caller guarantees one is not NONE. The loop's exit
+// test sits at a uniform point so that every item meets every barrier.
+uint pop_min(__global const ulong *keys, __global ulong *tree, plan_t plan,
+             __local ulong *scratch)
+{
+    int levels = P_LEVELS;
+    // The top level (the keys themselves when levels == 0) is scanned whole.
+    ulong top = children_min(keys, tree, plan, levels + 1, 0, scratch);
+    int stale = keys[(uint)top] != top;
+    while (stale) {
+        uint i = (uint)top;
+        for (int level = 1; level <= levels; level++) {
+            int node = i >> (FAN_BITS * level);
+            ulong m = children_min(keys, tree, plan, level, node, scratch);
+            if (get_local_id(0) == 0) tree[P_OFFSET(level) + node] = m;
+            BARRIER(CLK_GLOBAL_MEM_FENCE);
+        }
+        top = children_min(keys, tree, plan, levels + 1, 0, scratch);
+        stale = keys[(uint)top] != top;
+    }
+    return (uint)top;
+}
+
+// Voxel that tap k of a point at (x, y, z) reaches (sign -1: walk it backwards).
+inline int tap_voxel(plan_t plan, int k, int x, int y, int z, int sign)
+{
+    int w = P_W, h = P_H, d = P_D;
+    x += sign * P_DX[k]; y += sign * P_DY[k]; z += sign * P_DZ[k];
+    x += x >= w ? -w : (x < 0 ? w : 0);
+    y += y >= h ? -h : (y < 0 ? h : 0);
+    z += z >= d ? -d : (z < 0 ? d : 0);
+    return (z * h + y) * w + x;
+}
+
+#define COORDS(p) int x = (p) % P_W, y = ((p) / P_W) % P_H, z = (p) / (P_W * P_H)
+
+// Energy that the ones of `bits` put on every voxel (one work-item per voxel): tap k
+// carries energy from p to p + offset, so q hears from q - offset.
+__kernel void pattern_energy(plan_t plan, __global const uchar *bits, __global int *energy)
+{
+    int q = get_global_id(0);
+    if (q >= P_COUNT(0)) return;
+    COORDS(q);
+    int e = 0;
+    for (int k = 0; k < P_TAPS; k++)
+        if (bits[tap_voxel(plan, k, x, y, z, -1)]) e += P_WEIGHT[k];
+    energy[q] = e;
+}
+
+__kernel void make_keys(__global const uchar *bits, __global const int *energy,
+                        __global ulong *ones, __global ulong *zeros, int n)
+{
+    int q = get_global_id(0);
+    if (q >= n) return;
+    ones[q] = one_key(bits[q], energy[q], q);
+    zeros[q] = zero_key(bits[q], energy[q], q);
+}
+
+// Exact tree level `level` (one work-item per node).
+__kernel void build_level(plan_t plan, __global const ulong *keys, __global ulong *tree,
+                          int level)
+{
+    int node = get_global_id(0);
+    if (node >= P_COUNT(level)) return;
+    __global const ulong *src = level == 1 ? keys : tree + P_OFFSET(level - 1);
+    int first = node << FAN_BITS, last = min(first + FAN, P_COUNT(level - 1));
+    ulong m = NONE;
+    for (int j = first; j < last; j++) m = min(m, src[j]);
+    tree[P_OFFSET(level) + node] = m;
+}
+
+// Lower the bounds on the path of voxel q to cover its new key k.
+inline void lower_path(__global ulong *tree, plan_t plan, uint q, ulong k)
+{
+    for (int level = 1; level <= P_LEVELS; level++) {
+        __global ulong *node = tree + P_OFFSET(level) + (q >> (FAN_BITS * level));
+        if (k >= *node) break;
+        *node = k;
+    }
+}
+
+// Flip voxel p between one and zero, keeping energies, both key sets and both trees
+// valid. Keys may fall here, so one work-item does it (bounds are lowered in place).
+void toggle(plan_t plan, uint p, __global uchar *bits, __global int *energy,
+            __global ulong *ones, __global ulong *zeros,
+            __global ulong *tree_ones, __global ulong *tree_zeros)
+{
+    uchar bit = !bits[p];
+    int sign = bit ? 1 : -1;
+    bits[p] = bit;
+    COORDS(p);
+    for (int k = 0; k < P_TAPS; k++) {
+        uint q = tap_voxel(plan, k, x, y, z, 1);
+        int e = energy[q] + sign * P_WEIGHT[k];
+        energy[q] = e;
+        ulong k1 = one_key(bits[q], e, q), k0 = zero_key(bits[q], e, q);
+        ones[q] = k1;  lower_path(tree_ones, plan, q, k1);
+        zeros[q] = k0; lower_path(tree_zeros, plan, q, k0);
+    }
+}
+
+// Phase 0: move the tightest cluster to the largest void, up to `iterations` times or
+// until they coincide. state[0] = 1 once converged, state[1] counts iterations.
+__kernel void reorganise(plan_t plan, __global uchar *bits, __global int *energy,
+                         __global ulong *ones, __global ulong *zeros,
+                         __global ulong *tree_ones, __global ulong *tree_zeros,
+                         __global int *state, int iterations, __local ulong *scratch)
+{
+    int lead = get_local_id(0) == 0;
+    int converged = state[0];
+    for (int it = 0; it < iterations && !converged; it++) {
+        uint c = pop_min(ones, tree_ones, plan, scratch);
+        if (lead) toggle(plan, c, bits, energy, ones, zeros, tree_ones, tree_zeros);
+        BARRIER(CLK_GLOBAL_MEM_FENCE);
+        uint v = pop_min(zeros, tree_zeros, plan, scratch);
+        if (lead) {
+            toggle(plan, v, bits, energy, ones, zeros, tree_ones, tree_zeros);
+            state[0] = v == c;
+            state[1] += 1;
+        }
+        BARRIER(CLK_GLOBAL_MEM_FENCE);
+        converged = state[0];
+    }
+}
+
+// Phases 1-3: `steps` times, take the smallest key, give its voxel the next rank and
+// add the taps to the scores of its neighbours. Removing a one lowers energy (raises
+// BIAS - energy); adding a one raises energy: either way the scores grow by the tap.
+__kernel void rank_steps(plan_t plan, __global ulong *keys, __global ulong *tree,
+                         __global int *ranks, int rank0, int rank_step, int steps,
+                         __local ulong *scratch)
+{
+    int lid = get_local_id(0);
+    for (int s = 0; s < steps; s++) {
+        uint p = pop_min(keys, tree, plan, scratch);
+        if (lid == 0) { ranks[p] = rank0 + s * rank_step; keys[p] = NONE; }
+        BARRIER(CLK_GLOBAL_MEM_FENCE);
+        COORDS(p);
+        for (int k = lid; k < P_TAPS; k += GROUP) {
+            int q = tap_voxel(plan, k, x, y, z, 1);
+            ulong key = keys[q];
+            if (key != NONE) keys[q] = key + ((ulong)P_WEIGHT[k] << 32);
+        }
+        BARRIER(CLK_GLOBAL_MEM_FENCE);
+    }
+}

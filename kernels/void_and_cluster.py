@@ -1,0 +1,134 @@
+"""Host loop of the void-and-cluster engine (kernels in void_and_cluster.cl).
+
+The NumPy reference, void_and_cluster_reference.py, is the specification: for the same
+request this returns the same ranks on every OpenCL device and thread count.
+"""
+import math
+import time
+
+import numpy as np
+import pyopencl as cl
+
+from stbn.kernels.device import context_for, describe, find_device, kernels
+from stbn.kernels.taps import energy_taps
+from stbn.kernels.void_and_cluster_reference import initial_pattern, reorganisation_limit
+
+FAN_BITS = 6          # children per tree node: 2^FAN_BITS
+MAX_LEVELS = 8
+PLAN_HEADER = 24    # must match void_and_cluster.cl
+STEPS_PER_LAUNCH = 16384
+
+
+def make_plan(size, taps):
+    """int32 array the kernels read as `plan`: sizes, tree layout, then the taps.
+
+    Returns (plan, tree levels, tree nodes).
+    """
+    w, h, d = size
+    counts = [w * h * d]
+    while counts[-1] > (1 << FAN_BITS):
+        counts.append(-(-counts[-1] // (1 << FAN_BITS)))
+    levels = len(counts) - 1
+    assert levels < MAX_LEVELS
+    offsets = [0] * MAX_LEVELS
+    for level in range(2, levels + 1):
+        offsets[level] = offsets[level - 1] + counts[level - 1]
+    tree_nodes = max(1, sum(counts[1:]))
+    counts += [0] * (MAX_LEVELS - len(counts))
+    header = [w, h, d, levels] + counts + offsets + [taps.count]
+    header += [0] * (PLAN_HEADER - len(header))
+    plan = np.concatenate([header, taps.dx, taps.dy, taps.dz, taps.weight]).astype(np.int32)
+    return plan, levels, tree_nodes
+
+
+def _group_size(dev):
+    # A CPU runs a work-group as one loop on one core: one item has no barrier cost.
+    # A GPU shares the splats and rescans among a warp's worth of items.
+    if dev.type & cl.device_type.CPU:
+        return 1
+    return 1 << int(math.log2(min(64, dev.max_work_group_size)))
+
+
+def void_and_cluster_ranks(size, sigma_xy=1.9, sigma_z=1.9, density=0.1, seed=0,
+                           device=None, progress=None, group_size=None):
+    """Volume ranks 0..N-1 (int32, shape (D, H, W)) and a dict of run facts.
+
+    progress(phase, done, total) is called between kernel launches.
+    """
+    t_start = time.perf_counter()
+    dev = find_device(device)
+    ctx, queue = context_for(dev)
+    lsize = group_size or _group_size(dev)
+    k = kernels(ctx, "void_and_cluster", (("GROUP", lsize), ("FAN_BITS", FAN_BITS)))
+    k_energy, k_keys, k_level = k["pattern_energy"], k["make_keys"], k["build_level"]
+    k_reorg, k_rank = k["reorganise"], k["rank_steps"]
+    progress = progress or (lambda phase, done, total: None)
+
+    w, h, d = size
+    n = w * h * d
+    taps = energy_taps(size, sigma_xy, sigma_z)
+    plan, levels, tree_nodes = make_plan(size, taps)
+    ones = initial_pattern(n, density, seed)
+    m = len(ones)
+    bits = np.zeros(n, dtype=np.uint8)
+    bits[ones] = 1
+
+    mf = cl.mem_flags
+    ro = mf.READ_ONLY | mf.COPY_HOST_PTR
+    buf = lambda a: cl.Buffer(ctx, ro, hostbuf=np.ascontiguousarray(a))  # noqa: E731
+    plan_b = buf(plan)
+    bits_b = cl.Buffer(ctx, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=bits)
+    energy_b = cl.Buffer(ctx, mf.READ_WRITE, 4 * n)
+    ones_b, zeros_b = (cl.Buffer(ctx, mf.READ_WRITE, 8 * n) for _ in range(2))
+    tree_ones_b, tree_zeros_b = (cl.Buffer(ctx, mf.READ_WRITE, 8 * tree_nodes) for _ in range(2))
+    ranks_b = cl.Buffer(ctx, mf.READ_WRITE, 4 * n)
+    state = np.zeros(2, dtype=np.int32)
+    state_b = cl.Buffer(ctx, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=state)
+    scratch = cl.LocalMemory(8 * lsize)
+
+    # Set-up: energies, keys and exact trees, one work-item per voxel or node.
+    k_energy(queue, (n,), None, plan_b, bits_b, energy_b)
+    k_keys(queue, (n,), None, bits_b, energy_b, ones_b, zeros_b, np.int32(n))
+    for level in range(1, levels + 1):
+        count = int(plan[4 + level])
+        for keys_b, tree_b in ((ones_b, tree_ones_b), (zeros_b, tree_zeros_b)):
+            k_level(queue, (count,), None, plan_b, keys_b, tree_b, np.int32(level))
+    queue.finish()
+    timings = {"setup": time.perf_counter() - t_start}
+
+    # Phase 0: reorganise the start pattern (the host only polls the done flag).
+    t0 = time.perf_counter()
+    limit = reorganisation_limit(n)
+    moves = 0
+    while moves < limit:
+        batch = min(STEPS_PER_LAUNCH // 4, limit - moves)
+        k_reorg(queue, (lsize,), (lsize,), plan_b, bits_b, energy_b,
+                ones_b, zeros_b, tree_ones_b, tree_zeros_b, state_b, np.int32(batch), scratch)
+        cl.enqueue_copy(queue, state, state_b)
+        moves = int(state[1])
+        progress("reorganise", moves, moves if state[0] else moves + 1)
+        if state[0]:
+            break
+    timings["reorganise"] = time.perf_counter() - t0
+
+    # Phase 1 strips clusters (ranks m-1 .. 0); phases 2-3 fill voids (ranks m .. N-1).
+    for phase, keys_b, tree_b, first, step, total in (
+            ("clusters", ones_b, tree_ones_b, m - 1, -1, m),
+            ("voids", zeros_b, tree_zeros_b, m, 1, n - m)):
+        t0 = time.perf_counter()
+        done = 0
+        while done < total:
+            steps = min(STEPS_PER_LAUNCH, total - done)
+            k_rank(queue, (lsize,), (lsize,), plan_b, keys_b, tree_b, ranks_b,
+                   np.int32(first + step * done), np.int32(step), np.int32(steps),
+                   scratch).wait()
+            done += steps
+            progress(phase, done, total)
+        timings[phase] = time.perf_counter() - t0
+
+    ranks = np.empty(n, dtype=np.int32)
+    cl.enqueue_copy(queue, ranks, ranks_b)
+    timings["total"] = time.perf_counter() - t_start
+    facts = {"device": describe(dev), "work_group_size": lsize, "taps": taps.count,
+             "reorganise_moves": moves, "initial_ones": m, "timings": timings}
+    return ranks.reshape(d, h, w), facts

@@ -1,0 +1,1 @@
+"""The mask service: REST API, job queue and shared cache."""

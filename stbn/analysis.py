@@ -1,0 +1,140 @@
+"""Quality figures of a mask: spectra, temporal error and per-frame histograms.
+
+Definitions follow shared/REFERENCE.md so that our figures compare with the published
+ones. Masks are float arrays of shape (D, H, W) (scalar) or (D, H, W, C) (vector).
+"""
+import numpy as np
+
+from stbn.rng import uniform
+
+LOW = 0.125            # cycles per pixel / per frame: "low frequency" below this
+FAST_SIGMA = 1.3435    # spatial Gaussian of the FAST paper's temporal error script
+FAST_ALPHA = 0.1       # its EMA weight
+FAST_THRESHOLDS = 256
+ANALYSIS_SEED = 0x5EED  # thresholds are random but fixed: figures are reproducible
+
+
+def _low_share(power, low_mask):
+    """Share of non-DC power in the bins of low_mask, along the last axes."""
+    total = power.sum(axis=-1)
+    return power[..., low_mask].sum(axis=-1) / np.where(total > 0, total, 1.0)
+
+
+def lf_xy(mask):
+    """Per slice (and component) share of non-DC power below LOW cycles/px, averaged."""
+    v = _as_components(mask)                                # (D, H, W, C)
+    d, h, w, c = v.shape
+    spec = np.fft.fft2(v - v.mean(axis=(1, 2), keepdims=True), axes=(1, 2))
+    power = (np.abs(spec) ** 2).transpose(0, 3, 1, 2).reshape(d, c, h * w)
+    fy, fx = np.meshgrid(np.fft.fftfreq(h), np.fft.fftfreq(w), indexing="ij")
+    radius = np.hypot(fy, fx).ravel()
+    power[..., 0] = 0.0
+    return float(_low_share(power, (radius < LOW) & (radius > 0)).mean())
+
+
+def lf_z(mask):
+    """Per pixel (and component) share of non-DC power along Z below LOW, averaged."""
+    v = _as_components(mask)
+    d = v.shape[0]
+    if d < 2:
+        return float("nan")
+    spec = np.fft.fft(v - v.mean(axis=0, keepdims=True), axis=0)
+    power = np.moveaxis(np.abs(spec) ** 2, 0, -1)           # (H, W, C, D)
+    f = np.abs(np.fft.fftfreq(d))
+    power[..., 0] = 0.0
+    return float(_low_share(power, (f < LOW) & (f > 0)).mean())
+
+
+def _as_components(mask):
+    m = np.asarray(mask, dtype=np.float64)
+    return m[..., None] if m.ndim == 3 else m
+
+
+def _gaussian_spectrum(h, w, sigma):
+    """Transfer function of a wrapped, normalised Gaussian of std sigma pixels."""
+    def axis(n):
+        d = np.arange(n)
+        d = np.minimum(d, n - d)
+        g = np.zeros(n)
+        for k in range(-3, 4):                 # images of the wrapped kernel
+            g += np.exp(-((d + k * n) ** 2) / (2 * sigma * sigma))
+        return np.fft.fft(g / g.sum()).real
+    return np.outer(axis(h), axis(w))
+
+
+def binarize_frames(mask, thresholds=FAST_THRESHOLDS, seed=ANALYSIS_SEED):
+    """Yield (frame, (T, H, W) float32 of 0/1) for T thresholds, new offsets per frame.
+
+    Scalars: value < (s + u) / T. Vectors: a random half-space per threshold, through
+    the origin for unit vectors (dot(v, n) < 0), else at a random offset.
+    """
+    v = _as_components(mask)
+    d, h, w, c = v.shape
+    unit = c > 1 and np.allclose(np.linalg.norm(v, axis=-1), 1.0, atol=1e-3)
+    for z in range(d):
+        u = uniform(seed, z, thresholds)
+        if c == 1:
+            t = (np.arange(thresholds) + u) / thresholds
+            yield z, (v[z, :, :, 0][None] < t[:, None, None]).astype(np.float32)
+        else:
+            n = _random_directions(seed, z, thresholds, c)
+            proj = np.einsum("hwc,tc->thw", v[z], n)
+            if unit:
+                offset = np.zeros(thresholds)
+            else:
+                lo, hi = proj.min(axis=(1, 2)), proj.max(axis=(1, 2))
+                offset = lo + (hi - lo) * u
+            yield z, (proj < offset[:, None, None]).astype(np.float32)
+
+
+def _random_directions(seed, stream, n, c):
+    g = uniform(seed, 1000 + stream, n * c * 2).reshape(n, c, 2)
+    normal = np.sqrt(-2 * np.log(1 - g[..., 0])) * np.cos(2 * np.pi * g[..., 1])
+    return normal / np.linalg.norm(normal, axis=1, keepdims=True)
+
+
+def fast_temporal_error(mask, chunk=32):
+    """Per frame, RMS over thresholds of the pixel std of EMA(Gaussian(binarized))."""
+    v = _as_components(mask)
+    d, h, w, _ = v.shape
+    transfer = _gaussian_spectrum(h, w, FAST_SIGMA).astype(np.float32)
+    ema = None
+    curve = np.zeros(d)
+    for z, frames in binarize_frames(mask):
+        filtered = np.empty_like(frames)
+        for i in range(0, len(frames), chunk):   # bounded memory at large sizes
+            spec = np.fft.fft2(frames[i:i + chunk]) * transfer
+            filtered[i:i + chunk] = np.fft.ifft2(spec).real
+        ema = filtered if ema is None else ema + FAST_ALPHA * (filtered - ema)
+        curve[z] = np.sqrt(np.mean(ema.reshape(len(ema), -1).std(axis=1) ** 2))
+    return curve
+
+
+def histogram_deviation(mask, bins=64):
+    """Largest relative deviation of a frame's histogram from flat (scalar masks)."""
+    v = np.asarray(mask, dtype=np.float64)
+    if v.ndim != 3:
+        return float("nan")
+    d, h, w = v.shape
+    counts = np.stack([np.bincount(np.clip((f * bins).astype(int), 0, bins - 1).ravel(),
+                                   minlength=bins) for f in v])
+    expected = h * w / bins
+    return float(np.abs(counts - expected).max() / expected)
+
+
+def quality(mask):
+    """The figures reported with every mask."""
+    curve = fast_temporal_error(mask)
+    return {
+        "lf_xy": lf_xy(mask),
+        "lf_z": lf_z(mask),
+        "fast_error_last": float(curve[-1]),
+        "fast_error": [float(x) for x in curve],
+        "histogram_deviation": histogram_deviation(mask),
+    }
+
+
+def white_noise(size, seed=0):
+    """Unoptimised reference: i.i.d. uniform values of the same shape."""
+    w, h, d = size
+    return uniform(seed, 77, w * h * d).reshape(d, h, w)

@@ -1,0 +1,178 @@
+"""Mask files: encoding, atomic writing and reading (OpenImageIO and npy).
+
+Integer formats store floor(value * 2^bits) (clipped to 2^bits - 1), so a value of
+rank / count maps every 2^bits-th rank to the next level and each level of a frame holds
+the same number of pixels. Float formats store the values as they are.
+"""
+import json
+import os
+import pathlib
+import re
+import shutil
+import tempfile
+
+import numpy as np
+import OpenImageIO as oiio
+
+EXTENSIONS = {"png8": "png", "png16": "png", "exr-half": "exr", "exr-float": "exr",
+              "tiff16": "tif"}
+PIXEL_TYPES = {"png8": "uint8", "png16": "uint16", "tiff16": "uint16",
+               "exr-half": "half", "exr-float": "float"}
+BITS = {"uint8": 8, "uint16": 16}
+
+
+def quantize(values, bits):
+    """floor(v * 2^bits) as uint8/uint16, clipped to the top level (v = 1 allowed)."""
+    top = (1 << bits) - 1
+    q = np.clip(np.floor(np.asarray(values, dtype=np.float64) * (1 << bits)), 0, top)
+    return q.astype(np.uint8 if bits == 8 else np.uint16)
+
+
+def _pixels(frame, fmt):
+    """(H, W, C) array in the file's pixel type."""
+    ptype = PIXEL_TYPES[fmt]
+    if ptype in BITS:
+        return quantize(frame, BITS[ptype])
+    return np.asarray(frame, dtype=np.float16 if ptype == "half" else np.float32)
+
+
+def frame_names(depth, fmt):
+    digits = max(4, len(str(depth - 1)))
+    return [f"mask_{z:0{digits}d}.{EXTENSIONS[fmt]}" for z in range(depth)]
+
+
+def _write_image(path, frames, fmt, attributes):
+    """frames: list of (H, W, C) arrays; more than one becomes subimages."""
+    h, w, c = frames[0].shape
+    specs = []
+    for _ in frames:
+        spec = oiio.ImageSpec(w, h, c, PIXEL_TYPES[fmt])
+        spec.channelnames = ("Y",) if c == 1 else ("R", "G", "B", "A")[:c]
+        if fmt.startswith("exr"):
+            spec.attribute("compression", "zip")
+        for k, v in attributes.items():
+            spec.attribute(k, v)
+        specs.append(spec)
+    out = oiio.ImageOutput.create(str(path))
+    if out is None or not out.open(str(path), specs if len(specs) > 1 else specs[0]):
+        raise OSError(f"cannot write {path}: {oiio.geterror()}")
+    try:
+        for i, frame in enumerate(frames):
+            if i and not out.open(str(path), specs[i], "AppendSubimage"):
+                raise OSError(f"cannot append to {path}: {out.geterror()}")
+            if not out.write_image(_pixels(frame, fmt)):
+                raise OSError(f"cannot write {path}: {out.geterror()}")
+    finally:
+        out.close()
+
+
+def write_files(folder, channels, fmt, layout, npy_values=None):
+    """Write the mask files into folder; returns their names.
+
+    channels: (D, H, W, C) values in file order (already in [0, 1] for integer
+    formats). npy_values: what mask.npy holds (defaults to channels, squeezed).
+    """
+    folder = pathlib.Path(folder)
+    channels = np.asarray(channels)
+    if fmt == "npy":
+        data = channels[..., 0] if npy_values is None and channels.shape[-1] == 1 else (
+            channels if npy_values is None else npy_values)
+        np.save(folder / "mask.npy", np.asarray(data, dtype=np.float32))
+        return ["mask.npy"]
+    attrs = {"Software": "stbn"}
+    if layout == "stack":
+        name = f"mask.{EXTENSIONS[fmt]}"
+        _write_image(folder / name, list(channels), fmt, attrs)
+        return [name]
+    names = frame_names(len(channels), fmt)
+    for name, frame in zip(names, channels):
+        _write_image(folder / name, [frame], fmt, attrs)
+    return names
+
+
+def write_json(path, record):
+    pathlib.Path(path).write_text(json.dumps(record, indent=2, sort_keys=True) + "\n")
+
+
+def staging_dir(out_dir):
+    """A fresh temporary folder beside out_dir (same file system, so renames are atomic)."""
+    out_dir = pathlib.Path(out_dir).absolute()
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    return pathlib.Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
+
+
+def publish(staging, out_dir):
+    """Move a finished staging folder to out_dir atomically.
+
+    A new out_dir appears whole (one rename). Into an existing folder every file is
+    renamed into place, mask.json last, so no file is ever seen half written.
+    """
+    staging, out_dir = pathlib.Path(staging), pathlib.Path(out_dir).absolute()
+    try:
+        os.rename(staging, out_dir)
+        return
+    except OSError:
+        if not out_dir.is_dir():
+            raise
+    names = sorted(os.listdir(staging), key=lambda n: n == "mask.json")
+    for name in names:
+        os.replace(staging / name, out_dir / name)
+    shutil.rmtree(staging, ignore_errors=True)
+
+
+def _frame_number(path):
+    m = re.search(r"(\d+)\D*$", path.stem + ".")
+    return int(m.group(1)) if m else -1
+
+
+def _read_image(path):
+    """All subimages of an image file as float arrays (H, W, C), ints scaled by 2^-bits."""
+    inp = oiio.ImageInput.open(str(path))
+    if inp is None:
+        raise OSError(f"cannot read {path}: {oiio.geterror()}")
+    frames = []
+    try:
+        sub = 0
+        while inp.seek_subimage(sub, 0):
+            spec = inp.spec()
+            ptype = str(spec.format)
+            data = inp.read_image(ptype if ptype in BITS else "float")
+            if data is None:
+                raise OSError(f"cannot read {path}: {inp.geterror()}")
+            data = np.asarray(data, dtype=np.float64)
+            if ptype in BITS:
+                data = data / (1 << BITS[ptype])
+            frames.append(data.reshape(spec.height, spec.width, spec.nchannels))
+            sub += 1
+    finally:
+        inp.close()
+    return frames
+
+
+def load_mask(path):
+    """A mask as float array (D, H, W) or (D, H, W, C) from our outputs or other tools':
+    a .npy file, an image (subimages = frames), or a folder of npy / per-frame images."""
+    path = pathlib.Path(path)
+    if path.is_dir():
+        if (path / "mask.npy").exists():
+            return load_mask(path / "mask.npy")
+        images = sorted((p for p in path.iterdir() if p.suffix.lower() in
+                         (".png", ".exr", ".tif", ".tiff", ".hdr", ".jpg") and not p.name.startswith(".")),
+                        key=lambda p: (_frame_number(p), p.name))
+        if not images:
+            raise OSError(f"{path}: no mask.npy or images in this folder")
+        frames = [f for p in images for f in _read_image(p)]
+    elif path.suffix.lower() == ".npy":
+        data = np.load(path)
+        return data.astype(np.float64) if data.ndim in (3, 4) else data.astype(np.float64)[None]
+    else:
+        frames = _read_image(path)
+    shapes = {f.shape for f in frames}
+    if len(shapes) != 1:
+        raise OSError(f"{path}: frames differ in size ({sorted(shapes)})")
+    mask = np.stack(frames)
+    if mask.shape[-1] == 1:
+        return mask[..., 0]
+    if mask.shape[-1] in (3, 4) and np.allclose(mask[..., 0], mask[..., 1]) and np.allclose(mask[..., 0], mask[..., 2]):
+        return mask[..., 0]      # a grey mask saved as RGB(A)
+    return mask

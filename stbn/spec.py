@@ -1,0 +1,163 @@
+"""Mask requests: fields, validation, canonical form and cache key.
+
+One definition serves the CLI (flags), the service (JSON bodies) and the cache (the key
+is the sha256 of the canonical spec plus the engine version). Every error names its
+field and the allowed values, so the CLI and the API can show the same line.
+"""
+import hashlib
+import json
+import math
+from dataclasses import dataclass
+from typing import Any, Callable
+
+from stbn import ENGINE_VERSION
+
+MAX_AXIS = 1 << 14
+MAX_VOXELS = 1 << 25
+FORMATS = ("png8", "png16", "exr-half", "exr-float", "tiff16", "npy")
+STACK_FORMATS = ("exr-half", "exr-float", "tiff16")
+LAYOUTS = ("slices", "stack")
+
+
+class SpecError(ValueError):
+    """A bad request field; str() is the one line shown to the user."""
+
+    def __init__(self, field, message):
+        super().__init__(f"{field}: {message}")
+        self.field = field
+
+
+def _number(field, value, lo, hi, lo_open=True):
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise SpecError(field, f"must be a number, got {value!r}")
+    v = float(value)
+    ok = math.isfinite(v) and (v > lo if lo_open else v >= lo) and v <= hi
+    if not ok:
+        raise SpecError(field, f"must be in {'(' if lo_open else '['}{lo:g}, {hi:g}], got {value!r}")
+    return v
+
+
+def _integer(field, value, lo, hi):
+    if isinstance(value, bool) or not isinstance(value, int):
+        if isinstance(value, float) and value.is_integer():
+            value = int(value)
+        else:
+            raise SpecError(field, f"must be an integer in [{lo}, {hi}], got {value!r}")
+    if not lo <= value <= hi:
+        raise SpecError(field, f"must be an integer in [{lo}, {hi}], got {value!r}")
+    return int(value)
+
+
+def _choice(field, value, allowed):
+    if value not in allowed:
+        raise SpecError(field, f"must be one of {', '.join(allowed)}, got {value!r}")
+    return value
+
+
+def parse_size(text):
+    """'WxHxD' (or 'WxH', D = 1) as a list of three ints."""
+    parts = str(text).lower().split("x")
+    try:
+        size = [int(p) for p in parts]
+    except ValueError:
+        size = None
+    if size is None or len(size) not in (2, 3):
+        raise SpecError("size", f"must be WxHxD with integers, got {text!r}")
+    return size + [1] * (3 - len(size))
+
+
+def check_size(value):
+    if isinstance(value, str):
+        value = parse_size(value)
+    if not isinstance(value, (list, tuple)) or len(value) != 3:
+        raise SpecError("size", f"must be [W, H, D], got {value!r}")
+    size = [_integer("size", v, 1, MAX_AXIS) for v in value]
+    if size[0] * size[1] * size[2] > MAX_VOXELS:
+        raise SpecError("size", f"W*H*D must be at most {MAX_VOXELS}, got {size[0] * size[1] * size[2]}")
+    return size
+
+
+@dataclass(frozen=True)
+class Field:
+    name: str
+    default: Any
+    check: Callable[[Any], Any]
+    help: str
+
+
+COMMON = [
+    Field("size", [64, 64, 16], check_size, "mask size W x H x D (D frames)"),
+    Field("seed", 0, lambda v: _integer("seed", v, 0, 2**63 - 1), "random seed"),
+    Field("format", "png16", lambda v: _choice("format", v, FORMATS), "output file format"),
+    Field("layout", "slices", lambda v: _choice("layout", v, LAYOUTS),
+          "one file per frame, or one multi-image file (EXR/TIFF)"),
+]
+
+SCALAR = [
+    Field("sigma_xy", 1.9, lambda v: _number("sigma_xy", v, 0, 64), "spatial energy sigma (px)"),
+    Field("sigma_z", 1.9, lambda v: _number("sigma_z", v, 0, 64), "temporal energy sigma (frames)"),
+    Field("density", 0.1, lambda v: _number("density", v, 0, 0.5), "initial pattern density"),
+    Field("ranks", "slice", lambda v: _choice("ranks", v, ("slice", "volume")),
+          "slice: every frame an exact permutation; volume: global ranks"),
+]
+
+def _scalar_check(spec):
+    from stbn.kernels.taps import energy_taps   # cheap: NumPy only
+    try:
+        energy_taps(spec["size"], spec["sigma_xy"], spec["sigma_z"])
+    except ValueError as e:
+        raise SpecError("sigma_xy", f"too large for this size: {e}") from None
+
+
+# kind -> its fields beyond COMMON; other engines add theirs here.
+KINDS = {"scalar": SCALAR}
+# kind -> a check of the whole spec, for limits that depend on several fields.
+CHECKS = {"scalar": _scalar_check}
+# Shorthands accepted on input and expanded before anything else: name -> fields.
+ALIASES = {"sigma": ("sigma_xy", "sigma_z")}
+
+
+def fields_of(kind):
+    return COMMON + KINDS[kind]
+
+
+def normalize(raw):
+    """The canonical spec: known fields only, checked, defaults filled, sorted keys."""
+    if not isinstance(raw, dict):
+        raise SpecError("spec", "must be a JSON object")
+    raw = dict(raw)
+    kind = raw.pop("kind", "scalar")
+    if kind not in KINDS:
+        raise SpecError("kind", f"must be one of {', '.join(KINDS)}, got {kind!r}")
+    fields = fields_of(kind)
+    names = {f.name for f in fields}
+    for alias, targets in ALIASES.items():
+        if alias in raw and all(t in names for t in targets):
+            value = raw.pop(alias)
+            try:
+                next(f for f in fields if f.name == targets[0]).check(value)
+            except SpecError as e:   # report it under the name the user wrote
+                raise SpecError(alias, str(e).split(": ", 1)[1]) from None
+            for t in targets:
+                raw.setdefault(t, value)
+    unknown = sorted(set(raw) - names)
+    if unknown:
+        raise SpecError(unknown[0], f"unknown field for kind {kind} (allowed: {', '.join(sorted(names))})")
+    spec = {"kind": kind}
+    for f in fields:
+        spec[f.name] = f.check(raw[f.name] if f.name in raw and raw[f.name] is not None else f.default)
+    if spec["layout"] == "stack" and spec["format"] not in STACK_FORMATS:
+        raise SpecError("layout", f"stack needs format {', '.join(STACK_FORMATS)}, got {spec['format']}")
+    if kind in CHECKS:
+        CHECKS[kind](spec)
+    return dict(sorted(spec.items()))
+
+
+def canonical_json(spec):
+    return json.dumps(spec, sort_keys=True, separators=(",", ":"))
+
+
+def spec_key(spec):
+    """Cache key: sha256 of the canonical spec and the engine version."""
+    body = canonical_json({"engine": ENGINE_VERSION, "spec": normalize(spec)})
+    return hashlib.sha256(body.encode()).hexdigest()
