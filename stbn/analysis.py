@@ -50,41 +50,25 @@ def _as_components(mask):
     return m[..., None] if m.ndim == 3 else m
 
 
-def _gaussian_spectrum(h, w, sigma):
-    """Transfer function of a wrapped, normalised Gaussian of std sigma pixels."""
-    def axis(n):
-        d = np.arange(n)
-        d = np.minimum(d, n - d)
-        g = np.zeros(n)
-        for k in range(-3, 4):                 # images of the wrapped kernel
-            g += np.exp(-((d + k * n) ** 2) / (2 * sigma * sigma))
-        return np.fft.fft(g / g.sum()).real
-    return np.outer(axis(h), axis(w))
+def _half_spaces(v, thresholds, seed):
+    """half_spaces(z) for temporal_error_curve, with offsets drawn anew per frame.
 
-
-def binarize_frames(mask, thresholds=FAST_THRESHOLDS, seed=ANALYSIS_SEED):
-    """Yield (frame, (T, H, W) float32 of 0/1) for T thresholds, new offsets per frame.
-
-    Scalars: value < (s + u) / T. Vectors: a random half-space per threshold, through
-    the origin for unit vectors (dot(v, n) < 0), else at a random offset.
+    Scalars: value < (s + u) / T. Vectors: a random direction per threshold; for unit
+    vectors the plane goes through the origin, else it sits at a uniformly random
+    place within the range of the projections of the mask's bounding box.
     """
-    v = _as_components(mask)
     d, h, w, c = v.shape
-    unit = c > 1 and np.allclose(np.linalg.norm(v, axis=-1), 1.0, atol=1e-3)
-    for z in range(d):
-        u = uniform(seed, z, thresholds)
-        if c == 1:
-            t = (np.arange(thresholds) + u) / thresholds
-            yield z, (v[z, :, :, 0][None] < t[:, None, None]).astype(np.float32)
-        else:
-            n = _random_directions(seed, z, thresholds, c)
-            proj = np.einsum("hwc,tc->thw", v[z], n)
-            if unit:
-                offset = np.zeros(thresholds)
-            else:
-                lo, hi = proj.min(axis=(1, 2)), proj.max(axis=(1, 2))
-                offset = lo + (hi - lo) * u
-            yield z, (proj < offset[:, None, None]).astype(np.float32)
+    if c == 1:
+        normals = np.ones((thresholds, 1))
+        return lambda z: (normals, (np.arange(thresholds) + uniform(seed, z, thresholds)) / thresholds)
+    normals = _random_directions(seed, 0, thresholds, c)
+    unit = np.allclose(np.linalg.norm(v, axis=-1), 1.0, atol=1e-3)
+    lo_box, hi_box = v.reshape(-1, c).min(axis=0), v.reshape(-1, c).max(axis=0)
+    lo = np.minimum(normals * lo_box, normals * hi_box).sum(axis=1)
+    hi = np.maximum(normals * lo_box, normals * hi_box).sum(axis=1)
+    if unit:
+        return lambda z: (normals, np.zeros(thresholds))
+    return lambda z: (normals, lo + (hi - lo) * uniform(seed, z, thresholds))
 
 
 def _random_directions(seed, stream, n, c):
@@ -93,21 +77,12 @@ def _random_directions(seed, stream, n, c):
     return normal / np.linalg.norm(normal, axis=1, keepdims=True)
 
 
-def fast_temporal_error(mask, chunk=32):
-    """Per frame, RMS over thresholds of the pixel std of EMA(Gaussian(binarized))."""
+def fast_temporal_error(mask, thresholds=FAST_THRESHOLDS, seed=ANALYSIS_SEED):
+    """Per frame, RMS over thresholds of the pixel std of EMA(Gaussian(binarized)),
+    computed by kernels/temporal_error.cl."""
+    from stbn.kernels.temporal_error import temporal_error_curve
     v = _as_components(mask)
-    d, h, w, _ = v.shape
-    transfer = _gaussian_spectrum(h, w, FAST_SIGMA).astype(np.float32)
-    ema = None
-    curve = np.zeros(d)
-    for z, frames in binarize_frames(mask):
-        filtered = np.empty_like(frames)
-        for i in range(0, len(frames), chunk):   # bounded memory at large sizes
-            spec = np.fft.fft2(frames[i:i + chunk]) * transfer
-            filtered[i:i + chunk] = np.fft.ifft2(spec).real
-        ema = filtered if ema is None else ema + FAST_ALPHA * (filtered - ema)
-        curve[z] = np.sqrt(np.mean(ema.reshape(len(ema), -1).std(axis=1) ** 2))
-    return curve
+    return temporal_error_curve(v, _half_spaces(v, thresholds, seed), FAST_SIGMA, FAST_ALPHA)
 
 
 def histogram_deviation(mask, bins=64):

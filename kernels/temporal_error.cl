@@ -1,0 +1,102 @@
+// FAST temporal error of a mask (see stbn/analysis.py): for every threshold s and
+// frame, binarize, run the EMA over frames, blur with a wrapped Gaussian and take the
+// first two moments over the pixels. The EMA is applied before the blur (both are
+// linear), so each frame needs one blur per threshold.
+//
+// Scalar masks take a shortcut: thresholds are nested (a pixel stays on once its
+// threshold passes its value), so a pixel's blurred values for all T thresholds are a
+// running sum over a histogram of its neighbours' first thresholds.
+//
+// Images are float; moments are summed in double so that a variance of ~1e-5 survives
+// next to values of ~0.5.
+#pragma OPENCL EXTENSION cl_khr_fp64 : enable
+
+// ema[s][x] <- EMA of (dot(value[x], normal[s]) < offset[s]); first frame: the value.
+__kernel void binarize_ema(__global const float *values, int n, int channels,
+                           __global const float *normals, __global const float *offsets,
+                           __global float *ema, float alpha, int first)
+{
+    int x = get_global_id(0), s = get_global_id(1);
+    if (x >= n) return;
+    float p = 0.0f;
+    for (int c = 0; c < channels; c++) p += values[x * channels + c] * normals[s * channels + c];
+    float b = p < offsets[s] ? 1.0f : 0.0f;
+    size_t i = (size_t)s * n + x;
+    ema[i] = first ? b : ema[i] + alpha * (b - ema[i]);
+}
+
+// Scalar path, one item per pixel: blur of the binarized frame for every threshold,
+// folded into the EMA. first_on[x] is the first threshold at which pixel x is on
+// (THRESHOLDS: never).
+__kernel void scalar_blur_ema(__global const int *first_on, int w, int h,
+                              __global const int *row_off, __global const float *row_w,
+                              int row_taps, __global const int *col_off,
+                              __global const float *col_w, int col_taps,
+                              __global float *ema, float alpha, int first)
+{
+    int x = get_global_id(0), y = get_global_id(1);
+    if (x >= w || y >= h) return;
+    float hist[THRESHOLDS + 1];
+    for (int s = 0; s <= THRESHOLDS; s++) hist[s] = 0.0f;
+    for (int j = 0; j < col_taps; j++) {
+        int yy = y + col_off[j]; yy -= yy >= h ? h : 0;
+        for (int i = 0; i < row_taps; i++) {
+            int xx = x + row_off[i]; xx -= xx >= w ? w : 0;
+            hist[first_on[yy * w + xx]] += col_w[j] * row_w[i];
+        }
+    }
+    __global float *e = ema + ((size_t)y * w + x) * THRESHOLDS;   // pixel-major
+    float f = 0.0f;
+    for (int s = 0; s < THRESHOLDS; s++) {
+        f += hist[s];
+        e[s] = first ? f : e[s] + alpha * (f - e[s]);
+    }
+}
+
+// Blur along one axis: taps are folded onto the axis (offsets in [0, len)), so it
+// wraps. Rows: stride 1, len w. Columns: stride w, len h. One item per pixel.
+__kernel void blur_axis(__global const float *src, __global float *dst, int w, int h,
+                        int columns, __global const int *offset,
+                        __global const float *weight, int taps)
+{
+    int x = get_global_id(0), row = get_global_id(1);
+    if (x >= w) return;
+    size_t base = (size_t)row * w;
+    float acc = 0.0f;
+    if (columns) {
+        int y = row % h;
+        base -= (size_t)y * w;                 // start of this threshold's image
+        for (int k = 0; k < taps; k++) {
+            int yy = y + offset[k];
+            acc += weight[k] * src[base + (size_t)(yy >= h ? yy - h : yy) * w + x];
+        }
+        dst[base + (size_t)y * w + x] = acc;
+    } else {
+        for (int k = 0; k < taps; k++) {
+            int xx = x + offset[k];
+            acc += weight[k] * src[base + (xx >= w ? xx - w : xx)];
+        }
+        dst[base + x] = acc;
+    }
+}
+
+// sum(f) and sum(f^2) over each image row y for each threshold s, into
+// moments[(s * h + y) * 2 + {0, 1}]. Images are pixel-major (value of threshold s at
+// pixel q: src[q * THRESHOLDS + s]) or threshold-major (src[s * w * h + q]).
+__kernel void row_moments(__global const float *src, int w, int h, int pixel_major,
+                          __global double *moments)
+{
+    int s = get_global_id(0), y = get_global_id(1);
+    if (s >= THRESHOLDS || y >= h) return;
+    size_t n = (size_t)w * h, q = (size_t)y * w;
+    size_t start = pixel_major ? q * THRESHOLDS + s : s * n + q;
+    size_t stride = pixel_major ? THRESHOLDS : 1;
+    double m1 = 0.0, m2 = 0.0;
+    for (int x = 0; x < w; x++) {
+        double f = src[start + x * stride];
+        m1 += f;
+        m2 += f * f;
+    }
+    moments[((size_t)s * h + y) * 2] = m1;
+    moments[((size_t)s * h + y) * 2 + 1] = m2;
+}
