@@ -228,10 +228,13 @@ __kernel void rank_steps(plan_t plan, __global ulong *keys, __global ulong *tree
         if (lid == 0) { ranks[p] = rank0 + s * rank_step; keys[p] = NONE; }
         BARRIER(CLK_GLOBAL_MEM_FENCE);
         COORDS(p);
-        for (int k = lid; k < P_TAPS; k += GROUP) {
-            int q = tap_voxel(plan, k, x, y, z, 1);
-            ulong key = keys[q];
-            if (key != NONE) keys[q] = key + ((ulong)P_WEIGHT[k] << 32);
+        for (int k0 = 0; k0 < P_TAPS; k0 += GROUP) {
+            int k = k0 + lid;
+            if (k < P_TAPS) {
+                int q = tap_voxel(plan, k, x, y, z, 1);
+                ulong key = keys[q];
+                if (key != NONE) keys[q] = key + ((ulong)P_WEIGHT[k] << 32);
+            }
         }
         BARRIER(CLK_GLOBAL_MEM_FENCE);
     }

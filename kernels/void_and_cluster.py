@@ -3,7 +3,6 @@
 The NumPy reference, void_and_cluster_reference.py, is the specification: for the same
 request this returns the same ranks on every OpenCL device and thread count.
 """
-import math
 import time
 
 import numpy as np
@@ -43,10 +42,11 @@ def make_plan(size, taps):
 
 def _group_size(dev):
     # A CPU runs a work-group as one loop on one core: one item has no barrier cost.
-    # A GPU shares the splats and rescans among a warp's worth of items.
-    if dev.type & cl.device_type.CPU:
+    # A GPU shares the splats and rescans among 64 items. Sizes 2-16 are never used:
+    # PoCL 3.0 miscompiles the barrier loops there (tests cover 1 and 32-128).
+    if dev.type & cl.device_type.CPU or dev.max_work_group_size < 32:
         return 1
-    return 1 << int(math.log2(min(64, dev.max_work_group_size)))
+    return 64 if dev.max_work_group_size >= 64 else 32
 
 
 def void_and_cluster_ranks(size, sigma_xy=1.9, sigma_z=1.9, density=0.1, seed=0,

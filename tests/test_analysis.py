@@ -1,0 +1,65 @@
+"""Quality figures against their definitions (REFERENCE.md) and known values."""
+import numpy as np
+
+from stbn import analysis
+from stbn.generate import slice_ranks
+from stbn.kernels.void_and_cluster import void_and_cluster_ranks
+
+
+def _direct_fast_error(mask, thresholds=analysis.FAST_THRESHOLDS, seed=analysis.ANALYSIS_SEED):
+    """Straight from the definition with NumPy FFTs: binarize, blur, EMA, std, RMS."""
+    d, h, w = mask.shape
+    def axis(n):
+        radius = int(4 * analysis.FAST_SIGMA + 0.5)
+        k = np.arange(-radius, radius + 1)
+        g = np.exp(-k * k / (2 * analysis.FAST_SIGMA ** 2))
+        folded = np.zeros(n)
+        np.add.at(folded, k % n, g / g.sum())
+        return np.fft.fft(folded)
+    transfer = np.outer(axis(h), axis(w))
+    ema, curve = None, []
+    for z in range(d):
+        t = (np.arange(thresholds) + analysis.uniform(seed, z, thresholds)) / thresholds
+        b = (mask[z][None] < t[:, None, None]).astype(float)
+        f = np.fft.ifft2(np.fft.fft2(b) * transfer).real
+        ema = f if ema is None else ema + analysis.FAST_ALPHA * (f - ema)
+        curve.append(np.sqrt(np.mean(ema.reshape(thresholds, -1).std(axis=1) ** 2)))
+    return np.array(curve)
+
+
+def test_fast_error_kernel_matches_definition():
+    mask = analysis.white_noise((24, 20, 6), seed=3)
+    np.testing.assert_allclose(analysis.fast_temporal_error(mask), _direct_fast_error(mask), rtol=1e-4)
+
+
+def test_vector_fast_error_is_finite_and_white_is_worse_than_constant_length():
+    rng = np.random.default_rng(0)
+    v = rng.normal(size=(4, 16, 16, 3))
+    v /= np.linalg.norm(v, axis=-1, keepdims=True)
+    curve = analysis.fast_temporal_error(v)
+    assert curve.shape == (4,) and np.all(np.isfinite(curve)) and np.all(curve > 0)
+
+
+def test_white_noise_figures_match_reference():
+    white = analysis.white_noise((128, 128, 64))
+    assert abs(analysis.lf_xy(white) - 0.048) < 0.003
+    assert abs(analysis.lf_z(white) - 0.22) < 0.01
+    assert abs(analysis.fast_temporal_error(white)[-1] - 1.95e-2) < 1.5e-3
+
+
+def test_blue_noise_beats_white_and_slices_are_flat():
+    ranks, _ = void_and_cluster_ranks((32, 32, 16))
+    blue = slice_ranks(ranks) / 1024.0
+    white = analysis.white_noise((32, 32, 16))
+    assert analysis.lf_xy(blue) < analysis.lf_xy(white) / 10
+    assert analysis.lf_z(blue) < analysis.lf_z(white) / 3
+    assert analysis.fast_temporal_error(blue)[-1] < analysis.fast_temporal_error(white)[-1] / 2
+    assert analysis.histogram_deviation(blue) == 0.0
+    assert analysis.histogram_deviation(ranks / ranks.size) > 0.0
+
+
+def test_lf_of_a_pure_low_frequency_is_one():
+    z, y, x = np.meshgrid(np.arange(16), np.arange(32), np.arange(32), indexing="ij")
+    wave = np.sin(2 * np.pi * x / 32) + np.sin(2 * np.pi * z / 16)
+    assert abs(analysis.lf_xy(wave) - 1.0) < 1e-9
+    assert abs(analysis.lf_z(wave) - 1.0) < 1e-9

@@ -1,0 +1,98 @@
+"""The `stbn` command as users run it: subprocesses, exit codes, files, bytes."""
+import hashlib
+import json
+
+import numpy as np
+import pytest
+
+from stbn.generate import slice_ranks
+from stbn.kernels.void_and_cluster_reference import void_and_cluster_ranks
+
+
+def _digests(folder):
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.iterdir()) if p.name != "mask.json"}
+
+
+def test_same_bytes_for_any_thread_count_and_equal_to_reference(tmp_path, cli):
+    runs = {}
+    for threads in ("1", "2"):
+        for fmt in ("npy", "png16"):
+            out = tmp_path / f"{fmt}-{threads}"
+            r = cli("generate", "scalar", "--size", "16x16x8", "--format", fmt, "-o", out,
+                    env={"POCL_MAX_PTHREAD_COUNT": threads})
+            assert r.returncode == 0, r.stderr
+            runs[fmt, threads] = _digests(out)
+    assert runs["npy", "1"] == runs["npy", "2"]
+    assert runs["png16", "1"] == runs["png16", "2"] and len(runs["png16", "1"]) == 8
+    got = np.load(tmp_path / "npy-1" / "mask.npy")
+    want = slice_ranks(void_and_cluster_ranks((16, 16, 8))) / 256.0
+    np.testing.assert_array_equal(got, want.astype(np.float32))
+
+
+def test_report_and_record(tmp_path, cli):
+    out = tmp_path / "m"
+    r = cli("generate", "scalar", "--size", "24x20x6", "--sigma", "1.5", "--ranks", "volume",
+            "--format", "exr-half", "--layout", "stack", "-o", out, "--report")
+    assert r.returncode == 0, r.stderr
+    for word in ("voids", "lf_xy", "lf_z", "fast_error_last", "total"):
+        assert word in r.stdout
+    record = json.loads((out / "mask.json").read_text())
+    assert record["spec"]["sigma_xy"] == 1.5 and record["spec"]["ranks"] == "volume"
+    assert len(record["key"]) == 64 and record["engine_version"]
+    assert len(record["quality"]["fast_error"]) == 6
+    assert set(record["timings"]) >= {"setup", "reorganise", "clusters", "voids", "analysis"}
+    assert [f["name"] for f in record["files"]] == ["mask.exr"]
+
+
+@pytest.mark.parametrize("args,field", [
+    (["--size", "0x4x4"], "size"),
+    (["--size=-4x4x4"], "size"),
+    (["--size", "4x4xq"], "size"),
+    (["--sigma", "0"], "sigma"),
+    (["--sigma", "nan"], "sigma"),
+    (["--sigma-xy", "inf"], "sigma_xy"),
+    (["--sigma-z", "-2"], "sigma_z"),
+    (["--density", "0"], "density"),
+    (["--density", "0.6"], "density"),
+    (["--format", "gif"], "format"),
+    (["--layout", "grid"], "layout"),
+    (["--layout", "stack", "--format", "png16"], "layout"),
+    (["--seed", "x"], "seed"),
+    (["--device", "no-such-device"], "device"),
+])
+def test_bad_input_exit_2_one_line_nothing_written(tmp_path, cli, args, field):
+    out = tmp_path / "out"
+    r = cli("generate", "scalar", *args, "-o", out)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"stbn: error: {field}: "), r.stderr
+    assert "Traceback" not in r.stderr
+    assert not out.exists() and list(tmp_path.iterdir()) == []
+
+
+def test_usage_errors_are_one_line(cli, tmp_path):
+    for args in (["generate"], ["generate", "scalar"], ["frobnicate"],
+                 ["generate", "scalar", "-o", tmp_path / "x", "--bogus", "1"],
+                 ["analyze", tmp_path / "missing"]):
+        r = cli(*args)
+        assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, (args, r.stderr)
+
+
+def test_analyze_our_output_and_json(tmp_path, cli):
+    out = tmp_path / "m"
+    assert cli("generate", "scalar", "--size", "32x32x8", "--format", "png8", "-o", out).returncode == 0
+    r = cli("analyze", out, "--json")
+    assert r.returncode == 0, r.stderr
+    figures = json.loads(r.stdout)
+    q = figures["quality"]
+    assert figures["shape"] == [8, 32, 32]
+    assert q["lf_xy"] < 0.01 and q["lf_z"] < 0.1 and q["histogram_deviation"] == 0.0
+    assert "voids" in figures["timings"]          # run time shown next to the error
+    text = cli("analyze", out / "mask_0003.png")
+    assert text.returncode == 0 and "lf_xy" in text.stdout
+
+
+def test_devices_lists_pocl(cli):
+    r = cli("devices")
+    assert r.returncode == 0 and "0:0" in r.stdout

@@ -1,0 +1,87 @@
+"""The OpenCL void-and-cluster engine against its NumPy reference, and edge cases."""
+import numpy as np
+import pytest
+
+from stbn.kernels.taps import ENERGY_BUDGET, energy_taps
+from stbn.kernels.void_and_cluster import void_and_cluster_ranks
+from stbn.kernels.void_and_cluster_reference import void_and_cluster_ranks as reference_ranks
+
+CASES = [
+    # size, sigma_xy, sigma_z, density, seed
+    ((1, 1, 1), 1.9, 1.9, 0.1, 0),
+    ((2, 1, 1), 1.9, 1.9, 0.5, 0),
+    ((1, 17, 1), 1.9, 1.9, 0.1, 0),
+    ((17, 1, 5), 1.9, 1.9, 0.1, 3),
+    ((13, 7, 3), 1.9, 1.9, 0.1, 1),     # primes, all axes shorter than the kernel
+    ((16, 16, 1), 1.9, 1.9, 0.1, 0),    # D = 1: classic 2-D blue noise
+    ((16, 16, 2), 1.9, 1.9, 0.1, 0),    # D = 2
+    ((16, 16, 8), 1.9, 1.9, 0.1, 0),
+    ((16, 16, 8), 1.5, 2.5, 0.25, 7),
+    ((16, 16, 4), 0.2, 0.2, 0.1, 0),    # tiny sigma: all energies tie
+    ((16, 16, 4), 40.0, 40.0, 0.1, 0),  # huge sigma: kernel folded many times
+    ((11, 16, 8), 1.9, 1.9, 0.5, 2),
+]
+
+
+def is_permutation(ranks):
+    return np.array_equal(np.sort(ranks.ravel()), np.arange(ranks.size))
+
+
+@pytest.mark.parametrize("size,sigma_xy,sigma_z,density,seed", CASES)
+def test_opencl_matches_reference(size, sigma_xy, sigma_z, density, seed):
+    got, facts = void_and_cluster_ranks(size, sigma_xy, sigma_z, density, seed)
+    want = reference_ranks(size, sigma_xy, sigma_z, density, seed)
+    assert got.shape == (size[2], size[1], size[0])
+    assert is_permutation(got)
+    np.testing.assert_array_equal(got, want)
+
+
+# GPUs run the step loop with 64 items. (PoCL 3.0 miscompiles the barrier loops at 2-16
+# items: wrong ranks or heap corruption, so the driver never uses those sizes.)
+@pytest.mark.parametrize("group", [32, 64, 128])
+def test_work_group_size_does_not_change_ranks(group):
+    size = (16, 16, 8)
+    got, facts = void_and_cluster_ranks(size, group_size=group)
+    assert facts["work_group_size"] == group
+    np.testing.assert_array_equal(got, reference_ranks(size))
+
+
+def test_seed_changes_mask_and_same_seed_repeats():
+    a, _ = void_and_cluster_ranks((24, 24, 4), seed=1)
+    b, _ = void_and_cluster_ranks((24, 24, 4), seed=1)
+    c, _ = void_and_cluster_ranks((24, 24, 4), seed=2)
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, c)
+
+
+def test_prime_size_is_a_permutation():
+    ranks, _ = void_and_cluster_ranks((127, 61, 7))
+    assert is_permutation(ranks)
+
+
+def test_progress_reaches_every_voxel():
+    seen = {}
+    void_and_cluster_ranks((20, 20, 4), progress=lambda phase, done, total: seen.__setitem__(phase, (done, total)))
+    assert seen["clusters"][0] == seen["clusters"][1]
+    assert seen["voids"][0] == seen["voids"][1]
+    assert seen["clusters"][1] + seen["voids"][1] == 20 * 20 * 4
+
+
+@pytest.mark.parametrize("size,sigma", [((64, 64, 16), 1.9), ((4, 4, 2), 1.9), ((3, 1, 1), 40.0),
+                                        ((16, 16, 4), 0.2)])
+def test_taps_fit_the_energy_budget(size, sigma):
+    taps = energy_taps(size, sigma, sigma)
+    assert taps.weight.min() > 0
+    assert int(taps.weight.astype(np.int64).sum()) <= ENERGY_BUDGET + taps.count
+    for offsets, axis in ((taps.dx, size[0]), (taps.dy, size[1]), (taps.dz, size[2])):
+        assert offsets.min() >= 0 and offsets.max() < axis
+    voxels = taps.dx + size[0] * (taps.dy + size[1] * taps.dz)
+    assert len(np.unique(voxels)) == taps.count       # one tap per voxel
+
+
+def test_taps_are_symmetric_and_centered():
+    taps = energy_taps((32, 32, 16), 1.9, 1.9)
+    table = {(int(x), int(y), int(z)): int(w) for x, y, z, w in zip(taps.dx, taps.dy, taps.dz, taps.weight)}
+    assert max(table, key=table.get) == (0, 0, 0)
+    for (x, y, z), w in table.items():
+        assert table[((-x) % 32, (-y) % 32, (-z) % 16)] == w
