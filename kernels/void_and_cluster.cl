@@ -1,14 +1,14 @@
 // Void and cluster with the STBN energy, on one OpenCL device.
 //
-// Every voxel has a 64-bit key: (score << 32) | linear index, with NONE for voxels that
-// are out of the search. The search always wants the smallest key, so ties go to the
-// lowest index for free:
+// Every voxel has a 32-bit score (OUT for voxels out of the search); its key is
+// (score << 32) | linear index. The search always wants the smallest key, so ties go
+// to the lowest index for free:
 //   ones  (tightest cluster): score = BIAS - energy   (most energy first)
 //   zeros (largest void):     score = energy          (least energy first)
 // Energies are integers (host-built taps), so adding and removing them is exact.
 //
-// Searches use a min-tree over the keys with FAN children per node (levels 1..L, all
-// in one buffer). During the rank phases keys only grow, so the tree is kept lazily:
+// Searches use a min-tree of keys with FAN children per node (levels 1..L, all
+// in one buffer). During the rank phases scores only grow, so the tree is kept lazily:
 // a node holds a lower bound of its subtree. The root's candidate is checked against
 // its key; if stale, its path is rescanned and the search repeats. Only popped paths
 // are ever rescanned, which keeps a step at a few hundred memory reads.
@@ -37,6 +37,7 @@
 #endif
 #define FAN (1 << FAN_BITS)
 #define NONE 0xFFFFFFFFFFFFFFFFUL
+#define OUT 0xFFFFFFFFU
 #define BIAS 0x80000000U
 #define PLAN_HEADER 24
 
@@ -55,8 +56,8 @@
 typedef __global const int *plan_t;
 
 inline ulong pack(uint score, uint index) { return ((ulong)score << 32) | index; }
-inline ulong one_key(uchar bit, int e, uint q) { return bit ? pack(BIAS - (uint)e, q) : NONE; }
-inline ulong zero_key(uchar bit, int e, uint q) { return bit ? NONE : pack((uint)e, q); }
+inline uint one_score(uchar bit, int e) { return bit ? BIAS - (uint)e : OUT; }
+inline uint zero_score(uchar bit, int e) { return bit ? OUT : (uint)e; }
 
 // Minimum of v over the work-group.
 ulong group_min(ulong v, __local ulong *scratch)
@@ -78,37 +79,42 @@ ulong group_min(ulong v, __local ulong *scratch)
 }
 
 // Minimum over the children of `node` at `level` (>= 1), shared by the work-group.
-ulong children_min(__global const ulong *keys, __global const ulong *tree, plan_t plan,
+ulong children_min(__global const uint *scores, __global const ulong *tree, plan_t plan,
                    int level, int node, __local ulong *scratch)
 {
-    __global const ulong *src = level == 1 ? keys : tree + P_OFFSET(level - 1);
     int first = node << FAN_BITS;
     int last = min(first + FAN, P_COUNT(level - 1));
     ulong m = NONE;
-    for (int j = first + (int)get_local_id(0); j < last; j += GROUP)
-        m = min(m, src[j]);
+    if (level == 1) {
+        for (int j = first + (int)get_local_id(0); j < last; j += GROUP)
+            m = min(m, pack(scores[j], j));
+    } else {
+        __global const ulong *src = tree + P_OFFSET(level - 1);
+        for (int j = first + (int)get_local_id(0); j < last; j += GROUP)
+            m = min(m, src[j]);
+    }
     return group_min(m, scratch);
 }
 
-// Index of the smallest key; the caller guarantees one is not NONE. The loop's exit
+// Index of the voxel with the smallest key; the caller guarantees one is not NONE. The loop's exit
 // test sits at a uniform point so that every item meets every barrier.
-uint pop_min(__global const ulong *keys, __global ulong *tree, plan_t plan,
+uint pop_min(__global const uint *scores, __global ulong *tree, plan_t plan,
              __local ulong *scratch)
 {
     int levels = P_LEVELS;
-    // The top level (the keys themselves when levels == 0) is scanned whole.
-    ulong top = children_min(keys, tree, plan, levels + 1, 0, scratch);
-    int stale = keys[(uint)top] != top;
+    // The top level (the scores themselves when levels == 0) is scanned whole.
+    ulong top = children_min(scores, tree, plan, levels + 1, 0, scratch);
+    int stale = pack(scores[(uint)top], (uint)top) != top;
     while (stale) {
         uint i = (uint)top;
         for (int level = 1; level <= levels; level++) {
             int node = i >> (FAN_BITS * level);
-            ulong m = children_min(keys, tree, plan, level, node, scratch);
+            ulong m = children_min(scores, tree, plan, level, node, scratch);
             if (get_local_id(0) == 0) tree[P_OFFSET(level) + node] = m;
             BARRIER(CLK_GLOBAL_MEM_FENCE);
         }
-        top = children_min(keys, tree, plan, levels + 1, 0, scratch);
-        stale = keys[(uint)top] != top;
+        top = children_min(scores, tree, plan, levels + 1, 0, scratch);
+        stale = pack(scores[(uint)top], (uint)top) != top;
     }
     return (uint)top;
 }
@@ -139,25 +145,25 @@ __kernel void pattern_energy(plan_t plan, __global const uchar *bits, __global i
     energy[q] = e;
 }
 
-__kernel void make_keys(__global const uchar *bits, __global const int *energy,
-                        __global ulong *ones, __global ulong *zeros, int n)
+__kernel void make_scores(__global const uchar *bits, __global const int *energy,
+                          __global uint *ones, __global uint *zeros, int n)
 {
     int q = get_global_id(0);
     if (q >= n) return;
-    ones[q] = one_key(bits[q], energy[q], q);
-    zeros[q] = zero_key(bits[q], energy[q], q);
+    ones[q] = one_score(bits[q], energy[q]);
+    zeros[q] = zero_score(bits[q], energy[q]);
 }
 
 // Exact tree level `level` (one work-item per node).
-__kernel void build_level(plan_t plan, __global const ulong *keys, __global ulong *tree,
+__kernel void build_level(plan_t plan, __global const uint *scores, __global ulong *tree,
                           int level)
 {
     int node = get_global_id(0);
     if (node >= P_COUNT(level)) return;
-    __global const ulong *src = level == 1 ? keys : tree + P_OFFSET(level - 1);
     int first = node << FAN_BITS, last = min(first + FAN, P_COUNT(level - 1));
     ulong m = NONE;
-    for (int j = first; j < last; j++) m = min(m, src[j]);
+    for (int j = first; j < last; j++)
+        m = min(m, level == 1 ? pack(scores[j], j) : tree[P_OFFSET(level - 1) + j]);
     tree[P_OFFSET(level) + node] = m;
 }
 
@@ -174,7 +180,7 @@ inline void lower_path(__global ulong *tree, plan_t plan, uint q, ulong k)
 // Flip voxel p between one and zero, keeping energies, both key sets and both trees
 // valid. Keys may fall here, so one work-item does it (bounds are lowered in place).
 void toggle(plan_t plan, uint p, __global uchar *bits, __global int *energy,
-            __global ulong *ones, __global ulong *zeros,
+            __global uint *ones, __global uint *zeros,
             __global ulong *tree_ones, __global ulong *tree_zeros)
 {
     uchar bit = !bits[p];
@@ -185,16 +191,16 @@ void toggle(plan_t plan, uint p, __global uchar *bits, __global int *energy,
         uint q = tap_voxel(plan, k, x, y, z, 1);
         int e = energy[q] + sign * P_WEIGHT[k];
         energy[q] = e;
-        ulong k1 = one_key(bits[q], e, q), k0 = zero_key(bits[q], e, q);
-        ones[q] = k1;  lower_path(tree_ones, plan, q, k1);
-        zeros[q] = k0; lower_path(tree_zeros, plan, q, k0);
+        uint s1 = one_score(bits[q], e), s0 = zero_score(bits[q], e);
+        ones[q] = s1;  lower_path(tree_ones, plan, q, pack(s1, q));
+        zeros[q] = s0; lower_path(tree_zeros, plan, q, pack(s0, q));
     }
 }
 
 // Phase 0: move the tightest cluster to the largest void, up to `iterations` times or
 // until they coincide. state[0] = 1 once converged, state[1] counts iterations.
 __kernel void reorganise(plan_t plan, __global uchar *bits, __global int *energy,
-                         __global ulong *ones, __global ulong *zeros,
+                         __global uint *ones, __global uint *zeros,
                          __global ulong *tree_ones, __global ulong *tree_zeros,
                          __global int *state, int iterations, __local ulong *scratch)
 {
@@ -218,22 +224,22 @@ __kernel void reorganise(plan_t plan, __global uchar *bits, __global int *energy
 // Phases 1-3: `steps` times, take the smallest key, give its voxel the next rank and
 // add the taps to the scores of its neighbours. Removing a one lowers energy (raises
 // BIAS - energy); adding a one raises energy: either way the scores grow by the tap.
-__kernel void rank_steps(plan_t plan, __global ulong *keys, __global ulong *tree,
+__kernel void rank_steps(plan_t plan, __global uint *scores, __global ulong *tree,
                          __global int *ranks, int rank0, int rank_step, int steps,
                          __local ulong *scratch)
 {
     int lid = get_local_id(0);
     for (int s = 0; s < steps; s++) {
-        uint p = pop_min(keys, tree, plan, scratch);
-        if (lid == 0) { ranks[p] = rank0 + s * rank_step; keys[p] = NONE; }
+        uint p = pop_min(scores, tree, plan, scratch);
+        if (lid == 0) { ranks[p] = rank0 + s * rank_step; scores[p] = OUT; }
         BARRIER(CLK_GLOBAL_MEM_FENCE);
         COORDS(p);
         for (int k0 = 0; k0 < P_TAPS; k0 += GROUP) {
             int k = k0 + lid;
             if (k < P_TAPS) {
                 int q = tap_voxel(plan, k, x, y, z, 1);
-                ulong key = keys[q];
-                if (key != NONE) keys[q] = key + ((ulong)P_WEIGHT[k] << 32);
+                uint score = scores[q];
+                if (score != OUT) scores[q] = score + P_WEIGHT[k];
             }
         }
         BARRIER(CLK_GLOBAL_MEM_FENCE);

@@ -60,7 +60,7 @@ def void_and_cluster_ranks(size, sigma_xy=1.9, sigma_z=1.9, density=0.1, seed=0,
     ctx, queue = context_for(dev)
     lsize = group_size or _group_size(dev)
     k = kernels(ctx, "void_and_cluster", (("GROUP", lsize), ("FAN_BITS", FAN_BITS)))
-    k_energy, k_keys, k_level = k["pattern_energy"], k["make_keys"], k["build_level"]
+    k_energy, k_keys, k_level = k["pattern_energy"], k["make_scores"], k["build_level"]
     k_reorg, k_rank = k["reorganise"], k["rank_steps"]
     progress = progress or (lambda phase, done, total: None)
 
@@ -79,7 +79,7 @@ def void_and_cluster_ranks(size, sigma_xy=1.9, sigma_z=1.9, density=0.1, seed=0,
     plan_b = buf(plan)
     bits_b = cl.Buffer(ctx, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=bits)
     energy_b = cl.Buffer(ctx, mf.READ_WRITE, 4 * n)
-    ones_b, zeros_b = (cl.Buffer(ctx, mf.READ_WRITE, 8 * n) for _ in range(2))
+    ones_b, zeros_b = (cl.Buffer(ctx, mf.READ_WRITE, 4 * n) for _ in range(2))
     tree_ones_b, tree_zeros_b = (cl.Buffer(ctx, mf.READ_WRITE, 8 * tree_nodes) for _ in range(2))
     ranks_b = cl.Buffer(ctx, mf.READ_WRITE, 4 * n)
     state = np.zeros(2, dtype=np.int32)
