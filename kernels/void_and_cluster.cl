@@ -33,7 +33,7 @@
 #endif
 
 #ifndef FAN_BITS
-#define FAN_BITS 6
+#define FAN_BITS 4
 #endif
 #define FAN (1 << FAN_BITS)
 #define NONE 0xFFFFFFFFFFFFFFFFUL

@@ -12,7 +12,7 @@ from stbn.kernels.device import context_for, describe, find_device, kernels
 from stbn.kernels.taps import energy_taps
 from stbn.kernels.void_and_cluster_reference import initial_pattern, reorganisation_limit
 
-FAN_BITS = 6          # children per tree node: 2^FAN_BITS
+FAN_BITS = 4          # children per tree node: 2^FAN_BITS
 MAX_LEVELS = 8
 PLAN_HEADER = 24    # must match void_and_cluster.cl
 STEPS_PER_LAUNCH = 16384
