@@ -97,7 +97,8 @@ def print_report(record, out=sys.stdout):
         print(f"  {name:<16} {seconds:9.3f} s", file=out)
     for name in ("lf_xy", "lf_z", "fast_error_last", "histogram_deviation"):
         if name in q:
-            print(f"  {name:<16} {q[name]:9.3e}", file=out)
+            value = "n/a" if q[name] is None else f"{q[name]:9.3e}"
+            print(f"  {name:<16} {value:>9}", file=out)
 
 
 def _cmd_generate(args):

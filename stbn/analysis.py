@@ -98,14 +98,16 @@ def histogram_deviation(mask, bins=64):
 
 
 def quality(mask):
-    """The figures reported with every mask."""
+    """The figures reported with every mask (None where a figure is undefined, e.g.
+    lf_z of a single frame), JSON-ready."""
     curve = fast_temporal_error(mask)
+    finite = lambda x: float(x) if np.isfinite(x) else None  # noqa: E731
     return {
-        "lf_xy": lf_xy(mask),
-        "lf_z": lf_z(mask),
-        "fast_error_last": float(curve[-1]),
-        "fast_error": [float(x) for x in curve],
-        "histogram_deviation": histogram_deviation(mask),
+        "lf_xy": finite(lf_xy(mask)),
+        "lf_z": finite(lf_z(mask)),
+        "fast_error_last": finite(curve[-1]),
+        "fast_error": [finite(x) for x in curve],
+        "histogram_deviation": finite(histogram_deviation(mask)),
     }
 
 

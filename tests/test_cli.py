@@ -93,6 +93,16 @@ def test_analyze_our_output_and_json(tmp_path, cli):
     assert text.returncode == 0 and "lf_xy" in text.stdout
 
 
+def test_single_frame_mask_reports_no_temporal_figure(tmp_path, cli):
+    r = cli("generate", "scalar", "--size", "17x9", "--format", "npy", "-o", tmp_path / "m", "--report")
+    assert r.returncode == 0, r.stderr
+    def no_constants(name):
+        raise AssertionError(f"{name} in mask.json")
+    record = json.loads((tmp_path / "m" / "mask.json").read_text(), parse_constant=no_constants)
+    assert record["spec"]["size"] == [17, 9, 1] and record["quality"]["lf_z"] is None
+    assert "n/a" in r.stdout
+
+
 def test_devices_lists_pocl(cli):
     r = cli("devices")
     assert r.returncode == 0 and "0:0" in r.stdout
