@@ -1,4 +1,4 @@
-// FAST temporal error of a mask (see stbn/analysis.py): for every threshold s and
+// FAST temporal error of a mask (see core/analysis.py): for every threshold s and
 // frame, binarize, run the EMA over frames, blur with a wrapped Gaussian and take the
 // first two moments over the pixels. The EMA is applied before the blur (both are
 // linear), so each frame needs one blur per threshold.

@@ -19,7 +19,10 @@
 // `plan` (built by the host) holds the geometry and the taps:
 //   [0..2] W, H, D   [3] levels   [4..11] nodes per level (level 0 = voxels)
 //   [12..19] offset of each level in the tree buffer   [20] tap count
+//   [21..23] reach of the taps along x, y, z (points at least this far from every
+//            edge need no wrap-around; the size itself where the kernel wraps)
 //   [PLAN_HEADER..] dx[n], dy[n], dz[n], weight[n]   (offsets in [0, size))
+//   then delta[n]: the linear-index step of each tap for such interior points
 
 // GROUP (the work-group size, a power of two) is set by the host at build time. With
 // GROUP 1, as on CPUs, the barriers vanish and each step is plain serial code.
@@ -52,6 +55,10 @@
 #define P_DY (plan + PLAN_HEADER + P_TAPS)
 #define P_DZ (plan + PLAN_HEADER + 2 * P_TAPS)
 #define P_WEIGHT (plan + PLAN_HEADER + 3 * P_TAPS)
+#define P_DELTA (plan + PLAN_HEADER + 4 * P_TAPS)
+#define P_INTERIOR(x, y, z) ((x) >= plan[21] && (x) < P_W - plan[21] && \
+                             (y) >= plan[22] && (y) < P_H - plan[22] && \
+                             (z) >= plan[23] && (z) < P_D - plan[23])
 
 typedef __global const int *plan_t;
 
@@ -130,19 +137,22 @@ inline int tap_voxel(plan_t plan, int k, int x, int y, int z, int sign)
     return (z * h + y) * w + x;
 }
 
-#define COORDS(p) int x = (p) % P_W, y = ((p) / P_W) % P_H, z = (p) / (P_W * P_H)
+#define COORDS(p) int x = (p) % P_W, y = ((p) / P_W) % P_H, z = (p) / (P_W * P_H); \
+                  int interior = P_INTERIOR(x, y, z)
+// Voxel that tap k of point p reaches: one add away from the edges, else wrapped.
+#define TAP(k, sign) (interior ? (int)(p) + (sign) * P_DELTA[k] : tap_voxel(plan, k, x, y, z, sign))
 
 // Energy that the ones of `bits` put on every voxel (one work-item per voxel): tap k
 // carries energy from p to p + offset, so q hears from q - offset.
 __kernel void pattern_energy(plan_t plan, __global const uchar *bits, __global int *energy)
 {
-    int q = get_global_id(0);
-    if (q >= P_COUNT(0)) return;
-    COORDS(q);
+    int p = get_global_id(0);
+    if (p >= P_COUNT(0)) return;
+    COORDS(p);
     int e = 0;
     for (int k = 0; k < P_TAPS; k++)
-        if (bits[tap_voxel(plan, k, x, y, z, -1)]) e += P_WEIGHT[k];
-    energy[q] = e;
+        if (bits[TAP(k, -1)]) e += P_WEIGHT[k];
+    energy[p] = e;
 }
 
 __kernel void make_scores(__global const uchar *bits, __global const int *energy,
@@ -188,7 +198,7 @@ void toggle(plan_t plan, uint p, __global uchar *bits, __global int *energy,
     bits[p] = bit;
     COORDS(p);
     for (int k = 0; k < P_TAPS; k++) {
-        uint q = tap_voxel(plan, k, x, y, z, 1);
+        uint q = TAP(k, 1);
         int e = energy[q] + sign * P_WEIGHT[k];
         energy[q] = e;
         uint s1 = one_score(bits[q], e), s0 = zero_score(bits[q], e);
@@ -237,7 +247,7 @@ __kernel void rank_steps(plan_t plan, __global uint *scores, __global ulong *tre
         for (int k0 = 0; k0 < P_TAPS; k0 += GROUP) {
             int k = k0 + lid;
             if (k < P_TAPS) {
-                int q = tap_voxel(plan, k, x, y, z, 1);
+                int q = TAP(k, 1);
                 uint score = scores[q];
                 if (score != OUT) scores[q] = score + P_WEIGHT[k];
             }

@@ -34,10 +34,21 @@ def make_plan(size, taps):
         offsets[level] = offsets[level - 1] + counts[level - 1]
     tree_nodes = max(1, sum(counts[1:]))
     counts += [0] * (MAX_LEVELS - len(counts))
-    header = [w, h, d, levels] + counts + offsets + [taps.count]
+    header = [w, h, d, levels] + counts + offsets + [taps.count] + [
+        _reach(taps.dx, w), _reach(taps.dy, h), _reach(taps.dz, d)]
     header += [0] * (PLAN_HEADER - len(header))
-    plan = np.concatenate([header, taps.dx, taps.dy, taps.dz, taps.weight]).astype(np.int32)
+    signed = lambda o, n: np.where(o > n // 2, o - n, o)  # noqa: E731
+    delta = signed(taps.dx, w) + w * (signed(taps.dy, h) + h * signed(taps.dz, d))
+    plan = np.concatenate([header, taps.dx, taps.dy, taps.dz, taps.weight, delta]).astype(np.int32)
     return plan, levels, tree_nodes
+
+
+def _reach(offsets, n):
+    """How far the taps reach along an axis of length n, or n if they wrap around it
+    (then no point is far enough from the edges to skip the wrap)."""
+    signed = np.where(offsets > n // 2, offsets - n, offsets)
+    r = int(np.abs(signed).max()) if len(offsets) else 0
+    return r if 2 * r + 1 <= n else n
 
 
 def _group_size(dev):
