@@ -60,7 +60,9 @@
                              (y) >= plan[22] && (y) < P_H - plan[22] && \
                              (z) >= plan[23] && (z) < P_D - plan[23])
 
-typedef __global const int *plan_t;
+// Buffers never alias (restrict): the plan's fields and pointers stay in registers
+// instead of being reloaded after every store to scores or trees.
+typedef __global const int *restrict plan_t;
 
 inline ulong pack(uint score, uint index) { return ((ulong)score << 32) | index; }
 inline uint one_score(uchar bit, int e) { return bit ? BIAS - (uint)e : OUT; }
@@ -86,8 +88,9 @@ ulong group_min(ulong v, __local ulong *scratch)
 }
 
 // Minimum over the children of `node` at `level` (>= 1), shared by the work-group.
-ulong children_min(__global const uint *scores, __global const ulong *tree, plan_t plan,
-                   int level, int node, __local ulong *scratch)
+ulong children_min(__global const uint *restrict scores,
+                   __global const ulong *restrict tree, plan_t plan, int level, int node,
+                   __local ulong *scratch)
 {
     int first = node << FAN_BITS;
     int last = min(first + FAN, P_COUNT(level - 1));
@@ -105,8 +108,8 @@ ulong children_min(__global const uint *scores, __global const ulong *tree, plan
 
 // Index of the voxel with the smallest key; the caller guarantees one is not NONE. The loop's exit
 // test sits at a uniform point so that every item meets every barrier.
-uint pop_min(__global const uint *scores, __global ulong *tree, plan_t plan,
-             __local ulong *scratch)
+uint pop_min(__global const uint *restrict scores, __global ulong *restrict tree,
+             plan_t plan, __local ulong *scratch)
 {
     int levels = P_LEVELS;
     // The top level (the scores themselves when levels == 0) is scanned whole.
@@ -144,7 +147,8 @@ inline int tap_voxel(plan_t plan, int k, int x, int y, int z, int sign)
 
 // Energy that the ones of `bits` put on every voxel (one work-item per voxel): tap k
 // carries energy from p to p + offset, so q hears from q - offset.
-__kernel void pattern_energy(plan_t plan, __global const uchar *bits, __global int *energy)
+__kernel void pattern_energy(plan_t plan, __global const uchar *restrict bits,
+                             __global int *restrict energy)
 {
     int p = get_global_id(0);
     if (p >= P_COUNT(0)) return;
@@ -155,8 +159,10 @@ __kernel void pattern_energy(plan_t plan, __global const uchar *bits, __global i
     energy[p] = e;
 }
 
-__kernel void make_scores(__global const uchar *bits, __global const int *energy,
-                          __global uint *ones, __global uint *zeros, int n)
+__kernel void make_scores(__global const uchar *restrict bits,
+                          __global const int *restrict energy,
+                          __global uint *restrict ones, __global uint *restrict zeros,
+                          int n)
 {
     int q = get_global_id(0);
     if (q >= n) return;
@@ -165,8 +171,8 @@ __kernel void make_scores(__global const uchar *bits, __global const int *energy
 }
 
 // Exact tree level `level` (one work-item per node).
-__kernel void build_level(plan_t plan, __global const uint *scores, __global ulong *tree,
-                          int level)
+__kernel void build_level(plan_t plan, __global const uint *restrict scores,
+                          __global ulong *restrict tree, int level)
 {
     int node = get_global_id(0);
     if (node >= P_COUNT(level)) return;
@@ -178,7 +184,7 @@ __kernel void build_level(plan_t plan, __global const uint *scores, __global ulo
 }
 
 // Lower the bounds on the path of voxel q to cover its new key k.
-inline void lower_path(__global ulong *tree, plan_t plan, uint q, ulong k)
+inline void lower_path(__global ulong *restrict tree, plan_t plan, uint q, ulong k)
 {
     for (int level = 1; level <= P_LEVELS; level++) {
         __global ulong *node = tree + P_OFFSET(level) + (q >> (FAN_BITS * level));
@@ -189,9 +195,10 @@ inline void lower_path(__global ulong *tree, plan_t plan, uint q, ulong k)
 
 // Flip voxel p between one and zero, keeping energies, both key sets and both trees
 // valid. Keys may fall here, so one work-item does it (bounds are lowered in place).
-void toggle(plan_t plan, uint p, __global uchar *bits, __global int *energy,
-            __global uint *ones, __global uint *zeros,
-            __global ulong *tree_ones, __global ulong *tree_zeros)
+void toggle(plan_t plan, uint p, __global uchar *restrict bits,
+            __global int *restrict energy,
+            __global uint *restrict ones, __global uint *restrict zeros,
+            __global ulong *restrict tree_ones, __global ulong *restrict tree_zeros)
 {
     uchar bit = !bits[p];
     int sign = bit ? 1 : -1;
@@ -209,10 +216,11 @@ void toggle(plan_t plan, uint p, __global uchar *bits, __global int *energy,
 
 // Phase 0: move the tightest cluster to the largest void, up to `iterations` times or
 // until they coincide. state[0] = 1 once converged, state[1] counts iterations.
-__kernel void reorganise(plan_t plan, __global uchar *bits, __global int *energy,
-                         __global uint *ones, __global uint *zeros,
-                         __global ulong *tree_ones, __global ulong *tree_zeros,
-                         __global int *state, int iterations, __local ulong *scratch)
+__kernel void reorganise(plan_t plan, __global uchar *restrict bits,
+                         __global int *restrict energy, __global uint *restrict ones,
+                         __global uint *restrict zeros, __global ulong *restrict tree_ones,
+                         __global ulong *restrict tree_zeros, __global int *restrict state,
+                         int iterations, __local ulong *scratch)
 {
     int lead = get_local_id(0) == 0;
     int converged = state[0];
@@ -234,8 +242,9 @@ __kernel void reorganise(plan_t plan, __global uchar *bits, __global int *energy
 // Phases 1-3: `steps` times, take the smallest key, give its voxel the next rank and
 // add the taps to the scores of its neighbours. Removing a one lowers energy (raises
 // BIAS - energy); adding a one raises energy: either way the scores grow by the tap.
-__kernel void rank_steps(plan_t plan, __global uint *scores, __global ulong *tree,
-                         __global int *ranks, int rank0, int rank_step, int steps,
+__kernel void rank_steps(plan_t plan, __global uint *restrict scores,
+                         __global ulong *restrict tree, __global int *restrict ranks,
+                         int rank0, int rank_step, int steps,
                          __local ulong *scratch)
 {
     int lid = get_local_id(0);
