@@ -71,7 +71,7 @@ def void_and_cluster_ranks(size, sigma_xy=1.9, sigma_z=1.9, density=0.1, seed=0,
     ctx, queue = context_for(dev)
     lsize = group_size or _group_size(dev)
     k = kernels(ctx, "void_and_cluster", (("GROUP", lsize), ("FAN_BITS", FAN_BITS)))
-    k_energy, k_keys, k_level = k["pattern_energy"], k["make_scores"], k["build_level"]
+    k_energy, k_scores, k_level = k["pattern_energy"], k["make_scores"], k["build_level"]
     k_reorg, k_rank = k["reorganise"], k["rank_steps"]
     progress = progress or (lambda phase, done, total: None)
 
@@ -97,13 +97,13 @@ def void_and_cluster_ranks(size, sigma_xy=1.9, sigma_z=1.9, density=0.1, seed=0,
     state_b = cl.Buffer(ctx, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=state)
     scratch = cl.LocalMemory(8 * lsize)
 
-    # Set-up: energies, keys and exact trees, one work-item per voxel or node.
+    # Set-up: energies, scores and exact trees, one work-item per voxel or node.
     k_energy(queue, (n,), None, plan_b, bits_b, energy_b)
-    k_keys(queue, (n,), None, bits_b, energy_b, ones_b, zeros_b, np.int32(n))
+    k_scores(queue, (n,), None, bits_b, energy_b, ones_b, zeros_b, np.int32(n))
     for level in range(1, levels + 1):
         count = int(plan[4 + level])
-        for keys_b, tree_b in ((ones_b, tree_ones_b), (zeros_b, tree_zeros_b)):
-            k_level(queue, (count,), None, plan_b, keys_b, tree_b, np.int32(level))
+        for scores_b, tree_b in ((ones_b, tree_ones_b), (zeros_b, tree_zeros_b)):
+            k_level(queue, (count,), None, plan_b, scores_b, tree_b, np.int32(level))
     queue.finish()
     timings = {"setup": time.perf_counter() - t_start}
 
@@ -123,14 +123,14 @@ def void_and_cluster_ranks(size, sigma_xy=1.9, sigma_z=1.9, density=0.1, seed=0,
     timings["reorganise"] = time.perf_counter() - t0
 
     # Phase 1 strips clusters (ranks m-1 .. 0); phases 2-3 fill voids (ranks m .. N-1).
-    for phase, keys_b, tree_b, first, step, total in (
+    for phase, scores_b, tree_b, first, step, total in (
             ("clusters", ones_b, tree_ones_b, m - 1, -1, m),
             ("voids", zeros_b, tree_zeros_b, m, 1, n - m)):
         t0 = time.perf_counter()
         done = 0
         while done < total:
             steps = min(STEPS_PER_LAUNCH, total - done)
-            k_rank(queue, (lsize,), (lsize,), plan_b, keys_b, tree_b, ranks_b,
+            k_rank(queue, (lsize,), (lsize,), plan_b, scores_b, tree_b, ranks_b,
                    np.int32(first + step * done), np.int32(step), np.int32(steps),
                    scratch).wait()
             done += steps
