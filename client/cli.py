@@ -1,4 +1,5 @@
-"""The `stbn` command: generate masks locally, analyse masks, list devices.
+"""The `stbn` command: generate masks locally, analyse masks, list devices; the
+service commands (serve, request, status, fetch, cancel) live in remote.py.
 
 Exit codes: 0 ok, 1 the work failed, 2 bad usage or input (one line on stderr).
 """
@@ -169,6 +170,9 @@ def build_parser():
 
     dev = sub.add_parser("devices", help="list OpenCL devices")
     dev.set_defaults(func=_cmd_devices)
+
+    from stbn.client import remote      # serve, request, status, fetch, cancel
+    remote.register(sub)
     return parser
 
 

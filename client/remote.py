@@ -1,0 +1,226 @@
+"""The service commands: `stbn serve`, and the client `stbn request/status/fetch/cancel`.
+
+Client exit codes: 0 ok, 1 the job failed or was cancelled (or the server failed),
+2 bad usage or input (the server's one line), 3 the server cannot be reached.
+"""
+import hashlib
+import json
+import os
+import pathlib
+import shutil
+import sys
+import time
+
+from stbn import spec as specs
+from stbn.client.cli import ProgressBar, UsageError, add_spec_flags, spec_from_args
+
+DEFAULT_SERVER = "http://127.0.0.1:8000"
+
+
+class JobEnded(Exception):
+    """The job failed or was cancelled, or the server failed: exit code 1."""
+
+
+def _client(args):
+    import httpx
+    headers = {"Authorization": f"Bearer {args.token}"} if args.token else {}
+    return httpx.Client(base_url=args.server.rstrip("/"), headers=headers, timeout=60.0)
+
+
+def _retry_after(response, default=1.0):
+    try:
+        return min(10.0, max(0.1, float(response.headers.get("retry-after", default))))
+    except ValueError:
+        return default
+
+
+def _check(response):
+    """The JSON body of a good answer; the server's line as the right exception otherwise."""
+    if response.status_code < 400:
+        return response.json() if response.content else {}
+    try:
+        detail = response.json().get("detail", response.text)
+    except ValueError:
+        detail = response.text.strip() or response.reason_phrase
+    if response.status_code < 500:
+        raise UsageError(detail)
+    raise JobEnded(f"server: {response.status_code} {detail}")
+
+
+def _wait(client, send, deadline, bar):
+    """send() the first request, then poll until the mask is ready, honouring Retry-After."""
+    while True:
+        response = send()
+        if response.status_code != 503:            # 503: queue full, send again later
+            body = _check(response)
+            if body["status"] == "ready":
+                return body
+            if body["status"] in ("failed", "cancelled"):
+                raise JobEnded(f"{body['key']}: {body['status']}: {body.get('error') or 'no error text'}")
+            if body.get("phase"):
+                bar(body["phase"], body.get("phase_done") or 0, body.get("phase_total") or 0)
+            send = lambda key=body["key"]: client.get(f"/masks/{key}")  # noqa: E731
+        pause = _retry_after(response)
+        if time.monotonic() + pause > deadline:
+            raise JobEnded("timeout: the mask was not ready in time (raise --timeout)")
+        time.sleep(pause)
+
+
+def _safe_name(name):
+    if not name or name != pathlib.PurePath(name).name or name.startswith("."):
+        raise JobEnded(f"server: refusing file name {name!r}")
+    return name
+
+
+def download(client, resource, out_dir):
+    """All files of a ready mask into out_dir, each checked against its sha256, published whole."""
+    from stbn import masks
+    staging = masks.staging_dir(out_dir)
+    try:
+        for f in resource["files"]:
+            h, size = hashlib.sha256(), 0
+            with client.stream("GET", f["url"]) as r, open(staging / _safe_name(f["name"]), "wb") as out:
+                if r.status_code != 200:
+                    r.read()
+                    _check(r)
+                    raise JobEnded(f"server: {r.status_code} for {f['name']}")
+                for block in r.iter_bytes():
+                    h.update(block)
+                    size += len(block)
+                    out.write(block)
+            if h.hexdigest() != f["sha256"] or size != f["bytes"]:
+                raise JobEnded(f"{f['name']}: downloaded bytes do not match their sha256")
+        masks.publish(staging, out_dir)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    return len(resource["files"])
+
+
+def _get_and_wait(client, args, send):
+    bar = ProgressBar(enabled=not args.quiet)
+    try:
+        return _wait(client, send, time.monotonic() + args.timeout, bar)
+    finally:
+        bar.close()
+
+
+def _finish(client, args, resource):
+    n = download(client, resource, args.output)
+    print(f"wrote {n} file(s) to {args.output}", file=sys.stderr)
+    print(resource["key"])
+    return 0
+
+
+def _cmd_request(client, args):
+    raw = spec_from_args(args.kind, args)
+    specs.normalize(raw)                      # same one-line errors as generate, before any I/O
+    return _finish(client, args, _get_and_wait(client, args, lambda: client.post("/masks", json=raw)))
+
+
+def _cmd_fetch(client, args):
+    return _finish(client, args, _get_and_wait(client, args, lambda: client.get(f"/masks/{args.key}")))
+
+
+def _cmd_status(client, args):
+    body = _check(client.get(f"/masks/{args.key}"))
+    json.dump(body, sys.stdout, indent=2)
+    print()
+    return 1 if body["status"] in ("failed", "cancelled") else 0
+
+
+def _cmd_cancel(client, args):
+    r = client.delete(f"/masks/{args.key}")
+    body = _check(r)
+    print(f"{args.key}: {body.get('status', 'evicted')}")
+    return 0
+
+
+def _remote(command):
+    """Run a client command; map failures to the exit codes above."""
+    def run(args):
+        import httpx
+        try:
+            with _client(args) as client:
+                return command(client, args)
+        except httpx.TransportError as e:
+            print(f"stbn: error: server: cannot reach {args.server} ({type(e).__name__}: {e})",
+                  file=sys.stderr)
+            return 3
+        except JobEnded as e:
+            print(f"stbn: failed: {e}", file=sys.stderr)
+            return 1
+    return run
+
+
+def _cmd_serve(args):
+    from stbn.service import config
+    from stbn.service.server import run
+    try:
+        cfg = config.Config(
+            cache_dir=pathlib.Path(args.cache) if args.cache else config.default_cache_dir(),
+            host=args.host, port=args.port, workers=args.workers, max_bytes=args.cache_max_bytes,
+            tokens=config.load_tokens(args.token_file), insecure=args.insecure,
+            lease_s=args.lease_seconds, max_voxels=args.max_voxels, max_sigma=args.max_sigma,
+            max_iterations=args.max_iterations, max_queue=args.max_queue)
+        cfg.check()
+    except config.ConfigError as e:
+        raise UsageError(str(e)) from None
+    run(cfg)
+    return 0
+
+
+def _client_flags(p):
+    p.add_argument("--server", default=os.environ.get("STBN_SERVER", DEFAULT_SERVER),
+                   help=f"service URL (default $STBN_SERVER or {DEFAULT_SERVER})")
+    p.add_argument("--token", default=os.environ.get("STBN_TOKEN"),
+                   help="bearer token for POST and DELETE (default $STBN_TOKEN)")
+
+
+def _wait_flags(p):
+    p.add_argument("-o", "--output", required=True, help="output folder")
+    p.add_argument("--timeout", type=float, default=3600.0, help="seconds to wait for the mask")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+
+
+def register(sub):
+    """Add serve, request, status, fetch and cancel to the `stbn` subcommands."""
+    from stbn.service.config import Config
+    d = Config(cache_dir=pathlib.Path("."))
+    srv = sub.add_parser("serve", help="run the mask service (REST API, queue, shared cache)")
+    srv.add_argument("--host", default=d.host, help=f"address to bind (default {d.host})")
+    srv.add_argument("--port", type=int, default=d.port, help=f"port (default {d.port})")
+    srv.add_argument("--cache", default=None, help="cache folder (default: the user cache folder)")
+    srv.add_argument("--workers", type=int, default=d.workers, help=f"worker processes (default {d.workers})")
+    srv.add_argument("--cache-max-bytes", type=int, default=None, help="evict least recently used masks above this")
+    srv.add_argument("--token-file", default=None, help="accepted bearer tokens, one per line (also $STBN_TOKENS)")
+    srv.add_argument("--insecure", action="store_true", help="allow a non-loopback address without tokens")
+    srv.add_argument("--lease-seconds", type=float, default=d.lease_s,
+                     help=f"a job whose worker is silent this long is run again (default {d.lease_s:g})")
+    srv.add_argument("--max-voxels", type=int, default=d.max_voxels, help=f"largest W*H*D (default {d.max_voxels})")
+    srv.add_argument("--max-sigma", type=float, default=d.max_sigma, help=f"largest sigma (default {d.max_sigma:g})")
+    srv.add_argument("--max-iterations", type=int, default=d.max_iterations,
+                     help=f"largest iterations, for kinds that have them (default {d.max_iterations})")
+    srv.add_argument("--max-queue", type=int, default=d.max_queue,
+                     help=f"queued + running jobs before 503 (default {d.max_queue})")
+    srv.set_defaults(func=_cmd_serve)
+
+    req = sub.add_parser("request", help="get a mask from a service (made there once, then cached)")
+    kinds = req.add_subparsers(dest="kind", required=True, parser_class=type(req))
+    for kind in specs.KINDS:
+        p = kinds.add_parser(kind, help=f"{kind} mask")
+        add_spec_flags(p, kind)
+        _client_flags(p)
+        _wait_flags(p)
+        p.set_defaults(func=_remote(_cmd_request))
+
+    for name, helptext, func, wait in (
+            ("status", "show a mask's status, progress and files", _cmd_status, False),
+            ("fetch", "download a mask (waiting until it is ready)", _cmd_fetch, True),
+            ("cancel", "cancel a job, or evict a mask from the cache", _cmd_cancel, False)):
+        p = sub.add_parser(name, help=helptext)
+        p.add_argument("key", help="the mask's key (64 hex digits)")
+        _client_flags(p)
+        if wait:
+            _wait_flags(p)
+        p.set_defaults(func=_remote(func))

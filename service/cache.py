@@ -1,0 +1,120 @@
+"""Cache entries: one folder per key under entries/, published whole, checked when read.
+
+An entry folder appears by one rename of a finished staging folder (stbn.generate), so a
+reader never sees part of one. Before any byte is served its file's sha256 is compared
+with the record; a file that fails is never served and its entry is thrown away.
+Throwing away is a rename into trash/ first, so the entry vanishes at once while open
+downloads keep reading their (unlinked) files.
+"""
+import hashlib
+import json
+import os
+import pathlib
+import re
+import shutil
+import uuid
+
+KEY_RE = re.compile(r"[0-9a-f]{64}")
+RECORD = "mask.json"
+
+
+class Corrupt(Exception):
+    """A file of an entry is missing or does not match its sha256."""
+
+
+def _signature(st):
+    # Any write to a file changes its ctime, so an unchanged signature means unchanged bytes.
+    return (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns)
+
+
+def sha256_of(f):
+    h = hashlib.sha256()
+    for block in iter(lambda: f.read(1 << 20), b""):
+        h.update(block)
+    f.seek(0)
+    return h.hexdigest()
+
+
+class Cache:
+    def __init__(self, root):
+        self.root = pathlib.Path(root)
+        self.entries = self.root / "entries"
+        self.trash = self.root / "trash"
+        self.entries.mkdir(parents=True, exist_ok=True)
+        self.trash.mkdir(exist_ok=True)
+        self._verified = {}   # path -> signature of the bytes whose sha256 matched
+        self._records = {}    # key -> (signature, parsed mask.json)
+
+    def entry(self, key):
+        return self.entries / key
+
+    def _check(self, path, f, expected):
+        sig = _signature(os.fstat(f.fileno()))
+        if self._verified.get(path) == sig:
+            return
+        if sha256_of(f) != expected:
+            raise Corrupt(f"{path.name} does not match its sha256")
+        self._verified[path] = sig
+
+    def open_file(self, key, name, expected):
+        """The file opened for reading after its sha256 check; raises Corrupt."""
+        path = self.entry(key) / name
+        try:
+            f = open(path, "rb")
+        except FileNotFoundError:
+            raise Corrupt(f"{name} is missing") from None
+        try:
+            self._check(path, f, expected)
+        except BaseException:
+            f.close()
+            raise
+        return f
+
+    def record(self, key, record_sha256):
+        """The checked mask.json of a ready entry, its files checked too; raises Corrupt."""
+        with self.open_file(key, RECORD, record_sha256) as f:
+            sig = _signature(os.fstat(f.fileno()))
+            cached = self._records.get(key)
+            record = cached[1] if cached and cached[0] == sig else json.loads(f.read())
+            self._records[key] = (sig, record)
+        for entry in record["files"]:
+            self.open_file(key, entry["name"], entry["sha256"]).close()
+        return record
+
+    def sealed(self, key):
+        """(bytes, sha256 of mask.json) of a published entry, or None if there is none."""
+        folder = self.entry(key)
+        try:
+            with open(folder / RECORD, "rb") as f:
+                record_sha256 = sha256_of(f)
+                record = json.load(f)
+            self.record(key, record_sha256)
+        except (OSError, ValueError, KeyError, Corrupt):
+            return None
+        nbytes = sum((folder / e["name"]).stat().st_size for e in record["files"])
+        return nbytes + (folder / RECORD).stat().st_size, record_sha256
+
+    def discard(self, key):
+        """Remove the entry folder (and any staging left by a killed worker)."""
+        for path in [self.entry(key), *self.entries.glob(f".{key}.*")]:
+            target = self.trash / f"{path.name.lstrip('.')}.{uuid.uuid4().hex}"
+            try:
+                os.rename(path, target)
+            except FileNotFoundError:
+                continue
+            shutil.rmtree(target, ignore_errors=True)
+        self._records.pop(key, None)
+
+    def evict(self, store, max_bytes, idle_since):
+        """Drop least recently used ready entries until the cache fits max_bytes.
+
+        Entries being generated are not ready, and entries used since idle_since
+        (being served) are skipped; both stay even if the cache stays too big.
+        """
+        total = store.counts()[1]
+        for cand in store.eviction_candidates(idle_since):
+            if total <= max_bytes:
+                break
+            if store.drop_idle(cand["key"], idle_since):
+                self.discard(cand["key"])
+                total -= cand["bytes"]

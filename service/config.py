@@ -1,0 +1,66 @@
+"""Settings of one `stbn serve` process, and the checks made before it starts."""
+import ipaddress
+import os
+import pathlib
+from dataclasses import dataclass, field
+
+
+class ConfigError(ValueError):
+    """A setting that prevents starting; str() is one line naming it."""
+
+
+@dataclass(frozen=True)
+class Config:
+    cache_dir: pathlib.Path
+    host: str = "127.0.0.1"
+    port: int = 8000
+    workers: int = 1
+    max_bytes: int | None = None      # cache size for LRU eviction; None: unbounded
+    tokens: frozenset = field(default_factory=frozenset)
+    insecure: bool = False
+    lease_s: float = 15.0             # a job (or a read) not renewed for this long is free
+    max_voxels: int = 1 << 22
+    max_sigma: float = 8.0
+    max_iterations: int = 100_000
+    max_queue: int = 256              # queued + running jobs
+    max_body: int = 16 * 1024
+
+    def check(self):
+        if self.workers < 0:
+            raise ConfigError(f"--workers: must be >= 0, got {self.workers}")
+        if not 0 <= self.port <= 65535:
+            raise ConfigError(f"--port: must be in [0, 65535], got {self.port}")
+        if self.max_bytes is not None and self.max_bytes < 0:
+            raise ConfigError(f"--cache-max-bytes: must be >= 0, got {self.max_bytes}")
+        if self.lease_s <= 0:
+            raise ConfigError(f"--lease-seconds: must be > 0, got {self.lease_s}")
+        if not self.tokens and not self.insecure and not is_loopback(self.host):
+            raise ConfigError(f"--host: {self.host} is reachable from other machines; set tokens "
+                              "(STBN_TOKENS or --token-file) or pass --insecure")
+
+
+def is_loopback(host):
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def load_tokens(token_file=None):
+    """Tokens from STBN_TOKENS (comma or space separated) and a file (one per line, # comments)."""
+    text = os.environ.get("STBN_TOKENS", "").replace(",", " ")
+    tokens = set(text.split())
+    if token_file:
+        try:
+            lines = pathlib.Path(token_file).read_text().splitlines()
+        except OSError as e:
+            raise ConfigError(f"--token-file: {e.strerror}: {token_file}") from None
+        tokens.update(t.strip() for t in lines if t.strip() and not t.strip().startswith("#"))
+    return frozenset(tokens)
+
+
+def default_cache_dir():
+    import platformdirs
+    return pathlib.Path(platformdirs.user_cache_dir("stbn")) / "service"

@@ -1,0 +1,221 @@
+"""The embedded job queue and cache index: one SQLite file inside the cache directory.
+
+Every process that shares the cache directory (API threads, workers, a second
+`stbn serve`) opens the same file. Claims and state changes run in BEGIN IMMEDIATE
+transactions, so one key has at most one owner; a claim is a lease that the owner's
+heartbeat renews, and a lease that runs out (the owner was killed) is claimed again.
+"""
+import json
+import sqlite3
+import threading
+import time
+
+ACTIVE = ("queued", "running")
+STATUSES = ("queued", "running", "ready", "failed", "cancelled")
+MAX_ATTEMPTS = 3       # a job that keeps killing its worker fails instead of looping
+
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS masks (
+    key TEXT PRIMARY KEY,
+    spec TEXT NOT NULL,
+    status TEXT NOT NULL,
+    progress REAL NOT NULL DEFAULT 0,
+    phase TEXT, phase_done INTEGER, phase_total INTEGER,
+    error TEXT,
+    owner TEXT, lease_until REAL,
+    attempts INTEGER NOT NULL DEFAULT 0,
+    bytes INTEGER NOT NULL DEFAULT 0,
+    record_sha256 TEXT,
+    created REAL NOT NULL, updated REAL NOT NULL, last_used REAL NOT NULL
+);
+CREATE INDEX IF NOT EXISTS masks_by_status ON masks (status, created);
+CREATE TABLE IF NOT EXISTS generations (
+    id INTEGER PRIMARY KEY, key TEXT NOT NULL, owner TEXT NOT NULL,
+    started REAL NOT NULL, finished REAL, outcome TEXT
+);
+"""
+
+
+class QueueFull(Exception):
+    """No room for another active job."""
+
+
+class Store:
+    """The masks table: one row per key, from queued to ready (or failed, cancelled)."""
+
+    def __init__(self, path):
+        self.path = str(path)
+        self._local = threading.local()
+        self._db().executescript(SCHEMA)
+
+    def _db(self):
+        db = getattr(self._local, "db", None)
+        if db is None:
+            db = sqlite3.connect(self.path, timeout=30, isolation_level=None)
+            db.row_factory = sqlite3.Row
+            db.execute("PRAGMA journal_mode=WAL")
+            db.execute("PRAGMA synchronous=NORMAL")
+            self._local.db = db
+        return db
+
+    def _tx(self):
+        return _Transaction(self._db())
+
+    # -- reading -------------------------------------------------------------------
+
+    def get(self, key):
+        row = self._db().execute("SELECT * FROM masks WHERE key = ?", (key,)).fetchone()
+        return dict(row) if row else None
+
+    def list(self, offset, limit, status=None):
+        where, args = ("WHERE status = ?", [status]) if status else ("", [])
+        db = self._db()
+        total = db.execute(f"SELECT COUNT(*) FROM masks {where}", args).fetchone()[0]
+        rows = db.execute(f"SELECT * FROM masks {where} ORDER BY created DESC, key "
+                          "LIMIT ? OFFSET ?", args + [limit, offset]).fetchall()
+        return total, [dict(r) for r in rows]
+
+    def counts(self):
+        rows = self._db().execute("SELECT status, COUNT(*), SUM(bytes) FROM masks GROUP BY status")
+        out = {s: 0 for s in STATUSES}
+        cache_bytes = 0
+        for status, n, b in rows:
+            out[status] = n
+            cache_bytes += (b or 0) if status == "ready" else 0
+        return out, cache_bytes
+
+    def generations(self, key):
+        return self._db().execute("SELECT COUNT(*) FROM generations WHERE key = ?", (key,)).fetchone()[0]
+
+    # -- API side ------------------------------------------------------------------
+
+    def submit(self, key, spec, max_active):
+        """Queue key unless a job for it is active or ready (single flight).
+
+        Returns the row. A failed or cancelled job is queued again. Raises QueueFull.
+        """
+        now = time.time()
+        with self._tx() as db:
+            row = db.execute("SELECT status FROM masks WHERE key = ?", (key,)).fetchone()
+            if row is None or row["status"] in ("failed", "cancelled"):
+                active = db.execute("SELECT COUNT(*) FROM masks WHERE status IN ('queued', 'running')"
+                                    ).fetchone()[0]
+                if active >= max_active:
+                    raise QueueFull()
+                db.execute("INSERT OR REPLACE INTO masks (key, spec, status, created, updated, last_used) "
+                           "VALUES (?, ?, 'queued', ?, ?, ?)", (key, json.dumps(spec), now, now, now))
+        return self.get(key)
+
+    def requeue(self, key, error=None):
+        """A ready entry whose files are gone or corrupt: make it again."""
+        now = time.time()
+        with self._tx() as db:
+            db.execute("UPDATE masks SET status = 'queued', progress = 0, phase = NULL, owner = NULL, "
+                       "lease_until = NULL, attempts = 0, bytes = 0, record_sha256 = NULL, error = ?, "
+                       "updated = ? WHERE key = ? AND status = 'ready'", (error, now, key))
+
+    def cancel(self, key):
+        """Cancel an active job; returns the status it had (None if no such key)."""
+        with self._tx() as db:
+            row = db.execute("SELECT status FROM masks WHERE key = ?", (key,)).fetchone()
+            if row is None:
+                return None
+            if row["status"] in ACTIVE:
+                db.execute("UPDATE masks SET status = 'cancelled', owner = NULL, lease_until = NULL, "
+                           "updated = ? WHERE key = ?", (time.time(), key))
+            return row["status"]
+
+    def forget(self, key, status):
+        """Drop the row of key if it still has this status; True if dropped."""
+        with self._tx() as db:
+            return db.execute("DELETE FROM masks WHERE key = ? AND status = ?", (key, status)).rowcount > 0
+
+    def touch(self, key):
+        self._db().execute("UPDATE masks SET last_used = ? WHERE key = ?", (time.time(), key))
+
+    # -- worker side ---------------------------------------------------------------
+
+    def claim(self, owner, lease_s):
+        """The oldest queued job, or a running one whose lease ran out, now owned by owner."""
+        now = time.time()
+        with self._tx() as db:
+            row = db.execute("SELECT key, spec, attempts FROM masks WHERE status = 'queued' "
+                             "OR (status = 'running' AND lease_until < ?) ORDER BY created LIMIT 1",
+                             (now,)).fetchone()
+            if row is None:
+                return None
+            if row["attempts"] >= MAX_ATTEMPTS:
+                db.execute("UPDATE masks SET status = 'failed', owner = NULL, error = ?, updated = ? "
+                           "WHERE key = ?", (f"worker died {MAX_ATTEMPTS} times on this job", now, row["key"]))
+                return None
+            db.execute("UPDATE masks SET status = 'running', owner = ?, lease_until = ?, "
+                       "attempts = attempts + 1, error = NULL, updated = ? WHERE key = ?",
+                       (owner, now + lease_s, now, row["key"]))
+        return row["key"], json.loads(row["spec"])
+
+    def heartbeat(self, key, owner, lease_s, progress, phase, done, total):
+        """Renew the lease and store progress (never lower); False if the job was lost."""
+        now = time.time()
+        with self._tx() as db:
+            return db.execute("UPDATE masks SET lease_until = ?, progress = MAX(progress, ?), phase = ?, "
+                              "phase_done = ?, phase_total = ?, updated = ? "
+                              "WHERE key = ? AND owner = ? AND status = 'running'",
+                              (now + lease_s, progress, phase, done, total, now, key, owner)).rowcount > 0
+
+    def finish(self, key, owner, nbytes, record_sha256):
+        """Mark ready; False if the job was lost meanwhile (cancelled or taken over)."""
+        now = time.time()
+        with self._tx() as db:
+            return db.execute("UPDATE masks SET status = 'ready', progress = 1, phase = NULL, owner = NULL, "
+                              "lease_until = NULL, bytes = ?, record_sha256 = ?, updated = ?, "
+                              "last_used = ? WHERE key = ? AND owner = ? AND status = 'running'",
+                              (nbytes, record_sha256, now, now, key, owner)).rowcount > 0
+
+    def fail(self, key, owner, error):
+        with self._tx() as db:
+            db.execute("UPDATE masks SET status = 'failed', owner = NULL, lease_until = NULL, error = ?, "
+                       "updated = ? WHERE key = ? AND owner = ? AND status = 'running'",
+                       (error, time.time(), key, owner))
+
+    def release(self, key, owner):
+        """Give a job back to the queue (the worker is stopping)."""
+        with self._tx() as db:
+            db.execute("UPDATE masks SET status = 'queued', owner = NULL, lease_until = NULL, "
+                       "attempts = MAX(attempts - 1, 0), updated = ? "
+                       "WHERE key = ? AND owner = ? AND status = 'running'", (time.time(), key, owner))
+
+    def log_generation(self, key, owner):
+        cur = self._db().execute("INSERT INTO generations (key, owner, started) VALUES (?, ?, ?)",
+                                 (key, owner, time.time()))
+        return cur.lastrowid
+
+    def end_generation(self, gen_id, outcome):
+        self._db().execute("UPDATE generations SET finished = ?, outcome = ? WHERE id = ?",
+                           (time.time(), outcome, gen_id))
+
+    def drop_idle(self, key, idle_since):
+        """Drop a ready row not used since idle_since (eviction); True if dropped."""
+        with self._tx() as db:
+            return db.execute("DELETE FROM masks WHERE key = ? AND status = 'ready' AND last_used < ?",
+                              (key, idle_since)).rowcount > 0
+
+    def eviction_candidates(self, idle_since):
+        """Ready entries, least recently used first, not used since idle_since."""
+        return [dict(r) for r in self._db().execute(
+            "SELECT key, bytes FROM masks WHERE status = 'ready' AND last_used < ? ORDER BY last_used",
+            (idle_since,))]
+
+
+class _Transaction:
+    """BEGIN IMMEDIATE ... COMMIT (ROLLBACK on error): writers queue up, readers don't wait."""
+
+    def __init__(self, db):
+        self.db = db
+
+    def __enter__(self):
+        self.db.execute("BEGIN IMMEDIATE")
+        return self.db
+
+    def __exit__(self, exc_type, exc, tb):
+        self.db.execute("COMMIT" if exc_type is None else "ROLLBACK")
+        return False

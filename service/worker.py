@@ -1,0 +1,154 @@
+"""Job execution: worker processes that claim jobs from the store and fill the cache.
+
+A runner is what the API talks to; it has four methods:
+
+    start()       begin executing queued jobs
+    submit(key)   a job for key was just queued in the store (a hint to start it now)
+    stop()        stop executing; jobs in progress go back to the queue
+    alive()       how many executors are up (shown by /healthz)
+
+LocalRunner is the embedded default: worker processes on this machine that poll the
+SQLite store. A distributed runner (Celery over Redis) would send a task in submit()
+whose worker calls run_job() with the same store and cache, so the API stays the same.
+"""
+import multiprocessing
+import os
+import signal
+import socket
+import threading
+import time
+import uuid
+
+from stbn.service.cache import Cache, RECORD
+from stbn.service.store import Store
+
+POLL_S = 0.5           # an idle worker looks for work this often (submit() wakes it sooner)
+
+
+class Interrupted(Exception):
+    """Raised from the progress callback: the job was cancelled, taken over, or we stop."""
+
+
+class Job:
+    """One claimed job: progress callback for generate() and the lease heartbeat."""
+
+    def __init__(self, store, key, owner, lease_s, stopping):
+        self.store, self.key, self.owner, self.lease_s = store, key, owner, lease_s
+        self.stopping, self.lost, self.over = stopping, threading.Event(), threading.Event()
+        self.progress, self.base, self.span = 0.0, 0.0, 0.0
+        self.phase, self.done, self.total = None, 0, 0
+
+    def __call__(self, phase, done, total):
+        if self.lost.is_set() or self.stopping.is_set():
+            raise Interrupted()
+        if phase != self.phase:
+            # The engine's phases are not known here (kinds differ), so each new phase
+            # spans half of what is left: progress only goes up and ends below 1
+            # until the entry is ready.
+            self.phase, self.base, self.span = phase, self.progress, (1.0 - self.progress) / 2
+        frac = min(done / total, 1.0) if total > 0 else 0.0
+        self.progress = max(self.progress, self.base + self.span * frac)
+        self.done, self.total = done, total
+
+    def heartbeat(self, parent_pid):
+        while not self.over.wait(max(0.2, self.lease_s / 5)):
+            if os.getppid() != parent_pid:
+                os._exit(1)      # the service died: stop now; the lease will run out
+            if not self.store.heartbeat(self.key, self.owner, self.lease_s, self.progress,
+                                        self.phase, self.done, self.total):
+                self.lost.set()
+
+
+def run_job(store, cache, key, spec, owner, lease_s, stopping, parent_pid, max_bytes=None):
+    """Make the entry for a claimed job and mark it ready (or failed)."""
+    from stbn.generate import generate
+    job = Job(store, key, owner, lease_s, stopping)
+    beat = threading.Thread(target=job.heartbeat, args=(parent_pid,), daemon=True)
+    beat.start()
+    try:
+        sealed = cache.sealed(key)     # published by a worker killed before it said so
+        if sealed is None:
+            cache.discard(key)         # staging left by a killed worker
+            gen = store.log_generation(key, owner)
+            try:
+                generate(spec, cache.entry(key), progress=job)
+            except BaseException as e:
+                store.end_generation(gen, type(e).__name__)
+                raise
+            store.end_generation(gen, "ready")
+            sealed = cache.sealed(key)
+            if sealed is None:
+                raise RuntimeError(f"{RECORD} or a file is missing after generation")
+        if store.finish(key, owner, *sealed):
+            if max_bytes is not None:
+                cache.evict(store, max_bytes, time.time() - lease_s)
+        elif (store.get(key) or {}).get("status") != "running":
+            cache.discard(key)         # cancelled while we finished: leave nothing behind
+    except Interrupted:
+        if stopping.is_set() and not job.lost.is_set():
+            store.release(key, owner)
+    except Exception as e:
+        store.fail(key, owner, " ".join(f"{type(e).__name__}: {e}".split()))
+    finally:
+        job.over.set()
+        beat.join()
+
+
+def _worker_main(cache_dir, lease_s, max_bytes, parent_pid, wake):
+    stopping = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *a: stopping.set())
+    signal.signal(signal.SIGINT, signal.SIG_IGN)     # Ctrl-C is the parent's to handle
+    cache = Cache(cache_dir)
+    store = Store(cache.root / "queue.sqlite3")
+    owner = f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
+    import stbn.generate  # noqa: F401  (load the engine before the first job)
+    while not stopping.is_set() and os.getppid() == parent_pid:
+        claimed = store.claim(owner, lease_s)
+        if claimed is None:
+            wake.wait(POLL_S)
+            wake.clear()
+            continue
+        run_job(store, cache, *claimed, owner, lease_s, stopping, parent_pid, max_bytes)
+
+
+class LocalRunner:
+    """Worker processes on this machine; dead ones are replaced."""
+
+    def __init__(self, cache_dir, workers, lease_s, max_bytes=None):
+        self.args = (str(cache_dir), lease_s, max_bytes, os.getpid())
+        self.count = workers
+        self.ctx = multiprocessing.get_context("spawn")   # no OpenCL or threads inherited
+        self.wake = self.ctx.Event()
+        self.procs, self.stopping = [], threading.Event()
+        self.watcher = threading.Thread(target=self._watch, daemon=True)
+
+    def _spawn(self):
+        p = self.ctx.Process(target=_worker_main, args=self.args + (self.wake,), daemon=True)
+        p.start()
+        return p
+
+    def _watch(self):
+        while not self.stopping.wait(1.0):
+            self.procs = [p if p.is_alive() else self._spawn() for p in self.procs]
+
+    def start(self):
+        self.procs = [self._spawn() for _ in range(self.count)]
+        self.watcher.start()
+
+    def submit(self, key):
+        self.wake.set()
+
+    def alive(self):
+        return sum(p.is_alive() for p in self.procs)
+
+    def stop(self, grace_s=5.0):
+        self.stopping.set()
+        for p in self.procs:
+            p.terminate()            # SIGTERM: give the job back at its next progress call
+        deadline = time.time() + grace_s
+        for p in self.procs:
+            p.join(max(0.0, deadline - time.time()))
+            if p.is_alive():
+                p.kill()
+                p.join()
+        self.procs, self.wake = [], None      # frees its semaphores before exit
