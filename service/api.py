@@ -42,6 +42,12 @@ def spec_schema():
                                    "number" if isinstance(d, float) else "string"})
     for alias in specs.ALIASES:
         props.setdefault(alias, {"type": "number"})
+    # The common fields' ranges are public in stbn.spec; a kind's own checks are not.
+    props["size"] = {"type": "array", "items": {"type": "integer", "minimum": 1, "maximum": specs.MAX_AXIS},
+                     "minItems": 3, "maxItems": 3}
+    props["format"] = {"type": "string", "enum": list(specs.FORMATS)}
+    props["layout"] = {"type": "string", "enum": list(specs.LAYOUTS)}
+    props["seed"] = {"type": "integer", "minimum": 0, "maximum": 2**63 - 1}
     return {"type": "object", "properties": props, "additionalProperties": False,
             "example": {"kind": kinds[0], "size": [64, 64, 16], "sigma": 1.9, "seed": 0,
                         "format": "png16"}}
@@ -64,8 +70,11 @@ def _parse(body):
     """(spec, key) of a request body; the same bytes ask for the same mask."""
     try:
         raw = json.loads(body)
-    except ValueError:
+    except (ValueError, RecursionError):
         raise specs.SpecError("body", "must be a JSON object (the mask spec)") from None
+    kind = raw.get("kind") if isinstance(raw, dict) else None
+    if kind is not None and not isinstance(kind, str):   # normalize() would hash it
+        raise specs.SpecError("kind", f"must be one of {', '.join(specs.KINDS)}, got {kind!r}")
     spec = specs.normalize(raw)
     return spec, specs.spec_key(spec)
 
@@ -159,10 +168,11 @@ def create_app(cfg, store, cache, runner):
             touch(key)
         return out
 
-    def answer(row):
+    def answer(row, accepted=200):
+        """The resource; while active with Retry-After (and `accepted` as the status)."""
         body = resource(row)
         if body["status"] in ("queued", "running"):
-            return JSONResponse(body, status_code=202,
+            return JSONResponse(body, status_code=accepted,
                                 headers={"Location": body["url"], "Retry-After": "1"})
         return JSONResponse(body)
 
@@ -172,8 +182,12 @@ def create_app(cfg, store, cache, runner):
             raise HTTPException(404, f"key: no mask {key} on this server")
         return row
 
-    @app.post("/masks", summary="Ask for a mask (200 ready, 202 queued)", openapi_extra={
-        "requestBody": {"required": True, "content": {"application/json": {"schema": spec_schema()}}}})
+    links = {"links": {name: {"operationId": op, "parameters": {"key": "$response.body#/key"}}
+                       for name, op in (("status", "get_mask"), ("cancel", "delete_mask"))}}
+    @app.post("/masks", summary="Ask for a mask (200 ready, 202 queued)", operation_id="post_mask",
+              responses={200: links, 202: {"description": "Queued or running", **links}},
+              openapi_extra={"requestBody": {"required": True, "content": {
+                  "application/json": {"schema": spec_schema()}}}})
     async def post_mask(request: Request):
         denied = authorize(request)
         if denied:
@@ -198,24 +212,22 @@ def create_app(cfg, store, cache, runner):
         except specs.SpecError as e:
             return _error(413, str(e))
         row = store.get(key)
-        if row is not None and row["status"] == "ready":
-            if ready_record(row) is not None:
-                return answer(row)
-            row = store.get(key)
-        if row is None or row["status"] not in ("queued", "running"):
+        if row is None or row["status"] in ("failed", "cancelled"):
             try:
                 row = store.submit(key, spec, cfg.max_queue)
             except QueueFull:
                 return _error(503, f"queue: full ({cfg.max_queue} jobs); try again later",
                               {"Retry-After": "5"})
             runner.submit(key)
-        return answer(row)
+        return answer(row, accepted=202)
 
-    @app.get("/masks/{key}", summary="Status, progress, files and figures of a mask")
+    @app.get("/masks/{key}", summary="Status, progress, files and figures of a mask",
+             operation_id="get_mask")
     def get_mask(key: str):
         return answer(lookup(key))
 
-    @app.delete("/masks/{key}", summary="Cancel a job, or evict a mask from the cache")
+    @app.delete("/masks/{key}", summary="Cancel a job, or evict a mask from the cache",
+                operation_id="delete_mask")
     def delete_mask(key: str, request: Request):
         denied = authorize(request)
         if denied:
@@ -252,15 +264,12 @@ def create_app(cfg, store, cache, runner):
         row = lookup(key)
         if row["status"] != "ready":
             return _error(404, f"name: mask {key} is {row['status']}; files appear when it is ready")
-        record = ready_record(row)
-        if record is None:
-            return _error(503, f"name: {key} failed its check and is being made again",
-                          {"Retry-After": "2"})
-        expected = {f["name"]: f["sha256"] for f in record["files"]}
-        expected[RECORD] = row["record_sha256"]
-        if name not in expected:     # only names from the record: nothing else is reachable
-            return _error(404, f"name: no file {name!r} in mask {key}")
         try:
+            record = cache.record(key, row["record_sha256"])
+            expected = {f["name"]: f["sha256"] for f in record["files"]}
+            expected[RECORD] = row["record_sha256"]
+            if name not in expected:     # only names from the record: nothing else is reachable
+                return _error(404, f"name: no file {name!r} in mask {key}")
             f = cache.open_file(key, name, expected[name])
         except Corrupt as e:
             regenerate(key, e)

@@ -1,0 +1,367 @@
+"""The mask service end to end: a real `stbn serve` on 127.0.0.1, driven over HTTP and
+through the CLI. Masks are tiny so that generation takes a fraction of a second."""
+import concurrent.futures
+import hashlib
+import json
+import os
+import pathlib
+import signal
+import socket
+import sqlite3
+import subprocess
+import sys
+import threading
+import time
+
+import httpx
+import pytest
+
+from stbn.spec import SpecError, normalize, spec_key
+
+STBN = [str(pathlib.Path(sys.executable).with_name("stbn"))]   # the installed command
+TINY = {"kind": "scalar", "size": [16, 16, 4], "format": "npy"}
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Service:
+    """One `stbn serve` subprocess in its own process group (service and workers)."""
+
+    def __init__(self, cache, *flags, env=None):
+        self.cache = pathlib.Path(cache)
+        self.port = _free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.log = open(self.cache.parent / f"serve-{self.port}.log", "w+")
+        self.proc = subprocess.Popen(
+            STBN + ["serve", "--port", str(self.port), "--cache", str(self.cache), *flags],
+            env={**os.environ, **(env or {})}, stdout=self.log, stderr=subprocess.STDOUT,
+            start_new_session=True)
+        self.http = httpx.Client(base_url=self.url, timeout=30)
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise AssertionError(f"stbn serve exited: {self.output()}")
+            try:
+                if self.http.get("/healthz").status_code == 200:
+                    return
+            except httpx.TransportError:
+                time.sleep(0.1)
+        raise AssertionError(f"stbn serve did not come up: {self.output()}")
+
+    def output(self):
+        self.log.seek(0)
+        return self.log.read()
+
+    def stop(self):
+        self.http.close()
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(20)
+            except subprocess.TimeoutExpired:
+                self.kill9()
+        self.log.close()
+
+    def kill9(self):
+        """A crash: SIGKILL to the service and its workers at once."""
+        os.killpg(self.proc.pid, signal.SIGKILL)
+        self.proc.wait(10)
+
+    def generations(self, key):
+        with sqlite3.connect(self.cache / "queue.sqlite3") as db:
+            return db.execute("SELECT COUNT(*) FROM generations WHERE key = ?", (key,)).fetchone()[0]
+
+    def wait(self, key, timeout=90, seen=None):
+        """Poll until ready; `seen` collects (status, progress) of every answer."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            r = self.http.get(f"/masks/{key}")
+            assert r.status_code == 200, r.text
+            body = r.json()
+            if seen is not None:
+                seen.append((body["status"], body["progress"]))
+            if body["status"] == "ready":
+                return body
+            assert body["status"] in ("queued", "running"), body
+            assert body["files"] == []          # nothing is listed before it is whole
+            time.sleep(0.1)
+        raise AssertionError(f"{key} not ready after {timeout} s")
+
+
+def cli(*args, env=None):
+    return subprocess.run(STBN + list(args), capture_output=True, text=True, timeout=120,
+                          env={**os.environ, **(env or {})})
+
+
+def check_files(svc, body):
+    """Download every listed file; each must match its sha256 and size."""
+    for f in body["files"]:
+        r = svc.http.get(f["url"])
+        assert r.status_code == 200
+        assert hashlib.sha256(r.content).hexdigest() == f["sha256"] and len(r.content) == f["bytes"]
+
+
+@pytest.fixture(scope="module")
+def svc(tmp_path_factory):
+    s = Service(tmp_path_factory.mktemp("svc") / "cache", "--workers", "2", "--lease-seconds", "2")
+    yield s
+    s.stop()
+
+
+def test_post_poll_and_file_semantics(svc):
+    spec = {**TINY, "seed": 1, "format": "png16"}
+    key = spec_key(spec)
+    r = svc.http.post("/masks", json=spec)
+    assert r.status_code == 202 and r.headers["location"] == f"/masks/{key}"
+    assert float(r.headers["retry-after"]) > 0
+    seen = []
+    body = svc.wait(key, seen=seen)
+    progress = [p for _, p in seen]
+    assert progress == sorted(progress) and progress[-1] == 1.0 and 0 <= progress[0]
+    assert body["quality"]["histogram_deviation"] >= 0 and body["timings"]["engine_wall"] > 0
+    assert [f["name"] for f in body["files"]] == [f"mask_{z:04d}.png" for z in range(4)] + ["mask.json"]
+
+    # Another spelling of the same spec is the same key, and ready now.
+    again = svc.http.post("/masks", json={"format": "png16", "seed": 1.0, "size": "16x16x4", "sigma": 1.90})
+    assert again.status_code == 200 and again.json()["key"] == key
+    check_files(svc, body)
+
+    f = body["files"][0]
+    r = svc.http.get(f["url"])
+    data = r.content
+    assert r.headers["etag"] == f'"{f["sha256"]}"' and "immutable" in r.headers["cache-control"]
+    assert svc.http.get(f["url"], headers={"If-None-Match": r.headers["etag"]}).status_code == 304
+    part = svc.http.get(f["url"], headers={"Range": "bytes=2-5"})
+    assert part.status_code == 206 and part.content == data[2:6]
+    assert part.headers["content-range"] == f"bytes 2-5/{len(data)}"
+    assert svc.http.get(f["url"], headers={"Range": "bytes=-3"}).content == data[-3:]
+    assert svc.http.get(f["url"], headers={"Range": f"bytes={len(data)}-"}).status_code == 416
+
+    record = json.loads(svc.http.get(f"/masks/{key}/files/mask.json").content)
+    assert record["key"] == key and record["files"] == [{k: v for k, v in g.items() if k != "url"}
+                                                        for g in body["files"][:-1]]
+    for name in ("..%2Fqueue.sqlite3", "..%2F..%2Fqueue.sqlite3", "%2e%2e", "mask.npy", "%2F"):
+        assert svc.http.get(f"/masks/{key}/files/{name}").status_code == 404, name
+    assert svc.http.get("/masks/..%2F..%2Fqueue.sqlite3").status_code == 404
+    assert svc.http.get(f"/masks/{'0' * 64}").status_code == 404
+
+    page = svc.http.get("/masks", params={"limit": 1, "status": "ready"}).json()
+    assert page["total"] >= 1 and len(page["items"]) == 1 and page["items"][0]["status"] == "ready"
+    health = svc.http.get("/healthz").json()
+    assert health["ok"] and health["workers"] == 2 and health["jobs"]["ready"] >= 1
+
+
+@pytest.mark.parametrize("raw", [
+    {"sigma": 99}, {"size": [16, 16, 4], "colour": 1}, {"format": "gif"}, {"size": "axb"},
+    {"kind": "fractal"}, {"seed": -1}, {"layout": "stack", "format": "png8"}])
+def test_bad_spec_is_422_with_the_cli_line(svc, raw):
+    with pytest.raises(SpecError) as err:
+        normalize(raw)
+    r = svc.http.post("/masks", json=raw)
+    assert r.status_code == 422 and r.json() == {"detail": str(err.value)}
+
+
+def test_limits_and_bad_bodies(svc):
+    r = svc.http.post("/masks", json={"size": [4096, 4096, 1]})
+    assert r.status_code == 413 and r.json()["detail"].startswith("size: W*H*D must be at most")
+    assert svc.http.post("/masks", json={"sigma": 9}).json()["detail"].startswith("sigma_xy: must be at most 8")
+    assert svc.http.post("/masks", json={"seed": 1, "pad": "x" * 20000}).status_code == 413
+    r = svc.http.post("/masks", content=b"{not json", headers={"content-type": "application/json"})
+    assert r.status_code == 422 and r.json()["detail"].startswith("body: ")
+    assert svc.http.post("/masks", json=[1, 2]).json()["detail"] == "spec: must be a JSON object"
+    assert svc.http.get("/masks", params={"limit": 0}).status_code == 422
+    # The CLI shows the same lines and exits 2: checked locally, or by the server's limits.
+    bad = cli("request", "scalar", "--sigma", "99", "--server", svc.url, "-o", "unused")
+    assert bad.returncode == 2 and bad.stderr.strip() == f"stbn: error: {svc.http.post('/masks', json={'sigma': 99}).json()['detail']}"
+    big = cli("request", "scalar", "--size", "4096x4096x1", "--server", svc.url, "-o", "unused")
+    assert big.returncode == 2 and "size: W*H*D must be at most" in big.stderr
+
+
+def test_fifty_identical_posts_make_one_generation(svc):
+    # 25 at once before the job starts and 25 at once while it runs (two workers idle).
+    spec = {**TINY, "size": [64, 64, 16], "seed": 50}
+    key = spec_key(spec)
+
+    def wave(n):
+        start = threading.Barrier(n)
+
+        def post(_):
+            start.wait()
+            return svc.http.post("/masks", json=spec)
+        with concurrent.futures.ThreadPoolExecutor(n) as pool:
+            return list(pool.map(post, range(n)))
+
+    answers = wave(25)
+    deadline = time.monotonic() + 60
+    while svc.http.get(f"/masks/{key}").json()["status"] == "queued":
+        assert time.monotonic() < deadline
+        time.sleep(0.02)
+    answers += wave(25)
+    assert {r.status_code for r in answers} <= {200, 202}
+    assert {r.json()["key"] for r in answers} == {key}
+    svc.wait(key)
+    assert svc.generations(key) == 1
+
+
+def test_cli_request_status_fetch_cancel(svc, tmp_path):
+    out = tmp_path / "a"
+    r = cli("request", "scalar", "--size", "16x16x4", "--seed", "2", "--format", "npy",
+            "--server", svc.url, "-o", str(out))
+    assert r.returncode == 0, r.stderr
+    key = r.stdout.strip()
+    assert key == spec_key({**TINY, "seed": 2})
+    body = svc.http.get(f"/masks/{key}").json()
+    for f in body["files"]:
+        assert hashlib.sha256((out / f["name"]).read_bytes()).hexdigest() == f["sha256"]
+    assert sorted(p.name for p in out.iterdir()) == sorted(f["name"] for f in body["files"])
+
+    st = cli("status", key, "--server", svc.url)
+    assert st.returncode == 0 and json.loads(st.stdout)["status"] == "ready"
+    fetched = cli("fetch", key, "--server", svc.url, "-o", str(tmp_path / "b"))
+    assert fetched.returncode == 0, fetched.stderr
+    assert (tmp_path / "b" / "mask.npy").read_bytes() == (out / "mask.npy").read_bytes()
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]    # no staging left
+
+    gone = cli("cancel", key, "--server", svc.url)
+    assert gone.returncode == 0 and "evicted" in gone.stdout
+    assert not (svc.cache / "entries" / key).exists()
+    assert cli("status", key, "--server", svc.url).returncode == 2
+    assert cli("status", key, "--server", f"http://127.0.0.1:{_free_port()}").returncode == 3
+
+
+def test_corrupt_file_is_never_served(svc):
+    spec = {**TINY, "seed": 7}
+    key = spec_key(spec)
+    svc.http.post("/masks", json=spec)
+    body = svc.wait(key)
+    good = svc.http.get(f"/masks/{key}/files/mask.npy").content
+    path = svc.cache / "entries" / key / "mask.npy"
+    with open(path, "r+b") as f:           # flip one byte, same size
+        f.seek(len(good) - 1)
+        f.write(bytes([good[-1] ^ 0xFF]))
+    r = svc.http.get(f"/masks/{key}/files/mask.npy")
+    assert r.status_code == 503 and "sha256" in r.json()["detail"] and "retry-after" in r.headers
+    body = svc.wait(key)                     # made again
+    check_files(svc, body)
+    assert svc.http.get(f"/masks/{key}/files/mask.npy").content == good
+    assert svc.generations(key) == 2
+
+
+def test_queue_full_cancel_and_tokens(tmp_path):
+    (tmp_path / "tokens").write_text("# service tokens\ns3cret\n")
+    s = Service(tmp_path / "cache", "--workers", "0", "--max-queue", "2", "--token-file",
+                str(tmp_path / "tokens"), env={"STBN_TOKENS": "other"})
+    try:
+        a, b, c = ({**TINY, "seed": n} for n in (11, 12, 13))
+        r = s.http.post("/masks", json=a)
+        assert r.status_code == 401 and r.headers["www-authenticate"] == "Bearer"
+        assert s.http.post("/masks", json=a, headers={"Authorization": "Bearer nope"}).status_code == 403
+        auth = {"Authorization": "Bearer s3cret"}
+        assert s.http.post("/masks", json=a, headers=auth).status_code == 202
+        assert s.http.post("/masks", json=b, headers={"Authorization": "Bearer other"}).status_code == 202
+        assert s.http.post("/masks", json=a, headers=auth).status_code == 202    # joins, not a new job
+        full = s.http.post("/masks", json=c, headers=auth)
+        assert full.status_code == 503 and int(full.headers["retry-after"]) > 0
+        assert s.http.get(f"/masks/{spec_key(a)}").json()["status"] == "queued"   # reads need no token
+
+        assert s.http.delete(f"/masks/{spec_key(a)}").status_code == 401
+        r = s.http.delete(f"/masks/{spec_key(a)}", headers=auth)
+        assert r.status_code == 200 and r.json()["status"] == "cancelled"
+        assert cli("cancel", spec_key(b), "--server", s.url).returncode == 2      # no token
+        assert cli("cancel", spec_key(b), "--server", s.url, env={"STBN_TOKEN": "s3cret"}).returncode == 0
+        assert cli("status", spec_key(b), "--server", s.url).returncode == 1      # cancelled
+        assert s.http.post("/masks", json=c, headers=auth).status_code == 202    # room again
+        listed = s.http.get("/masks", params={"status": "cancelled"}).json()
+        assert sorted(i["key"] for i in listed["items"]) == sorted([spec_key(a), spec_key(b)])
+        assert s.http.post("/masks", json=a, headers=auth).json()["status"] == "queued"  # asked again
+    finally:
+        s.stop()
+    refused = cli("serve", "--host", "0.0.0.0", "--port", str(_free_port()), "--cache", str(tmp_path / "c2"),
+                  env={"STBN_TOKENS": ""})
+    assert refused.returncode == 2 and "--insecure" in refused.stderr
+
+
+def test_kill_during_job_then_restart_completes(tmp_path):
+    spec = {**TINY, "size": [128, 128, 32]}
+    key = spec_key(spec)
+    first = Service(tmp_path / "cache", "--workers", "1", "--lease-seconds", "2")
+    try:
+        first.http.post("/masks", json=spec)
+        deadline = time.monotonic() + 60
+        while first.http.get(f"/masks/{key}").json()["phase"] is None:
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        assert first.http.get(f"/masks/{key}/files/mask.npy").status_code == 404
+        first.kill9()
+    finally:
+        first.stop()
+    assert not (first.cache / "entries" / key).exists()      # nothing partial was published
+    second = Service(tmp_path / "cache", "--workers", "1", "--lease-seconds", "2")
+    try:
+        body = second.wait(key, timeout=150)
+        check_files(second, body)
+        assert not list((second.cache / "entries").glob(f".{key}.*"))   # staging cleared
+        assert second.generations(key) == 2
+    finally:
+        second.stop()
+
+
+def test_two_services_on_one_cache_generate_each_key_once(tmp_path):
+    a = Service(tmp_path / "cache", "--workers", "1")
+    b = Service(tmp_path / "cache", "--workers", "1")
+    try:
+        keyed = [{**TINY, "seed": 100 + n} for n in range(4)]
+        jobs = [(svc, spec) for spec in keyed for svc in (a, b) * 5]
+        with concurrent.futures.ThreadPoolExecutor(16) as pool:
+            codes = list(pool.map(lambda job: job[0].http.post("/masks", json=job[1]).status_code, jobs))
+        assert set(codes) <= {200, 202}
+        for spec in keyed:
+            key = spec_key(spec)
+            assert a.wait(key)["files"] == b.wait(key)["files"]
+            assert a.generations(key) == 1
+    finally:
+        a.stop()
+        b.stop()
+
+
+def test_lru_eviction_keeps_recently_used(tmp_path):
+    s = Service(tmp_path / "cache", "--workers", "1", "--lease-seconds", "3", "--cache-max-bytes", "12000")
+    try:
+        first, second, third = ({**TINY, "seed": n} for n in (21, 22, 23))
+        for spec in (first, second):
+            s.http.post("/masks", json=spec)
+            s.wait(spec_key(spec))
+        time.sleep(3.2)                                   # both idle for longer than a lease
+        assert s.http.get(f"/masks/{spec_key(first)}/files/mask.npy").status_code == 200
+        s.http.post("/masks", json=third)
+        s.wait(spec_key(third))
+        assert s.http.get(f"/masks/{spec_key(second)}").status_code == 404   # least recently used
+        assert not (s.cache / "entries" / spec_key(second)).exists()
+        check_files(s, s.http.get(f"/masks/{spec_key(first)}").json())
+        assert s.http.get("/healthz").json()["cache_bytes"] <= 12000
+    finally:
+        s.stop()
+
+
+def test_openapi_property_run_finds_no_server_error(tmp_path):
+    s = Service(tmp_path / "cache", "--workers", "1", "--max-voxels", "1024", "--max-sigma", "3",
+                "--max-queue", "100000")
+    try:
+        s.http.post("/masks", json=TINY)         # a real key, so keyed routes get past 404
+        s.wait(spec_key(TINY))
+        config = tmp_path / "schemathesis.toml"
+        config.write_text(f'[parameters]\nkey = "{spec_key(TINY)}"\nname = "mask.npy"\n')
+        schemathesis = pathlib.Path(sys.executable).with_name("schemathesis")
+        r = subprocess.run([str(schemathesis), "--config-file", str(config), "run",
+                            f"{s.url}/openapi.json", "--checks",
+                            "not_a_server_error", "--max-examples", "40", "--phases",
+                            "examples,coverage,fuzzing,stateful", "--seed", "1"],
+                           capture_output=True, text=True, timeout=170, cwd=tmp_path)
+        assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-2000:]
+        assert s.http.get("/healthz").status_code == 200
+    finally:
+        s.stop()
