@@ -11,7 +11,6 @@ import time
 from typing import Literal
 
 from fastapi import FastAPI, Query, Request
-from fastapi.concurrency import run_in_threadpool
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response, StreamingResponse
 from starlette.exceptions import HTTPException
@@ -94,7 +93,7 @@ def _range(header, size):
     return (start, end) if 0 <= start <= end and start < size else "bad"
 
 
-def _chunks(f, start, length):
+async def _chunks(f, start, length):
     try:
         f.seek(start)
         while length > 0:
@@ -108,6 +107,8 @@ def _chunks(f, start, length):
 
 
 def create_app(cfg, store, cache, runner):
+    # Handlers are async and call SQLite and the file system directly: each call is
+    # short (WAL readers never wait), and a thread hop per request costs more.
     app = FastAPI(title="stbn mask service", version=stbn.__version__,
                   description="Spatiotemporal blue-noise masks, generated once and shared by key.")
     touched = {}   # key -> when this process last stored its use (LRU), to write rarely
@@ -200,7 +201,7 @@ def create_app(cfg, store, cache, runner):
             body += chunk
             if len(body) > cfg.max_body:
                 return _error(413, f"body: must be at most {cfg.max_body} bytes")
-        return await run_in_threadpool(_post, body)
+        return _post(body)
 
     def _post(body):
         try:
@@ -223,12 +224,12 @@ def create_app(cfg, store, cache, runner):
 
     @app.get("/masks/{key}", summary="Status, progress, files and figures of a mask",
              operation_id="get_mask")
-    def get_mask(key: str):
+    async def get_mask(key: str):
         return answer(lookup(key))
 
     @app.delete("/masks/{key}", summary="Cancel a job, or evict a mask from the cache",
                 operation_id="delete_mask")
-    def delete_mask(key: str, request: Request):
+    async def delete_mask(key: str, request: Request):
         denied = authorize(request)
         if denied:
             return denied
@@ -241,7 +242,7 @@ def create_app(cfg, store, cache, runner):
         return Response(status_code=204)
 
     @app.get("/masks", summary="List masks, newest first")
-    def list_masks(offset: int = Query(0, ge=0, le=2**31), limit: int = Query(50, ge=1, le=500),
+    async def list_masks(offset: int = Query(0, ge=0, le=2**31), limit: int = Query(50, ge=1, le=500),
                    status: Literal[STATUSES] | None = None):
         total, rows = store.list(offset, limit, status)
         items = [{"key": r["key"], "url": f"/masks/{r['key']}", "status": r["status"],
@@ -253,14 +254,14 @@ def create_app(cfg, store, cache, runner):
                 "next": more if nxt < total else None}
 
     @app.get("/healthz", summary="Liveness, queue depth and cache size")
-    def healthz():
+    async def healthz():
         jobs, cache_bytes = store.counts()
         return {"ok": True, "engine_version": stbn.ENGINE_VERSION, "jobs": jobs,
                 "cache_bytes": cache_bytes, "cache_max_bytes": cfg.max_bytes,
                 "workers": runner.alive()}
 
     @app.get("/masks/{key}/files/{name}", summary="A file of a ready mask (ETag, Range)")
-    def get_file(key: str, name: str, request: Request):
+    async def get_file(key: str, name: str, request: Request):
         row = lookup(key)
         if row["status"] != "ready":
             return _error(404, f"name: mask {key} is {row['status']}; files appear when it is ready")

@@ -82,16 +82,25 @@ def run_job(store, cache, key, spec, owner, lease_s, stopping, parent_pid, max_b
         if store.finish(key, owner, *sealed):
             if max_bytes is not None:
                 cache.evict(store, max_bytes, time.time() - lease_s)
-        elif (store.get(key) or {}).get("status") != "running":
-            cache.discard(key)         # cancelled while we finished: leave nothing behind
+        else:
+            _drop_if_cancelled(store, cache, key)
     except Interrupted:
-        if stopping.is_set() and not job.lost.is_set():
-            store.release(key, owner)
+        if job.lost.is_set():
+            _drop_if_cancelled(store, cache, key)
+        else:
+            store.release(key, owner)  # stopping: the next worker adopts or redoes it
     except Exception as e:
         store.fail(key, owner, " ".join(f"{type(e).__name__}: {e}".split()))
     finally:
         job.over.set()
         beat.join()
+
+
+def _drop_if_cancelled(store, cache, key):
+    # Cancelled while we published: leave nothing behind. (Lost to another owner
+    # after our lease ran out: the entry is theirs now, leave it.)
+    if (store.get(key) or {}).get("status") == "cancelled":
+        cache.discard(key)
 
 
 def _worker_main(cache_dir, lease_s, max_bytes, parent_pid, wake):

@@ -233,6 +233,24 @@ def test_cli_request_status_fetch_cancel(svc, tmp_path):
     assert cli("status", key, "--server", f"http://127.0.0.1:{_free_port()}").returncode == 3
 
 
+def test_cancel_stops_a_running_job(svc):
+    spec = {**TINY, "size": [128, 128, 16], "seed": 3}
+    key = spec_key(spec)
+    svc.http.post("/masks", json=spec)
+    deadline = time.monotonic() + 60
+    while svc.http.get(f"/masks/{key}").json()["status"] == "queued":
+        assert time.monotonic() < deadline
+        time.sleep(0.02)
+    r = svc.http.delete(f"/masks/{key}")
+    assert r.status_code == 200 and r.json()["status"] == "cancelled"
+    with sqlite3.connect(svc.cache / "queue.sqlite3") as db:
+        while db.execute("SELECT outcome FROM generations WHERE key = ?", (key,)).fetchone()[0] is None:
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+    assert svc.http.get(f"/masks/{key}").json()["status"] == "cancelled"
+    assert not list((svc.cache / "entries").glob(f"*{key}*"))     # no entry, no staging
+
+
 def test_corrupt_file_is_never_served(svc):
     spec = {**TINY, "seed": 7}
     key = spec_key(spec)
