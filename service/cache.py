@@ -78,7 +78,13 @@ class Cache:
             record = cached[1] if cached and cached[0] == sig else json.loads(f.read())
             self._records[key] = (sig, record)
         for entry in record["files"]:
-            self.open_file(key, entry["name"], entry["sha256"]).close()
+            path = self.entry(key) / entry["name"]
+            try:
+                known = self._verified.get(path) == _signature(os.stat(path))
+            except FileNotFoundError:
+                raise Corrupt(f"{entry['name']} is missing") from None
+            if not known:         # one stat per file while its bytes are known good
+                self.open_file(key, entry["name"], entry["sha256"]).close()
         return record
 
     def sealed(self, key):

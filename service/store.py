@@ -138,10 +138,12 @@ class Store:
     def claim(self, owner, lease_s):
         """The oldest queued job, or a running one whose lease ran out, now owned by owner."""
         now = time.time()
+        pick = ("SELECT key, spec, attempts FROM masks WHERE status = 'queued' "
+                "OR (status = 'running' AND lease_until < ?) ORDER BY created LIMIT 1")
+        if self._db().execute(pick, (now,)).fetchone() is None:
+            return None                # idle polls take no write lock
         with self._tx() as db:
-            row = db.execute("SELECT key, spec, attempts FROM masks WHERE status = 'queued' "
-                             "OR (status = 'running' AND lease_until < ?) ORDER BY created LIMIT 1",
-                             (now,)).fetchone()
+            row = db.execute(pick, (now,)).fetchone()
             if row is None:
                 return None
             if row["attempts"] >= MAX_ATTEMPTS:
