@@ -145,7 +145,8 @@ def create_app(cfg, store, cache, runner):
             return None
 
     def regenerate(key, why):
-        cache.discard(key)
+        # Only the row changes here: it is no longer ready, so nothing of the entry is
+        # served, and the worker that claims the job clears the folder.
         store.requeue(key, f"regenerating: {why}")
         runner.submit(key)
 

@@ -100,9 +100,10 @@ class Cache:
         nbytes = sum((folder / e["name"]).stat().st_size for e in record["files"])
         return nbytes + (folder / RECORD).stat().st_size, record_sha256
 
-    def discard(self, key):
-        """Remove the entry folder (and any staging left by a killed worker)."""
-        for path in [self.entry(key), *self.entries.glob(f".{key}.*")]:
+    def discard(self, key, staging=False):
+        """Remove the entry folder; with staging, also what a killed worker left (only
+        the job's owner may do that: a live worker's staging looks the same)."""
+        for path in [self.entry(key), *(self.entries.glob(f".{key}.*") if staging else ())]:
             target = self.trash / f"{path.name.lstrip('.')}.{uuid.uuid4().hex}"
             try:
                 os.rename(path, target)

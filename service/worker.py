@@ -68,7 +68,7 @@ def run_job(store, cache, key, spec, owner, lease_s, stopping, parent_pid, max_b
     try:
         sealed = cache.sealed(key)     # published by a worker killed before it said so
         if sealed is None:
-            cache.discard(key)         # staging left by a killed worker
+            cache.discard(key, staging=True)   # what a killed worker left
             gen = store.log_generation(key, owner)
             try:
                 generate(spec, cache.entry(key), progress=job)
@@ -110,7 +110,7 @@ def _worker_main(cache_dir, lease_s, max_bytes, parent_pid, wake):
     cache = Cache(cache_dir)
     store = Store(cache.root / "queue.sqlite3")
     owner = f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
-    import stbn.generate  # noqa: F401  (load the engine before the first job)
+    import stbn.generate  # noqa: F401 -- load the engine before the first job
     while not stopping.is_set() and os.getppid() == parent_pid:
         claimed = store.claim(owner, lease_s)
         if claimed is None:
