@@ -194,4 +194,7 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # Run the installed module's main so that its exception classes are the ones that
+    # stbn.client.remote raises (under -m this file is also loaded as __main__).
+    from stbn.client.cli import main as installed_main
+    sys.exit(installed_main())

@@ -127,7 +127,7 @@ def normalize(raw):
         raise SpecError("spec", "must be a JSON object")
     raw = dict(raw)
     kind = raw.pop("kind", "scalar")
-    if kind not in KINDS:
+    if not isinstance(kind, str) or kind not in KINDS:
         raise SpecError("kind", f"must be one of {', '.join(KINDS)}, got {kind!r}")
     fields = fields_of(kind)
     names = {f.name for f in fields}

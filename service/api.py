@@ -71,9 +71,6 @@ def _parse(body):
         raw = json.loads(body)
     except (ValueError, RecursionError):
         raise specs.SpecError("body", "must be a JSON object (the mask spec)") from None
-    kind = raw.get("kind") if isinstance(raw, dict) else None
-    if kind is not None and not isinstance(kind, str):   # normalize() would hash it
-        raise specs.SpecError("kind", f"must be one of {', '.join(specs.KINDS)}, got {kind!r}")
     spec = specs.normalize(raw)
     return spec, specs.spec_key(spec)
 

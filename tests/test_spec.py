@@ -42,6 +42,7 @@ def test_key_changes_with_any_field():
     ({"layout": "stack", "format": "png8"}, "layout"),
     ({"ranks": "global"}, "ranks"),
     ({"kind": "nope"}, "kind"),
+    ({"kind": {}}, "kind"),
     ({"colour": 1}, "colour"),
     ({"size": [4096, 4096, 1], "sigma": 64}, "sigma_xy"),   # kernel too large
 ])
