@@ -66,11 +66,16 @@ def binarize_frames(mask, thresholds=FAST_THRESHOLDS, seed=ANALYSIS_SEED):
     """Yield (frame, (T, H, W) float32 of 0/1) for T thresholds, new offsets per frame.
 
     Scalars: value < (s + u) / T. Vectors: a random half-space per threshold, through
-    the origin for unit vectors (dot(v, n) < 0), else at a random offset.
+    the origin for unit vectors (dot(v, n) < 0), else dot(v - centre, n) < r (2u - 1)
+    with the centre and radius r of the sphere around the values' bounding box (the
+    same offset range for every direction, as in the FAST paper's script: this gives
+    its white-noise figures, REFERENCE.md).
     """
     v = _as_components(mask)
     d, h, w, c = v.shape
     unit = c > 1 and np.allclose(np.linalg.norm(v, axis=-1), 1.0, atol=1e-3)
+    lo, hi = v.reshape(-1, c).min(axis=0), v.reshape(-1, c).max(axis=0)
+    centre, radius = (lo + hi) / 2, np.linalg.norm(hi - lo) / 2
     for z in range(d):
         u = uniform(seed, z, thresholds)
         if c == 1:
@@ -78,12 +83,12 @@ def binarize_frames(mask, thresholds=FAST_THRESHOLDS, seed=ANALYSIS_SEED):
             yield z, (v[z, :, :, 0][None] < t[:, None, None]).astype(np.float32)
         else:
             n = _random_directions(seed, z, thresholds, c)
-            proj = np.einsum("hwc,tc->thw", v[z], n)
             if unit:
+                proj = np.einsum("hwc,tc->thw", v[z], n)
                 offset = np.zeros(thresholds)
             else:
-                lo, hi = proj.min(axis=(1, 2)), proj.max(axis=(1, 2))
-                offset = lo + (hi - lo) * u
+                proj = np.einsum("hwc,tc->thw", v[z] - centre, n)
+                offset = radius * (2 * u - 1)
             yield z, (proj < offset[:, None, None]).astype(np.float32)
 
 
