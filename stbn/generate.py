@@ -40,8 +40,68 @@ def scalar_engine(spec, device=None, progress=None):
     return {"channels": values[..., None], "values": values, "encoding": ENCODING, **facts}
 
 
-# kind -> engine(spec, device, progress) returning channels, values, encoding, facts.
-ENGINES = {"scalar": scalar_engine}
+VECTOR_ENCODING = (
+    "RGBA: R, G, B = components 1..3 (unused 0), A = pdf; vector --dim 4 fills RGBA with "
+    "its 4 components (constant pdf). png8/png16/tiff16 store floor(v * 2^bits) of "
+    "v = component * 0.5 + 0.5 for signed values (component as is for range unit) and "
+    "A = pdf / max pdf (1 where the pdf is constant); exr-half/exr-float store raw "
+    "components and A = raw pdf (per steradian for directions); npy: float32 "
+    "(D, H, W, C) components only")
+
+
+def vector_channels(values, pdf, draw, fmt):
+    """(D, H, W, 4) file channels of vector values (D, H, W, C) and their pdf."""
+    c = values.shape[-1]
+    integer = fmt in ("png8", "png16", "tiff16")
+    comps = values * 0.5 + 0.5 if integer and draw.signed else values
+    if c == 4:
+        return comps
+    rgba = np.zeros(values.shape[:3] + (4,))
+    rgba[..., :c] = comps
+    if integer and draw.signed:
+        rgba[..., c:3] = 0.5                      # an unused component reads as 0
+    rgba[..., 3] = pdf / draw.pdf_max if integer else pdf
+    return rgba
+
+
+def vector_engine(spec, device=None, progress=None, report=False):
+    """Swap-optimised vector values (D, H, W, C) of a vector kind, and the facts."""
+    from stbn import distributions
+    from stbn.kernels.swap_optimizer import optimise
+    from stbn.kernels.swap_optimizer_reference import Problem, to_fixed
+    t0 = time.perf_counter()
+    w, h, d = spec["size"]
+    white, draw, order = distributions.white(spec)
+    c = white.shape[-1]
+    problem = Problem(spec["size"], c, spec["sigma_i"], spec["sigma_s"],
+                      None if spec["exponent"] == "auto" else spec["exponent"],
+                      spec["distance"])
+    samples = lambda ids: np.take_along_axis(  # noqa: E731
+        draw.values, ids.reshape(d, h * w, 1).astype(np.int64), axis=1).reshape(d, h, w, c)
+
+    def figures(ids):
+        v = samples(ids)
+        return {"fast_error_last": float(analysis.fast_temporal_error(v)[-1]),
+                "lf_xy": analysis.lf_xy(v), "lf_z": analysis.lf_z(v)}
+
+    t_draw = time.perf_counter() - t0
+    _, ids, facts = optimise(problem, to_fixed(white.reshape(-1, c)), order.reshape(-1),
+                             spec["seed"], spec["iterations"], spec["time_budget"], device,
+                             progress, figures if report else None)
+    values = samples(ids)
+    pdf = np.take_along_axis(draw.pdf, ids.reshape(d, h * w).astype(np.int64), axis=1)
+    facts["timings"]["draw"] = t_draw
+    if spec["kind"] == "envmap":
+        facts["image_sha256"] = distributions.image_digest(spec["image"])
+    facts["identity"] = "spec (iterations, not time_budget, fixes the bytes)"
+    return {"channels": vector_channels(values, pdf.reshape(d, h, w), draw, spec["format"]),
+            "values": values, "encoding": VECTOR_ENCODING, **facts}
+
+
+# kind -> engine(spec, device, progress[, report]) returning channels, values,
+# encoding, facts. report=True asks for quality figures at checkpoints.
+ENGINES = {"scalar": scalar_engine, "vector": vector_engine, "unitvec": vector_engine,
+           "hemisphere": vector_engine, "cosine": vector_engine, "envmap": vector_engine}
 
 
 def _file_entry(folder, name):
@@ -49,16 +109,18 @@ def _file_entry(folder, name):
     return {"name": name, "bytes": len(data), "sha256": hashlib.sha256(data).hexdigest()}
 
 
-def generate(raw_spec, out_dir, device=None, progress=None):
+def generate(raw_spec, out_dir, device=None, progress=None, report=False):
     """Make the mask of raw_spec and publish it at out_dir; returns its record.
 
     progress(phase, done, total) is forwarded from the engine; the last phases are
-    "analysis" and "writing".
+    "analysis" and "writing". report: engines that optimise add quality figures at
+    their checkpoints (record["engine"]["checkpoints"]).
     """
     spec = normalize(raw_spec)
     progress = progress or (lambda phase, done, total: None)
     t0 = time.perf_counter()
-    result = ENGINES[spec["kind"]](spec, device=device, progress=progress)
+    options = {"report": True} if report and spec["kind"] != "scalar" else {}
+    result = ENGINES[spec["kind"]](spec, device=device, progress=progress, **options)
     timings = dict(result.pop("timings"))
     timings["engine_wall"] = time.perf_counter() - t0
 

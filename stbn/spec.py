@@ -109,10 +109,49 @@ def _scalar_check(spec):
         raise SpecError("sigma_xy", f"too large for this size: {e}") from None
 
 
+def _exponent(value):
+    return "auto" if value == "auto" else _number("exponent", value, 0, 8)
+
+
+def _image(value):
+    from stbn.distributions import check_image   # reads and checks the file
+    return check_image(value)
+
+
+# Vector kinds (swap optimiser): the energy and the optimisation schedule.
+SWAP = [
+    Field("sigma_i", 1.9, lambda v: _number("sigma_i", v, 0, 64), "position sigma of the energy (px)"),
+    Field("sigma_s", 1.0, lambda v: _number("sigma_s", v, 0, 64), "value sigma of the energy"),
+    Field("exponent", "auto", _exponent, "value distance exponent, auto = components / 3"),
+    Field("distance", "l2", lambda v: _choice("distance", v, ("l2", "l1")), "value distance"),
+    Field("iterations", 4000, lambda v: _integer("iterations", v, 0, 10**7),
+          "optimisation steps (part of the mask's identity)"),
+    Field("time_budget", 0, lambda v: _number("time_budget", v, 0, 86400, lo_open=False),
+          "stop after this many seconds (0: no limit); the result then depends on speed"),
+]
+VECTOR = [
+    Field("dim", 2, lambda v: _integer("dim", v, 1, 4), "components"),
+    Field("range", "unit", lambda v: _choice("range", v, ("unit", "signed")),
+          "unit: [0,1)^dim, signed: [-1,1]^dim"),
+]
+UNITVEC = [Field("dim", 3, lambda v: _integer("dim", v, 1, 3), "1: +-1, 2: circle, 3: sphere")]
+ENVMAP = [Field("image", None, _image, "lat-long EXR/HDR environment map to importance-sample")]
+
+
+def _swap_check(spec):
+    from stbn.kernels.swap_optimizer_reference import position_taps   # NumPy only
+    try:
+        position_taps(spec["size"], spec["sigma_i"])
+    except ValueError as e:
+        raise SpecError("sigma_i", f"too large for this size: {e}") from None
+
+
 # kind -> its fields beyond COMMON; other engines add theirs here.
-KINDS = {"scalar": SCALAR}
+KINDS = {"scalar": SCALAR, "vector": VECTOR + SWAP, "unitvec": UNITVEC + SWAP,
+         "hemisphere": SWAP, "cosine": SWAP, "envmap": ENVMAP + SWAP}
+VECTOR_KINDS = ("vector", "unitvec", "hemisphere", "cosine", "envmap")
 # kind -> a check of the whole spec, for limits that depend on several fields.
-CHECKS = {"scalar": _scalar_check}
+CHECKS = {"scalar": _scalar_check, **{k: _swap_check for k in VECTOR_KINDS}}
 # Shorthands accepted on input and expanded before anything else: name -> fields.
 ALIASES = {"sigma": ("sigma_xy", "sigma_z")}
 

@@ -1,0 +1,176 @@
+// Parallel swap optimisation of vector STBN masks (swap_optimizer_reference.py is the
+// specification; every number here is an integer, so results do not depend on the
+// device, its rounding or its thread count).
+//
+// One step is three launches over the M candidates:
+//   propose: clear the previous step's claims, draw proposer p and K partners q from
+//            SplitMix64(counter * GOLDEN + key), keep the best swap (int64 energy change)
+//   claim:   improving candidates atomic_min their key into claim[p] and claim[q]
+//            (min is order-independent, so the result is deterministic)
+//   accept:  a candidate whose footprint holds no smaller claim swaps its two pixels;
+//            accepted swaps are pairwise independent, so they may run in any order.
+//
+// Compile-time: C (components), K (partners), R (partner radius), L1 (1: L1 distance).
+// `geom`: [0..2] W, H, D, [3] tap count, then dx[T], dy[T], dz[T], weight[T].
+
+#define NONE 0xFFFFFFFFU
+#define INDEX_BITS 25
+#define GOLDEN 0xD1B54A32D192ED03UL
+
+#define G_W (geom[0])
+#define G_H (geom[1])
+#define G_D (geom[2])
+#define G_TAPS (geom[3])
+#define G_DX (geom + 4)
+#define G_DY (geom + 4 + G_TAPS)
+#define G_DZ (geom + 4 + 2 * G_TAPS)
+#define G_WEIGHT (geom + 4 + 3 * G_TAPS)
+
+typedef __global const int *geom_t;
+
+inline ulong splitmix64(ulong z)
+{
+    z += 0x9E3779B97F4A7C15UL;
+    z = (z ^ (z >> 30)) * 0xBF58476D1CE4E5B9UL;
+    z = (z ^ (z >> 27)) * 0x94D049BB133111EBUL;
+    return z ^ (z >> 31);
+}
+
+inline int wrap(int v, int n) { v %= n; return v < 0 ? v + n : v; }
+
+// Voxel that tap k reaches from (x, y, z); tap offsets lie in [0, size).
+inline int tap_from(geom_t geom, int k, int x, int y, int z)
+{
+    int w = G_W, h = G_H, d = G_D;
+    x += G_DX[k]; y += G_DY[k]; z += G_DZ[k];
+    x -= x >= w ? w : 0; y -= y >= h ? h : 0; z -= z >= d ? d : 0;
+    return (z * h + y) * w + x;
+}
+
+#define COORDS(p) int x = (p) % G_W, y = ((p) / G_W) % G_H, z = (p) / (G_W * G_H)
+
+// floor(sqrt(v)), exact for any v < 2^31 whatever the float sqrt's rounding.
+inline uint isqrt(uint v)
+{
+    uint r = (uint)sqrt((float)v);
+    while (r * r > v) r--;
+    while ((r + 1) * (r + 1) <= v) r++;
+    return r;
+}
+
+inline uint distance_index(__global const int *vals, int a, int b)
+{
+    uint s = 0;
+    for (int c = 0; c < C; c++) {
+        int diff = vals[a * C + c] - vals[b * C + c];
+#if L1
+        s += (uint)abs(diff);
+#else
+        s += (uint)(diff * diff);
+#endif
+    }
+#if L1
+    return s;
+#else
+    return isqrt(s);
+#endif
+}
+
+// Energy change at a's neighbours when a's value becomes b's (the pair a-b itself
+// is unchanged by the swap and skipped).
+long side_delta(geom_t geom, __global const int *vals, __global const int *table, int a, int b)
+{
+    long sum = 0;
+    COORDS(a);
+    for (int k = 0; k < G_TAPS; k++) {
+        int r = tap_from(geom, k, x, y, z);
+        if (r == b) continue;
+        sum += (long)G_WEIGHT[k] * (table[distance_index(vals, b, r)] - table[distance_index(vals, a, r)]);
+    }
+    return sum;
+}
+
+// Per voxel: sum over its taps of weight * table[distance] (the energy seen from it).
+__kernel void local_energy(geom_t geom, __global const int *vals, __global const int *table,
+                           __global long *energy)
+{
+    int p = get_global_id(0);
+    if (p >= G_W * G_H * G_D) return;
+    long sum = 0;
+    COORDS(p);
+    for (int k = 0; k < G_TAPS; k++)
+        sum += (long)G_WEIGHT[k] * table[distance_index(vals, p, tap_from(geom, k, x, y, z))];
+    energy[p] = sum;
+}
+
+inline uint improvement_key(long gain, uint g)
+{
+    int bits = 64 - (int)clz((ulong)gain);
+    int second = bits >= 2 ? (int)((gain >> (bits - 2)) & 1) : 0;
+    int bucket = 2 * bits - 1 + second;
+    return ((uint)(127 - bucket) << INDEX_BITS) | g;
+}
+
+__kernel void propose(geom_t geom, __global const int *vals, __global const int *table,
+                      __global int *cand_p, __global int *cand_q, __global uint *cand_key,
+                      __global uint *claim, ulong key, int m)
+{
+    int g = get_global_id(0);
+    if (g >= m) return;
+    if (cand_key[g] != NONE) {          // last step's claims (writers all store NONE)
+        claim[cand_p[g]] = NONE;
+        claim[cand_q[g]] = NONE;
+    }
+    int w = G_W, h = G_H, n = G_W * G_H * G_D;
+    ulong counter = (ulong)g * (K + 1);
+    ulong w0 = splitmix64(counter * GOLDEN + key);
+    int p = (int)(((w0 >> 32) * (ulong)n) >> 32);
+    int x = p % w, y = (p / w) % h, zbase = p - (p % (w * h));
+    long best = 0;
+    int best_q = p;
+    for (int k = 0; k < K; k++) {
+        ulong wk = splitmix64((counter + 1 + k) * GOLDEN + key);
+        int ox = (int)(((wk & 0xFFFF) * (2 * R + 1)) >> 16) - R;
+        int oy = (int)((((wk >> 16) & 0xFFFF) * (2 * R + 1)) >> 16) - R;
+        int q = zbase + wrap(y + oy, h) * w + wrap(x + ox, w);
+        if (q == p) continue;
+        long delta = side_delta(geom, vals, table, p, q) + side_delta(geom, vals, table, q, p);
+        if (delta < best) { best = delta; best_q = q; }
+    }
+    cand_p[g] = p;
+    cand_q[g] = best_q;
+    cand_key[g] = best < 0 ? improvement_key(-best, g) : NONE;
+}
+
+__kernel void claim(__global const int *cand_p, __global const int *cand_q,
+                    __global const uint *cand_key, __global uint *claim, int m)
+{
+    int g = get_global_id(0);
+    if (g >= m || cand_key[g] == NONE) return;
+    atomic_min(claim + cand_p[g], cand_key[g]);
+    atomic_min(claim + cand_q[g], cand_key[g]);
+}
+
+// stats[0] counts accepted swaps; stats[1] marks that the step accepted any.
+__kernel void accept(geom_t geom, __global int *vals, __global int *ids,
+                     __global const int *cand_p, __global const int *cand_q,
+                     __global const uint *cand_key, __global const uint *claim,
+                     __global uint *stats, int m)
+{
+    int g = get_global_id(0);
+    if (g >= m) return;
+    uint key = cand_key[g];
+    if (key == NONE) return;
+    int p = cand_p[g], q = cand_q[g];
+    if (claim[p] < key || claim[q] < key) return;
+    int xp = p % G_W, yp = (p / G_W) % G_H, zp = p / (G_W * G_H);
+    int xq = q % G_W, yq = (q / G_W) % G_H;
+    for (int k = 0; k < G_TAPS; k++)
+        if (claim[tap_from(geom, k, xp, yp, zp)] < key || claim[tap_from(geom, k, xq, yq, zp)] < key)
+            return;
+    for (int c = 0; c < C; c++) {
+        int t = vals[p * C + c]; vals[p * C + c] = vals[q * C + c]; vals[q * C + c] = t;
+    }
+    int t = ids[p]; ids[p] = ids[q]; ids[q] = t;
+    atomic_inc(stats);
+}

@@ -1,0 +1,153 @@
+"""Host loop of the parallel swap optimiser (kernels in swap_optimizer.cl).
+
+swap_optimizer_reference.py is the specification: for the same start and seed, the
+same steps accept the same swaps on every OpenCL device and thread count. The host
+only launches steps and reads a counter every CHECK_EVERY steps (to stop early, to
+keep a time budget and to report progress).
+"""
+import time
+
+import numpy as np
+import pyopencl as cl
+
+from stbn.kernels.device import context_for, describe, find_device, kernels
+from stbn.kernels.swap_optimizer_reference import (
+    NONE, PARTNER_RADIUS, PARTNERS, step_key)
+
+CHECK_EVERY = 32          # steps between reads of the swap counter
+STOP_SHARE = 1e-4         # stop when a window accepts at most this share of voxels
+
+
+def _checkpoint_steps(limit):
+    """Steps after which the energy (and, when asked, the figures) are recorded."""
+    marks, s = {0}, CHECK_EVERY
+    while s < limit:
+        marks.add(s)
+        s *= 2
+    return marks
+
+
+class SwapOptimizer:
+    """Device state of one optimisation: values, sample ids, candidates and claims."""
+
+    def __init__(self, problem, fixed, ids, device=None):
+        self.problem = problem
+        self.dev = find_device(device)
+        self.ctx, self.queue = context_for(self.dev)
+        defines = (("C", problem.components), ("K", PARTNERS), ("R", PARTNER_RADIUS),
+                   ("L1", int(problem.metric == "l1")))
+        k = kernels(self.ctx, "swap_optimizer", defines)
+        self.k_energy, self.k_propose = k["local_energy"], k["propose"]
+        self.k_claim, self.k_accept = k["claim"], k["accept"]
+
+        p, n, m = problem, problem.n, problem.proposers
+        w, h, d = p.size
+        geom = np.concatenate([[w, h, d, len(p.weight)], p.dx, p.dy, p.dz, p.weight]).astype(np.int32)
+        mf = cl.mem_flags
+        rw = mf.READ_WRITE | mf.COPY_HOST_PTR
+        const = lambda a: cl.Buffer(self.ctx, mf.READ_ONLY | mf.COPY_HOST_PTR,  # noqa: E731
+                                    hostbuf=np.ascontiguousarray(a))
+        self.geom_b, self.table_b = const(geom), const(p.table)
+        self.vals_b = cl.Buffer(self.ctx, rw, hostbuf=np.ascontiguousarray(fixed, dtype=np.int32))
+        self.ids_b = cl.Buffer(self.ctx, rw, hostbuf=np.ascontiguousarray(ids, dtype=np.int32))
+        self.cand_p_b = cl.Buffer(self.ctx, mf.READ_WRITE, 4 * m)
+        self.cand_q_b = cl.Buffer(self.ctx, mf.READ_WRITE, 4 * m)
+        self.cand_key_b = cl.Buffer(self.ctx, rw, hostbuf=np.full(m, NONE, dtype=np.uint32))
+        self.claim_b = cl.Buffer(self.ctx, rw, hostbuf=np.full(n, NONE, dtype=np.uint32))
+        self.stats = np.zeros(2, dtype=np.uint32)
+        self.stats_b = cl.Buffer(self.ctx, rw, hostbuf=self.stats)
+        self.energy_b = cl.Buffer(self.ctx, mf.READ_WRITE, 8 * n)
+        cand = (self.cand_p_b, self.cand_q_b, self.cand_key_b)
+        self.k_propose.set_args(self.geom_b, self.vals_b, self.table_b, *cand, self.claim_b,
+                                np.uint64(0), np.int32(m))
+        self.k_claim.set_args(*cand, self.claim_b, np.int32(m))
+        self.k_accept.set_args(self.geom_b, self.vals_b, self.ids_b, *cand, self.claim_b,
+                               self.stats_b, np.int32(m))
+        self.k_energy.set_args(self.geom_b, self.vals_b, self.table_b, self.energy_b)
+        self.global_m = (m,)
+        # PoCL compiles a kernel at its first launch: do that now, as a no-op (m = 0),
+        # so that it is not counted as optimisation time.
+        for kernel, m_arg in ((self.k_propose, 8), (self.k_claim, 4), (self.k_accept, 8)):
+            kernel.set_arg(m_arg, np.int32(0))
+            cl.enqueue_nd_range_kernel(self.queue, kernel, self.global_m, None)
+            kernel.set_arg(m_arg, np.int32(m))
+        cl.enqueue_nd_range_kernel(self.queue, self.k_energy, (n,), None)
+
+    def step(self, seed, index):
+        """Enqueue one step (no wait)."""
+        self.k_propose.set_arg(7, np.uint64(step_key(seed, index)))
+        for k in (self.k_propose, self.k_claim, self.k_accept):
+            cl.enqueue_nd_range_kernel(self.queue, k, self.global_m, None)
+
+    def swaps(self):
+        cl.enqueue_copy(self.queue, self.stats, self.stats_b)
+        return int(self.stats[0])
+
+    def energy(self):
+        local = np.empty(self.problem.n, dtype=np.int64)
+        cl.enqueue_nd_range_kernel(self.queue, self.k_energy, (self.problem.n,), None)
+        cl.enqueue_copy(self.queue, local, self.energy_b)
+        return int(local.sum()) // 2
+
+    def state(self):
+        fixed = np.empty((self.problem.n, self.problem.components), dtype=np.int32)
+        ids = np.empty(self.problem.n, dtype=np.int32)
+        cl.enqueue_copy(self.queue, fixed, self.vals_b)
+        cl.enqueue_copy(self.queue, ids, self.ids_b)
+        return fixed, ids
+
+
+def optimise(problem, fixed, ids, seed, iterations, time_budget=0.0, device=None,
+             progress=None, figures=None):
+    """Run up to `iterations` steps; returns (fixed, ids, facts).
+
+    Stops early when a window of CHECK_EVERY steps accepts at most STOP_SHARE of the
+    voxels, or (time_budget > 0) once that many seconds of optimisation have passed:
+    the only case where the result depends on the machine's speed. figures(ids),
+    when given, adds quality figures to each checkpoint (its time is not counted).
+    """
+    progress = progress or (lambda phase, done, total: None)
+    t_setup = time.perf_counter()
+    opt = SwapOptimizer(problem, fixed, ids, device)
+    opt.queue.finish()
+    setup = time.perf_counter() - t_setup
+    marks = _checkpoint_steps(iterations)
+    stop_at = max(1, int(STOP_SHARE * problem.n))
+    checkpoints, elapsed, done, swaps, last_swaps = [], 0.0, 0, 0, 0
+    reason = "iterations"
+
+    def record():
+        entry = {"seconds": round(elapsed, 4), "steps": done, "swaps": swaps,
+                 "energy": problem.normalised(opt.energy())}
+        if figures is not None:
+            entry.update(figures(opt.state()[1]))
+        checkpoints.append(entry)
+
+    record()
+    while done < iterations:
+        t0 = time.perf_counter()
+        batch = min(CHECK_EVERY, iterations - done)
+        for i in range(done, done + batch):
+            opt.step(seed, i)
+        done += batch
+        swaps = opt.swaps()          # blocks until the batch is done
+        elapsed += time.perf_counter() - t0
+        progress("optimise", done, iterations)
+        window, last_swaps = swaps - last_swaps, swaps
+        if done in marks:
+            record()
+        if batch == CHECK_EVERY and window <= stop_at:
+            reason = "converged"
+            break
+        if time_budget and elapsed >= time_budget:
+            reason = "time_budget"
+            break
+    if checkpoints[-1]["steps"] != done:
+        record()
+    fixed, ids = opt.state()
+    facts = {"device": describe(opt.dev), "steps": done, "swaps": swaps, "stopped": reason,
+             "proposers_per_step": problem.proposers, "partners": PARTNERS,
+             "taps": len(problem.weight), "energy": checkpoints[-1]["energy"],
+             "checkpoints": checkpoints,
+             "timings": {"setup": setup, "optimise": elapsed}}
+    return fixed, ids, facts

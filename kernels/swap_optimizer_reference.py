@@ -1,0 +1,178 @@
+"""Pure-NumPy swap optimiser: the executable specification of swap_optimizer.cl.
+
+Energy (Wolfe et al. 2022): every pair p != q in the same XY slice or the same Z
+column, on the torus, contributes
+    exp(-|p - q|^2 / sigma_i^2) * exp(-dist(Vp, Vq)^e / sigma_s^2),
+with dist L2 or L1 and e = C / 3 by default (C components). Both factors are
+integers built on the host: position taps (kernels/taps.py, truncated where
+negligible) and a table of the value term indexed by the fixed-point distance. Every
+energy and every energy change is an exact int64, so the accepted swaps are the
+same on every device and thread count; exp() is never evaluated on the device.
+
+One step: M proposers p (drawn with replacement) each try K partners q in their own
+frame (within PARTNER_RADIUS, toroidal) and keep the best. Improving candidates get a
+key (size of the gain in half-octaves, then candidate index) and claim their two
+pixels with the smallest key. A candidate is applied when no pixel in its footprint
+({p, q} plus all taps around them) is claimed by a smaller key: accepted swaps are
+then pairwise independent, so their gains add up exactly.
+"""
+import math
+
+import numpy as np
+
+from stbn.kernels.taps import energy_taps
+from stbn.rng import random_bits, splitmix64
+
+VALUE_SCALE = 1 << 12        # fixed point of the components (values in [-1, 1])
+VALUE_ONE = 1 << 15          # the value term's table at distance 0
+PARTNERS = 4                 # K: partners tried per proposer
+PARTNER_RADIUS = 3           # partners lie within +-R pixels in x and y
+PROPOSER_SHARE = 1.0 / 64    # M = ceil(share * voxels) proposers per step
+STREAM_STEP = 3 << 40        # rng stream of step i: STREAM_STEP + i
+NONE = 0xFFFFFFFF            # "no claim" / "not improving"
+INDEX_BITS = 25              # candidate index bits of a key (M <= 2^25)
+
+
+def position_taps(size, sigma_i):
+    """Integer taps exp(-d^2 / sigma_i^2) of the slice and column, without the voxel
+    itself (a pixel's pair with itself never changes)."""
+    s = sigma_i / math.sqrt(2.0)          # taps.py uses exp(-d^2 / 2 s^2)
+    t = energy_taps(size, s, s)
+    keep = (t.dx != 0) | (t.dy != 0) | (t.dz != 0)
+    return t.dx[keep], t.dy[keep], t.dz[keep], t.weight[keep]
+
+
+def max_distance_index(components, metric):
+    span = 2 * VALUE_SCALE                # largest component difference
+    if metric == "l1":
+        return components * span
+    return math.isqrt(components * span * span)
+
+
+def value_table(components, exponent, sigma_s, metric):
+    """int32 table: VALUE_ONE * exp(-(i / VALUE_SCALE)^e / sigma_s^2) at index i."""
+    i = np.arange(max_distance_index(components, metric) + 1, dtype=np.float64)
+    t = np.exp(-((i / VALUE_SCALE) ** exponent) / (sigma_s * sigma_s))
+    return np.rint(VALUE_ONE * t).astype(np.int32)
+
+
+def to_fixed(values):
+    """(..., C) floats in [-1, 1] as int32 fixed point."""
+    return np.rint(np.asarray(values, dtype=np.float64) * VALUE_SCALE).astype(np.int32)
+
+
+def distance_index(a, b, metric):
+    """Table index of the distance between fixed-point vectors (last axis)."""
+    diff = a.astype(np.int64) - b.astype(np.int64)
+    if metric == "l1":
+        return np.abs(diff).sum(axis=-1)
+    return np.floor(np.sqrt((diff * diff).sum(axis=-1).astype(np.float64))).astype(np.int64)
+
+
+class Problem:
+    """Geometry, taps and table of one optimisation."""
+
+    def __init__(self, size, components, sigma_i=1.9, sigma_s=1.0, exponent=None,
+                 metric="l2"):
+        self.size = tuple(size)
+        self.n = size[0] * size[1] * size[2]
+        self.components = components
+        self.metric = metric
+        self.exponent = components / 3.0 if exponent is None else exponent
+        self.dx, self.dy, self.dz, self.weight = position_taps(size, sigma_i)
+        self.table = value_table(components, self.exponent, sigma_s, metric)
+        self.proposers = max(1, math.ceil(PROPOSER_SHARE * self.n))
+        assert self.proposers < (1 << INDEX_BITS)
+
+    def neighbours(self, p):
+        """(len(p), taps) voxels that the taps of voxels p reach."""
+        w, h, d = self.size
+        x, y, z = p % w, (p // w) % h, p // (w * h)
+        xx = (x[:, None] + self.dx) % w
+        yy = (y[:, None] + self.dy) % h
+        zz = (z[:, None] + self.dz) % d
+        return (zz * h + yy) * w + xx
+
+    def local_energy(self, fixed):
+        """int64 per voxel: sum over its taps of weight * table[distance]."""
+        p = np.arange(self.n)
+        r = self.neighbours(p)
+        idx = distance_index(fixed[p][:, None, :], fixed[r], self.metric)
+        return (self.weight.astype(np.int64) * self.table[idx]).sum(axis=1)
+
+    def energy(self, fixed):
+        """Total energy of all unordered pairs (each pair is seen from both ends)."""
+        return int(self.local_energy(fixed).sum()) // 2
+
+    def normalised(self, total):
+        """Mean over voxels of the weighted mean value term, in [0, 1] (0: no pairs)."""
+        scale = self.n * VALUE_ONE * float(self.weight.sum())
+        return 2.0 * total / scale if scale else 0.0
+
+    def candidates(self, seed, step):
+        """Proposers p (M,) and partners q (M, K) of a step."""
+        w, h, _ = self.size
+        words = random_bits(seed, STREAM_STEP + step, self.proposers * (PARTNERS + 1))
+        words = words.reshape(self.proposers, PARTNERS + 1)
+        p = ((words[:, 0] >> np.uint64(32)) * np.uint64(self.n)) >> np.uint64(32)
+        p = p.astype(np.int64)
+        span = np.uint64(2 * PARTNER_RADIUS + 1)
+        wk = words[:, 1:]
+        ox = (((wk & np.uint64(0xFFFF)) * span) >> np.uint64(16)).astype(np.int64) - PARTNER_RADIUS
+        oy = ((((wk >> np.uint64(16)) & np.uint64(0xFFFF)) * span) >> np.uint64(16)).astype(np.int64) - PARTNER_RADIUS
+        x, y, z = p % w, (p // w) % h, p // (w * h)
+        q = (z[:, None] * h + (y[:, None] + oy) % h) * w + (x[:, None] + ox) % w
+        return p, q
+
+    def deltas(self, fixed, p, q):
+        """Energy change of swapping the values at p and q (equal shapes, int64)."""
+        p, q = np.ravel(p), np.ravel(q)
+        out = np.zeros(len(p), dtype=np.int64)
+        for a, b in ((p, q), (q, p)):       # a's neighbours see b's value instead
+            r = self.neighbours(a)
+            old = self.table[distance_index(fixed[a][:, None, :], fixed[r], self.metric)]
+            new = self.table[distance_index(fixed[b][:, None, :], fixed[r], self.metric)]
+            change = self.weight.astype(np.int64) * (new.astype(np.int64) - old)
+            out += np.where(r == b[:, None], 0, change).sum(axis=1)
+        return np.where(p == q, 0, out)
+
+    def step(self, fixed, ids, seed, step):
+        """One step in place on fixed (N, C) and ids (N,). Returns the accepted
+        candidate indices and the energy change."""
+        p, q_all = self.candidates(seed, step)
+        m = len(p)
+        d_all = self.deltas(fixed, np.repeat(p, PARTNERS), q_all.ravel()).reshape(m, PARTNERS)
+        best = np.argmin(d_all, axis=1)                 # first of equals
+        q = q_all[np.arange(m), best]
+        delta = d_all[np.arange(m), best]
+        keys = np.where(delta < 0, improvement_key(-delta, np.arange(m)), NONE)
+        claim = np.full(self.n, NONE, dtype=np.int64)
+        live = keys != NONE
+        np.minimum.at(claim, p[live], keys[live])
+        np.minimum.at(claim, q[live], keys[live])
+        accepted = []
+        for g in np.flatnonzero(live):
+            pair = np.array([p[g], q[g]])
+            footprint = np.concatenate([pair, self.neighbours(pair).ravel()])
+            if claim[footprint].min() >= keys[g]:
+                accepted.append(g)
+        for g in accepted:
+            a, b = p[g], q[g]
+            fixed[[a, b]] = fixed[[b, a]]
+            ids[[a, b]] = ids[[b, a]]
+        return np.array(accepted, dtype=np.int64), int(delta[accepted].sum())
+
+
+def improvement_key(gain, index):
+    """uint32 key: bigger gains first (half-octave buckets), then lower index."""
+    gain = np.asarray(gain, dtype=np.int64)
+    bits = np.frexp(gain.astype(np.float64))[1].astype(np.int64)   # exact: gain < 2^53
+    second = np.where(bits >= 2, (gain >> np.maximum(bits - 2, 0)) & 1, 0)
+    bucket = 2 * bits - 1 + second                                  # 1 .. 126
+    return ((127 - bucket) << INDEX_BITS) | np.asarray(index, dtype=np.int64)
+
+
+def step_key(seed, step):
+    """The SplitMix64 key of random_bits(seed, STREAM_STEP + step, .) (for the device)."""
+    x = (int(seed) * 0x100000001B3 + STREAM_STEP + int(step)) & 0xFFFFFFFFFFFFFFFF
+    return int(splitmix64(np.uint64(x)))
