@@ -10,7 +10,8 @@
 //   accept:  a candidate whose footprint holds no smaller claim swaps its two pixels;
 //            accepted swaps are pairwise independent, so they may run in any order.
 //
-// Compile-time: C (components), K (partners), R (partner radius), L1 (1: L1 distance).
+// Compile-time: C (components), K (partners), R (partner radius), L1 (1: L1 distance),
+// SHIFT (of squared L2 distances).
 // `geom`: [0..2] W, H, D, [3] tap count, then dx[T], dy[T], dz[T], weight[T].
 
 #define NONE 0xFFFFFFFFU
@@ -49,57 +50,61 @@ inline int tap_from(geom_t geom, int k, int x, int y, int z)
 
 #define COORDS(p) int x = (p) % G_W, y = ((p) / G_W) % G_H, z = (p) / (G_W * G_H)
 
-// floor(sqrt(v)), exact for any v < 2^31 whatever the float sqrt's rounding.
-inline uint isqrt(uint v)
-{
-    uint r = (uint)sqrt((float)v);
-    while (r * r > v) r--;
-    while ((r + 1) * (r + 1) <= v) r++;
-    return r;
-}
-
-inline uint distance_index(__global const int *vals, int a, int b)
+// Table index of the distance between two fixed-point values (see table_layout in the
+// reference): |dv| summed for L1 or one component, else |dv|^2 >> SHIFT.
+inline uint distance_index(const int *a, __global const int *b)
 {
     uint s = 0;
     for (int c = 0; c < C; c++) {
-        int diff = vals[a * C + c] - vals[b * C + c];
-#if L1
+        int diff = a[c] - b[c];
+#if L1 || C == 1
         s += (uint)abs(diff);
 #else
         s += (uint)(diff * diff);
 #endif
     }
-#if L1
+#if L1 || C == 1
     return s;
 #else
-    return isqrt(s);
+    return s >> SHIFT;
 #endif
+}
+
+inline void load(int *v, __global const int *vals, int p)
+{
+    for (int c = 0; c < C; c++) v[c] = vals[p * C + c];
 }
 
 // Energy change at a's neighbours when a's value becomes b's (the pair a-b itself
 // is unchanged by the swap and skipped).
-long side_delta(geom_t geom, __global const int *vals, __global const int *table, int a, int b)
+long side_delta(geom_t geom, __global const int *vals, __global const ushort *table, int a, int b)
 {
+    int va[C], vb[C];
+    load(va, vals, a);
+    load(vb, vals, b);
     long sum = 0;
     COORDS(a);
     for (int k = 0; k < G_TAPS; k++) {
         int r = tap_from(geom, k, x, y, z);
         if (r == b) continue;
-        sum += (long)G_WEIGHT[k] * (table[distance_index(vals, b, r)] - table[distance_index(vals, a, r)]);
+        __global const int *vr = vals + r * C;
+        sum += (long)G_WEIGHT[k] * ((int)table[distance_index(vb, vr)] - (int)table[distance_index(va, vr)]);
     }
     return sum;
 }
 
 // Per voxel: sum over its taps of weight * table[distance] (the energy seen from it).
-__kernel void local_energy(geom_t geom, __global const int *vals, __global const int *table,
+__kernel void local_energy(geom_t geom, __global const int *vals, __global const ushort *table,
                            __global long *energy)
 {
     int p = get_global_id(0);
     if (p >= G_W * G_H * G_D) return;
+    int vp[C];
+    load(vp, vals, p);
     long sum = 0;
     COORDS(p);
     for (int k = 0; k < G_TAPS; k++)
-        sum += (long)G_WEIGHT[k] * table[distance_index(vals, p, tap_from(geom, k, x, y, z))];
+        sum += (long)G_WEIGHT[k] * table[distance_index(vp, vals + tap_from(geom, k, x, y, z) * C)];
     energy[p] = sum;
 }
 
@@ -111,7 +116,7 @@ inline uint improvement_key(long gain, uint g)
     return ((uint)(127 - bucket) << INDEX_BITS) | g;
 }
 
-__kernel void propose(geom_t geom, __global const int *vals, __global const int *table,
+__kernel void propose(geom_t geom, __global const int *vals, __global const ushort *table,
                       __global int *cand_p, __global int *cand_q, __global uint *cand_key,
                       __global uint *claim, ulong key, int m)
 {
@@ -125,18 +130,30 @@ __kernel void propose(geom_t geom, __global const int *vals, __global const int 
     ulong counter = (ulong)g * (K + 1);
     ulong w0 = splitmix64(counter * GOLDEN + key);
     int p = (int)(((w0 >> 32) * (ulong)n) >> 32);
-    int x = p % w, y = (p / w) % h, zbase = p - (p % (w * h));
-    long best = 0;
-    int best_q = p;
+    int x = p % w, y = (p / w) % h, z = p / (w * h), zbase = z * w * h;
+    int q[K], vq[K][C], vp[C];
+    long delta[K];
+    load(vp, vals, p);
     for (int k = 0; k < K; k++) {
         ulong wk = splitmix64((counter + 1 + k) * GOLDEN + key);
         int ox = (int)(((wk & 0xFFFF) * (2 * R + 1)) >> 16) - R;
         int oy = (int)((((wk >> 16) & 0xFFFF) * (2 * R + 1)) >> 16) - R;
-        int q = zbase + wrap(y + oy, h) * w + wrap(x + ox, w);
-        if (q == p) continue;
-        long delta = side_delta(geom, vals, table, p, q) + side_delta(geom, vals, table, q, p);
-        if (delta < best) { best = delta; best_q = q; }
+        q[k] = zbase + wrap(y + oy, h) * w + wrap(x + ox, w);
+        load(vq[k], vals, q[k]);
+        delta[k] = side_delta(geom, vals, table, q[k], p);
     }
+    // p's side for all partners at once: its neighbours' old terms are shared.
+    for (int t = 0; t < G_TAPS; t++) {
+        int r = tap_from(geom, t, x, y, z);
+        __global const int *vr = vals + r * C;
+        int old = table[distance_index(vp, vr)];
+        for (int k = 0; k < K; k++)
+            if (r != q[k]) delta[k] += (long)G_WEIGHT[t] * ((int)table[distance_index(vq[k], vr)] - old);
+    }
+    long best = 0;
+    int best_q = p;
+    for (int k = 0; k < K; k++)
+        if (q[k] != p && delta[k] < best) { best = delta[k]; best_q = q[k]; }
     cand_p[g] = p;
     cand_q[g] = best_q;
     cand_key[g] = best < 0 ? improvement_key(-best, g) : NONE;

@@ -35,7 +35,7 @@ class SwapOptimizer:
         self.dev = find_device(device)
         self.ctx, self.queue = context_for(self.dev)
         defines = (("C", problem.components), ("K", PARTNERS), ("R", PARTNER_RADIUS),
-                   ("L1", int(problem.metric == "l1")))
+                   ("L1", int(problem.metric == "l1")), ("SHIFT", problem.shift))
         k = kernels(self.ctx, "swap_optimizer", defines)
         self.k_energy, self.k_propose = k["local_energy"], k["propose"]
         self.k_claim, self.k_accept = k["claim"], k["accept"]

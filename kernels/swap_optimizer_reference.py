@@ -42,18 +42,31 @@ def position_taps(size, sigma_i):
     return t.dx[keep], t.dy[keep], t.dz[keep], t.weight[keep]
 
 
-def max_distance_index(components, metric):
+TABLE_BITS = 16             # L2 table: squared distance >> shift, below 2^16 entries
+
+
+def table_layout(components, metric):
+    """(shift, entries) of the value table. Index: |dv| for one component, the L1
+    distance for l1, else the squared L2 distance >> shift (no square root)."""
     span = 2 * VALUE_SCALE                # largest component difference
-    if metric == "l1":
-        return components * span
-    return math.isqrt(components * span * span)
+    if components == 1 or metric == "l1":
+        return 0, components * span + 1
+    top = components * span * span
+    shift = max(0, top.bit_length() - TABLE_BITS)
+    return shift, (top >> shift) + 1
 
 
 def value_table(components, exponent, sigma_s, metric):
-    """int32 table: VALUE_ONE * exp(-(i / VALUE_SCALE)^e / sigma_s^2) at index i."""
-    i = np.arange(max_distance_index(components, metric) + 1, dtype=np.float64)
-    t = np.exp(-((i / VALUE_SCALE) ** exponent) / (sigma_s * sigma_s))
-    return np.rint(VALUE_ONE * t).astype(np.int32)
+    """uint16 table of VALUE_ONE * exp(-dist^e / sigma_s^2), dist in value units at the
+    centre of each index's bucket."""
+    shift, entries = table_layout(components, metric)
+    i = np.arange(entries, dtype=np.float64)
+    if components == 1 or metric == "l1":
+        dist = i / VALUE_SCALE
+    else:
+        dist = np.sqrt((i + 0.5) * (1 << shift) if shift else i) / VALUE_SCALE
+    t = np.exp(-(dist ** exponent) / (sigma_s * sigma_s))
+    return np.rint(VALUE_ONE * t).astype(np.uint16)
 
 
 def to_fixed(values):
@@ -61,12 +74,12 @@ def to_fixed(values):
     return np.rint(np.asarray(values, dtype=np.float64) * VALUE_SCALE).astype(np.int32)
 
 
-def distance_index(a, b, metric):
+def distance_index(a, b, metric, shift=0):
     """Table index of the distance between fixed-point vectors (last axis)."""
     diff = a.astype(np.int64) - b.astype(np.int64)
-    if metric == "l1":
+    if metric == "l1" or diff.shape[-1] == 1:
         return np.abs(diff).sum(axis=-1)
-    return np.floor(np.sqrt((diff * diff).sum(axis=-1).astype(np.float64))).astype(np.int64)
+    return (diff * diff).sum(axis=-1) >> shift
 
 
 class Problem:
@@ -81,6 +94,7 @@ class Problem:
         self.exponent = components / 3.0 if exponent is None else exponent
         self.dx, self.dy, self.dz, self.weight = position_taps(size, sigma_i)
         self.table = value_table(components, self.exponent, sigma_s, metric)
+        self.shift = table_layout(components, metric)[0]
         self.proposers = max(1, math.ceil(PROPOSER_SHARE * self.n))
         assert self.proposers < (1 << INDEX_BITS)
 
@@ -97,7 +111,7 @@ class Problem:
         """int64 per voxel: sum over its taps of weight * table[distance]."""
         p = np.arange(self.n)
         r = self.neighbours(p)
-        idx = distance_index(fixed[p][:, None, :], fixed[r], self.metric)
+        idx = distance_index(fixed[p][:, None, :], fixed[r], self.metric, self.shift)
         return (self.weight.astype(np.int64) * self.table[idx]).sum(axis=1)
 
     def energy(self, fixed):
@@ -130,8 +144,8 @@ class Problem:
         out = np.zeros(len(p), dtype=np.int64)
         for a, b in ((p, q), (q, p)):       # a's neighbours see b's value instead
             r = self.neighbours(a)
-            old = self.table[distance_index(fixed[a][:, None, :], fixed[r], self.metric)]
-            new = self.table[distance_index(fixed[b][:, None, :], fixed[r], self.metric)]
+            old = self.table[distance_index(fixed[a][:, None, :], fixed[r], self.metric, self.shift)]
+            new = self.table[distance_index(fixed[b][:, None, :], fixed[r], self.metric, self.shift)]
             change = self.weight.astype(np.int64) * (new.astype(np.int64) - old)
             out += np.where(r == b[:, None], 0, change).sum(axis=1)
         return np.where(p == q, 0, out)
