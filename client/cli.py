@@ -98,6 +98,15 @@ def print_report(record, out=sys.stdout):
     for name in ("lf_xy", "lf_z", "fast_error_last", "histogram_deviation"):
         if name in q:
             print(f"  {name:<16} {q[name]:9.3e}", file=out)
+    points = (record.get("engine") or {}).get("checkpoints")
+    if points:                                 # optimising engines: error against time
+        print(f"  {'seconds':>8} {'steps':>7} {'swaps':>8} {'energy':>9} {'fast_err':>9} "
+              f"{'lf_xy':>9} {'lf_z':>9}", file=out)
+        for c in points:
+            figures = " ".join(f"{c[k]:9.3e}" if k in c else f"{'-':>9}"
+                               for k in ("fast_error_last", "lf_xy", "lf_z"))
+            print(f"  {c['seconds']:8.3f} {c['steps']:7d} {c['swaps']:8d} {c['energy']:9.6f} {figures}",
+                  file=out)
 
 
 def _cmd_generate(args):
@@ -106,7 +115,7 @@ def _cmd_generate(args):
     spec = specs.normalize(raw)              # fail before any work or file
     bar = ProgressBar(enabled=not args.quiet)
     try:
-        record = generate(spec, args.output, device=args.device, progress=bar)
+        record = generate(spec, args.output, device=args.device, progress=bar, report=args.report)
     finally:
         bar.close()
     print(f"wrote {len(record['files'])} file(s) to {args.output} "
@@ -129,6 +138,10 @@ def _cmd_analyze(args):
     meta = path / "mask.json" if path.is_dir() else path.parent / "mask.json"
     if meta.exists():                         # our own mask: show its run time too
         saved = json.loads(meta.read_text())
+        if (saved.get("spec") or {}).get("kind", "scalar") != "scalar":
+            from stbn.generate import decode_vector
+            mask = decode_vector(saved["spec"], mask)
+            record["quality"], record["shape"] = analysis.quality(mask), list(mask.shape)
         record.update(spec=saved.get("spec"), key=saved.get("key"), timings=saved.get("timings"))
     if args.json:
         json.dump(record, sys.stdout, indent=2)

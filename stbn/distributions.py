@@ -195,7 +195,8 @@ def _load_envmap(path, mtime_ns, size):
     import OpenImageIO as oiio
     inp = oiio.ImageInput.open(path)
     if inp is None:
-        raise SpecError("image", f"cannot read {path}: {oiio.geterror().splitlines()[0] if oiio.geterror() else 'unknown format'}")
+        err = oiio.geterror().strip()
+        raise SpecError("image", f"cannot read {path}: {err.splitlines()[0] if err else 'unknown format'}")
     try:
         spec = inp.spec()
         pixels = inp.read_image("float")

@@ -64,6 +64,17 @@ def vector_channels(values, pdf, draw, fmt):
     return rgba
 
 
+def decode_vector(spec, mask):
+    """Components (D, H, W, C) of a vector mask read back from its files."""
+    from stbn.distributions import components
+    if spec["format"] == "npy":
+        return mask
+    c = components(spec)
+    v = np.asarray(mask).reshape(mask.shape[:3] + (-1,))[..., :c]
+    signed = not (spec["kind"] == "vector" and spec["range"] == "unit")
+    return v * 2.0 - 1.0 if signed and spec["format"] in ("png8", "png16", "tiff16") else v
+
+
 def vector_engine(spec, device=None, progress=None, report=False):
     """Swap-optimised vector values (D, H, W, C) of a vector kind, and the facts."""
     from stbn import distributions

@@ -50,6 +50,8 @@ def _write_image(path, frames, fmt, attributes):
         spec.channelnames = ("Y",) if c == 1 else ("R", "G", "B", "A")[:c]
         if fmt.startswith("exr"):
             spec.attribute("compression", "zip")
+        # The 4th channel of vector masks is data (pdf), not coverage: store it as given.
+        spec.attribute("oiio:UnassociatedAlpha", 1)
         for k, v in attributes.items():
             spec.attribute(k, v)
         specs.append(spec)
@@ -127,7 +129,9 @@ def _frame_number(path):
 
 def _read_image(path):
     """All subimages of an image file as float arrays (H, W, C), ints scaled by 2^-bits."""
-    inp = oiio.ImageInput.open(str(path))
+    config = oiio.ImageSpec()
+    config.attribute("oiio:UnassociatedAlpha", 1)    # channels as stored, never premultiplied
+    inp = oiio.ImageInput.open(str(path), config)
     if inp is None:
         raise OSError(f"cannot read {path}: {oiio.geterror()}")
     frames = []

@@ -1,0 +1,110 @@
+"""The OpenCL swap optimiser against its NumPy reference, and its determinism."""
+import hashlib
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from stbn.kernels.swap_optimizer import SwapOptimizer, optimise
+from stbn.kernels.swap_optimizer_reference import Problem, improvement_key, to_fixed
+from stbn.rng import uniform
+
+
+def _start(size, c, seed=1):
+    n = size[0] * size[1] * size[2]
+    v = uniform(seed, 2, n * c).reshape(n, c) * 2 - 1
+    return to_fixed(v), np.arange(n, dtype=np.int32)
+
+
+@pytest.mark.parametrize("size,c,metric", [
+    ((8, 6, 5), 2, "l2"), ((13, 7, 3), 3, "l1"), ((7, 5, 3), 4, "l2"),   # prime sizes
+    ((5, 1, 4), 1, "l2"), ((1, 9, 2), 3, "l2"),                           # one pixel wide
+    ((6, 5, 1), 2, "l2"), ((1, 1, 1), 3, "l2"),                           # D = 1, one voxel
+])
+def test_kernels_match_reference(size, c, metric):
+    problem = Problem(size, c, metric=metric)
+    fixed, ids = _start(size, c)
+    device = SwapOptimizer(problem, fixed, ids)
+    energy = problem.energy(fixed)
+    assert device.energy() == energy
+    swaps = 0
+    for step in range(6):
+        accepted, change = problem.step(fixed, ids, 7, step)
+        device.step(7, step)
+        got_fixed, got_ids = device.state()
+        assert (got_ids == ids).all() and (got_fixed == fixed).all(), f"step {step}"
+        new = problem.energy(fixed)
+        assert new == energy + change and (change < 0 or len(accepted) == 0)
+        energy, swaps = new, swaps + len(accepted)
+    assert device.swaps() == swaps
+    assert device.energy() == energy
+    if size[0] * size[1] > 1:
+        assert swaps > 0
+
+
+def test_accepted_swaps_are_independent():
+    # Apply the accepted swaps of one step one by one: each must lower the energy by
+    # exactly its own delta, i.e. no accepted swap changes another's.
+    problem = Problem((12, 10, 6), 2)
+    fixed, ids = _start((12, 10, 6), 2, seed=3)
+    before = fixed.copy()
+    p, q_all = problem.candidates(5, 0)
+    accepted, change = problem.step(fixed, ids, 5, 0)
+    assert len(accepted) > 1
+    d_all = problem.deltas(before, np.repeat(p, q_all.shape[1]), q_all.ravel()).reshape(q_all.shape)
+    state = before.copy()
+    for g in accepted:
+        k = int(np.argmin(d_all[g]))
+        a, b = p[g], q_all[g, k]
+        e0 = problem.energy(state)
+        state[[a, b]] = state[[b, a]]
+        assert problem.energy(state) - e0 == d_all[g, k] < 0
+    assert (state == fixed).all()
+
+
+def test_improvement_key_orders_by_gain_then_index():
+    keys = improvement_key(np.array([1, 2, 3, 1000, 1000, 2**45]), np.array([5, 4, 3, 2, 1, 0]))
+    assert list(np.argsort(keys)) == [5, 4, 3, 2, 1, 0]
+    assert keys.max() < 0xFFFFFFFF
+
+
+def test_optimise_lowers_energy_and_stops():
+    problem = Problem((16, 16, 4), 3)
+    fixed, ids = _start((16, 16, 4), 3)
+    _, _, facts = optimise(problem, fixed, ids, 0, 4000)
+    energies = [c["energy"] for c in facts["checkpoints"]]
+    assert energies == sorted(energies, reverse=True) and energies[-1] < energies[0]
+    assert facts["stopped"] == "converged" and facts["steps"] < 4000
+    big = Problem((64, 64, 8), 3)
+    fixed, ids = _start((64, 64, 8), 3)
+    _, _, facts = optimise(big, fixed, ids, 0, 10**6, time_budget=0.01)
+    assert facts["stopped"] == "time_budget" and facts["steps"] == 32
+
+
+def _generate(tmp_path, name, threads, *flags):
+    out = tmp_path / name
+    env = dict(os.environ, POCL_MAX_PTHREAD_COUNT=str(threads))
+    subprocess.run([sys.executable, "-m", "stbn.client.cli", "generate", *flags, "-q", "-o", str(out)],
+                   check=True, env=env, capture_output=True)
+    return out
+
+
+@pytest.mark.parametrize("flags", [
+    ("unitvec", "--dim", "3", "--size", "24x20x6", "--iterations", "300", "--format", "npy"),
+    ("vector", "--dim", "2", "--range", "signed", "--size", "17x13x5", "--iterations", "300",
+     "--distance", "l1", "--format", "png16"),
+])
+def test_same_bytes_for_one_and_two_threads(tmp_path, flags):
+    one = _generate(tmp_path, "one", 1, *flags)
+    two = _generate(tmp_path, "two", 2, *flags)
+    files = sorted(p.name for p in one.iterdir() if p.name != "mask.json")
+    assert files == sorted(p.name for p in two.iterdir() if p.name != "mask.json")
+    for name in files:
+        assert (one / name).read_bytes() == (two / name).read_bytes(), name
+    rec = json.loads((one / "mask.json").read_text())
+    assert rec["engine"]["swaps"] > 0 and rec["engine"]["steps"] > 0
+    digest = hashlib.sha256((one / files[0]).read_bytes()).hexdigest()
+    assert digest in {f["sha256"] for f in rec["files"]}
