@@ -12,7 +12,7 @@ import pyopencl as cl
 
 from stbn.kernels.device import context_for, describe, find_device, kernels
 from stbn.kernels.swap_optimizer_reference import (
-    NONE, PARTNER_RADIUS, PARTNERS, step_key)
+    NONE, PARTNER_RADIUS, PARTNERS, exact_sum, step_key)
 
 CHECK_EVERY = 32          # steps between reads of the swap counter
 STOP_SHARE = 1e-4         # stop when a window accepts at most this share of voxels
@@ -87,7 +87,7 @@ class SwapOptimizer:
         local = np.empty(self.problem.n, dtype=np.int64)
         cl.enqueue_nd_range_kernel(self.queue, self.k_energy, (self.problem.n,), None)
         cl.enqueue_copy(self.queue, local, self.energy_b)
-        return int(local.sum()) // 2
+        return exact_sum(local) // 2
 
     def state(self):
         fixed = np.empty((self.problem.n, self.problem.components), dtype=np.int32)

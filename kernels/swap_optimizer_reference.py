@@ -5,7 +5,8 @@ column, on the torus, contributes
     exp(-|p - q|^2 / sigma_i^2) * exp(-dist(Vp, Vq)^e / sigma_s^2),
 with dist L2 or L1 and e = C / 3 by default (C components). Both factors are
 integers built on the host: position taps (kernels/taps.py, truncated where
-negligible) and a table of the value term indexed by the fixed-point distance. Every
+negligible) and a table of the value term indexed by the fixed-point distance (the
+squared distance, shifted, for L2: no square roots). Every
 energy and every energy change is an exact int64, so the accepted swaps are the
 same on every device and thread count; exp() is never evaluated on the device.
 
@@ -116,7 +117,7 @@ class Problem:
 
     def energy(self, fixed):
         """Total energy of all unordered pairs (each pair is seen from both ends)."""
-        return int(self.local_energy(fixed).sum()) // 2
+        return exact_sum(self.local_energy(fixed)) // 2
 
     def normalised(self, total):
         """Mean over voxels of the weighted mean value term, in [0, 1] (0: no pairs)."""
@@ -175,6 +176,12 @@ class Problem:
             fixed[[a, b]] = fixed[[b, a]]
             ids[[a, b]] = ids[[b, a]]
         return np.array(accepted, dtype=np.int64), int(delta[accepted].sum())
+
+
+def exact_sum(values):
+    """Sum of non-negative int64 values as a Python int (an int64 sum can overflow)."""
+    v = np.asarray(values, dtype=np.int64)
+    return (int((v >> 24).sum()) << 24) + int((v & 0xFFFFFF).sum())
 
 
 def improvement_key(gain, index):

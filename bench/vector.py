@@ -1,0 +1,70 @@
+"""Vector STBN bench: time, energy and quality of the swap optimiser, with the
+unoptimised (white, stratified per frame) start of every case.
+
+    python bench/vector.py [--skip-large]
+
+The 32x32x16 cases run with a 1 s optimisation budget (the issue's targets); the
+larger ones run their default schedule to convergence. Writes the "vector" section
+of bench/RESULTS.md.
+"""
+import argparse
+import pathlib
+import sys
+import tempfile
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+from results import peak_rss_mib, table, write_section  # noqa: E402
+
+from stbn.generate import generate  # noqa: E402
+
+CASES = [  # (label, spec fields, targets: fast, lf_xy, lf_z or None)
+    ("32x32x16 vector dim 2 signed", {"kind": "vector", "dim": 2, "range": "signed",
+                                      "size": [32, 32, 16], "time_budget": 1.0}, (1.32e-2, 0.0043, 0.021)),
+    ("32x32x16 unitvec2", {"kind": "unitvec", "dim": 2, "size": [32, 32, 16], "time_budget": 1.0}, None),
+    ("32x32x16 unitvec3", {"kind": "unitvec", "dim": 3, "size": [32, 32, 16], "time_budget": 1.0},
+     (1.92e-2, 0.0039, 0.019)),
+    ("64x64x32 cosine", {"kind": "cosine", "size": [64, 64, 32]}, None),
+]
+LARGE = [
+    ("128x128x64 unitvec3", {"kind": "unitvec", "dim": 3, "size": [128, 128, 64]}, None),
+    ("128x128x64 cosine", {"kind": "cosine", "size": [128, 128, 64]}, None),
+]
+
+
+def run(spec):
+    with tempfile.TemporaryDirectory() as tmp:
+        rec = generate(dict(spec, format="npy"), pathlib.Path(tmp) / "m")
+    return rec
+
+
+def main():
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--skip-large", action="store_true", help="leave out the 128x128x64 cases")
+    args = parser.parse_args()
+    rows = []
+    for label, spec, target in CASES + ([] if args.skip_large else LARGE):
+        for white in (True, False):
+            rec = run(dict(spec, iterations=0) if white else spec)
+            e, q = rec["engine"], rec["quality"]
+            met = ""
+            if target and not white:
+                ok = [q["fast_error_last"] <= target[0], q["lf_xy"] <= target[1], q["lf_z"] <= target[2]]
+                met = " / ".join("yes" if o else "no" for o in ok)
+            rows.append([label + (" white" if white else ""),
+                         f"{rec['timings']['optimise']:.2f}", e["steps"], e["swaps"], e["stopped"],
+                         f"{e['energy']:.5f}", f"{q['fast_error_last']:.3e}", f"{q['lf_xy']:.4f}",
+                         f"{q['lf_z']:.4f}", met, f"{rec['timings']['engine_wall']:.1f}"])
+            print(" | ".join(str(c) for c in rows[-1]), flush=True)
+    headers = ["case", "optimise s", "steps", "swaps", "stopped", "energy", "FAST err @last",
+               "lf_xy", "lf_z", "targets met (FAST / lf_xy / lf_z)", "engine wall s"]
+    body = (table(headers, rows) + "\n\n"
+            "White rows: the stratified per-frame draw in its random start order (0 steps). "
+            "Targets (REFERENCE.md, NVIDIA SDK VectorApp): vec2 signed 1.32e-2 / 0.0043 / 0.021 "
+            "after 8.7 s; unitvec3 1.92e-2 / 0.0039 / 0.019 after 4.8 s. The 32x32x16 cases use "
+            "--time-budget 1 (the step count reached is in the steps column). "
+            f"Peak RSS {peak_rss_mib():.0f} MiB. Machine shared with other jobs: times are noisy.")
+    write_section("vector", "Vector STBN (swap optimiser)", body)
+
+
+if __name__ == "__main__":
+    main()
