@@ -51,24 +51,28 @@ def _as_components(mask):
 
 
 def _half_spaces(v, thresholds, seed):
-    """half_spaces(z) for temporal_error_curve, with offsets drawn anew per frame.
+    """half_spaces(z) for temporal_error_curve, drawn anew per frame.
 
-    Scalars: value < (s + u) / T. Vectors: a random direction per threshold; for unit
-    vectors the plane goes through the origin, else it sits at a uniformly random
-    place within the range of the projections of the mask's bounding box.
+    Scalars: value < (s + u) / T. Vectors: a random half-space per threshold, through
+    the origin for unit vectors (dot(v, n) < 0), else dot(v - centre, n) < r (2u - 1)
+    with the centre and radius r of the sphere around the values' bounding box (the
+    same offset range for every direction, as in the FAST paper's script: this gives
+    its white-noise figures, REFERENCE.md).
     """
     d, h, w, c = v.shape
     if c == 1:
         normals = np.ones((thresholds, 1))
         return lambda z: (normals, (np.arange(thresholds) + uniform(seed, z, thresholds)) / thresholds)
-    normals = _random_directions(seed, 0, thresholds, c)
     unit = np.allclose(np.linalg.norm(v, axis=-1), 1.0, atol=1e-3)
-    lo_box, hi_box = v.reshape(-1, c).min(axis=0), v.reshape(-1, c).max(axis=0)
-    lo = np.minimum(normals * lo_box, normals * hi_box).sum(axis=1)
-    hi = np.maximum(normals * lo_box, normals * hi_box).sum(axis=1)
-    if unit:
-        return lambda z: (normals, np.zeros(thresholds))
-    return lambda z: (normals, lo + (hi - lo) * uniform(seed, z, thresholds))
+    lo, hi = v.reshape(-1, c).min(axis=0), v.reshape(-1, c).max(axis=0)
+    centre, radius = (lo + hi) / 2, np.linalg.norm(hi - lo) / 2
+
+    def half_spaces(z):
+        n = _random_directions(seed, z, thresholds, c)
+        if unit:
+            return n, np.zeros(thresholds)
+        return n, n @ centre + radius * (2 * uniform(seed, z, thresholds) - 1)
+    return half_spaces
 
 
 def _random_directions(seed, stream, n, c):
