@@ -114,7 +114,8 @@ def _finish(client, args, resource):
 
 def _cmd_request(client, args):
     raw = spec_from_args(args.kind, args)
-    specs.normalize(raw)                      # same one-line errors as generate, before any I/O
+    if args.kind != "envmap":                 # its image is a file on the server, checked there
+        specs.normalize(raw)                  # same one-line errors as generate, before any I/O
     return _finish(client, args, _get_and_wait(client, args, lambda: client.post("/masks", json=raw)))
 
 
@@ -162,7 +163,8 @@ def _cmd_serve(args):
             host=args.host, port=args.port, workers=args.workers, max_bytes=args.cache_max_bytes,
             tokens=config.load_tokens(args.token_file), insecure=args.insecure,
             lease_s=args.lease_seconds, max_voxels=args.max_voxels, max_sigma=args.max_sigma,
-            max_iterations=args.max_iterations, max_queue=args.max_queue)
+            max_iterations=args.max_iterations, max_queue=args.max_queue,
+            image_dir=pathlib.Path(args.image_dir) if args.image_dir else None)
         cfg.check()
     except config.ConfigError as e:
         raise UsageError(str(e)) from None
@@ -203,6 +205,8 @@ def register(sub):
                      help=f"largest iterations, for kinds that have them (default {d.max_iterations})")
     srv.add_argument("--max-queue", type=int, default=d.max_queue,
                      help=f"queued + running jobs before 503 (default {d.max_queue})")
+    srv.add_argument("--image-dir", default=None,
+                     help="folder of environment maps that envmap requests may name (default: none)")
     srv.set_defaults(func=_cmd_serve)
 
     req = sub.add_parser("request", help="get a mask from a service (made there once, then cached)")

@@ -135,7 +135,9 @@ VECTOR = [
           "unit: [0,1)^dim, signed: [-1,1]^dim"),
 ]
 UNITVEC = [Field("dim", 3, lambda v: _integer("dim", v, 1, 3), "1: +-1, 2: circle, 3: sphere")]
-ENVMAP = [Field("image", None, _image, "lat-long EXR/HDR environment map to importance-sample")]
+ENVMAP = [Field("image", None, _image, "lat-long EXR/HDR environment map to importance-sample"),
+          Field("image_sha256", None, lambda v: v, "the image's content hash (filled in; "
+                "give it to insist on that content)")]
 
 
 def _swap_check(spec):
@@ -146,12 +148,23 @@ def _swap_check(spec):
         raise SpecError("sigma_i", f"too large for this size: {e}") from None
 
 
+def _envmap_check(spec):
+    """The key must change when the image does: the canonical spec holds its sha256."""
+    _swap_check(spec)
+    with open(spec["image"], "rb") as f:
+        digest = hashlib.file_digest(f, "sha256").hexdigest()
+    if spec["image_sha256"] not in (None, digest):
+        raise SpecError("image_sha256", f"does not match {spec['image']} (its sha256 is {digest})")
+    spec["image_sha256"] = digest
+
+
 # kind -> its fields beyond COMMON; other engines add theirs here.
 KINDS = {"scalar": SCALAR, "vector": VECTOR + SWAP, "unitvec": UNITVEC + SWAP,
          "hemisphere": SWAP, "cosine": SWAP, "envmap": ENVMAP + SWAP}
 VECTOR_KINDS = ("vector", "unitvec", "hemisphere", "cosine", "envmap")
 # kind -> a check of the whole spec, for limits that depend on several fields.
-CHECKS = {"scalar": _scalar_check, **{k: _swap_check for k in VECTOR_KINDS}}
+CHECKS = {"scalar": _scalar_check, **{k: _swap_check for k in VECTOR_KINDS},
+          "envmap": _envmap_check}
 # Shorthands accepted on input and expanded before anything else: name -> fields.
 ALIASES = {"sigma": ("sigma_xy", "sigma_z")}
 

@@ -64,14 +64,27 @@ def check_limits(spec, cfg):
             raise specs.SpecError(name, f"must be at most {cfg.max_iterations} on this server, got {value}")
 
 
-@functools.lru_cache(maxsize=4096)
-def _parse(body):
-    """(spec, key) of a request body; the same bytes ask for the same mask."""
+def _parse(body, cfg):
+    """(spec, key) of a request body. Specs that read an image are made anew each time
+    (the key holds the image's hash); the rest are cached by their bytes."""
+    raw = _json(body)
+    if isinstance(raw, dict) and raw.get("kind") == "envmap":
+        from stbn.service.config import server_image
+        spec = specs.normalize({**raw, "image": server_image(raw.get("image"), cfg.image_dir)})
+        return spec, specs.spec_key(spec)
+    return _parse_cached(body)
+
+
+def _json(body):
     try:
-        raw = json.loads(body)
+        return json.loads(body)
     except (ValueError, RecursionError):
         raise specs.SpecError("body", "must be a JSON object (the mask spec)") from None
-    spec = specs.normalize(raw)
+
+
+@functools.lru_cache(maxsize=4096)
+def _parse_cached(body):
+    spec = specs.normalize(_json(body))
     return spec, specs.spec_key(spec)
 
 
@@ -203,7 +216,7 @@ def create_app(cfg, store, cache, runner):
 
     def _post(body):
         try:
-            spec, key = _parse(body)
+            spec, key = _parse(body, cfg)
         except specs.SpecError as e:
             return _error(422, str(e))
         try:

@@ -24,6 +24,7 @@ class Config:
     max_iterations: int = 100_000
     max_queue: int = 256              # queued + running jobs
     max_body: int = 16 * 1024
+    image_dir: pathlib.Path | None = None   # envmap images are read from here only
 
     def check(self):
         if self.workers < 0:
@@ -34,9 +35,26 @@ class Config:
             raise ConfigError(f"--cache-max-bytes: must be >= 0, got {self.max_bytes}")
         if self.lease_s <= 0:
             raise ConfigError(f"--lease-seconds: must be > 0, got {self.lease_s}")
+        if self.image_dir is not None and not self.image_dir.is_dir():
+            raise ConfigError(f"--image-dir: {self.image_dir} is not a folder")
         if not self.tokens and not self.insecure and not is_loopback(self.host):
             raise ConfigError(f"--host: {self.host} is reachable from other machines; set tokens "
                               "(STBN_TOKENS or --token-file) or pass --insecure")
+
+
+def server_image(path, image_dir):
+    """The absolute path of a client's `image` field: a file inside image_dir, or a
+    SpecError (the server reads no other files on a client's behalf)."""
+    from stbn.spec import SpecError
+    if image_dir is None:
+        raise SpecError("image", "this server reads no images (start it with --image-dir DIR)")
+    if not isinstance(path, str) or not path:
+        raise SpecError("image", "required: a file name inside the server's image folder")
+    root = os.path.realpath(image_dir)
+    full = os.path.realpath(os.path.join(root, path))
+    if os.path.commonpath([root, full]) != root:
+        raise SpecError("image", "must name a file inside the server's image folder")
+    return full
 
 
 def is_loopback(host):

@@ -383,3 +383,37 @@ def test_openapi_property_run_finds_no_server_error(tmp_path):
         assert s.http.get("/healthz").status_code == 200
     finally:
         s.stop()
+
+
+def _write_exr(path, value):
+    import numpy as np
+    import OpenImageIO as oiio
+    pixels = np.full((4, 8, 3), value, dtype=np.float32)
+    out = oiio.ImageOutput.create(str(path))
+    out.open(str(path), oiio.ImageSpec(8, 4, 3, "float"))
+    out.write_image(pixels)
+    out.close()
+
+
+def test_envmap_images_only_from_the_image_dir(svc, tmp_path):
+    env = {"kind": "envmap", "size": [8, 8, 2], "iterations": 10, "format": "npy"}
+    r = svc.http.post("/masks", json={**env, "image": "/etc/passwd"})
+    assert r.status_code == 422 and r.json()["detail"].startswith("image: this server reads no images")
+    images = tmp_path / "images"
+    images.mkdir()
+    _write_exr(images / "sky.exr", 1.0)
+    _write_exr(tmp_path / "outside.exr", 1.0)
+    s = Service(tmp_path / "cache", "--workers", "1", "--image-dir", str(images))
+    try:
+        for name in ("../outside.exr", str(tmp_path / "outside.exr"), "missing.exr"):
+            r = s.http.post("/masks", json={**env, "image": name})
+            assert r.status_code == 422 and r.json()["detail"].startswith("image: "), r.text
+        first = s.http.post("/masks", json={**env, "image": "sky.exr"})
+        assert first.status_code in (200, 202), first.text
+        body = s.wait(first.json()["key"])
+        assert body["spec"]["image_sha256"]
+        _write_exr(images / "sky.exr", 2.0)          # new content: a new mask, not the cached one
+        second = s.http.post("/masks", json={**env, "image": "sky.exr"})
+        assert second.status_code in (200, 202) and second.json()["key"] != first.json()["key"]
+    finally:
+        s.stop()

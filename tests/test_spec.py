@@ -52,3 +52,26 @@ def test_bad_fields_are_named(raw, field):
     assert err.value.field == field
     assert str(err.value).startswith(f"{field}: ")
     assert "\n" not in str(err.value)
+
+
+def test_envmap_key_follows_the_image_content(tmp_path):
+    import numpy as np
+    import OpenImageIO as oiio
+
+    def write(value):
+        out = oiio.ImageOutput.create(str(tmp_path / "sky.exr"))
+        out.open(str(tmp_path / "sky.exr"), oiio.ImageSpec(8, 4, 3, "float"))
+        out.write_image(np.full((4, 8, 3), value, dtype=np.float32))
+        out.close()
+
+    raw = {"kind": "envmap", "size": [8, 8, 2], "image": str(tmp_path / "sky.exr")}
+    write(1.0)
+    spec = normalize(raw)
+    assert len(spec["image_sha256"]) == 64
+    assert normalize(spec) == spec                       # canonical form is a fixed point
+    first = spec_key(raw)
+    write(2.0)
+    assert spec_key(raw) != first                        # same path, new content, new key
+    with pytest.raises(SpecError) as err:
+        normalize(spec)                                  # pinned to the old content
+    assert err.value.field == "image_sha256"
