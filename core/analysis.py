@@ -15,7 +15,10 @@ ANALYSIS_SEED = 0x5EED  # thresholds are random but fixed: figures are reproduci
 
 
 def _low_share(power, low_mask):
-    """Share of non-DC power in the bins of low_mask, along the last axes."""
+    """Share of non-DC power in the bins of low_mask, along the last axes; NaN where
+    there are no such bins (8 or fewer samples: nothing lies below LOW)."""
+    if not low_mask.any():
+        return np.full(power.shape[:-1], np.nan)
     total = power.sum(axis=-1)
     return power[..., low_mask].sum(axis=-1) / np.where(total > 0, total, 1.0)
 

@@ -63,3 +63,11 @@ def test_lf_of_a_pure_low_frequency_is_one():
     wave = np.sin(2 * np.pi * x / 32) + np.sin(2 * np.pi * z / 16)
     assert abs(analysis.lf_xy(wave) - 1.0) < 1e-9
     assert abs(analysis.lf_z(wave) - 1.0) < 1e-9
+
+
+def test_no_low_frequency_bins_means_no_figure():
+    mask = analysis.white_noise((8, 8, 8))
+    assert np.isnan(analysis.lf_xy(mask)) and np.isnan(analysis.lf_z(mask))
+    q = analysis.quality(mask)
+    assert q["lf_xy"] is None and q["lf_z"] is None
+    assert not np.isnan(analysis.lf_z(analysis.white_noise((8, 8, 9))))

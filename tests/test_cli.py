@@ -81,12 +81,12 @@ def test_usage_errors_are_one_line(cli, tmp_path):
 
 def test_analyze_our_output_and_json(tmp_path, cli):
     out = tmp_path / "m"
-    assert cli("generate", "scalar", "--size", "32x32x8", "--format", "png8", "-o", out).returncode == 0
+    assert cli("generate", "scalar", "--size", "32x32x12", "--format", "png8", "-o", out).returncode == 0
     r = cli("analyze", out, "--json")
     assert r.returncode == 0, r.stderr
     figures = json.loads(r.stdout)
     q = figures["quality"]
-    assert figures["shape"] == [8, 32, 32]
+    assert figures["shape"] == [12, 32, 32]
     assert q["lf_xy"] < 0.01 and q["lf_z"] < 0.1 and q["histogram_deviation"] == 0.0
     assert "voids" in figures["timings"]          # run time shown next to the error
     text = cli("analyze", out / "mask_0003.png")
