@@ -75,6 +75,25 @@ def decode_vector(spec, mask):
     return v * 2.0 - 1.0 if signed and spec["format"] in ("png8", "png16", "tiff16") else v
 
 
+MASK_SEEDS = 4 << 40           # rng stream of the start's extra scalar-mask seeds
+
+
+def _curve_start(spec, draw, device, progress):
+    """Start ids (D, H*W) from k independent scalar STBN masks (curves.curve_start).
+    Their sigmas are the vector energy's (sigma_i is exp(-d^2 / sigma_i^2), the scalar
+    engine's exp(-d^2 / 2 sigma^2)); both engines are deterministic, so is the start."""
+    from stbn.curves import curve_start, parameters
+    from stbn.kernels.void_and_cluster import void_and_cluster_ranks
+    from stbn.rng import random_bits
+    k = parameters(spec)
+    seeds = [spec["seed"]] + [int(b >> 1) for b in random_bits(spec["seed"], MASK_SEEDS, k - 1)]
+    sigma = spec["sigma_i"] / 2 ** 0.5
+    masks = [slice_ranks(void_and_cluster_ranks(spec["size"], sigma, sigma, 0.1, s,
+                                                device=device, progress=progress)[0])
+             for s in seeds]
+    return curve_start(spec, draw.values, masks)
+
+
 def vector_engine(spec, device=None, progress=None, report=False):
     """Swap-optimised vector values (D, H, W, C) of a vector kind, and the facts."""
     from stbn import distributions
@@ -86,7 +105,12 @@ def vector_engine(spec, device=None, progress=None, report=False):
     c = white.shape[-1]
     problem = Problem(spec["size"], c, spec["sigma_i"], spec["sigma_s"],
                       None if spec["exponent"] == "auto" else spec["exponent"],
-                      spec["distance"])
+                      spec["distance"], spec["temporal_weight"])
+    t_draw = time.perf_counter() - t0
+    if spec["start"] == "curve":
+        order = _curve_start(spec, draw, device, progress)
+        white = np.take_along_axis(draw.values, order[..., None], axis=1)
+    t_start = time.perf_counter() - t0 - t_draw
     samples = lambda ids: np.take_along_axis(  # noqa: E731
         draw.values, ids.reshape(d, h * w, 1).astype(np.int64), axis=1).reshape(d, h, w, c)
 
@@ -95,13 +119,15 @@ def vector_engine(spec, device=None, progress=None, report=False):
         return {"fast_error_last": float(analysis.fast_temporal_error(v)[-1]),
                 "lf_xy": analysis.lf_xy(v), "lf_z": analysis.lf_z(v)}
 
-    t_draw = time.perf_counter() - t0
+    # The time budget covers the start as well as the swaps.
+    budget = max(spec["time_budget"] - t_start, 1e-9) if spec["time_budget"] else 0.0
     _, ids, facts = optimise(problem, to_fixed(white.reshape(-1, c)), order.reshape(-1),
-                             spec["seed"], spec["iterations"], spec["time_budget"], device,
+                             spec["seed"], spec["iterations"], budget, device,
                              progress, figures if report else None)
     values = samples(ids)
     pdf = np.take_along_axis(draw.pdf, ids.reshape(d, h * w).astype(np.int64), axis=1)
     facts["timings"]["draw"] = t_draw
+    facts["timings"]["start"] = t_start
     if spec["kind"] == "envmap":
         facts["image_sha256"] = distributions.image_digest(spec["image"])
     facts["identity"] = "spec (iterations, not time_budget, fixes the bytes)"

@@ -124,6 +124,11 @@ SWAP = [
     Field("sigma_s", 1.0, lambda v: _number("sigma_s", v, 0, 64), "value sigma of the energy"),
     Field("exponent", "auto", _exponent, "value distance exponent, auto = components / 3"),
     Field("distance", "l2", lambda v: _choice("distance", v, ("l2", "l1")), "value distance"),
+    Field("temporal_weight", 2.0, lambda v: _number("temporal_weight", v, 0, 16, lo_open=False),
+          "weight of the same-column (temporal) pairs; 1 is the talk's energy"),
+    Field("start", "curve", lambda v: _choice("start", v, ("curve", "random")),
+          "curve: a scalar STBN mask's ranks mapped along a curve through value space; "
+          "random: a random arrangement"),
     Field("iterations", 4000, lambda v: _integer("iterations", v, 0, 10**7),
           "optimisation steps (part of the mask's identity)"),
     Field("time_budget", 0, lambda v: _number("time_budget", v, 0, 86400, lo_open=False),

@@ -34,13 +34,20 @@ NONE = 0xFFFFFFFF            # "no claim" / "not improving"
 INDEX_BITS = 25              # candidate index bits of a key (M <= 2^25)
 
 
-def position_taps(size, sigma_i):
+def position_taps(size, sigma_i, temporal_weight=1.0):
     """Integer taps exp(-d^2 / sigma_i^2) of the slice and column, without the voxel
-    itself (a pixel's pair with itself never changes)."""
+    itself (a pixel's pair with itself never changes). Column taps are multiplied by
+    temporal_weight (1: the talk's energy), all rescaled if one would pass int32."""
     s = sigma_i / math.sqrt(2.0)          # taps.py uses exp(-d^2 / 2 s^2)
     t = energy_taps(size, s, s)
     keep = (t.dx != 0) | (t.dy != 0) | (t.dz != 0)
-    return t.dx[keep], t.dy[keep], t.dz[keep], t.weight[keep]
+    weight = t.weight[keep].astype(np.int64)
+    if temporal_weight != 1.0:
+        w = np.where(t.dz[keep] != 0, weight * float(temporal_weight), weight.astype(np.float64))
+        top = w.max(initial=0.0)
+        w = w * ((2**31 - 1) / top) if top > 2**31 - 1 else w
+        weight = np.rint(w).astype(np.int64)
+    return t.dx[keep], t.dy[keep], t.dz[keep], weight.astype(t.weight.dtype)
 
 
 TABLE_BITS = 16             # L2 table: squared distance >> shift, below 2^16 entries
@@ -87,13 +94,13 @@ class Problem:
     """Geometry, taps and table of one optimisation."""
 
     def __init__(self, size, components, sigma_i=1.9, sigma_s=1.0, exponent=None,
-                 metric="l2"):
+                 metric="l2", temporal_weight=1.0):
         self.size = tuple(size)
         self.n = size[0] * size[1] * size[2]
         self.components = components
         self.metric = metric
         self.exponent = components / 3.0 if exponent is None else exponent
-        self.dx, self.dy, self.dz, self.weight = position_taps(size, sigma_i)
+        self.dx, self.dy, self.dz, self.weight = position_taps(size, sigma_i, temporal_weight)
         self.table = value_table(components, self.exponent, sigma_s, metric)
         self.shift = table_layout(components, metric)[0]
         self.proposers = max(1, math.ceil(PROPOSER_SHARE * self.n))
