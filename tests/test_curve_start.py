@@ -99,7 +99,7 @@ def test_temporal_weight_scales_column_taps_only():
     assert (heavy[3][~column] == base[3][~column]).all()
     assert (heavy[3][column] == 2 * base[3][column]).all()
     # a huge weight on a column-only problem stays within int32 (rescaled)
-    w = position_taps((1, 1, 8), 1.9, 16.0)[3]
+    w = position_taps((1, 1, 2), 1.9, 64.0)[3]
     assert w.dtype == np.int32 and w.max() == 2**31 - 1
     for bad in (-1, 17, "x"):
         with pytest.raises(SpecError, match="^temporal_weight: "):
