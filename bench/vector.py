@@ -1,5 +1,6 @@
-"""Vector STBN bench: time, energy and quality of the swap optimiser, with the
-unoptimised (white, stratified per frame) start of every case.
+"""Vector STBN bench: time, energy and quality of the swap optimiser, with two
+unoptimised rows per case: white (the stratified draw in a random arrangement) and
+the curve-inversion start alone.
 
     python bench/vector.py [--skip-large]
 
@@ -43,25 +44,29 @@ def main():
     args = parser.parse_args()
     rows = []
     for label, spec, target in CASES + ([] if args.skip_large else LARGE):
-        for white in (True, False):
-            rec = run(dict(spec, iterations=0) if white else spec)
-            e, q = rec["engine"], rec["quality"]
+        for suffix, extra in ((" white", {"iterations": 0, "start": "random"}),
+                              (" curve start", {"iterations": 0}), ("", {})):
+            rec = run(dict(spec, **extra))
+            e, q, t = rec["engine"], rec["quality"], rec["timings"]
             met = ""
-            if target and not white:
+            if target and not extra:
                 ok = [q["fast_error_last"] <= target[0], q["lf_xy"] <= target[1], q["lf_z"] <= target[2]]
                 met = " / ".join("yes" if o else "no" for o in ok)
-            rows.append([label + (" white" if white else ""),
-                         f"{rec['timings']['optimise']:.2f}", e["steps"], e["swaps"], e["stopped"],
+            rows.append([label + suffix, f"{t.get('start', 0.0):.2f}",
+                         f"{t.get('start', 0.0) + t['optimise']:.2f}", e["steps"], e["swaps"], e["stopped"],
                          f"{e['energy']:.5f}", f"{q['fast_error_last']:.3e}", f"{q['lf_xy']:.4f}",
                          f"{q['lf_z']:.4f}", met, f"{rec['timings']['engine_wall']:.1f}"])
             print(" | ".join(str(c) for c in rows[-1]), flush=True)
-    headers = ["case", "optimise s", "steps", "swaps", "stopped", "energy", "FAST err @last",
+    headers = ["case", "start s", "start + optimise s", "steps", "swaps", "stopped", "energy", "FAST err @last",
                "lf_xy", "lf_z", "targets met (FAST / lf_xy / lf_z)", "engine wall s"]
     body = (table(headers, rows) + "\n\n"
-            "White rows: the stratified per-frame draw in its random start order (0 steps). "
+            "White rows: the stratified per-frame draw in a random arrangement (start random, "
+            "0 steps); curve start rows: the curve-inversion start alone (0 steps). "
+            "Defaults otherwise (temporal_weight 2). "
             "Targets (REFERENCE.md, NVIDIA SDK VectorApp): vec2 signed 1.32e-2 / 0.0043 / 0.021 "
             "after 8.7 s; unitvec3 1.92e-2 / 0.0039 / 0.019 after 4.8 s. The 32x32x16 cases use "
-            "--time-budget 1 (the step count reached is in the steps column). "
+            "--time-budget 1, which covers the start (scalar masks + sorting) and the swaps; "
+            "the step count reached is in the steps column. "
             f"Peak RSS {peak_rss_mib():.0f} MiB. Machine shared with other jobs: times are noisy.")
     write_section("vector", "Vector STBN (swap optimiser)", body)
 

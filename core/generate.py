@@ -101,15 +101,15 @@ def vector_engine(spec, device=None, progress=None, report=False):
     from stbn.kernels.swap_optimizer_reference import Problem, to_fixed
     t0 = time.perf_counter()
     w, h, d = spec["size"]
-    white, draw, order = distributions.white(spec)
-    c = white.shape[-1]
+    start, draw, order = distributions.white(spec)
+    c = start.shape[-1]
     problem = Problem(spec["size"], c, spec["sigma_i"], spec["sigma_s"],
                       None if spec["exponent"] == "auto" else spec["exponent"],
                       spec["distance"], spec["temporal_weight"])
     t_draw = time.perf_counter() - t0
     if spec["start"] == "curve":
         order = _curve_start(spec, draw, device, progress)
-        white = np.take_along_axis(draw.values, order[..., None], axis=1)
+        start = np.take_along_axis(draw.values, order[..., None], axis=1)
     t_start = time.perf_counter() - t0 - t_draw
     samples = lambda ids: np.take_along_axis(  # noqa: E731
         draw.values, ids.reshape(d, h * w, 1).astype(np.int64), axis=1).reshape(d, h, w, c)
@@ -121,7 +121,7 @@ def vector_engine(spec, device=None, progress=None, report=False):
 
     # The time budget covers the start as well as the swaps.
     budget = max(spec["time_budget"] - t_start, 1e-9) if spec["time_budget"] else 0.0
-    _, ids, facts = optimise(problem, to_fixed(white.reshape(-1, c)), order.reshape(-1),
+    _, ids, facts = optimise(problem, to_fixed(start.reshape(-1, c)), order.reshape(-1),
                              spec["seed"], spec["iterations"], budget, device,
                              progress, figures if report else None)
     values = samples(ids)
