@@ -67,11 +67,12 @@ def check_limits(spec, cfg):
 def _parse(body, cfg):
     """(spec, key) of a request body. Specs that read an image are made anew each time
     (the key holds the image's hash); the rest are cached by their bytes."""
-    raw = _json(body)
-    if isinstance(raw, dict) and raw.get("kind") == "envmap":
-        from stbn.service.config import server_image
-        spec = specs.normalize({**raw, "image": server_image(raw.get("image"), cfg.image_dir)})
-        return spec, specs.spec_key(spec)
+    if b"envmap" in body:                   # cheap test first: cache hits stay fast
+        raw = _json(body)
+        if isinstance(raw, dict) and raw.get("kind") == "envmap":
+            from stbn.service.config import server_image
+            spec = specs.normalize({**raw, "image": server_image(raw.get("image"), cfg.image_dir)})
+            return spec, specs.spec_key(spec)
     return _parse_cached(body)
 
 
