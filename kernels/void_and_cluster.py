@@ -123,19 +123,32 @@ def void_and_cluster_ranks(size, sigma_xy=1.9, sigma_z=1.9, density=0.1, seed=0,
     timings["reorganise"] = time.perf_counter() - t0
 
     # Phase 1 strips clusters (ranks m-1 .. 0); phases 2-3 fill voids (ranks m .. N-1).
-    for phase, scores_b, tree_b, first, step, total in (
-            ("clusters", ones_b, tree_ones_b, m - 1, -1, m),
-            ("voids", zeros_b, tree_zeros_b, m, 1, n - m)):
-        t0 = time.perf_counter()
-        done = 0
-        while done < total:
-            steps = min(STEPS_PER_LAUNCH, total - done)
-            k_rank(queue, (lsize,), (lsize,), plan_b, scores_b, tree_b, ranks_b,
-                   np.int32(first + step * done), np.int32(step), np.int32(steps),
-                   scratch).wait()
-            done += steps
-            progress(phase, done, total)
-        timings[phase] = time.perf_counter() - t0
+    # They read disjoint buffers (and write disjoint ranks), so phase 1 runs on a second
+    # queue beside the voids: on a CPU, on the second core.
+    def launch(q, scores_b, tree_b, rank0, step, steps):
+        return k_rank(q, (lsize,), (lsize,), plan_b, scores_b, tree_b, ranks_b,
+                      np.int32(rank0), np.int32(step), np.int32(steps), scratch)
+
+    t0 = time.perf_counter()
+    side = cl.CommandQueue(ctx)
+    last_cluster = None
+    for done in range(0, m, STEPS_PER_LAUNCH):
+        last_cluster = launch(side, ones_b, tree_ones_b, m - 1 - done, -1,
+                              min(STEPS_PER_LAUNCH, m - done))
+    side.flush()
+    complete = cl.command_execution_status.COMPLETE
+    done = 0
+    while done < n - m:
+        steps = min(STEPS_PER_LAUNCH, n - m - done)
+        launch(queue, zeros_b, tree_zeros_b, m + done, 1, steps).wait()
+        done += steps
+        progress("voids", done, n - m)
+        if "clusters" not in timings and last_cluster.command_execution_status == complete:
+            timings["clusters"] = time.perf_counter() - t0
+    side.finish()
+    timings.setdefault("clusters", time.perf_counter() - t0)
+    progress("clusters", m, m)
+    timings["voids"] = time.perf_counter() - t0
 
     ranks = np.empty(n, dtype=np.int32)
     cl.enqueue_copy(queue, ranks, ranks_b)
