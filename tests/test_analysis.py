@@ -8,7 +8,10 @@ from stbn.kernels.void_and_cluster import void_and_cluster_ranks
 
 def _direct_fast_error(mask, thresholds=analysis.FAST_THRESHOLDS, seed=analysis.ANALYSIS_SEED):
     """Straight from the definition with NumPy FFTs: binarize, blur, EMA, std, RMS."""
-    d, h, w = mask.shape
+    v = mask[..., None] if mask.ndim == 3 else mask
+    d, h, w, c = v.shape
+    half_spaces = analysis._half_spaces(v, thresholds, seed)
+
     def axis(n):
         radius = int(4 * analysis.FAST_SIGMA + 0.5)
         k = np.arange(-radius, radius + 1)
@@ -19,8 +22,8 @@ def _direct_fast_error(mask, thresholds=analysis.FAST_THRESHOLDS, seed=analysis.
     transfer = np.outer(axis(h), axis(w))
     ema, curve = None, []
     for z in range(d):
-        t = (np.arange(thresholds) + analysis.uniform(seed, z, thresholds)) / thresholds
-        b = (mask[z][None] < t[:, None, None]).astype(float)
+        normals, offsets = half_spaces(z)
+        b = (np.einsum("hwc,tc->thw", v[z], normals) < offsets[:, None, None]).astype(float)
         f = np.fft.ifft2(np.fft.fft2(b) * transfer).real
         ema = f if ema is None else ema + analysis.FAST_ALPHA * (f - ema)
         curve.append(np.sqrt(np.mean(ema.reshape(thresholds, -1).std(axis=1) ** 2)))
@@ -32,12 +35,13 @@ def test_fast_error_kernel_matches_definition():
     np.testing.assert_allclose(analysis.fast_temporal_error(mask), _direct_fast_error(mask), rtol=1e-4)
 
 
-def test_vector_fast_error_is_finite_and_white_is_worse_than_constant_length():
+def test_vector_fast_error_kernel_matches_definition():
     rng = np.random.default_rng(0)
-    v = rng.normal(size=(4, 16, 16, 3))
-    v /= np.linalg.norm(v, axis=-1, keepdims=True)
-    curve = analysis.fast_temporal_error(v)
-    assert curve.shape == (4,) and np.all(np.isfinite(curve)) and np.all(curve > 0)
+    unit = rng.normal(size=(4, 16, 12, 3))
+    unit /= np.linalg.norm(unit, axis=-1, keepdims=True)      # half-spaces through 0
+    box = rng.uniform(-1, 1, size=(3, 10, 14, 2))             # offset half-spaces
+    for v in (unit, box):
+        np.testing.assert_allclose(analysis.fast_temporal_error(v), _direct_fast_error(v), rtol=1e-4)
 
 
 def test_white_noise_figures_match_reference():
