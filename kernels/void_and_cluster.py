@@ -92,7 +92,8 @@ def void_and_cluster_ranks(size, sigma_xy=1.9, sigma_z=1.9, density=0.1, seed=0,
     energy_b = cl.Buffer(ctx, mf.READ_WRITE, 4 * n)
     ones_b, zeros_b = (cl.Buffer(ctx, mf.READ_WRITE, 4 * n) for _ in range(2))
     tree_ones_b, tree_zeros_b = (cl.Buffer(ctx, mf.READ_WRITE, 8 * tree_nodes) for _ in range(2))
-    ranks_b = cl.Buffer(ctx, mf.READ_WRITE, 4 * n)
+    # One rank buffer per queue: commands on two queues never write the same buffer.
+    ranks_ones_b, ranks_zeros_b = (cl.Buffer(ctx, mf.READ_WRITE, 4 * n) for _ in range(2))
     state = np.zeros(2, dtype=np.int32)
     state_b = cl.Buffer(ctx, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=state)
     scratch = cl.LocalMemory(8 * lsize)
@@ -123,9 +124,9 @@ def void_and_cluster_ranks(size, sigma_xy=1.9, sigma_z=1.9, density=0.1, seed=0,
     timings["reorganise"] = time.perf_counter() - t0
 
     # Phase 1 strips clusters (ranks m-1 .. 0); phases 2-3 fill voids (ranks m .. N-1).
-    # They read disjoint buffers (and write disjoint ranks), so phase 1 runs on a second
-    # queue beside the voids: on a CPU, on the second core.
-    def launch(q, scores_b, tree_b, rank0, step, steps):
+    # They share no written buffer, so phase 1 runs on a second queue beside the voids:
+    # on a CPU, on the second core.
+    def launch(q, scores_b, tree_b, ranks_b, rank0, step, steps):
         return k_rank(q, (lsize,), (lsize,), plan_b, scores_b, tree_b, ranks_b,
                       np.int32(rank0), np.int32(step), np.int32(steps), scratch)
 
@@ -133,14 +134,14 @@ def void_and_cluster_ranks(size, sigma_xy=1.9, sigma_z=1.9, density=0.1, seed=0,
     side = cl.CommandQueue(ctx)
     last_cluster = None
     for done in range(0, m, STEPS_PER_LAUNCH):
-        last_cluster = launch(side, ones_b, tree_ones_b, m - 1 - done, -1,
+        last_cluster = launch(side, ones_b, tree_ones_b, ranks_ones_b, m - 1 - done, -1,
                               min(STEPS_PER_LAUNCH, m - done))
     side.flush()
     complete = cl.command_execution_status.COMPLETE
     done = 0
     while done < n - m:
         steps = min(STEPS_PER_LAUNCH, n - m - done)
-        launch(queue, zeros_b, tree_zeros_b, m + done, 1, steps).wait()
+        launch(queue, zeros_b, tree_zeros_b, ranks_zeros_b, m + done, 1, steps).wait()
         done += steps
         progress("voids", done, n - m)
         if "clusters" not in timings and last_cluster.command_execution_status == complete:
@@ -150,8 +151,11 @@ def void_and_cluster_ranks(size, sigma_xy=1.9, sigma_z=1.9, density=0.1, seed=0,
     progress("clusters", m, m)
     timings["voids"] = time.perf_counter() - t0
 
-    ranks = np.empty(n, dtype=np.int32)
-    cl.enqueue_copy(queue, ranks, ranks_b)
+    start_pattern, ranks, ranks_zeros = (np.empty(n, dtype=t) for t in (np.uint8, np.int32, np.int32))
+    for host, device_buffer in ((start_pattern, bits_b), (ranks, ranks_ones_b),
+                                (ranks_zeros, ranks_zeros_b)):
+        cl.enqueue_copy(queue, host, device_buffer)
+    ranks[start_pattern == 0] = ranks_zeros[start_pattern == 0]
     timings["total"] = time.perf_counter() - t_start
     facts = {"device": describe(dev), "work_group_size": lsize, "taps": taps.count,
              "reorganise_moves": moves, "initial_ones": m, "timings": timings}
