@@ -114,10 +114,18 @@ def print_report(record, out=sys.stdout):
                   file=out)
 
 
+def check_output(path):
+    """-o must be a folder or not exist yet (checked before any work)."""
+    path = pathlib.Path(path)
+    if path.exists() and not path.is_dir():
+        raise UsageError(f"output: {path} exists and is not a folder")
+
+
 def _cmd_generate(args):
     from stbn.generate import generate
     raw = spec_from_args(args.kind, args)
     spec = specs.normalize(raw)              # fail before any work or file
+    check_output(args.output)
     bar = ProgressBar(enabled=not args.quiet)
     try:
         record = generate(spec, args.output, device=args.device, progress=bar, report=args.report)

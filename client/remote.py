@@ -12,7 +12,7 @@ import sys
 import time
 
 from stbn import spec as specs
-from stbn.client.cli import ProgressBar, UsageError, add_spec_flags, spec_from_args
+from stbn.client.cli import ProgressBar, UsageError, add_spec_flags, check_output, spec_from_args
 
 DEFAULT_SERVER = "http://127.0.0.1:8000"
 
@@ -98,6 +98,7 @@ def download(client, resource, out_dir):
 
 
 def _get_and_wait(client, args, send):
+    check_output(args.output)
     bar = ProgressBar(enabled=not args.quiet)
     try:
         return _wait(client, send, time.monotonic() + args.timeout, bar)

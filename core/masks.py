@@ -107,7 +107,9 @@ def publish(staging, out_dir):
     """Move a finished staging folder to out_dir atomically.
 
     A new out_dir appears whole (one rename). Into an existing folder every file is
-    renamed into place, mask.json last, so no file is ever seen half written.
+    renamed into place, mask.json last, so no file is ever seen half written; files
+    of the mask it replaces (listed in the old mask.json) that the new one lacks are
+    removed, other files are left alone.
     """
     staging, out_dir = pathlib.Path(staging), pathlib.Path(out_dir).absolute()
     try:
@@ -117,9 +119,21 @@ def publish(staging, out_dir):
         if not out_dir.is_dir():
             raise
     names = sorted(os.listdir(staging), key=lambda n: n == "mask.json")
+    stale = set(_listed_files(out_dir / "mask.json")) - set(names)
     for name in names:
         os.replace(staging / name, out_dir / name)
+    for name in stale:          # frames of the mask this one replaced; nothing else
+        (out_dir / name).unlink(missing_ok=True)
     shutil.rmtree(staging, ignore_errors=True)
+
+
+def _listed_files(record_path):
+    """File names a mask.json lists (plain names only), or none."""
+    try:
+        files = json.loads(record_path.read_text()).get("files", [])
+        return [f["name"] for f in files if pathlib.Path(f["name"]).name == f["name"]]
+    except (OSError, ValueError, AttributeError, KeyError, TypeError):
+        return []
 
 
 def _frame_number(path):

@@ -71,6 +71,14 @@ def test_bad_input_exit_2_one_line_nothing_written(tmp_path, cli, args, field):
     assert not out.exists() and list(tmp_path.iterdir()) == []
 
 
+def test_output_that_is_a_file_is_a_usage_error(cli, tmp_path):
+    target = tmp_path / "taken"
+    target.write_text("not a folder")
+    r = cli("generate", "scalar", "--size", "8x8x2", "-o", target)
+    assert r.returncode == 2 and r.stderr.strip() == f"stbn: error: output: {target} exists and is not a folder"
+    assert target.read_text() == "not a folder" and sorted(p.name for p in tmp_path.iterdir()) == ["taken"]
+
+
 def test_usage_errors_are_one_line(cli, tmp_path):
     for args in (["generate"], ["generate", "scalar"], ["frobnicate"],
                  ["generate", "scalar", "-o", tmp_path / "x", "--bogus", "1"],

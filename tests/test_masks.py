@@ -77,6 +77,16 @@ def test_publish_into_existing_folder_replaces_files(tmp_path, small_spec):
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]   # no staging left
 
 
+def test_replacing_a_longer_mask_removes_its_extra_frames_only(tmp_path, small_spec):
+    out = tmp_path / "m"
+    generate({**small_spec, "format": "png8"}, out)                   # 5 frames
+    (out / "notes.txt").write_text("the artist's file")
+    generate({**small_spec, "size": [12, 8, 2], "format": "png8"}, out)
+    assert sorted(p.name for p in out.iterdir()) == ["mask.json", "mask_0000.png",
+                                                     "mask_0001.png", "notes.txt"]
+    assert masks.load_mask(out).shape == (2, 8, 12)
+
+
 def test_failed_write_leaves_nothing(tmp_path, small_spec, monkeypatch):
     def broken(*args, **kwargs):
         raise OSError("disk full")
