@@ -1,6 +1,6 @@
 // Void and cluster with the STBN energy, on one OpenCL device.
 //
-// Every voxel has a 32-bit score (OUT for voxels out of the search); its key is
+// Every voxel has a 32-bit score (OUT or more for voxels out of the search); its key is
 // (score << 32) | linear index. The search always wants the smallest key, so ties go
 // to the lowest index for free:
 //   ones  (tightest cluster): score = BIAS - energy   (most energy first)
@@ -40,7 +40,12 @@
 #endif
 #define FAN (1 << FAN_BITS)
 #define NONE 0xFFFFFFFFFFFFFFFFUL
-#define OUT 0xFFFFFFFFU
+// Score of a voxel out of the search, set by the host: above every real score (at most
+// 2^31), and low enough that the taps it still receives (at most their total, about
+// 2^30) cannot wrap it around. So the splats add without testing for it.
+#ifndef OUT
+#define OUT 0xB0000000U
+#endif
 #define BIAS 0x80000000U
 #define PLAN_HEADER 24
 
@@ -257,8 +262,7 @@ __kernel void rank_steps(plan_t plan, __global uint *restrict scores,
             int k = k0 + lid;
             if (k < P_TAPS) {
                 int q = TAP(k, 1);
-                uint score = scores[q];
-                if (score != OUT) scores[q] = score + P_WEIGHT[k];
+                scores[q] += P_WEIGHT[k];     // OUT scores grow too, see OUT
             }
         }
         BARRIER(CLK_GLOBAL_MEM_FENCE);

@@ -9,13 +9,17 @@ import numpy as np
 import pyopencl as cl
 
 from stbn.kernels.device import context_for, describe, find_device, kernels
-from stbn.kernels.taps import energy_taps
+from stbn.kernels.taps import ENERGY_BUDGET, MAX_TAPS, energy_taps
 from stbn.kernels.void_and_cluster_reference import initial_pattern, reorganisation_limit
 
 FAN_BITS = 4          # children per tree node: 2^FAN_BITS
 MAX_LEVELS = 8
 PLAN_HEADER = 24    # must match void_and_cluster.cl
 STEPS_PER_LAUNCH = 16384
+# Scores of voxels out of the search (see OUT in the kernel): above every real score,
+# and never wrapped by the taps they still receive.
+OUT = 0xB0000000
+assert (1 << 31) < OUT and OUT + ENERGY_BUDGET + MAX_TAPS < (1 << 32)
 
 
 def make_plan(size, taps):
@@ -70,7 +74,8 @@ def void_and_cluster_ranks(size, sigma_xy=1.9, sigma_z=1.9, density=0.1, seed=0,
     dev = find_device(device)
     ctx, queue = context_for(dev)
     lsize = group_size or _group_size(dev)
-    k = kernels(ctx, "void_and_cluster", (("GROUP", lsize), ("FAN_BITS", FAN_BITS)))
+    k = kernels(ctx, "void_and_cluster",
+                (("GROUP", lsize), ("FAN_BITS", FAN_BITS), ("OUT", f"{OUT:#x}U")))
     k_energy, k_scores, k_level = k["pattern_energy"], k["make_scores"], k["build_level"]
     k_reorg, k_rank = k["reorganise"], k["rank_steps"]
     progress = progress or (lambda phase, done, total: None)
