@@ -25,31 +25,44 @@ __kernel void binarize_ema(__global const float *values, int n, int channels,
     ema[i] = first ? b : ema[i] + alpha * (b - ema[i]);
 }
 
-// Scalar path, one item per pixel: blur of the binarized frame for every threshold,
-// folded into the EMA. first_on[x] is the first threshold at which pixel x is on
-// (THRESHOLDS: never).
+// Scalar path, one item per image row y: for each pixel, the blur of the binarized
+// frame for every threshold, folded into the EMA, and the row's moments of the EMA
+// images (moments[(s * h + y) * 2 + {0, 1}]). first_on[x] is the first threshold at
+// which pixel x is on (THRESHOLDS: never).
 __kernel void scalar_blur_ema(__global const int *first_on, int w, int h,
                               __global const int *row_off, __global const float *row_w,
                               int row_taps, __global const int *col_off,
                               __global const float *col_w, int col_taps,
-                              __global float *ema, float alpha, int first)
+                              __global float *ema, float alpha, int first,
+                              __global double *moments)
 {
-    int x = get_global_id(0), y = get_global_id(1);
-    if (x >= w || y >= h) return;
+    int y = get_global_id(0);
+    if (y >= h) return;
     float hist[THRESHOLDS + 1];
-    for (int s = 0; s <= THRESHOLDS; s++) hist[s] = 0.0f;
-    for (int j = 0; j < col_taps; j++) {
-        int yy = y + col_off[j]; yy -= yy >= h ? h : 0;
-        for (int i = 0; i < row_taps; i++) {
-            int xx = x + row_off[i]; xx -= xx >= w ? w : 0;
-            hist[first_on[yy * w + xx]] += col_w[j] * row_w[i];
+    double m1[THRESHOLDS], m2[THRESHOLDS];
+    for (int s = 0; s < THRESHOLDS; s++) m1[s] = m2[s] = 0.0;
+    for (int x = 0; x < w; x++) {
+        for (int s = 0; s <= THRESHOLDS; s++) hist[s] = 0.0f;
+        for (int j = 0; j < col_taps; j++) {
+            int yy = y + col_off[j]; yy -= yy >= h ? h : 0;
+            for (int i = 0; i < row_taps; i++) {
+                int xx = x + row_off[i]; xx -= xx >= w ? w : 0;
+                hist[first_on[yy * w + xx]] += col_w[j] * row_w[i];
+            }
+        }
+        __global float *e = ema + ((size_t)y * w + x) * THRESHOLDS;   // pixel-major
+        float f = 0.0f;
+        for (int s = 0; s < THRESHOLDS; s++) {
+            f += hist[s];
+            float v = first ? f : e[s] + alpha * (f - e[s]);
+            e[s] = v;
+            m1[s] += v;
+            m2[s] += (double)v * v;
         }
     }
-    __global float *e = ema + ((size_t)y * w + x) * THRESHOLDS;   // pixel-major
-    float f = 0.0f;
     for (int s = 0; s < THRESHOLDS; s++) {
-        f += hist[s];
-        e[s] = first ? f : e[s] + alpha * (f - e[s]);
+        moments[((size_t)s * h + y) * 2] = m1[s];
+        moments[((size_t)s * h + y) * 2 + 1] = m2[s];
     }
 }
 
@@ -80,20 +93,16 @@ __kernel void blur_axis(__global const float *src, __global float *dst, int w, i
     }
 }
 
-// sum(f) and sum(f^2) over each image row y for each threshold s, into
-// moments[(s * h + y) * 2 + {0, 1}]. Images are pixel-major (value of threshold s at
-// pixel q: src[q * THRESHOLDS + s]) or threshold-major (src[s * w * h + q]).
-__kernel void row_moments(__global const float *src, int w, int h, int pixel_major,
-                          __global double *moments)
+// sum(f) and sum(f^2) over image row y for threshold s of threshold-major images
+// (src[s * w * h + q]), into moments[(s * h + y) * 2 + {0, 1}].
+__kernel void row_moments(__global const float *src, int w, int h, __global double *moments)
 {
     int s = get_global_id(0), y = get_global_id(1);
     if (s >= THRESHOLDS || y >= h) return;
-    size_t n = (size_t)w * h, q = (size_t)y * w;
-    size_t start = pixel_major ? q * THRESHOLDS + s : s * n + q;
-    size_t stride = pixel_major ? THRESHOLDS : 1;
+    __global const float *row = src + (size_t)s * w * h + (size_t)y * w;
     double m1 = 0.0, m2 = 0.0;
     for (int x = 0; x < w; x++) {
-        double f = src[start + x * stride];
+        double f = row[x];
         m1 += f;
         m2 += f * f;
     }

@@ -57,9 +57,9 @@ def temporal_error_curve(values, half_spaces, sigma, alpha):
         nested = c == 1 and np.all(normals > 0) and np.all(np.diff(offsets / normals[:, 0]) >= 0)
         if nested:   # scalar thresholds: one pass per pixel (see temporal_error.cl)
             first_on = np.searchsorted(offsets / normals[:, 0], values[z, ..., 0], side="right")
-            k["scalar_blur_ema"](queue, (w, h), None, const(first_on.astype(np.int32)),
-                                 np.int32(w), np.int32(h), *rows, *cols, ema, alpha_z, first)
-            result = ema
+            k["scalar_blur_ema"](queue, (h,), None, const(first_on.astype(np.int32)),
+                                 np.int32(w), np.int32(h), *rows, *cols, ema, alpha_z, first,
+                                 moments_b)
         else:        # EMA of the binarized frames, then the blur, axis by axis
             k["binarize_ema"](queue, (n, t), None, const(values[z].astype(np.float32)),
                               np.int32(n), np.int32(c), const(normals.astype(np.float32)),
@@ -68,9 +68,7 @@ def temporal_error_curve(values, half_spaces, sigma, alpha):
                            np.int32(0), *rows)
             k["blur_axis"](queue, pixels, None, rows_done, blurred, np.int32(w), np.int32(h),
                            np.int32(1), *cols)
-            result = blurred
-        k["row_moments"](queue, (t, h), None, result, np.int32(w), np.int32(h),
-                         np.int32(nested), moments_b)
+            k["row_moments"](queue, (t, h), None, blurred, np.int32(w), np.int32(h), moments_b)
         cl.enqueue_copy(queue, moments, moments_b)
         s1, s2 = moments[..., 0].sum(axis=1) / n, moments[..., 1].sum(axis=1) / n
         curve[z] = np.sqrt(np.mean(np.maximum(s2 - s1 * s1, 0.0)))
