@@ -107,12 +107,16 @@ def histogram_deviation(mask, bins=64):
 def quality(mask):
     """The figures reported with every mask (None where a figure is undefined, e.g.
     lf_z of a single frame), JSON-ready."""
-    curve = fast_temporal_error(mask)
+    from stbn.kernels.temporal_error import TooLarge
+    try:
+        curve = fast_temporal_error(mask)
+    except TooLarge:           # reported as absent, not as a number
+        curve = np.array([])
     finite = lambda x: float(x) if np.isfinite(x) else None  # noqa: E731
     return {
         "lf_xy": finite(lf_xy(mask)),
         "lf_z": finite(lf_z(mask)),
-        "fast_error_last": finite(curve[-1]),
+        "fast_error_last": finite(curve[-1]) if len(curve) else None,
         "fast_error": [finite(x) for x in curve],
         "histogram_deviation": finite(histogram_deviation(mask)),
     }

@@ -25,19 +25,20 @@ __kernel void binarize_ema(__global const float *values, int n, int channels,
     ema[i] = first ? b : ema[i] + alpha * (b - ema[i]);
 }
 
-// Scalar path, one item per image row y: for each pixel, the blur of the binarized
-// frame for every threshold, folded into the EMA, and the row's moments of the EMA
-// images (moments[(s * h + y) * 2 + {0, 1}]). first_on[x] is the first threshold at
-// which pixel x is on (THRESHOLDS: never).
-__kernel void scalar_blur_ema(__global const int *first_on, int w, int h,
+// Scalar path, one item per image row y of the band y0 .. y0 + rows - 1: for each
+// pixel, the blur of the binarized frame for every threshold, folded into the band's
+// EMA state, and the row's moments of the EMA images (moments[(s * rows + r) * 2 +
+// {0, 1}], r = y - y0). first_on[x] is the first threshold at which pixel x of the
+// whole frame is on (THRESHOLDS: never).
+__kernel void scalar_blur_ema(__global const int *first_on, int w, int h, int y0, int rows,
                               __global const int *row_off, __global const float *row_w,
                               int row_taps, __global const int *col_off,
                               __global const float *col_w, int col_taps,
                               __global float *ema, float alpha, int first,
                               __global double *moments)
 {
-    int y = get_global_id(0);
-    if (y >= h) return;
+    int r = get_global_id(0), y = y0 + r;
+    if (r >= rows) return;
     float hist[THRESHOLDS + 1];
     double m1[THRESHOLDS], m2[THRESHOLDS];
     for (int s = 0; s < THRESHOLDS; s++) m1[s] = m2[s] = 0.0;
@@ -50,7 +51,7 @@ __kernel void scalar_blur_ema(__global const int *first_on, int w, int h,
                 hist[first_on[yy * w + xx]] += col_w[j] * row_w[i];
             }
         }
-        __global float *e = ema + ((size_t)y * w + x) * THRESHOLDS;   // pixel-major
+        __global float *e = ema + ((size_t)r * w + x) * THRESHOLDS;   // pixel-major
         float f = 0.0f;
         for (int s = 0; s < THRESHOLDS; s++) {
             f += hist[s];
@@ -61,8 +62,8 @@ __kernel void scalar_blur_ema(__global const int *first_on, int w, int h,
         }
     }
     for (int s = 0; s < THRESHOLDS; s++) {
-        moments[((size_t)s * h + y) * 2] = m1[s];
-        moments[((size_t)s * h + y) * 2 + 1] = m2[s];
+        moments[((size_t)s * rows + r) * 2] = m1[s];
+        moments[((size_t)s * rows + r) * 2 + 1] = m2[s];
     }
 }
 

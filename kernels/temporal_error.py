@@ -26,6 +26,16 @@ def analysis_device():
         return find_device()
 
 
+# Device memory for the EMA state of all thresholds. Scalar masks are processed in
+# bands of rows that fit (the result is the same); vector masks need three whole-frame
+# images per threshold, and larger ones get no temporal error.
+STATE_BUDGET = 512 << 20
+
+
+class TooLarge(ValueError):
+    """The frames are too large for the temporal error within STATE_BUDGET."""
+
+
 def temporal_error_curve(values, half_spaces, sigma, alpha):
     """Per frame: RMS over thresholds of the pixel std of blur(EMA(binarized)).
 
@@ -33,9 +43,8 @@ def temporal_error_curve(values, half_spaces, sigma, alpha):
     pixel x of frame z is on for threshold s when dot(value, normal_s) < offset_s.
     """
     d, h, w, c = values.shape
-    n = h * w
-    normals, offsets = half_spaces(0)
-    t = len(offsets)
+    spaces = [half_spaces(z) for z in range(d)]
+    t = len(spaces[0][1])
     ctx, queue = context_for(analysis_device())
     k = kernels(ctx, "temporal_error", (("THRESHOLDS", t),))
     mf = cl.mem_flags
@@ -45,31 +54,44 @@ def temporal_error_curve(values, half_spaces, sigma, alpha):
     col_off, col_w = folded_kernel(sigma, h)
     rows = (const(row_off), const(row_w), np.int32(len(row_off)))
     cols = (const(col_off), const(col_w), np.int32(len(col_off)))
-    ema = cl.Buffer(ctx, mf.READ_WRITE, 4 * t * n)
-    rows_done, blurred = (None, None) if c == 1 else (cl.Buffer(ctx, mf.READ_WRITE, 4 * t * n) for _ in range(2))
-    moments = np.empty((t, h, 2), dtype=np.float64)
-    moments_b = cl.Buffer(ctx, mf.WRITE_ONLY, moments.nbytes)
-    pixels = (w, h * t)
-    curve = np.zeros(d)
-    for z in range(d):
-        normals, offsets = half_spaces(z)
-        first, alpha_z = np.int32(z == 0), np.float32(alpha)
-        nested = c == 1 and np.all(normals > 0) and np.all(np.diff(offsets / normals[:, 0]) >= 0)
-        if nested:   # scalar thresholds: one pass per pixel (see temporal_error.cl)
-            first_on = np.searchsorted(offsets / normals[:, 0], values[z, ..., 0], side="right")
-            k["scalar_blur_ema"](queue, (h,), None, const(first_on.astype(np.int32)),
-                                 np.int32(w), np.int32(h), *rows, *cols, ema, alpha_z, first,
-                                 moments_b)
-        else:        # EMA of the binarized frames, then the blur, axis by axis
+    sums = np.zeros((d, t, 2))                      # per frame and threshold: sum f, f^2
+    nested = c == 1 and all(np.all(n > 0) and np.all(np.diff(o / n[:, 0]) >= 0)
+                            for n, o in spaces)
+    if nested:   # scalar thresholds: one pass per pixel and band (see temporal_error.cl)
+        band = max(1, min(h, STATE_BUDGET // (4 * t * w)))
+        ema = cl.Buffer(ctx, mf.READ_WRITE, 4 * t * w * band)
+        moments = np.empty((t, band, 2))
+        moments_b = cl.Buffer(ctx, mf.WRITE_ONLY, moments.nbytes)
+        for y0 in range(0, h, band):
+            n_rows = min(band, h - y0)
+            for z, (normals, offsets) in enumerate(spaces):
+                first_on = np.searchsorted(offsets / normals[:, 0], values[z, ..., 0], side="right")
+                k["scalar_blur_ema"](queue, (n_rows,), None, const(first_on.astype(np.int32)),
+                                     np.int32(w), np.int32(h), np.int32(y0), np.int32(n_rows),
+                                     *rows, *cols, ema, np.float32(alpha), np.int32(z == 0),
+                                     moments_b)
+                cl.enqueue_copy(queue, moments, moments_b)
+                band_moments = moments.reshape(-1)[:t * n_rows * 2].reshape(t, n_rows, 2)
+                sums[z] += band_moments.sum(axis=1)
+    else:        # EMA of the binarized frames, then the blur, axis by axis
+        n = h * w
+        if 3 * 4 * t * n > STATE_BUDGET:
+            raise TooLarge(f"{w}x{h} frames of vectors need more than {STATE_BUDGET >> 20} MiB")
+        ema, rows_done, blurred = (cl.Buffer(ctx, mf.READ_WRITE, 4 * t * n) for _ in range(3))
+        moments = np.empty((t, h, 2))
+        moments_b = cl.Buffer(ctx, mf.WRITE_ONLY, moments.nbytes)
+        pixels = (w, h * t)
+        for z, (normals, offsets) in enumerate(spaces):
             k["binarize_ema"](queue, (n, t), None, const(values[z].astype(np.float32)),
                               np.int32(n), np.int32(c), const(normals.astype(np.float32)),
-                              const(offsets.astype(np.float32)), ema, alpha_z, first)
+                              const(offsets.astype(np.float32)), ema, np.float32(alpha),
+                              np.int32(z == 0))
             k["blur_axis"](queue, pixels, None, ema, rows_done, np.int32(w), np.int32(h),
                            np.int32(0), *rows)
             k["blur_axis"](queue, pixels, None, rows_done, blurred, np.int32(w), np.int32(h),
                            np.int32(1), *cols)
             k["row_moments"](queue, (t, h), None, blurred, np.int32(w), np.int32(h), moments_b)
-        cl.enqueue_copy(queue, moments, moments_b)
-        s1, s2 = moments[..., 0].sum(axis=1) / n, moments[..., 1].sum(axis=1) / n
-        curve[z] = np.sqrt(np.mean(np.maximum(s2 - s1 * s1, 0.0)))
-    return curve
+            cl.enqueue_copy(queue, moments, moments_b)
+            sums[z] = moments.sum(axis=1)
+    mean, square = sums[..., 0] / (h * w), sums[..., 1] / (h * w)
+    return np.sqrt(np.mean(np.maximum(square - mean * mean, 0.0), axis=1))

@@ -75,3 +75,14 @@ def test_no_low_frequency_bins_means_no_figure():
     q = analysis.quality(mask)
     assert q["lf_xy"] is None and q["lf_z"] is None
     assert not np.isnan(analysis.lf_z(analysis.white_noise((8, 8, 9))))
+
+
+def test_scalar_bands_give_the_same_curve_and_huge_vector_frames_no_figure(monkeypatch):
+    from stbn.kernels import temporal_error
+    mask = analysis.white_noise((20, 13, 5), seed=2)
+    whole = analysis.fast_temporal_error(mask)
+    monkeypatch.setattr(temporal_error, "STATE_BUDGET", 4 * 256 * 20 * 3)   # 3 rows a band
+    np.testing.assert_allclose(analysis.fast_temporal_error(mask), whole, rtol=1e-6)
+    vectors = np.random.default_rng(0).uniform(-1, 1, size=(3, 13, 20, 2))
+    q = analysis.quality(vectors)
+    assert q["fast_error_last"] is None and q["fast_error"] == [] and q["lf_xy"] is not None
