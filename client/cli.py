@@ -40,11 +40,12 @@ def add_spec_flags(parser, kind):
     fields = specs.fields_of(kind)
     names = {f.name for f in fields}
     for f in fields:
-        parser.add_argument(_flag(f.name), dest=f.name, default=None, metavar="V",
-                            help=f"{f.help} (default {f.default})")
+        shown = "x".join(map(str, f.default)) if isinstance(f.default, list) else f.default
+        parser.add_argument(_flag(f.name), dest=f.name, default=None, metavar=f.metavar,
+                            help=f"{f.help} (default {shown})")
     for alias, targets in specs.ALIASES.items():
         if all(t in names for t in targets):
-            parser.add_argument(_flag(alias), dest=alias, default=None, metavar="V",
+            parser.add_argument(_flag(alias), dest=alias, default=None, metavar="S",
                                 help=f"sets {' and '.join(targets)}")
 
 

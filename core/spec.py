@@ -83,22 +83,25 @@ class Field:
     default: Any
     check: Callable[[Any], Any]
     help: str
+    metavar: str = "V"      # how --help shows the value
 
 
 COMMON = [
-    Field("size", [64, 64, 16], check_size, "mask size W x H x D (D frames)"),
-    Field("seed", 0, lambda v: _integer("seed", v, 0, 2**63 - 1), "random seed"),
-    Field("format", "png16", lambda v: _choice("format", v, FORMATS), "output file format"),
+    Field("size", [64, 64, 16], check_size, "mask size, D frames (WxH: D = 1)", "WxHxD"),
+    Field("seed", 0, lambda v: _integer("seed", v, 0, 2**63 - 1), "random seed", "N"),
+    Field("format", "png16", lambda v: _choice("format", v, FORMATS), "output file format",
+          "{" + ",".join(FORMATS) + "}"),
     Field("layout", "slices", lambda v: _choice("layout", v, LAYOUTS),
-          "one file per frame, or one multi-image file (EXR/TIFF)"),
+          "one file per frame, or one multi-image file (EXR/TIFF)", "{slices,stack}"),
 ]
 
 SCALAR = [
-    Field("sigma_xy", 1.9, lambda v: _number("sigma_xy", v, 0, 64), "spatial energy sigma (px)"),
-    Field("sigma_z", 1.9, lambda v: _number("sigma_z", v, 0, 64), "temporal energy sigma (frames)"),
-    Field("density", 0.1, lambda v: _number("density", v, 0, 0.5), "initial pattern density"),
+    Field("sigma_xy", 1.9, lambda v: _number("sigma_xy", v, 0, 64), "spatial energy sigma (px)", "S"),
+    Field("sigma_z", 1.9, lambda v: _number("sigma_z", v, 0, 64), "temporal energy sigma (frames)",
+          "S"),
+    Field("density", 0.1, lambda v: _number("density", v, 0, 0.5), "initial pattern density", "D"),
     Field("ranks", "slice", lambda v: _choice("ranks", v, ("slice", "volume")),
-          "slice: every frame an exact permutation; volume: global ranks"),
+          "slice: every frame an exact permutation; volume: global ranks", "{slice,volume}"),
 ]
 
 def _scalar_check(spec):
@@ -120,29 +123,35 @@ def _image(value):
 
 # Vector kinds (swap optimiser): the energy and the optimisation schedule.
 SWAP = [
-    Field("sigma_i", 1.9, lambda v: _number("sigma_i", v, 0, 64), "position sigma of the energy (px)"),
-    Field("sigma_s", 1.0, lambda v: _number("sigma_s", v, 0, 64), "value sigma of the energy"),
-    Field("exponent", "auto", _exponent, "value distance exponent, auto = components / 3"),
-    Field("distance", "l2", lambda v: _choice("distance", v, ("l2", "l1")), "value distance"),
+    Field("sigma_i", 1.9, lambda v: _number("sigma_i", v, 0, 64),
+          "position sigma of the energy (px)", "S"),
+    Field("sigma_s", 1.0, lambda v: _number("sigma_s", v, 0, 64), "value sigma of the energy", "S"),
+    Field("exponent", "auto", _exponent, "value distance exponent, auto = components / 3",
+          "{auto,E}"),
+    Field("distance", "l2", lambda v: _choice("distance", v, ("l2", "l1")), "value distance",
+          "{l2,l1}"),
     Field("temporal_weight", 2.0, lambda v: _number("temporal_weight", v, 0, 16, lo_open=False),
-          "weight of the same-column (temporal) pairs; 1 is the talk's energy"),
+          "weight of the same-column (temporal) pairs; 1 is the talk's energy", "W"),
     Field("start", "curve", lambda v: _choice("start", v, ("curve", "random")),
           "curve: a scalar STBN mask's ranks mapped along a curve through value space; "
-          "random: a random arrangement"),
+          "random: a random arrangement", "{curve,random}"),
     Field("iterations", 4000, lambda v: _integer("iterations", v, 0, 10**7),
-          "optimisation steps (part of the mask's identity)"),
+          "optimisation steps (part of the mask's identity)", "N"),
     Field("time_budget", 0, lambda v: _number("time_budget", v, 0, 86400, lo_open=False),
-          "stop after this many seconds (0: no limit); the result then depends on speed"),
+          "stop after this many seconds (0: no limit); the result then depends on speed",
+          "SECONDS"),
 ]
 VECTOR = [
-    Field("dim", 2, lambda v: _integer("dim", v, 1, 4), "components"),
+    Field("dim", 2, lambda v: _integer("dim", v, 1, 4), "components", "{1,2,3,4}"),
     Field("range", "unit", lambda v: _choice("range", v, ("unit", "signed")),
-          "unit: [0,1)^dim, signed: [-1,1]^dim"),
+          "unit: [0,1)^dim, signed: [-1,1]^dim", "{unit,signed}"),
 ]
-UNITVEC = [Field("dim", 3, lambda v: _integer("dim", v, 1, 3), "1: +-1, 2: circle, 3: sphere")]
-ENVMAP = [Field("image", None, _image, "lat-long EXR/HDR environment map to importance-sample"),
+UNITVEC = [Field("dim", 3, lambda v: _integer("dim", v, 1, 3), "1: +-1, 2: circle, 3: sphere",
+                 "{1,2,3}")]
+ENVMAP = [Field("image", None, _image, "lat-long EXR/HDR environment map to importance-sample",
+                "FILE"),
           Field("image_sha256", None, lambda v: v, "the image's content hash (filled in; "
-                "give it to insist on that content)")]
+                "give it to insist on that content)", "HEX")]
 
 
 def _swap_check(spec):
