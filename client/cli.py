@@ -105,6 +105,10 @@ def print_report(record, out=sys.stdout):
     for name in ("lf_xy", "lf_z", "fast_error_last", "histogram_deviation"):
         if name in q:
             print(f"  {name:<16} {_figure(q[name])}", file=out)
+    curve = q.get("fast_error") or []
+    for start in range(0, len(curve), 8):      # the FAST error curve, frame by frame
+        values = " ".join(_figure(v) for v in curve[start:start + 8])
+        print(f"  {'fast_error' if start == 0 else '':<10} {start:>5}: {values}", file=out)
     points = (record.get("engine") or {}).get("checkpoints")
     if points:                                 # optimising engines: error against time
         print(f"  {'seconds':>8} {'steps':>7} {'swaps':>8} {'energy':>9} {'fast_err':>9} "
