@@ -73,8 +73,8 @@ def _diamond_angle(x, y):
 
 def value_params(spec, values):
     """One frame's values (n, C) as points (n, k) of the kind's parameter square
-    [0, 1]^k: the components (vector, unitvec --dim 1), the angle (circle), the
-    octahedral map (directions)."""
+    [0, 1]^k: the components (vector, unitvec --dim 1), the angle (circle), z and the
+    angle around z (directions)."""
     kind = spec["kind"]
     if kind == "vector":
         return values if spec["range"] == "unit" else (values + 1.0) / 2.0

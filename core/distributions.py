@@ -216,8 +216,9 @@ def _load_envmap(path, mtime_ns, size):
 
 
 def image_digest(path):
-    """sha256 of the env map file, recorded with the mask (the spec holds the path)."""
-    return hashlib.sha256(open(path, "rb").read()).hexdigest()
+    """sha256 of the env map file: part of the canonical spec, so of the mask's key."""
+    with open(path, "rb") as f:
+        return hashlib.sha256(f.read()).hexdigest()
 
 
 def white(spec):

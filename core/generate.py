@@ -128,8 +128,6 @@ def vector_engine(spec, device=None, progress=None, report=False):
     pdf = np.take_along_axis(draw.pdf, ids.reshape(d, h * w).astype(np.int64), axis=1)
     facts["timings"]["draw"] = t_draw
     facts["timings"]["start"] = t_start
-    if spec["kind"] == "envmap":
-        facts["image_sha256"] = distributions.image_digest(spec["image"])
     facts["identity"] = "spec (iterations, not time_budget, fixes the bytes)"
     return {"channels": vector_channels(values, pdf.reshape(d, h, w), draw, spec["format"]),
             "values": values, "encoding": VECTOR_ENCODING, **facts}

@@ -44,17 +44,15 @@ def frame_names(depth, fmt):
 def _write_image(path, frames, fmt, attributes):
     """frames: list of (H, W, C) arrays; more than one becomes subimages."""
     h, w, c = frames[0].shape
-    specs = []
-    for _ in frames:
-        spec = oiio.ImageSpec(w, h, c, PIXEL_TYPES[fmt])
-        spec.channelnames = ("Y",) if c == 1 else ("R", "G", "B", "A")[:c]
-        if fmt.startswith("exr"):
-            spec.attribute("compression", "zip")
-        # The 4th channel of vector masks is data (pdf), not coverage: store it as given.
-        spec.attribute("oiio:UnassociatedAlpha", 1)
-        for k, v in attributes.items():
-            spec.attribute(k, v)
-        specs.append(spec)
+    spec = oiio.ImageSpec(w, h, c, PIXEL_TYPES[fmt])
+    spec.channelnames = ("Y",) if c == 1 else ("R", "G", "B", "A")[:c]
+    if fmt.startswith("exr"):
+        spec.attribute("compression", "zip")
+    # The 4th channel of vector masks is data (pdf), not coverage: store it as given.
+    spec.attribute("oiio:UnassociatedAlpha", 1)
+    for k, v in attributes.items():
+        spec.attribute(k, v)
+    specs = [spec] * len(frames)
     out = oiio.ImageOutput.create(str(path))
     if out is None or not out.open(str(path), specs if len(specs) > 1 else specs[0]):
         raise OSError(f"cannot write {path}: {oiio.geterror()}")
@@ -68,19 +66,17 @@ def _write_image(path, frames, fmt, attributes):
         out.close()
 
 
-def write_files(folder, channels, fmt, layout, npy_values=None):
+def write_files(folder, channels, fmt, layout, npy_values):
     """Write the mask files into folder; returns their names.
 
     channels: (D, H, W, C) values in file order (already in [0, 1] for integer
-    formats). npy_values: what mask.npy holds (defaults to channels, squeezed).
+    formats). npy_values: what mask.npy holds.
     """
     folder = pathlib.Path(folder)
-    channels = np.asarray(channels)
     if fmt == "npy":
-        data = channels[..., 0] if npy_values is None and channels.shape[-1] == 1 else (
-            channels if npy_values is None else npy_values)
-        np.save(folder / "mask.npy", np.asarray(data, dtype=np.float32))
+        np.save(folder / "mask.npy", np.asarray(npy_values, dtype=np.float32))
         return ["mask.npy"]
+    channels = np.asarray(channels)
     attrs = {"Software": "stbn"}
     if layout == "stack":
         name = f"mask.{EXTENSIONS[fmt]}"

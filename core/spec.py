@@ -164,9 +164,9 @@ def _swap_check(spec):
 
 def _envmap_check(spec):
     """The key must change when the image does: the canonical spec holds its sha256."""
+    from stbn.distributions import image_digest
     _swap_check(spec)
-    with open(spec["image"], "rb") as f:
-        digest = hashlib.file_digest(f, "sha256").hexdigest()
+    digest = image_digest(spec["image"])
     if spec["image_sha256"] not in (None, digest):
         raise SpecError("image_sha256", f"does not match {spec['image']} (its sha256 is {digest})")
     spec["image_sha256"] = digest

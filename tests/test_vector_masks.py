@@ -129,7 +129,7 @@ def test_envmap_density_follows_luminance(tmp_path):
     _write_env(tmp_path / "env.exr", np.repeat(lum[..., None], 3, axis=2))
     out, rec = _make(tmp_path, "e", kind="envmap", image=str(tmp_path / "env.exr"),
                      size=[32, 32, 4], format="npy")
-    assert len(rec["engine"]["image_sha256"]) == 64
+    assert len(rec["spec"]["image_sha256"]) == 64
     dirs = np.load(out / "mask.npy").reshape(-1, 3).astype(np.float64)
     env = distributions.load_envmap(str(tmp_path / "env.exr"))
     row, col = env.direction_cell(dirs)
