@@ -152,6 +152,9 @@ def generate(raw_spec, out_dir, device=None, progress=None, report=False):
     their checkpoints (record["engine"]["checkpoints"]).
     """
     spec = normalize(raw_spec)
+    if spec["filter_xy"] != "none" or spec["filter_z"] != "none":   # until the engine lands
+        from stbn.spec import SpecError
+        raise SpecError("filter_xy", "filter-adapted generation is not available yet")
     progress = progress or (lambda phase, done, total: None)
     t0 = time.perf_counter()
     options = {"report": True} if report and spec["kind"] != "scalar" else {}

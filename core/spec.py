@@ -10,7 +10,7 @@ import math
 from dataclasses import dataclass
 from typing import Any, Callable
 
-from stbn import ENGINE_VERSION
+from stbn import ENGINE_VERSION, filters
 
 MAX_AXIS = 1 << 14
 MAX_VOXELS = 1 << 25
@@ -154,6 +154,40 @@ ENVMAP = [Field("image", None, _image, "lat-long EXR/HDR environment map to impo
                 "give it to insist on that content)", "HEX")]
 
 
+def _filter(field, parse):
+    def check(value):
+        try:
+            return str(parse(value))
+        except filters.FilterError as e:
+            raise SpecError(field, str(e)) from None
+    return check
+
+
+def _combine(value):
+    try:
+        return filters.combine_text(filters.parse_combine(value))
+    except filters.FilterError as e:
+        raise SpecError("combine", str(e)) from None
+
+
+# The renderer's filters (stbn.filters): with both none, the kind's own energy (STBN);
+# otherwise the mask is optimised for what survives these filters.
+FILTER = [
+    Field("filter_xy", "none", _filter("filter_xy", filters.parse_xy),
+          "spatial filter to adapt to: gauss:SIGMA, box:N, binomial:N or none", "F"),
+    Field("filter_z", "none", _filter("filter_z", filters.parse_z),
+          "temporal filter to adapt to: ema:ALPHA, box:N, gauss:SIGMA or none", "F"),
+    Field("combine", "product", _combine,
+          "how spatial and temporal losses combine: product or separate:W", "{product,separate:W}"),
+]
+
+
+def _check_filters(spec):
+    if spec["filter_xy"] == spec["filter_z"] == "none" and spec["combine"] != "product":
+        raise SpecError("combine", "applies only with filter_xy or filter_z, "
+                                   f"got {spec['combine']!r} with both none")
+
+
 def _swap_check(spec):
     from stbn.kernels.swap_optimizer_reference import position_taps   # NumPy only
     try:
@@ -173,8 +207,9 @@ def _envmap_check(spec):
 
 
 # kind -> its fields beyond COMMON; other engines add theirs here.
-KINDS = {"scalar": SCALAR, "vector": VECTOR + SWAP, "unitvec": UNITVEC + SWAP,
-         "hemisphere": SWAP, "cosine": SWAP, "envmap": ENVMAP + SWAP}
+KINDS = {"scalar": SCALAR + FILTER, "vector": VECTOR + SWAP + FILTER,
+         "unitvec": UNITVEC + SWAP + FILTER, "hemisphere": SWAP + FILTER,
+         "cosine": SWAP + FILTER, "envmap": ENVMAP + SWAP + FILTER}
 VECTOR_KINDS = ("vector", "unitvec", "hemisphere", "cosine", "envmap")
 # kind -> a check of the whole spec, for limits that depend on several fields.
 CHECKS = {"scalar": _scalar_check, **{k: _swap_check for k in VECTOR_KINDS},
@@ -214,6 +249,7 @@ def normalize(raw):
         spec[f.name] = f.check(raw[f.name] if f.name in raw and raw[f.name] is not None else f.default)
     if spec["layout"] == "stack" and spec["format"] not in STACK_FORMATS:
         raise SpecError("layout", f"stack needs format {', '.join(STACK_FORMATS)}, got {spec['format']}")
+    _check_filters(spec)
     if kind in CHECKS:
         CHECKS[kind](spec)
     return dict(sorted(spec.items()))
