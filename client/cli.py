@@ -9,6 +9,7 @@ import pathlib
 import sys
 
 from stbn import spec as specs
+from stbn.analysis import FILTER_XY, FILTER_Z
 
 
 class UsageError(Exception):
@@ -91,6 +92,13 @@ def _figure(value):
     return f"{'n/a':>9}" if value is None else f"{value:9.3e}"
 
 
+def _print_curve(name, curve, out):
+    """A temporal error curve, frame by frame, 8 to a line."""
+    for start in range(0, len(curve), 8):
+        values = " ".join(_figure(v) for v in curve[start:start + 8])
+        print(f"  {name if start == 0 else '':<10} {start:>5}: {values}", file=out)
+
+
 def print_report(record, out=sys.stdout):
     """Phase times and quality figures: the error against run time."""
     t, q = record.get("timings", {}), record.get("quality", {})
@@ -105,10 +113,14 @@ def print_report(record, out=sys.stdout):
     for name in ("lf_xy", "lf_z", "fast_error_last", "histogram_deviation"):
         if name in q:
             print(f"  {name:<16} {_figure(q[name])}", file=out)
-    curve = q.get("fast_error") or []
-    for start in range(0, len(curve), 8):      # the FAST error curve, frame by frame
-        values = " ".join(_figure(v) for v in curve[start:start + 8])
-        print(f"  {'fast_error' if start == 0 else '':<10} {start:>5}: {values}", file=out)
+    if "fast_error" in q:
+        print(f"  {'filters':<16} {FILTER_XY} + {FILTER_Z}", file=out)
+    _print_curve("fast_error", q.get("fast_error") or [], out)
+    filtered = record.get("filtered_error")
+    if filtered:                               # the same under the user's filters
+        print(f"  {'filters':<16} {filtered['filter_xy']} + {filtered['filter_z']}", file=out)
+        print(f"  {'error_last':<16} {_figure(filtered['error_last'])}", file=out)
+        _print_curve("error", filtered["error"], out)
     points = (record.get("engine") or {}).get("checkpoints")
     if points:                                 # optimising engines: error against time
         print(f"  {'seconds':>8} {'steps':>7} {'swaps':>8} {'energy':>9} {'fast_err':>9} "
@@ -144,7 +156,14 @@ def _cmd_generate(args):
 
 
 def _cmd_analyze(args):
-    from stbn import analysis, masks
+    from stbn import analysis, filters, masks
+    for flag, text, parse in (("--filter-xy", args.filter_xy, filters.parse_xy),
+                              ("--filter-z", args.filter_z, filters.parse_z)):
+        try:
+            if text is not None:
+                parse(text)
+        except filters.FilterError as e:
+            raise UsageError(f"{flag}: {e}") from None
     path = pathlib.Path(args.path)
     if not path.exists():
         raise UsageError(f"path: {path} does not exist")
@@ -152,15 +171,18 @@ def _cmd_analyze(args):
         mask = masks.load_mask(path)
     except OSError as e:
         raise UsageError(f"path: {e}") from None
-    record = {"quality": analysis.quality(mask), "shape": list(mask.shape)}
+    record = {}
     meta = path / "mask.json" if path.is_dir() else path.parent / "mask.json"
     if meta.exists():                         # our own mask: show its run time too
         saved = json.loads(meta.read_text())
         if (saved.get("spec") or {}).get("kind", "scalar") != "scalar":
             from stbn.generate import decode_vector
             mask = decode_vector(saved["spec"], mask)
-            record["quality"], record["shape"] = analysis.quality(mask), list(mask.shape)
         record.update(spec=saved.get("spec"), key=saved.get("key"), timings=saved.get("timings"))
+    record.update(quality=analysis.quality(mask), shape=list(mask.shape))
+    if args.filter_xy is not None or args.filter_z is not None:   # the user's own filters
+        record["filtered_error"] = analysis.filtered_error(
+            mask, args.filter_xy or FILTER_XY, args.filter_z or FILTER_Z)
     if args.json:
         json.dump(record, sys.stdout, indent=2)
         print()
@@ -196,6 +218,12 @@ def build_parser():
     ana = sub.add_parser("analyze", help="quality figures of a mask (ours or another tool's)")
     ana.add_argument("path", help="mask folder, .npy or image file")
     ana.add_argument("--json", action="store_true", help="print JSON")
+    ana.add_argument("--filter-xy", metavar="F", default=None,
+                     help="also the temporal error under this spatial filter: gauss:SIGMA, "
+                          f"box:N, binomial:N or none (default {FILTER_XY})")
+    ana.add_argument("--filter-z", metavar="G", default=None,
+                     help="... and this temporal filter: ema:ALPHA, box:N, gauss:SIGMA or none "
+                          f"(default {FILTER_Z})")
     ana.set_defaults(func=_cmd_analyze)
 
     dev = sub.add_parser("devices", help="list OpenCL devices")

@@ -1,15 +1,17 @@
 """Quality figures of a mask: spectra, temporal error and per-frame histograms.
 
-Definitions follow shared/REFERENCE.md so that our figures compare with the published
+Definitions follow the FAST paper's evaluation (and, for lf_xy / lf_z, the usual
+low-frequency share of the spectrum), so that our figures compare with the published
 ones. Masks are float arrays of shape (D, H, W) (scalar) or (D, H, W, C) (vector).
 """
 import numpy as np
 
+from stbn import filters
 from stbn.rng import uniform
 
 LOW = 0.125            # cycles per pixel / per frame: "low frequency" below this
-FAST_SIGMA = 1.3435    # spatial Gaussian of the FAST paper's temporal error script
-FAST_ALPHA = 0.1       # its EMA weight
+FILTER_XY = "gauss:1.3435"   # the filters of the FAST paper's temporal error script:
+FILTER_Z = "ema:0.1"         # a Gaussian (1.9 / sqrt 2) and TAA's EMA
 FAST_THRESHOLDS = 256
 ANALYSIS_SEED = 0x5EED  # thresholds are random but fixed: figures are reproducible
 
@@ -84,12 +86,44 @@ def _random_directions(seed, stream, n, c):
     return normal / np.linalg.norm(normal, axis=1, keepdims=True)
 
 
-def fast_temporal_error(mask, thresholds=FAST_THRESHOLDS, seed=ANALYSIS_SEED):
-    """Per frame, RMS over thresholds of the pixel std of EMA(Gaussian(binarized)),
-    computed by kernels/temporal_error.cl."""
+def as_filters(filter_xy=FILTER_XY, filter_z=FILTER_Z):
+    """(spatial, temporal) Filter objects from texts or Filters; FilterError if bad or
+    on the wrong axis (an EMA is no spatial filter)."""
+    return (filters.parse_xy(str(filter_xy)) if isinstance(filter_xy, filters.Filter)
+            else filters.parse_xy(filter_xy),
+            filters.parse_z(str(filter_z)) if isinstance(filter_z, filters.Filter)
+            else filters.parse_z(filter_z))
+
+
+def temporal_error(mask, filter_xy=FILTER_XY, filter_z=FILTER_Z,
+                   thresholds=FAST_THRESHOLDS, seed=ANALYSIS_SEED):
+    """The temporal error curve under a filter pair: per frame, the RMS over thresholds
+    of the pixel standard deviation of the binarized frames after the spatial filter
+    (wrapped around the frame) and the causal temporal filter over frames
+    (stbn.filters; windows renormalised over the frames that exist at the start, see
+    kernels/temporal_error.time_weights). Computed by kernels/temporal_error.cl;
+    TooLarge where the frames do not fit its memory budget."""
     from stbn.kernels.temporal_error import temporal_error_curve
+    fxy, fz = as_filters(filter_xy, filter_z)
     v = _as_components(mask)
-    return temporal_error_curve(v, _half_spaces(v, thresholds, seed), FAST_SIGMA, FAST_ALPHA)
+    return temporal_error_curve(v, _half_spaces(v, thresholds, seed), fxy, fz)
+
+
+fast_temporal_error = temporal_error     # under the defaults: FAST's published figure
+
+
+def filtered_error(mask, filter_xy=FILTER_XY, filter_z=FILTER_Z):
+    """temporal_error as a JSON-ready record that names its filters (canonical texts);
+    error_last / error are None / [] where the frames are too large."""
+    from stbn.kernels.temporal_error import TooLarge
+    fxy, fz = as_filters(filter_xy, filter_z)
+    try:
+        curve = temporal_error(mask, fxy, fz)
+    except TooLarge:
+        curve = np.array([])
+    return {"filter_xy": str(fxy), "filter_z": str(fz),
+            "error_last": float(curve[-1]) if len(curve) else None,
+            "error": [float(x) for x in curve]}
 
 
 def histogram_deviation(mask, bins=64):
@@ -107,11 +141,7 @@ def histogram_deviation(mask, bins=64):
 def quality(mask):
     """The figures reported with every mask (None where a figure is undefined, e.g.
     lf_z of a single frame), JSON-ready."""
-    from stbn.kernels.temporal_error import TooLarge
-    try:
-        curve = fast_temporal_error(mask)
-    except TooLarge:           # reported as absent, not as a number
-        curve = np.array([])
+    curve = filtered_error(mask)["error"]     # FAST's filters; [] where too large
     finite = lambda x: float(x) if np.isfinite(x) else None  # noqa: E731
     return {
         "lf_xy": finite(lf_xy(mask)),

@@ -1,41 +1,61 @@
-// FAST temporal error of a mask (see core/analysis.py): for every threshold s and
-// frame, binarize, run the EMA over frames, blur with a wrapped Gaussian and take the
-// first two moments over the pixels. The EMA is applied before the blur (both are
-// linear), so each frame needs one blur per threshold.
+// Temporal error of a mask under a spatial and a temporal filter (see core/analysis.py):
+// for every threshold s and frame, binarize, filter causally over frames, blur with
+// the spatial taps folded onto the (wrapped) axes and take the first two moments over
+// the pixels. Both filters are linear, so their order is free.
+//
+// Temporal filters come in two forms, chosen by `mode`:
+//   mode 0: a finite causal window: time_w[k] weighs frame z - k, k < time_taps (the
+//           host renormalises the weights of the frames that exist); no state.
+//   mode 1, 2: the EMA, with one tap of weight 1 and a state image per threshold
+//           (1: the first frame, whose value is the state; 2: later frames).
+// A tap of weight 1.0f multiplies exactly, so the EMA path gives the same bits as a
+// kernel without taps.
 //
 // Scalar masks take a shortcut: thresholds are nested (a pixel stays on once its
-// threshold passes its value), so a pixel's blurred values for all T thresholds are a
+// threshold passes its value), so a pixel's filtered values for all T thresholds are a
 // running sum over a histogram of its neighbours' first thresholds.
 //
 // Images are float; moments are summed in double so that a variance of ~1e-5 survives
 // next to values of ~0.5.
 #pragma OPENCL EXTENSION cl_khr_fp64 : enable
 
-// ema[s][x] <- EMA of (dot(value[x], normal[s]) < offset[s]); first frame: the value.
-__kernel void binarize_ema(__global const float *values, int n, int channels,
-                           __global const float *normals, __global const float *offsets,
-                           __global float *ema, float alpha, int first)
+// out[s][x] <- temporal filter of (dot(value[x], normal[s]) < offset[s]) at frame z.
+// values (D, n, channels), normals (D, T, channels), offsets (D, T): every frame.
+__kernel void binarize_filter(__global const float *values, int n, int channels,
+                              __global const float *normals, __global const float *offsets,
+                              int z, __global const float *time_w, int time_taps,
+                              __global float *out, float alpha, int mode)
 {
     int x = get_global_id(0), s = get_global_id(1);
     if (x >= n) return;
-    float p = 0.0f;
-    for (int c = 0; c < channels; c++) p += values[x * channels + c] * normals[s * channels + c];
-    float b = p < offsets[s] ? 1.0f : 0.0f;
+    float acc = 0.0f;
+    for (int k = 0; k < time_taps; k++) {
+        size_t f = (size_t)(z - k);
+        __global const float *v = values + (f * n + x) * channels;
+        __global const float *m = normals + (f * THRESHOLDS + s) * channels;
+        float p = 0.0f;
+        for (int c = 0; c < channels; c++) p += v[c] * m[c];
+        acc += time_w[k] * (p < offsets[f * THRESHOLDS + s] ? 1.0f : 0.0f);
+    }
     size_t i = (size_t)s * n + x;
-    ema[i] = first ? b : ema[i] + alpha * (b - ema[i]);
+    out[i] = mode == 2 ? out[i] + alpha * (acc - out[i]) : acc;
 }
 
 // Scalar path, one item per image row y of the band y0 .. y0 + rows - 1: for each
-// pixel, the blur of the binarized frame for every threshold, folded into the band's
-// EMA state, and the row's moments of the EMA images (moments[(s * rows + r) * 2 +
-// {0, 1}], r = y - y0). first_on[x] is the first threshold at which pixel x of the
-// whole frame is on (THRESHOLDS: never).
-__kernel void scalar_blur_ema(__global const int *first_on, int w, int h, int y0, int rows,
-                              __global const int *row_off, __global const float *row_w,
-                              int row_taps, __global const int *col_off,
-                              __global const float *col_w, int col_taps,
-                              __global float *ema, float alpha, int first,
-                              __global double *moments)
+// pixel, the spatial and temporal filter of the binarized frames for every threshold
+// (EMA: folded into the band's state), and the row's moments of the filtered images
+// (moments[(s * rows + r) * 2 + {0, 1}], r = y - y0). first_on holds `slots` whole
+// frames, frame f in slot f % slots; first_on[x] is the first threshold at which pixel
+// x is on (THRESHOLDS: never). The private arrays take ~5 KB per item: the host keeps
+// work groups small (PoCL places a group's items on one thread's stack).
+__kernel void scalar_filter(__global const int *first_on, int slots, int z, int w, int h,
+                            int y0, int rows,
+                            __global const int *row_off, __global const float *row_w,
+                            int row_taps, __global const int *col_off,
+                            __global const float *col_w, int col_taps,
+                            __global const float *time_w, int time_taps,
+                            __global float *ema, float alpha, int mode,
+                            __global double *moments)
 {
     int r = get_global_id(0), y = y0 + r;
     if (r >= rows) return;
@@ -44,19 +64,23 @@ __kernel void scalar_blur_ema(__global const int *first_on, int w, int h, int y0
     for (int s = 0; s < THRESHOLDS; s++) m1[s] = m2[s] = 0.0;
     for (int x = 0; x < w; x++) {
         for (int s = 0; s <= THRESHOLDS; s++) hist[s] = 0.0f;
-        for (int j = 0; j < col_taps; j++) {
-            int yy = y + col_off[j]; yy -= yy >= h ? h : 0;
-            for (int i = 0; i < row_taps; i++) {
-                int xx = x + row_off[i]; xx -= xx >= w ? w : 0;
-                hist[first_on[yy * w + xx]] += col_w[j] * row_w[i];
+        for (int k = 0; k < time_taps; k++) {
+            __global const int *frame = first_on + (size_t)((z - k) % slots) * w * h;
+            for (int j = 0; j < col_taps; j++) {
+                int yy = y + col_off[j]; yy -= yy >= h ? h : 0;
+                float cw = time_w[k] * col_w[j];
+                for (int i = 0; i < row_taps; i++) {
+                    int xx = x + row_off[i]; xx -= xx >= w ? w : 0;
+                    hist[frame[yy * w + xx]] += cw * row_w[i];
+                }
             }
         }
         __global float *e = ema + ((size_t)r * w + x) * THRESHOLDS;   // pixel-major
         float f = 0.0f;
         for (int s = 0; s < THRESHOLDS; s++) {
             f += hist[s];
-            float v = first ? f : e[s] + alpha * (f - e[s]);
-            e[s] = v;
+            float v = mode == 2 ? e[s] + alpha * (f - e[s]) : f;
+            if (mode) e[s] = v;
             m1[s] += v;
             m2[s] += (double)v * v;
         }

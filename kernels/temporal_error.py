@@ -1,20 +1,40 @@
-"""Host side of temporal_error.cl: the FAST temporal error curve of a mask."""
+"""Host side of temporal_error.cl: the temporal error curve of a mask under a filter pair."""
+from decimal import localcontext
+
 import numpy as np
 import pyopencl as cl
 
+from stbn.filters import PRECISION
 from stbn.kernels.device import DeviceError, context_for, find_device, kernels
 
 
-def folded_kernel(sigma, length):
-    """Normalised Gaussian taps folded onto an axis of `length` (wrap-around blur),
-    truncated at 4 sigma as scipy.ndimage does."""
-    radius = max(1, int(4 * sigma + 0.5))
-    d = np.arange(-radius, radius + 1)
-    g = np.exp(-(d * d) / (2 * sigma * sigma))
+def folded_taps(filt, length):
+    """A spatial filter's taps folded onto an axis of `length` (the wrap rule: taps that
+    land on the same pixel are summed), as (offsets, float32 weights) without zeros.
+    Folded in float64 in tap order, so gauss:1.3435 gives the same taps as before."""
+    taps = [float(v) for v in filt.taps()]
+    r = len(taps) // 2
     folded = np.zeros(length)
-    np.add.at(folded, d % length, g / g.sum())
+    np.add.at(folded, np.arange(-r, r + 1) % length, taps)
     (offsets,) = np.nonzero(folded)
     return offsets.astype(np.int32), folded[offsets].astype(np.float32)
+
+
+def time_weights(filter_z, z):
+    """(weights of frames z, z-1, ..., kernel mode) for frame z of a temporal filter.
+
+    A window (box, gauss, none) is causal: frame z sees frames z-N+1 .. z. Before frame
+    N-1 the missing frames are left out and the weights of those that exist are
+    renormalised to sum to 1. The EMA is one tap of weight 1 plus its state
+    (y_0 = x_0, then y_z = y_(z-1) + alpha (x_z - y_(z-1))).
+    """
+    if filter_z.name == "ema":
+        return np.ones(1, np.float32), 1 if z == 0 else 2
+    with localcontext() as ctx:
+        ctx.prec = PRECISION
+        h = filter_z.causal_weights()[:z + 1]
+        total = sum(h)
+        return np.array([float(v / total) for v in h], np.float32), 0
 
 
 def analysis_device():
@@ -26,21 +46,26 @@ def analysis_device():
         return find_device()
 
 
-# Device memory for the EMA state of all thresholds. Scalar masks are processed in
+# Device memory for the filter state of all thresholds. Scalar masks are processed in
 # bands of rows that fit (the result is the same); vector masks need three whole-frame
 # images per threshold, and larger ones get no temporal error.
 STATE_BUDGET = 512 << 20
+# Work-group size of scalar_filter: its ~5 KB of private arrays per item live on one
+# PoCL thread's stack for the whole group; thousands of items (a tall frame's rows in
+# one group) overflowed it and crashed the process.
+SCALAR_GROUP = 16
 
 
 class TooLarge(ValueError):
     """The frames are too large for the temporal error within STATE_BUDGET."""
 
 
-def temporal_error_curve(values, half_spaces, sigma, alpha):
-    """Per frame: RMS over thresholds of the pixel std of blur(EMA(binarized)).
+def temporal_error_curve(values, half_spaces, filter_xy, filter_z):
+    """Per frame: RMS over thresholds of the pixel std of the filtered binarized frames.
 
     values: (D, H, W, C) array. half_spaces(z) -> (normals (T, C), offsets (T,)):
     pixel x of frame z is on for threshold s when dot(value, normal_s) < offset_s.
+    filter_xy, filter_z: stbn.filters.Filter (spatial with wrap-around; temporal causal).
     """
     d, h, w, c = values.shape
     spaces = [half_spaces(z) for z in range(d)]
@@ -50,43 +75,58 @@ def temporal_error_curve(values, half_spaces, sigma, alpha):
     mf = cl.mem_flags
     const = lambda a: cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR,  # noqa: E731
                                 hostbuf=np.ascontiguousarray(a))
-    row_off, row_w = folded_kernel(sigma, w)
-    col_off, col_w = folded_kernel(sigma, h)
+    row_off, row_w = folded_taps(filter_xy, w)
+    col_off, col_w = folded_taps(filter_xy, h)
     rows = (const(row_off), const(row_w), np.int32(len(row_off)))
     cols = (const(col_off), const(col_w), np.int32(len(col_off)))
+    alpha = np.float32(filter_z.param if filter_z.name == "ema" else 0.0)
+    taps = [time_weights(filter_z, z) for z in range(d)]
+    times = [(const(wz), np.int32(len(wz)), np.int32(mode)) for wz, mode in taps]
+    stateful = filter_z.name == "ema"
     sums = np.zeros((d, t, 2))                      # per frame and threshold: sum f, f^2
     nested = c == 1 and all(np.all(n > 0) and np.all(np.diff(o / n[:, 0]) >= 0)
                             for n, o in spaces)
     if nested:   # scalar thresholds: one pass per pixel and band (see temporal_error.cl)
-        band = max(1, min(h, STATE_BUDGET // (4 * t * w)))
-        ema = cl.Buffer(ctx, mf.READ_WRITE, 4 * t * w * band)
+        slots = max(len(wz) for wz, _ in taps)      # frames a window reaches back
+        if 4 * slots * h * w > STATE_BUDGET:
+            raise TooLarge(f"{filter_z} over {w}x{h} frames needs more than "
+                           f"{STATE_BUDGET >> 20} MiB")
+        ring = cl.Buffer(ctx, mf.READ_ONLY, 4 * slots * h * w)
+        per_row = (4 * t * w if stateful else 0) + 16 * t
+        band = max(1, min(h, STATE_BUDGET // per_row))
+        ema = cl.Buffer(ctx, mf.READ_WRITE, 4 * t * w * band if stateful else 4)
         moments = np.empty((t, band, 2))
         moments_b = cl.Buffer(ctx, mf.WRITE_ONLY, moments.nbytes)
         for y0 in range(0, h, band):
             n_rows = min(band, h - y0)
+            group = min(SCALAR_GROUP, n_rows)
             for z, (normals, offsets) in enumerate(spaces):
                 first_on = np.searchsorted(offsets / normals[:, 0], values[z, ..., 0], side="right")
-                k["scalar_blur_ema"](queue, (n_rows,), None, const(first_on.astype(np.int32)),
-                                     np.int32(w), np.int32(h), np.int32(y0), np.int32(n_rows),
-                                     *rows, *cols, ema, np.float32(alpha), np.int32(z == 0),
-                                     moments_b)
+                cl.enqueue_copy(queue, ring, first_on.astype(np.int32),
+                                dst_offset=4 * (z % slots) * h * w)
+                k["scalar_filter"](queue, (-(-n_rows // group) * group,), (group,), ring,
+                                   np.int32(slots), np.int32(z), np.int32(w), np.int32(h),
+                                   np.int32(y0), np.int32(n_rows), *rows, *cols,
+                                   *times[z][:2], ema, alpha, times[z][2], moments_b)
                 cl.enqueue_copy(queue, moments, moments_b)
                 band_moments = moments.reshape(-1)[:t * n_rows * 2].reshape(t, n_rows, 2)
                 sums[z] += band_moments.sum(axis=1)
-    else:        # EMA of the binarized frames, then the blur, axis by axis
+    else:        # temporal filter of the binarized frames, then the blur, axis by axis
         n = h * w
         if 3 * 4 * t * n > STATE_BUDGET:
             raise TooLarge(f"{w}x{h} frames of vectors need more than {STATE_BUDGET >> 20} MiB")
-        ema, rows_done, blurred = (cl.Buffer(ctx, mf.READ_WRITE, 4 * t * n) for _ in range(3))
+        filtered, rows_done, blurred = (cl.Buffer(ctx, mf.READ_WRITE, 4 * t * n) for _ in range(3))
         moments = np.empty((t, h, 2))
         moments_b = cl.Buffer(ctx, mf.WRITE_ONLY, moments.nbytes)
+        all_values = const(values.astype(np.float32))
+        all_normals = const(np.stack([n for n, _ in spaces]).astype(np.float32))
+        all_offsets = const(np.stack([o for _, o in spaces]).astype(np.float32))
         pixels = (w, h * t)
-        for z, (normals, offsets) in enumerate(spaces):
-            k["binarize_ema"](queue, (n, t), None, const(values[z].astype(np.float32)),
-                              np.int32(n), np.int32(c), const(normals.astype(np.float32)),
-                              const(offsets.astype(np.float32)), ema, np.float32(alpha),
-                              np.int32(z == 0))
-            k["blur_axis"](queue, pixels, None, ema, rows_done, np.int32(w), np.int32(h),
+        for z in range(d):
+            k["binarize_filter"](queue, (n, t), None, all_values, np.int32(n), np.int32(c),
+                                 all_normals, all_offsets, np.int32(z), *times[z][:2],
+                                 filtered, alpha, times[z][2])
+            k["blur_axis"](queue, pixels, None, filtered, rows_done, np.int32(w), np.int32(h),
                            np.int32(0), *rows)
             k["blur_axis"](queue, pixels, None, rows_done, blurred, np.int32(w), np.int32(h),
                            np.int32(1), *cols)

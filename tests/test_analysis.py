@@ -1,38 +1,70 @@
-"""Quality figures against their definitions (REFERENCE.md) and known values."""
-import numpy as np
+"""Quality figures against their definitions and known values."""
+import math
 
-from stbn import analysis
+import numpy as np
+import pytest
+
+from stbn import analysis, filters
 from stbn.generate import slice_ranks
 from stbn.kernels.void_and_cluster import void_and_cluster_ranks
 
 
-def _direct_fast_error(mask, thresholds=analysis.FAST_THRESHOLDS, seed=analysis.ANALYSIS_SEED):
-    """Straight from the definition with NumPy FFTs: binarize, blur, EMA, std, RMS."""
+def _window(name, param):
+    """Normalised symmetric taps w_-r .. w_r, straight from the filter's definition."""
+    if name == "none":
+        return np.ones(1)
+    if name == "box":
+        return np.ones(param) / param
+    if name == "binomial":
+        raw = np.array([math.comb(param - 1, k) for k in range(param)], float)
+        return raw / raw.sum()
+    r = max(1, int(4 * param + 0.5))
+    d = np.arange(-r, r + 1)
+    raw = np.exp(-d * d / (2 * param * param))
+    return raw / raw.sum()
+
+
+def _direct_error(mask, filter_xy="gauss:1.3435", filter_z="ema:0.1",
+                  thresholds=analysis.FAST_THRESHOLDS, seed=analysis.ANALYSIS_SEED):
+    """Straight from the definition in float64: binarize; spatial filter as a sum of
+    wrapped shifts (np.roll: taps past the edge land where the wrap puts them);
+    causal temporal filter (EMA recursion, or a window over the frames that exist,
+    renormalised); std over pixels; RMS over thresholds."""
     v = mask[..., None] if mask.ndim == 3 else mask
     d, h, w, c = v.shape
     half_spaces = analysis._half_spaces(v, thresholds, seed)
-
-    def axis(n):
-        radius = int(4 * analysis.FAST_SIGMA + 0.5)
-        k = np.arange(-radius, radius + 1)
-        g = np.exp(-k * k / (2 * analysis.FAST_SIGMA ** 2))
-        folded = np.zeros(n)
-        np.add.at(folded, k % n, g / g.sum())
-        return np.fft.fft(folded)
-    transfer = np.outer(axis(h), axis(w))
-    ema, curve = None, []
+    (sn, sp), (tn, tp) = (_split(filter_xy), _split(filter_z))
+    taps = _window(sn, sp)
+    r = len(taps) // 2
+    blurred = []
     for z in range(d):
         normals, offsets = half_spaces(z)
         b = (np.einsum("hwc,tc->thw", v[z], normals) < offsets[:, None, None]).astype(float)
-        f = np.fft.ifft2(np.fft.fft2(b) * transfer).real
-        ema = f if ema is None else ema + analysis.FAST_ALPHA * (f - ema)
-        curve.append(np.sqrt(np.mean(ema.reshape(thresholds, -1).std(axis=1) ** 2)))
+        f = np.zeros_like(b)
+        for i, wy in enumerate(taps):
+            for j, wx in enumerate(taps):
+                f += wy * wx * np.roll(b, (r - i, r - j), axis=(1, 2))
+        blurred.append(f)
+    curve, ema = [], None
+    for z in range(d):
+        if tn == "ema":
+            ema = blurred[z] if z == 0 else ema + tp * (blurred[z] - ema)
+            y = ema
+        else:
+            h_k = _window(tn, tp)[::-1][:z + 1]        # weight of frame z - k
+            y = sum(h_k[k] * blurred[z - k] for k in range(len(h_k))) / h_k.sum()
+        curve.append(np.sqrt(np.mean(y.reshape(thresholds, -1).std(axis=1) ** 2)))
     return np.array(curve)
+
+
+def _split(text):
+    name, _, arg = text.partition(":")
+    return name, (None if not arg else int(arg) if name in ("box", "binomial") else float(arg))
 
 
 def test_fast_error_kernel_matches_definition():
     mask = analysis.white_noise((24, 20, 6), seed=3)
-    np.testing.assert_allclose(analysis.fast_temporal_error(mask), _direct_fast_error(mask), rtol=1e-4)
+    np.testing.assert_allclose(analysis.fast_temporal_error(mask), _direct_error(mask), rtol=1e-4)
 
 
 def test_vector_fast_error_kernel_matches_definition():
@@ -41,7 +73,7 @@ def test_vector_fast_error_kernel_matches_definition():
     unit /= np.linalg.norm(unit, axis=-1, keepdims=True)      # half-spaces through 0
     box = rng.uniform(-1, 1, size=(3, 10, 14, 2))             # offset half-spaces
     for v in (unit, box):
-        np.testing.assert_allclose(analysis.fast_temporal_error(v), _direct_fast_error(v), rtol=1e-4)
+        np.testing.assert_allclose(analysis.fast_temporal_error(v), _direct_error(v), rtol=1e-4)
 
 
 def test_white_noise_figures_match_reference():
@@ -86,3 +118,129 @@ def test_scalar_bands_give_the_same_curve_and_huge_vector_frames_no_figure(monke
     vectors = np.random.default_rng(0).uniform(-1, 1, size=(3, 13, 20, 2))
     q = analysis.quality(vectors)
     assert q["fast_error_last"] is None and q["fast_error"] == [] and q["lf_xy"] is not None
+
+
+# Previous implementation (commit 1e334a7, gauss 1.3435 + EMA 0.1 hard-wired) on PoCL's
+# CPU device: the defaults must still give these numbers to the last bit.
+BEFORE = {(24, 20, 6): [0.08336560957753915, 0.07506447839238779, 0.06921323381570775,
+                        0.061911911158627, 0.055265113158953015, 0.04952002546366201],
+          (7, 5, 3): [0.05015231716083192, 0.04503990741456923, 0.04142486130580682],
+          (13, 1, 4): [0.10922673607112449, 0.10061840763733655, 0.08999353816475975,
+                       0.084249510784266]}
+BEFORE_VECTORS = [0.07081999863813401, 0.0641054568588639, 0.057933928631770895]
+
+
+def test_defaults_give_the_numbers_of_before():
+    for size, curve in BEFORE.items():
+        mask = analysis.white_noise(size, seed=5)
+        np.testing.assert_array_equal(analysis.temporal_error(mask), curve)
+        np.testing.assert_array_equal(analysis.fast_temporal_error(mask), curve)
+    box = np.random.default_rng(1).uniform(-1, 1, size=(3, 10, 14, 2))
+    np.testing.assert_array_equal(analysis.temporal_error(box), BEFORE_VECTORS)
+    q = analysis.quality(analysis.white_noise((24, 20, 6), seed=5))
+    assert q["fast_error"] == BEFORE[(24, 20, 6)] and q["fast_error_last"] == BEFORE[(24, 20, 6)][-1]
+
+
+def test_spatial_taps_are_the_filter_vocabulary():
+    from stbn.kernels.temporal_error import folded_taps
+    for text, n in (("gauss:1.3435", 64), ("gauss:1.3435", 5), ("box:9", 7), ("binomial:5", 3),
+                    ("none", 1), ("box:255", 2)):
+        offsets, weights = folded_taps(filters.parse_xy(text), n)
+        folded = np.zeros(n)
+        np.add.at(folded, offsets, weights)
+        taps = _window(*_split(text))
+        r = len(taps) // 2
+        expected = np.zeros(n)
+        np.add.at(expected, np.arange(-r, r + 1) % n, taps)
+        np.testing.assert_allclose(folded, expected, rtol=1e-6, atol=1e-9)
+        assert abs(weights.sum() - 1) < 1e-5
+
+
+SIZES = [(1, 1, 1), (7, 5, 3), (6, 4, 1), (3, 9, 5)]
+SPATIAL = ["gauss:1.3435", "box:3", "binomial:5", "none", "box:9", "gauss:4", "binomial:11"]
+TEMPORAL = ["ema:0.1", "ema:1", "box:3", "gauss:1", "none", "box:7", "gauss:3"]
+
+
+@pytest.mark.parametrize("filter_xy", SPATIAL)
+def test_every_spatial_filter_matches_the_definition(filter_xy):
+    for size in SIZES:
+        mask = analysis.white_noise(size, seed=sum(size))
+        for filter_z in ("ema:0.1", "box:3"):
+            np.testing.assert_allclose(analysis.temporal_error(mask, filter_xy, filter_z),
+                                       _direct_error(mask, filter_xy, filter_z),
+                                       rtol=2e-4, atol=1e-7, err_msg=f"{size} {filter_xy} {filter_z}")
+
+
+@pytest.mark.parametrize("filter_z", TEMPORAL)
+def test_every_temporal_filter_matches_the_definition(filter_z):
+    for size in SIZES + [(5, 4, 9)]:
+        mask = analysis.white_noise(size, seed=7 + sum(size))
+        for filter_xy in ("gauss:1.3435", "box:5"):
+            np.testing.assert_allclose(analysis.temporal_error(mask, filter_xy, filter_z),
+                                       _direct_error(mask, filter_xy, filter_z),
+                                       rtol=2e-4, atol=1e-7, err_msg=f"{size} {filter_xy} {filter_z}")
+
+
+def test_vector_masks_under_other_filters_match_the_definition():
+    rng = np.random.default_rng(4)
+    unit = rng.normal(size=(4, 7, 5, 3))
+    unit /= np.linalg.norm(unit, axis=-1, keepdims=True)      # half-spaces through 0
+    box = rng.uniform(-1, 1, size=(3, 5, 7, 2))               # offset half-spaces
+    one = rng.uniform(-1, 1, size=(1, 1, 1, 2))
+    for v in (unit, box, one):
+        for filter_xy, filter_z in (("box:3", "gauss:1"), ("binomial:5", "box:7"),
+                                    ("none", "none"), ("gauss:3", "ema:0.5")):
+            np.testing.assert_allclose(analysis.temporal_error(v, filter_xy, filter_z),
+                                       _direct_error(v, filter_xy, filter_z), rtol=2e-4, atol=1e-7)
+
+
+def test_filters_as_objects_and_bad_filters():
+    mask = analysis.white_noise((7, 5, 3), seed=1)
+    np.testing.assert_array_equal(
+        analysis.temporal_error(mask, filters.Filter("box", 3), filters.parse_z("gauss:1")),
+        analysis.temporal_error(mask, "box:3", "gauss:1.0"))
+    for fxy, fz in (("ema:0.1", "ema:0.1"), ("box:4", "ema:0.1"), ("gauss:0", "none"),
+                    ("gauss:1", "binomial:3"), ("gauss:1", "ema:1.5"), (None, "ema:0.1"),
+                    (filters.Filter("ema", 0.1), "none"), ("gauss:1", filters.Filter("box", 2))):
+        with pytest.raises(filters.FilterError):
+            analysis.temporal_error(mask, fxy, fz)
+    record = analysis.filtered_error(mask, "BOX:3", " gauss:1 ")
+    assert (record["filter_xy"], record["filter_z"]) == ("box:3", "gauss:1.0")
+    assert record["error_last"] == record["error"][-1] and len(record["error"]) == 3
+
+
+def test_windows_start_with_the_frames_that_exist():
+    """box:5 over time: frame 0 is frame 0 alone, frame 1 the mean of frames 0 and 1."""
+    mask = analysis.white_noise((9, 8, 6), seed=3)
+    boxed = analysis.temporal_error(mask, "none", "box:5")
+    assert boxed[0] == pytest.approx(analysis.temporal_error(mask, "none", "none")[0], rel=1e-6)
+    assert boxed[0] == pytest.approx(analysis.temporal_error(mask, "none", "ema:1")[0], rel=1e-6)
+    assert boxed[1] == pytest.approx(analysis.temporal_error(mask, "none", "ema:0.5")[1], rel=1e-6)
+
+
+def test_filtered_bands_give_the_same_curve(monkeypatch):
+    from stbn.kernels import temporal_error
+    mask = analysis.white_noise((20, 13, 5), seed=2)
+    pairs = [("box:3", "gauss:1"), ("binomial:3", "none"), ("gauss:1.3435", "ema:0.1")]
+    whole = [analysis.temporal_error(mask, *pair) for pair in pairs]
+    # 3 rows a band for windows (moments only), 1 row for the EMA (its state)
+    monkeypatch.setattr(temporal_error, "STATE_BUDGET", 16 * 256 * 3)
+    for curve, pair in zip(whole, pairs):
+        np.testing.assert_allclose(analysis.temporal_error(mask, *pair), curve, rtol=1e-12)
+    long = analysis.white_noise((20, 13, 16), seed=2)
+    with pytest.raises(temporal_error.TooLarge):     # gauss:3 keeps 16 frames of 20x13
+        analysis.temporal_error(long, "box:3", "gauss:3")
+    assert analysis.filtered_error(long, "box:3", "gauss:3")["error"] == []
+
+
+@pytest.mark.parametrize("size", [(1, 4096, 1), (2, 4096, 1), (1, 2049, 1), (64, 2049, 1),
+                                  (1, 3000, 1)])
+def test_tall_narrow_frames(size):
+    """Used to crash the process (all rows in one PoCL work group overflowed its stack)."""
+    mask = analysis.white_noise(size, seed=1)
+    curve = analysis.temporal_error(mask)
+    if size[0] * size[1] <= 4096:
+        np.testing.assert_allclose(curve, _direct_error(mask), rtol=2e-4)
+    assert np.all(np.isfinite(curve)) and len(curve) == size[2]
+    vectors = np.random.default_rng(0).uniform(-1, 1, size=(size[2], size[1], size[0], 2))
+    assert np.all(np.isfinite(analysis.temporal_error(vectors, "box:3", "none")))

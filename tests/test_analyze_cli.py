@@ -1,0 +1,55 @@
+"""`stbn analyze` with the user's filters, bad filter flags and tall frames."""
+import json
+
+import numpy as np
+import pytest
+
+from stbn import analysis
+
+
+@pytest.fixture
+def white(tmp_path):
+    path = tmp_path / "white.npy"
+    np.save(path, analysis.white_noise((12, 10, 5), seed=4))
+    return path
+
+
+def test_analyze_under_the_users_filters(white, cli):
+    r = cli("analyze", white, "--filter-xy", "box:3", "--filter-z", "gauss:1", "--json")
+    assert r.returncode == 0, r.stderr
+    record = json.loads(r.stdout)
+    mask = np.load(white)
+    f = record["filtered_error"]
+    assert (f["filter_xy"], f["filter_z"]) == ("box:3", "gauss:1.0")
+    np.testing.assert_allclose(f["error"], analysis.temporal_error(mask, "box:3", "gauss:1"), rtol=1e-12)
+    assert f["error_last"] == f["error"][-1]
+    # the usual figures stay those of FAST's filters
+    np.testing.assert_allclose(record["quality"]["fast_error"], analysis.temporal_error(mask), rtol=1e-12)
+    text = cli("analyze", white, "--filter-z", "none").stdout
+    assert "gauss:1.3435 + ema:0.1" in text and "gauss:1.3435 + none" in text
+    assert "\n  error_last" in text
+    plain = cli("analyze", white)
+    assert plain.returncode == 0 and "\n  error_last" not in plain.stdout
+    assert "filtered_error" not in json.loads(cli("analyze", white, "--json").stdout)
+
+
+@pytest.mark.parametrize("flag, value", [("--filter-xy", "ema:0.1"), ("--filter-xy", "box:4"),
+                                         ("--filter-xy", "gauss:nan"), ("--filter-z", "binomial:3"),
+                                         ("--filter-z", "ema:0"), ("--filter-z", "box:"),
+                                         ("--filter-z", "\u0065ma:2"), ("--filter-xy", "")])
+def test_bad_filter_flags(white, cli, flag, value):
+    r = cli("analyze", white, flag, value)
+    assert r.returncode == 2 and r.stdout == ""
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"stbn: error: {flag}: "), r.stderr
+
+
+def test_analyze_a_tall_narrow_npy(tmp_path, cli):
+    """A (1, 2049, 1) mask used to crash the process with exit code 139."""
+    path = tmp_path / "tall.npy"
+    mask = analysis.white_noise((1, 2049, 1), seed=2)
+    np.save(path, mask)
+    r = cli("analyze", path, "--json")
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["quality"]["fast_error_last"] == pytest.approx(
+        analysis.temporal_error(mask)[-1], rel=1e-12)
