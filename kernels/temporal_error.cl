@@ -19,26 +19,30 @@
 // next to values of ~0.5.
 #pragma OPENCL EXTENSION cl_khr_fp64 : enable
 
-// out[s][x] <- temporal filter of (dot(value[x], normal[s]) < offset[s]) at frame z.
-// values (D, n, channels), normals (D, T, channels), offsets (D, T): every frame.
-__kernel void binarize_filter(__global const float *values, int n, int channels,
-                              __global const float *normals, __global const float *offsets,
-                              int z, __global const float *time_w, int time_taps,
+// Vector path, on a band image of `n` pixels: rows y_first, y_first + 1, ... (wrapped)
+// of w-pixel frame rows, h of them in a frame. out[s][i] <- temporal filter of
+// (dot(value, normal[s]) < offset[s]) at frame z for band pixel i.
+// values (D, h * w, channels), normals (D, T, channels), offsets (D, T): every frame.
+__kernel void binarize_filter(__global const float *values, int n, int w, int h, int y_first,
+                              int channels, __global const float *normals,
+                              __global const float *offsets, int z,
+                              __global const float *time_w, int time_taps,
                               __global float *out, float alpha, int mode)
 {
-    int x = get_global_id(0), s = get_global_id(1);
-    if (x >= n) return;
+    int i = get_global_id(0), s = get_global_id(1);
+    if (i >= n) return;
+    size_t x = (size_t)((y_first + i / w) % h) * w + i % w;    // pixel of the frame
     float acc = 0.0f;
     for (int k = 0; k < time_taps; k++) {
         size_t f = (size_t)(z - k);
-        __global const float *v = values + (f * n + x) * channels;
+        __global const float *v = values + (f * h * w + x) * channels;
         __global const float *m = normals + (f * THRESHOLDS + s) * channels;
         float p = 0.0f;
         for (int c = 0; c < channels; c++) p += v[c] * m[c];
         acc += time_w[k] * (p < offsets[f * THRESHOLDS + s] ? 1.0f : 0.0f);
     }
-    size_t i = (size_t)s * n + x;
-    out[i] = mode == 2 ? out[i] + alpha * (acc - out[i]) : acc;
+    size_t o = (size_t)s * n + i;
+    out[o] = mode == 2 ? out[o] + alpha * (acc - out[o]) : acc;
 }
 
 // Scalar path, one item per image row y of the band y0 .. y0 + rows - 1: for each
@@ -92,24 +96,29 @@ __kernel void scalar_filter(__global const int *first_on, int slots, int z, int 
 }
 
 // Blur along one axis: taps are folded onto the axis (offsets in [0, len)), so it
-// wraps. Rows: stride 1, len w. Columns: stride w, len h. One item per pixel.
+// wraps. One item per output pixel.
+// Rows: images of w-pixel rows, row index `row` over all thresholds' images.
+// Columns: src holds src_rows rows per threshold image, starting `shift` rows above
+// the dst image's first row (dst_rows rows); a frame has h rows, and row y of dst
+// reads src rows (y + shift + offset) mod h (a band and its halo, or the whole frame
+// with shift 0).
 __kernel void blur_axis(__global const float *src, __global float *dst, int w, int h,
-                        int columns, __global const int *offset,
-                        __global const float *weight, int taps)
+                        int columns, int src_rows, int dst_rows, int shift,
+                        __global const int *offset, __global const float *weight, int taps)
 {
     int x = get_global_id(0), row = get_global_id(1);
     if (x >= w) return;
-    size_t base = (size_t)row * w;
     float acc = 0.0f;
     if (columns) {
-        int y = row % h;
-        base -= (size_t)y * w;                 // start of this threshold's image
+        int y = row % dst_rows;
+        size_t base = (size_t)(row / dst_rows) * src_rows * w;   // this threshold's image
         for (int k = 0; k < taps; k++) {
-            int yy = y + offset[k];
-            acc += weight[k] * src[base + (size_t)(yy >= h ? yy - h : yy) * w + x];
+            int yy = (y + shift + offset[k]) % h;
+            acc += weight[k] * src[base + (size_t)yy * w + x];
         }
-        dst[base + (size_t)y * w + x] = acc;
+        dst[(size_t)row * w + x] = acc;
     } else {
+        size_t base = (size_t)row * w;
         for (int k = 0; k < taps; k++) {
             int xx = x + offset[k];
             acc += weight[k] * src[base + (xx >= w ? xx - w : xx)];

@@ -46,14 +46,15 @@ def analysis_device():
         return find_device()
 
 
-# Device memory for the filter state of all thresholds. Scalar masks are processed in
-# bands of rows that fit (the result is the same); vector masks need three whole-frame
-# images per threshold, and larger ones get no temporal error.
+# Device memory for the filter state of all thresholds. Masks are processed in bands
+# of rows that fit (the result is the same); frames too wide for one band (or, with a
+# temporal window, frames of which the window's reach does not fit) get no figure.
 STATE_BUDGET = 512 << 20
-# Work-group size of scalar_filter: its ~5 KB of private arrays per item live on one
-# PoCL thread's stack for the whole group; thousands of items (a tall frame's rows in
-# one group) overflowed it and crashed the process.
-SCALAR_GROUP = 16
+# Work-group size of scalar_filter: its private arrays (~5 KB per item at 256
+# thresholds) live on one PoCL thread's stack for the whole group; thousands of items
+# (a tall frame's rows in one group, as PoCL chose by itself) overflowed it and crashed
+# the process. Groups of at most 16 items and 1 MiB.
+SCALAR_GROUP, GROUP_PRIVATE = 16, 1 << 20
 
 
 class TooLarge(ValueError):
@@ -99,7 +100,7 @@ def temporal_error_curve(values, half_spaces, filter_xy, filter_z):
         moments_b = cl.Buffer(ctx, mf.WRITE_ONLY, moments.nbytes)
         for y0 in range(0, h, band):
             n_rows = min(band, h - y0)
-            group = min(SCALAR_GROUP, n_rows)
+            group = max(1, min(SCALAR_GROUP, n_rows, GROUP_PRIVATE // (20 * t + 4)))
             for z, (normals, offsets) in enumerate(spaces):
                 first_on = np.searchsorted(offsets / normals[:, 0], values[z, ..., 0], side="right")
                 cl.enqueue_copy(queue, ring, first_on.astype(np.int32),
@@ -112,26 +113,41 @@ def temporal_error_curve(values, half_spaces, filter_xy, filter_z):
                 band_moments = moments.reshape(-1)[:t * n_rows * 2].reshape(t, n_rows, 2)
                 sums[z] += band_moments.sum(axis=1)
     else:        # temporal filter of the binarized frames, then the blur, axis by axis
-        n = h * w
-        if 3 * 4 * t * n > STATE_BUDGET:
+        # In bands of rows with a halo of the column taps' reach (whole frames where
+        # they fit): the filter state, the row blur and the band's column blur.
+        reach = int(np.max(np.minimum(col_off, h - col_off)))
+        image = 4 * t * w                              # bytes of one row, all thresholds
+        band = h if 3 * image * h <= STATE_BUDGET else (STATE_BUDGET // image - 4 * reach) // 3
+        if band < 1:
             raise TooLarge(f"{w}x{h} frames of vectors need more than {STATE_BUDGET >> 20} MiB")
-        filtered, rows_done, blurred = (cl.Buffer(ctx, mf.READ_WRITE, 4 * t * n) for _ in range(3))
-        moments = np.empty((t, h, 2))
+        halo = 0 if band >= h else reach
+        ext = min(h, band + 2 * halo)
+        filtered, rows_done = (cl.Buffer(ctx, mf.READ_WRITE, image * ext) for _ in range(2))
+        blurred = cl.Buffer(ctx, mf.READ_WRITE, image * band)
+        moments = np.empty((t, band, 2))
         moments_b = cl.Buffer(ctx, mf.WRITE_ONLY, moments.nbytes)
         all_values = const(values.astype(np.float32))
         all_normals = const(np.stack([n for n, _ in spaces]).astype(np.float32))
         all_offsets = const(np.stack([o for _, o in spaces]).astype(np.float32))
-        pixels = (w, h * t)
-        for z in range(d):
-            k["binarize_filter"](queue, (n, t), None, all_values, np.int32(n), np.int32(c),
-                                 all_normals, all_offsets, np.int32(z), *times[z][:2],
-                                 filtered, alpha, times[z][2])
-            k["blur_axis"](queue, pixels, None, filtered, rows_done, np.int32(w), np.int32(h),
-                           np.int32(0), *rows)
-            k["blur_axis"](queue, pixels, None, rows_done, blurred, np.int32(w), np.int32(h),
-                           np.int32(1), *cols)
-            k["row_moments"](queue, (t, h), None, blurred, np.int32(w), np.int32(h), moments_b)
-            cl.enqueue_copy(queue, moments, moments_b)
-            sums[z] = moments.sum(axis=1)
+        for y0 in range(0, h, band):
+            n_rows = min(band, h - y0)
+            src_rows = min(h, n_rows + 2 * halo)
+            y_first = (y0 - halo) % h
+            geometry = (np.int32(w), np.int32(h), np.int32(1), np.int32(src_rows),
+                        np.int32(n_rows), np.int32(halo))
+            for z in range(d):
+                k["binarize_filter"](queue, (src_rows * w, t), None, all_values,
+                                     np.int32(src_rows * w), np.int32(w), np.int32(h),
+                                     np.int32(y_first), np.int32(c), all_normals, all_offsets,
+                                     np.int32(z), *times[z][:2], filtered, alpha, times[z][2])
+                k["blur_axis"](queue, (w, src_rows * t), None, filtered, rows_done, np.int32(w),
+                               np.int32(h), np.int32(0), np.int32(0), np.int32(0), np.int32(0),
+                               *rows)
+                k["blur_axis"](queue, (w, n_rows * t), None, rows_done, blurred, *geometry, *cols)
+                k["row_moments"](queue, (t, n_rows), None, blurred, np.int32(w), np.int32(n_rows),
+                                 moments_b)
+                cl.enqueue_copy(queue, moments, moments_b)
+                band_moments = moments.reshape(-1)[:t * n_rows * 2].reshape(t, n_rows, 2)
+                sums[z] += band_moments.sum(axis=1)
     mean, square = sums[..., 0] / (h * w), sums[..., 1] / (h * w)
     return np.sqrt(np.mean(np.maximum(square - mean * mean, 0.0), axis=1))

@@ -109,14 +109,20 @@ def test_no_low_frequency_bins_means_no_figure():
     assert not np.isnan(analysis.lf_z(analysis.white_noise((8, 8, 9))))
 
 
-def test_scalar_bands_give_the_same_curve_and_huge_vector_frames_no_figure(monkeypatch):
+def test_bands_give_the_same_curve_and_too_wide_frames_no_figure(monkeypatch):
     from stbn.kernels import temporal_error
     mask = analysis.white_noise((20, 13, 5), seed=2)
-    whole = analysis.fast_temporal_error(mask)
-    monkeypatch.setattr(temporal_error, "STATE_BUDGET", 4 * 256 * 20 * 3)   # 3 rows a band
-    np.testing.assert_allclose(analysis.fast_temporal_error(mask), whole, rtol=1e-6)
     vectors = np.random.default_rng(0).uniform(-1, 1, size=(3, 13, 20, 2))
-    q = analysis.quality(vectors)
+    pairs = [("gauss:1.3435", "ema:0.1"), ("box:3", "box:3"), ("gauss:4", "none"), ("none", "ema:0.5")]
+    whole = [analysis.temporal_error(m, *pair) for m in (mask, vectors) for pair in pairs]
+    row = 4 * 256 * 20                        # one row of every threshold's image
+    for budget in (row * 28, row * 33, row * 38):   # vector bands of 1 to 12 rows + halo
+        monkeypatch.setattr(temporal_error, "STATE_BUDGET", budget)
+        got = [analysis.temporal_error(m, *pair) for m in (mask, vectors) for pair in pairs]
+        for a, b in zip(got, whole):
+            np.testing.assert_allclose(a, b, rtol=1e-12)
+    monkeypatch.setattr(temporal_error, "STATE_BUDGET", row * 2)
+    q = analysis.quality(vectors)             # not even one row with its halo fits
     assert q["fast_error_last"] is None and q["fast_error"] == [] and q["lf_xy"] is not None
 
 
