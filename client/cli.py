@@ -180,9 +180,16 @@ def _cmd_analyze(args):
             mask = decode_vector(saved["spec"], mask)
         record.update(spec=saved.get("spec"), key=saved.get("key"), timings=saved.get("timings"))
     record.update(quality=analysis.quality(mask), shape=list(mask.shape))
-    if args.filter_xy is not None or args.filter_z is not None:   # the user's own filters
-        record["filtered_error"] = analysis.filtered_error(
-            mask, args.filter_xy or FILTER_XY, args.filter_z or FILTER_Z)
+    spec = record.get("spec") or {}
+    pair = (spec.get("filter_xy", "none"), spec.get("filter_z", "none"))   # adapted to these
+    asked = args.filter_xy is not None or args.filter_z is not None      # the user's filters
+    if asked:
+        pair = (args.filter_xy or FILTER_XY, args.filter_z or FILTER_Z)
+    if asked or pair != ("none", "none"):
+        try:
+            record["filtered_error"] = analysis.filtered_error(mask, *pair)
+        except filters.FilterError as e:       # only a hand-edited mask.json gets here
+            raise UsageError(f"{meta}: filter: {e}") from None
     if args.json:
         json.dump(record, sys.stdout, indent=2)
         print()

@@ -113,7 +113,8 @@ __kernel void blur_axis(__global const float *src, __global float *dst, int w, i
         int y = row % dst_rows;
         size_t base = (size_t)(row / dst_rows) * src_rows * w;   // this threshold's image
         for (int k = 0; k < taps; k++) {
-            int yy = (y + shift + offset[k]) % h;
+            int yy = y + shift + offset[k];           // < 2h: y + shift < src_rows <= h
+            yy -= yy >= h ? h : 0;
             acc += weight[k] * src[base + (size_t)yy * w + x];
         }
         dst[(size_t)row * w + x] = acc;

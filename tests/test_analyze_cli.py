@@ -53,3 +53,26 @@ def test_analyze_a_tall_narrow_npy(tmp_path, cli):
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["quality"]["fast_error_last"] == pytest.approx(
         analysis.temporal_error(mask)[-1], rel=1e-12)
+
+
+def test_an_adapted_mask_is_scored_under_its_own_filters(tmp_path, cli):
+    """Without flags, a mask whose mask.json names the filters it was adapted to also
+    gets the curve under those; flags take precedence."""
+    folder = tmp_path / "adapted"
+    folder.mkdir()
+    mask = analysis.white_noise((9, 7, 4), seed=8)
+    np.save(folder / "mask.npy", mask)
+    spec = {"kind": "scalar", "size": [9, 7, 4], "filter_xy": "box:3", "filter_z": "none"}
+    (folder / "mask.json").write_text(json.dumps({"spec": spec, "key": "k", "timings": {}}))
+    f = json.loads(cli("analyze", folder, "--json").stdout)["filtered_error"]
+    assert (f["filter_xy"], f["filter_z"]) == ("box:3", "none")
+    np.testing.assert_allclose(f["error"], analysis.temporal_error(mask, "box:3", "none"), rtol=1e-12)
+    f = json.loads(cli("analyze", folder, "--json", "--filter-z", "box:3").stdout)["filtered_error"]
+    assert (f["filter_xy"], f["filter_z"]) == ("gauss:1.3435", "box:3")
+    f = json.loads(cli("analyze", folder, "--json", "--filter-xy", "none", "--filter-z", "none")
+                   .stdout)["filtered_error"]
+    assert (f["filter_xy"], f["filter_z"]) == ("none", "none")
+    spec["filter_z"] = "ema:7"                  # a hand-edited record: one line, exit 2
+    (folder / "mask.json").write_text(json.dumps({"spec": spec}))
+    r = cli("analyze", folder)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "ALPHA" in r.stderr
