@@ -1,5 +1,8 @@
 """Quality figures against their definitions and known values."""
 import math
+import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -250,3 +253,15 @@ def test_tall_narrow_frames(size):
     assert np.all(np.isfinite(curve)) and len(curve) == size[2]
     vectors = np.random.default_rng(0).uniform(-1, 1, size=(size[2], size[1], size[0], 2))
     assert np.all(np.isfinite(analysis.temporal_error(vectors, "box:3", "none")))
+
+
+def test_curves_do_not_depend_on_the_thread_count():
+    code = ("import json, numpy as np; from stbn import analysis; "
+            "m = analysis.white_noise((21, 17, 6), seed=9); "
+            "v = np.random.default_rng(2).uniform(-1, 1, size=(3, 11, 9, 2)); "
+            "print(json.dumps([list(analysis.temporal_error(m, 'box:3', 'gauss:1')), "
+            "list(analysis.temporal_error(m)), list(analysis.temporal_error(v, 'binomial:3', 'ema:0.2'))]))")
+    runs = [subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                           env={**os.environ, "POCL_MAX_PTHREAD_COUNT": n}).stdout
+            for n in ("1", "2")]
+    assert runs[0] == runs[1] and len(runs[0]) > 100
