@@ -95,52 +95,47 @@ __kernel void scalar_filter(__global const int *first_on, int slots, int z, int 
     }
 }
 
-// Blur along one axis: taps are folded onto the axis (offsets in [0, len)), so it
-// wraps. One item per output pixel.
-// Rows: images of w-pixel rows, row index `row` over all thresholds' images.
-// Columns: src holds src_rows rows per threshold image, starting `shift` rows above
-// the dst image's first row (dst_rows rows); a frame has h rows, and row y of dst
-// reads src rows (y + shift + offset) mod h (a band and its halo, or the whole frame
-// with shift 0).
-__kernel void blur_axis(__global const float *src, __global float *dst, int w, int h,
-                        int columns, int src_rows, int dst_rows, int shift,
+// Row blur: taps folded onto the row (offsets in [0, w)), so it wraps. One item per
+// pixel of images of w-pixel rows (`row` runs over all thresholds' images).
+__kernel void blur_rows(__global const float *src, __global float *dst, int w,
                         __global const int *offset, __global const float *weight, int taps)
 {
     int x = get_global_id(0), row = get_global_id(1);
     if (x >= w) return;
+    size_t base = (size_t)row * w;
     float acc = 0.0f;
-    if (columns) {
-        int y = row % dst_rows;
-        size_t base = (size_t)(row / dst_rows) * src_rows * w;   // this threshold's image
-        for (int k = 0; k < taps; k++) {
-            int yy = y + shift + offset[k];           // < 2h: y + shift < src_rows <= h
-            yy -= yy >= h ? h : 0;
-            acc += weight[k] * src[base + (size_t)yy * w + x];
-        }
-        dst[(size_t)row * w + x] = acc;
-    } else {
-        size_t base = (size_t)row * w;
-        for (int k = 0; k < taps; k++) {
-            int xx = x + offset[k];
-            acc += weight[k] * src[base + (xx >= w ? xx - w : xx)];
-        }
-        dst[base + x] = acc;
+    for (int k = 0; k < taps; k++) {
+        int xx = x + offset[k];
+        acc += weight[k] * src[base + (xx >= w ? xx - w : xx)];
     }
+    dst[base + x] = acc;
 }
 
-// sum(f) and sum(f^2) over image row y for threshold s of threshold-major images
-// (src[s * w * h + q]), into moments[(s * h + y) * 2 + {0, 1}].
-__kernel void row_moments(__global const float *src, int w, int h, __global double *moments)
+// Column blur and moments of band row y for threshold s: sum(f) and sum(f^2) over the
+// row into moments[(s * rows + y) * 2 + {0, 1}]. src holds src_rows rows per threshold
+// image, starting `shift` rows above the band's first row; a frame has h rows, and
+// band row y reads src rows (y + shift + offset) mod h (a band and its halo, or the
+// whole frame with shift 0). Taps are folded onto the column, so they wrap.
+__kernel void column_moments(__global const float *src, int w, int h, int src_rows, int rows,
+                             int shift, __global const int *offset,
+                             __global const float *weight, int taps,
+                             __global double *moments)
 {
     int s = get_global_id(0), y = get_global_id(1);
-    if (s >= THRESHOLDS || y >= h) return;
-    __global const float *row = src + (size_t)s * w * h + (size_t)y * w;
+    if (s >= THRESHOLDS || y >= rows) return;
+    __global const float *image = src + (size_t)s * src_rows * w;
     double m1 = 0.0, m2 = 0.0;
     for (int x = 0; x < w; x++) {
-        double f = row[x];
+        float acc = 0.0f;
+        for (int k = 0; k < taps; k++) {
+            int yy = y + shift + offset[k];          // < 2h: y + shift < src_rows <= h
+            yy -= yy >= h ? h : 0;
+            acc += weight[k] * image[(size_t)yy * w + x];
+        }
+        double f = acc;
         m1 += f;
         m2 += f * f;
     }
-    moments[((size_t)s * h + y) * 2] = m1;
-    moments[((size_t)s * h + y) * 2 + 1] = m2;
+    moments[((size_t)s * rows + y) * 2] = m1;
+    moments[((size_t)s * rows + y) * 2 + 1] = m2;
 }

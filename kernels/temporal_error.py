@@ -114,16 +114,15 @@ def temporal_error_curve(values, half_spaces, filter_xy, filter_z):
                 sums[z] += band_moments.sum(axis=1)
     else:        # temporal filter of the binarized frames, then the blur, axis by axis
         # In bands of rows with a halo of the column taps' reach (whole frames where
-        # they fit): the filter state, the row blur and the band's column blur.
+        # they fit): the filter state and the row blur of the band and its halo.
         reach = int(np.max(np.minimum(col_off, h - col_off)))
         image = 4 * t * w                              # bytes of one row, all thresholds
-        band = h if 3 * image * h <= STATE_BUDGET else (STATE_BUDGET // image - 4 * reach) // 3
+        band = h if 2 * image * h <= STATE_BUDGET else STATE_BUDGET // (2 * image) - 2 * reach
         if band < 1:
             raise TooLarge(f"{w}x{h} frames of vectors need more than {STATE_BUDGET >> 20} MiB")
         halo = 0 if band >= h else reach
         ext = min(h, band + 2 * halo)
         filtered, rows_done = (cl.Buffer(ctx, mf.READ_WRITE, image * ext) for _ in range(2))
-        blurred = cl.Buffer(ctx, mf.READ_WRITE, image * band)
         moments = np.empty((t, band, 2))
         moments_b = cl.Buffer(ctx, mf.WRITE_ONLY, moments.nbytes)
         all_values = const(values.astype(np.float32))
@@ -133,19 +132,16 @@ def temporal_error_curve(values, half_spaces, filter_xy, filter_z):
             n_rows = min(band, h - y0)
             src_rows = min(h, n_rows + 2 * halo)
             y_first = (y0 - halo) % h
-            geometry = (np.int32(w), np.int32(h), np.int32(1), np.int32(src_rows),
-                        np.int32(n_rows), np.int32(halo))
             for z in range(d):
                 k["binarize_filter"](queue, (src_rows * w, t), None, all_values,
                                      np.int32(src_rows * w), np.int32(w), np.int32(h),
                                      np.int32(y_first), np.int32(c), all_normals, all_offsets,
                                      np.int32(z), *times[z][:2], filtered, alpha, times[z][2])
-                k["blur_axis"](queue, (w, src_rows * t), None, filtered, rows_done, np.int32(w),
-                               np.int32(h), np.int32(0), np.int32(0), np.int32(0), np.int32(0),
+                k["blur_rows"](queue, (w, src_rows * t), None, filtered, rows_done, np.int32(w),
                                *rows)
-                k["blur_axis"](queue, (w, n_rows * t), None, rows_done, blurred, *geometry, *cols)
-                k["row_moments"](queue, (t, n_rows), None, blurred, np.int32(w), np.int32(n_rows),
-                                 moments_b)
+                k["column_moments"](queue, (t, n_rows), None, rows_done, np.int32(w), np.int32(h),
+                                    np.int32(src_rows), np.int32(n_rows), np.int32(halo), *cols,
+                                    moments_b)
                 cl.enqueue_copy(queue, moments, moments_b)
                 band_moments = moments.reshape(-1)[:t * n_rows * 2].reshape(t, n_rows, 2)
                 sums[z] += band_moments.sum(axis=1)

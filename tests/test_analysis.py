@@ -114,12 +114,13 @@ def test_no_low_frequency_bins_means_no_figure():
 
 def test_bands_give_the_same_curve_and_too_wide_frames_no_figure(monkeypatch):
     from stbn.kernels import temporal_error
-    mask = analysis.white_noise((20, 13, 5), seed=2)
-    vectors = np.random.default_rng(0).uniform(-1, 1, size=(3, 13, 20, 2))
-    pairs = [("gauss:1.3435", "ema:0.1"), ("box:3", "box:3"), ("gauss:4", "none"), ("none", "ema:0.5")]
+    mask = analysis.white_noise((20, 29, 5), seed=2)
+    vectors = np.random.default_rng(0).uniform(-1, 1, size=(3, 29, 20, 2))
+    # column reach 5, 1, 8 and 0 rows
+    pairs = [("gauss:1.3435", "ema:0.1"), ("box:3", "box:3"), ("gauss:2", "none"), ("none", "ema:0.5")]
     whole = [analysis.temporal_error(m, *pair) for m in (mask, vectors) for pair in pairs]
     row = 4 * 256 * 20                        # one row of every threshold's image
-    for budget in (row * 28, row * 33, row * 38):   # vector bands of 1 to 12 rows + halo
+    for budget in (row * 40, row * 36, row * 34):   # vector bands of 1 to 20 rows + halo
         monkeypatch.setattr(temporal_error, "STATE_BUDGET", budget)
         got = [analysis.temporal_error(m, *pair) for m in (mask, vectors) for pair in pairs]
         for a, b in zip(got, whole):
