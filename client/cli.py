@@ -120,6 +120,8 @@ def print_report(record, out=sys.stdout):
     if filtered:                               # the same under the user's filters
         print(f"  {'filters':<16} {filtered['filter_xy']} + {filtered['filter_z']}", file=out)
         print(f"  {'error_last':<16} {_figure(filtered['error_last'])}", file=out)
+        if filtered.get("no_figure"):
+            print(f"  {'':<16} no figure: {filtered['no_figure']}", file=out)
         _print_curve("error", filtered["error"], out)
     points = (record.get("engine") or {}).get("checkpoints")
     if points:                                 # optimising engines: error against time

@@ -114,16 +114,18 @@ fast_temporal_error = temporal_error     # under the defaults: FAST's published 
 
 def filtered_error(mask, filter_xy=FILTER_XY, filter_z=FILTER_Z):
     """temporal_error as a JSON-ready record that names its filters (canonical texts);
-    error_last / error are None / [] where the frames are too large."""
+    error_last / error are None / [] where the frames or the work are too large, and
+    no_figure says why."""
     from stbn.kernels.temporal_error import TooLarge
     fxy, fz = as_filters(filter_xy, filter_z)
     try:
-        curve = temporal_error(mask, fxy, fz)
-    except TooLarge:
-        curve = np.array([])
-    return {"filter_xy": str(fxy), "filter_z": str(fz),
-            "error_last": float(curve[-1]) if len(curve) else None,
-            "error": [float(x) for x in curve]}
+        curve, why = temporal_error(mask, fxy, fz), None
+    except TooLarge as e:
+        curve, why = np.array([]), str(e)
+    record = {"filter_xy": str(fxy), "filter_z": str(fz),
+              "error_last": float(curve[-1]) if len(curve) else None,
+              "error": [float(x) for x in curve]}
+    return record if why is None else {**record, "no_figure": why}
 
 
 def histogram_deviation(mask, bins=64):

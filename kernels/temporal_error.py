@@ -57,8 +57,15 @@ STATE_BUDGET = 512 << 20
 SCALAR_GROUP, GROUP_PRIVATE = 16, 1 << 20
 
 
+# Tap additions one curve may take (about 10 minutes on 2 cores): every default figure
+# of a spec the service accepts stays below it, a wide filter on a large mask (box:255
+# over 512x512x64: 1e12) gets no figure instead of running for an hour.
+WORK_LIMIT = 5e11
+
+
 class TooLarge(ValueError):
-    """The frames are too large for the temporal error within STATE_BUDGET."""
+    """The frames are too large for the temporal error within STATE_BUDGET, or the
+    filters' footprint on this mask exceeds WORK_LIMIT."""
 
 
 def temporal_error_curve(values, half_spaces, filter_xy, filter_z):
@@ -87,6 +94,12 @@ def temporal_error_curve(values, half_spaces, filter_xy, filter_z):
     sums = np.zeros((d, t, 2))                      # per frame and threshold: sum f, f^2
     nested = c == 1 and all(np.all(n > 0) and np.all(np.diff(o / n[:, 0]) >= 0)
                             for n, o in spaces)
+    frame_taps = sum(len(wz) for wz, _ in taps)
+    work = w * h * (len(row_off) * len(col_off) * frame_taps + d * t if nested else
+                    t * (frame_taps * c + d * (len(row_off) + len(col_off))))
+    if work > WORK_LIMIT:
+        raise TooLarge(f"{filter_xy} + {filter_z} over {w}x{h}x{d} takes about {work:.0e} "
+                       f"operations, more than {WORK_LIMIT:.0e}")
     if nested:   # scalar thresholds: one pass per pixel and band (see temporal_error.cl)
         slots = max(len(wz) for wz, _ in taps)      # frames a window reaches back
         if 4 * slots * h * w > STATE_BUDGET:

@@ -266,3 +266,16 @@ def test_curves_do_not_depend_on_the_thread_count():
                            env={**os.environ, "POCL_MAX_PTHREAD_COUNT": n}).stdout
             for n in ("1", "2")]
     assert runs[0] == runs[1] and len(runs[0]) > 100
+
+
+def test_work_beyond_the_limit_gives_no_figure(monkeypatch):
+    from stbn.kernels import temporal_error
+    mask = analysis.white_noise((16, 16, 8), seed=1)
+    fine = analysis.temporal_error(mask, "box:15", "box:7")
+    # 256 px * (15 * 15 * (1+2+..+7, then 7 each) taps + 8 * 256) = 2,540,288 for this pair
+    monkeypatch.setattr(temporal_error, "WORK_LIMIT", 2_540_288)
+    np.testing.assert_array_equal(analysis.temporal_error(mask, "box:15", "box:7"), fine)
+    monkeypatch.setattr(temporal_error, "WORK_LIMIT", 2_540_287)
+    record = analysis.filtered_error(mask, "box:15", "box:7")
+    assert record["error"] == [] and record["error_last"] is None and "operations" in record["no_figure"]
+    assert "no_figure" not in analysis.filtered_error(mask, "box:3", "box:7")
