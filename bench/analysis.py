@@ -2,7 +2,7 @@
 
 Each row is a fresh process that loads a mask and computes analysis.temporal_error
 once after a warm-up on a tiny mask (so the kernel build is not counted), with its own
-peak RSS. Masks: our scalar STBN (`stbn generate scalar`), white noise, and white unit
+peak RSS and CPU time (all PoCL threads: steadier than wall time on a shared machine). Masks: our scalar STBN (`stbn generate scalar`), white noise, and white unit
 vectors (the vector path). Usage: python bench/analysis.py [--quick]
 """
 import json
@@ -27,9 +27,10 @@ def one(path, filter_xy, filter_z):
     from stbn import analysis
     mask = np.load(path)
     analysis.temporal_error(mask[:2, :4, :4], filter_xy, filter_z)        # build kernels
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     curve = analysis.temporal_error(mask, filter_xy, filter_z)
-    print(json.dumps({"seconds": time.perf_counter() - start, "last": float(curve[-1])}))
+    print(json.dumps({"seconds": time.perf_counter() - start, "cpu": time.process_time() - cpu,
+                      "last": float(curve[-1])}))
 
 
 def run(path, filter_xy, filter_z):
@@ -60,10 +61,10 @@ def main():
         for name, pairs in (("scalar STBN", PAIRS), ("white", PAIRS), ("white unit vec3", VECTOR_PAIRS)):
             for filter_xy, filter_z in pairs:
                 result, rss = run(masks[name], filter_xy, filter_z)
-                rows.append([f"{text} {name}", filter_xy, filter_z, f"{result['seconds']:.2f}",
+                rows.append([f"{text} {name}", filter_xy, filter_z, f"{result['seconds']:.2f}", f"{result['cpu']:.2f}",
                              f"{rss:.0f}", f"{result['last']:.3e}"])
                 print(" | ".join(rows[-1]), flush=True)
-    body = table(["mask", "filter_xy", "filter_z", "analysis s", "peak RSS MiB",
+    body = table(["mask", "filter_xy", "filter_z", "analysis s", "CPU s (all threads)", "peak RSS MiB",
                   "error @ last frame"], rows)
     write_section("analysis", "Temporal error under filter pairs (`analysis.temporal_error`)", body)
 

@@ -102,7 +102,8 @@ def temporal_error(mask, filter_xy=FILTER_XY, filter_z=FILTER_Z,
     (wrapped around the frame) and the causal temporal filter over frames
     (stbn.filters; windows renormalised over the frames that exist at the start, see
     kernels/temporal_error.time_weights). Computed by kernels/temporal_error.cl;
-    TooLarge where the frames do not fit its memory budget."""
+    TooLarge where the frames do not fit its memory budget or the filters' footprint
+    would take more than its WORK_LIMIT."""
     from stbn.kernels.temporal_error import temporal_error_curve
     fxy, fz = as_filters(filter_xy, filter_z)
     v = _as_components(mask)
