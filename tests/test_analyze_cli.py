@@ -76,3 +76,20 @@ def test_an_adapted_mask_is_scored_under_its_own_filters(tmp_path, cli):
     (folder / "mask.json").write_text(json.dumps({"spec": spec}))
     r = cli("analyze", folder)
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "ALPHA" in r.stderr
+
+
+def test_a_vector_mask_is_analysed_once_and_under_the_flags(tmp_path, capsys, monkeypatch):
+    """Vector outputs are decoded first and their figures computed once (they used to
+    be computed twice: on the raw pixels, then again on the decoded vectors)."""
+    from stbn.client.cli import main
+    from stbn.generate import generate
+    out = tmp_path / "v"
+    generate({"kind": "unitvec", "dim": 3, "size": [8, 6, 3], "iterations": 10, "format": "png16"}, out)
+    calls = []
+    real = analysis.quality
+    monkeypatch.setattr(analysis, "quality", lambda m: calls.append(m.shape) or real(m))
+    assert main(["analyze", str(out), "--json", "--filter-xy", "binomial:3", "--filter-z", "box:3"]) == 0
+    shown = json.loads(capsys.readouterr().out)
+    assert calls == [(3, 6, 8, 3)] and shown["shape"] == [3, 6, 8, 3]
+    f = shown["filtered_error"]
+    assert (f["filter_xy"], f["filter_z"]) == ("binomial:3", "box:3") and len(f["error"]) == 3
