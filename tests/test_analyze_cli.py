@@ -93,3 +93,13 @@ def test_a_vector_mask_is_analysed_once_and_under_the_flags(tmp_path, capsys, mo
     assert calls == [(3, 6, 8, 3)] and shown["shape"] == [3, 6, 8, 3]
     f = shown["filtered_error"]
     assert (f["filter_xy"], f["filter_z"]) == ("binomial:3", "box:3") and len(f["error"]) == 3
+
+
+@pytest.mark.parametrize("spec", [{"kind": "scalar", "size": [2, 4096, 1]},
+                                  {"kind": "vector", "dim": 1, "size": [1, 4096, 1], "iterations": 5},
+                                  {"kind": "unitvec", "dim": 1, "size": [1, 3000, 1], "iterations": 5}])
+def test_tall_narrow_masks_generate_with_their_figures(tmp_path, spec):
+    """These crashed in the temporal error step (exit 139) after generation."""
+    from stbn.generate import generate
+    record = generate({**spec, "format": "npy"}, tmp_path / "m")
+    assert record["quality"]["fast_error_last"] is not None
