@@ -37,6 +37,7 @@ def scalar_engine(spec, device=None, progress=None):
         values = slice_ranks(ranks) / float(ranks.shape[1] * ranks.shape[2])
     else:
         values = ranks / float(ranks.size)
+    values = masks.below_one(values, spec["format"])    # exr-half would round to 1.0
     return {"channels": values[..., None], "values": values, "encoding": ENCODING, **facts}
 
 
@@ -125,10 +126,13 @@ def vector_engine(spec, device=None, progress=None, report=False):
                              spec["seed"], spec["iterations"], budget, device,
                              progress, figures if report else None)
     values = samples(ids)
+    if not draw.signed:         # [0, 1) also after float32 / half rounding
+        values = masks.below_one(values, spec["format"])
     pdf = np.take_along_axis(draw.pdf, ids.reshape(d, h * w).astype(np.int64), axis=1)
     facts["timings"]["draw"] = t_draw
     facts["timings"]["start"] = t_start
-    facts["identity"] = "spec (iterations, not time_budget, fixes the bytes)"
+    facts["identity"] = ("the spec fixes the bytes, unless time_budget > 0: then they "
+                         "depend on the machine's speed (steps records the steps done)")
     return {"channels": vector_channels(values, pdf.reshape(d, h, w), draw, spec["format"]),
             "values": values, "encoding": VECTOR_ENCODING, **facts}
 

@@ -1,8 +1,11 @@
 """Mask files: encoding, atomic writing and reading (OpenImageIO and npy).
 
 Integer formats store floor(value * 2^bits) (clipped to 2^bits - 1), so a value of
-rank / count maps every 2^bits-th rank to the next level and each level of a frame holds
-the same number of pixels. Float formats store the values as they are.
+rank / count gives each level of a frame floor or ceil of count / 2^bits pixels (exactly
+count / 2^bits when 2^bits divides the count, e.g. 64x64 in png8; 24x20 in png8 has
+levels of 1 and 2 pixels). Float formats store the values as they are, except that
+values in [0, 1) are kept below 1 in the file's precision (below_one) and exr-half
+clamps to its largest finite value (HALF_MAX).
 """
 import json
 import os
@@ -19,6 +22,16 @@ EXTENSIONS = {"png8": "png", "png16": "png", "exr-half": "exr", "exr-float": "ex
 PIXEL_TYPES = {"png8": "uint8", "png16": "uint16", "tiff16": "uint16",
                "exr-half": "half", "exr-float": "float"}
 BITS = {"uint8": 8, "uint16": 16}
+HALF_MAX = 65504.0          # largest finite half: larger values would be stored as +inf
+# The largest value below 1 that each float format holds: a value in [0, 1) must not
+# round up to 1.0 (float32 rounds 1 - 2^-25, half rounds 1 - 2^-12 up to 1).
+BELOW_ONE = {"exr-half": 1.0 - 2.0 ** -11, "exr-float": 1.0 - 2.0 ** -24, "npy": 1.0 - 2.0 ** -24}
+
+
+def below_one(values, fmt):
+    """Values in [0, 1) as the file will store them: still below 1 after rounding."""
+    top = BELOW_ONE.get(fmt)
+    return values if top is None else np.minimum(values, top)
 
 
 def quantize(values, bits):
@@ -33,7 +46,9 @@ def _pixels(frame, fmt):
     ptype = PIXEL_TYPES[fmt]
     if ptype in BITS:
         return quantize(frame, BITS[ptype])
-    return np.asarray(frame, dtype=np.float16 if ptype == "half" else np.float32)
+    if ptype == "half":         # e.g. an envmap pdf above 65504: the largest half, not inf
+        return np.clip(frame, -HALF_MAX, HALF_MAX).astype(np.float16)
+    return np.asarray(frame, dtype=np.float32)
 
 
 def frame_names(depth, fmt):
