@@ -7,6 +7,7 @@ import argparse
 import json
 import pathlib
 import sys
+import time
 
 from stbn import spec as specs
 
@@ -60,14 +61,26 @@ def spec_from_args(kind, args):
     return raw
 
 
+PROGRESS_SECONDS = 5.0      # between progress lines when stderr is not a terminal
+
+
 class ProgressBar:
-    """One tqdm bar on stderr per phase."""
+    """One tqdm bar on stderr per phase; where stderr is not a terminal (a log, a CI
+    job), a plain line every PROGRESS_SECONDS instead."""
 
     def __init__(self, enabled=True):
         self.enabled, self.bar, self.phase = enabled, None, None
+        self.last_line = time.monotonic()
 
     def __call__(self, phase, done, total):
         if not self.enabled:
+            return
+        if not sys.stderr.isatty():
+            now = time.monotonic()
+            if now - self.last_line >= PROGRESS_SECONDS:
+                self.last_line = now
+                share = f" ({100 * done / total:.0f}%)" if total else ""
+                print(f"stbn: {phase} {done}/{total}{share}", file=sys.stderr, flush=True)
             return
         from tqdm import tqdm
         if phase != self.phase:
@@ -136,8 +149,9 @@ def _cmd_generate(args):
         record = generate(spec, args.output, device=args.device, progress=bar, report=args.report)
     finally:
         bar.close()
+    t = record["timings"]
     print(f"wrote {len(record['files'])} file(s) to {args.output} "
-          f"in {record['timings']['engine_wall'] + record['timings']['writing']:.2f} s", file=sys.stderr)
+          f"in {t['engine_wall'] + t['analysis'] + t['writing']:.2f} s", file=sys.stderr)
     if args.report:
         print_report(record)
     return 0
@@ -152,15 +166,15 @@ def _cmd_analyze(args):
         mask = masks.load_mask(path)
     except OSError as e:
         raise UsageError(f"path: {e}") from None
-    record = {"quality": analysis.quality(mask), "shape": list(mask.shape)}
+    record = {}
     meta = path / "mask.json" if path.is_dir() else path.parent / "mask.json"
     if meta.exists():                         # our own mask: show its run time too
         saved = json.loads(meta.read_text())
         if (saved.get("spec") or {}).get("kind", "scalar") != "scalar":
             from stbn.generate import decode_vector
             mask = decode_vector(saved["spec"], mask)
-            record["quality"], record["shape"] = analysis.quality(mask), list(mask.shape)
         record.update(spec=saved.get("spec"), key=saved.get("key"), timings=saved.get("timings"))
+    record.update(quality=analysis.quality(mask), shape=list(mask.shape))
     if args.json:
         json.dump(record, sys.stdout, indent=2)
         print()

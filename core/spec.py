@@ -14,6 +14,25 @@ from stbn import ENGINE_VERSION
 
 MAX_AXIS = 1 << 14
 MAX_VOXELS = 1 << 25
+# Energy sigmas outside this range give masks worse than white noise, so they are
+# refused (lf_xy, white noise about 0.048; lf_z at D = 64 about 0.22). Below 0.5 the
+# Gaussian stops reaching the diagonal neighbours (below 0.38 truncated), energies tie and
+# the lowest-index tie-break lays an ordered ramp: 64x64 lf_xy 0.62 at sigma 0.05-0.25,
+# 0.080 at 0.3, 0.0074 at 0.5. Above 6 the kernel is wider than the blue-noise band that
+# lf_xy measures: 64x64 lf_xy 0.011 at 6, 0.098 at 8, 0.86-0.99 at 20-64 (9x9: 0.64 at
+# 7). Along Z (16x16x64): lf_z 0.038 at 0.5, 0.088 at 6, 0.21-0.23 at 0.05 and 64.
+SIGMA_RANGE = (0.5, 6.0)
+# The swap energy exp(-d^2 / sigma_i^2) is the Gaussian of sigma sigma_i / sqrt 2, and
+# the curve start runs the scalar engine with it: the same range, times sqrt 2.
+SIGMA_I_RANGE = (0.75, 8.4)
+# Float formats hold rank / count exactly only up to 2^24 levels (float32 mantissa);
+# larger frames (or volumes, ranks=volume) would not be permutations there.
+MAX_FLOAT_LEVELS = 1 << 24
+# Work bound: the estimated run time on the 2-core CI machine (rates measured there:
+# 512x512x128 scalar in 173 s; 32x32x16 vec2, 1216 swap steps in 0.93 s).
+MAX_SECONDS = 1200
+SCALAR_RATE = 4e7     # (taps + 64 tree reads) per voxel per second, void and cluster
+SWAP_RATE = 2e8       # tap visits per second of the swap steps
 FORMATS = ("png8", "png16", "exr-half", "exr-float", "tiff16", "npy")
 STACK_FORMATS = ("exr-half", "exr-float", "tiff16")
 LAYOUTS = ("slices", "stack")
@@ -24,7 +43,7 @@ class SpecError(ValueError):
 
     def __init__(self, field, message):
         super().__init__(f"{field}: {message}")
-        self.field = field
+        self.field, self.message = field, message
 
 
 def _number(field, value, lo, hi, lo_open=True):
@@ -96,20 +115,39 @@ COMMON = [
 ]
 
 SCALAR = [
-    Field("sigma_xy", 1.9, lambda v: _number("sigma_xy", v, 0, 64), "spatial energy sigma (px)", "S"),
-    Field("sigma_z", 1.9, lambda v: _number("sigma_z", v, 0, 64), "temporal energy sigma (frames)",
-          "S"),
+    Field("sigma_xy", 1.9, lambda v: _number("sigma_xy", v, *SIGMA_RANGE, lo_open=False),
+          "spatial energy sigma (px)", "S"),
+    Field("sigma_z", 1.9, lambda v: _number("sigma_z", v, *SIGMA_RANGE, lo_open=False),
+          "temporal energy sigma (frames)", "S"),
     Field("density", 0.1, lambda v: _number("density", v, 0, 0.5), "initial pattern density", "D"),
     Field("ranks", "slice", lambda v: _choice("ranks", v, ("slice", "volume")),
           "slice: every frame an exact permutation; volume: global ranks", "{slice,volume}"),
 ]
 
-def _scalar_check(spec):
+def _scalar_seconds(size, sigma, field):
+    """Estimated seconds of one void-and-cluster run (every voxel splats its taps)."""
     from stbn.kernels.taps import energy_taps   # cheap: NumPy only
     try:
-        energy_taps(spec["size"], spec["sigma_xy"], spec["sigma_z"])
+        taps = energy_taps(size, *sigma)
     except ValueError as e:
-        raise SpecError("sigma_xy", f"too large for this size: {e}") from None
+        raise SpecError(field, f"too large for this size: {e}") from None
+    return size[0] * size[1] * size[2] * (taps.count + 64) / SCALAR_RATE
+
+
+def _refuse_long(field, seconds, advice):
+    if seconds > MAX_SECONDS:
+        raise SpecError(field, f"this spec would take about {seconds / 60:.0f} min here (at most "
+                               f"{MAX_SECONDS // 60} min): {advice}")
+
+
+def _scalar_check(spec):
+    w, h, d = spec["size"]
+    levels = w * h * (d if spec["ranks"] == "volume" else 1)
+    if spec["format"] in ("npy", "exr-float") and levels > MAX_FLOAT_LEVELS:
+        raise SpecError("size", f"{levels} ranks do not fit float32 exactly in {spec['format']} "
+                                f"(at most {MAX_FLOAT_LEVELS}); use png16 or tiff16, or fewer pixels")
+    seconds = _scalar_seconds(spec["size"], (spec["sigma_xy"], spec["sigma_z"]), "sigma_xy")
+    _refuse_long("size", seconds, "use a smaller size or sigma")
 
 
 def _exponent(value):
@@ -123,7 +161,7 @@ def _image(value):
 
 # Vector kinds (swap optimiser): the energy and the optimisation schedule.
 SWAP = [
-    Field("sigma_i", 1.9, lambda v: _number("sigma_i", v, 0, 64),
+    Field("sigma_i", 1.9, lambda v: _number("sigma_i", v, *SIGMA_I_RANGE, lo_open=False),
           "position sigma of the energy (px)", "S"),
     Field("sigma_s", 1.0, lambda v: _number("sigma_s", v, 0, 64), "value sigma of the energy", "S"),
     Field("exponent", "auto", _exponent, "value distance exponent, auto = components / 3",
@@ -155,11 +193,24 @@ ENVMAP = [Field("image", None, _image, "lat-long EXR/HDR environment map to impo
 
 
 def _swap_check(spec):
-    from stbn.kernels.swap_optimizer_reference import position_taps   # NumPy only
+    """Estimate the run: the curve start's scalar masks, then the swap steps (with a time
+    budget, at most the budget plus one window of steps before the host checks it)."""
+    from stbn.curves import parameters
+    from stbn.kernels.swap_optimizer_reference import CHECK_EVERY, position_taps, step_visits
     try:
-        position_taps(spec["size"], spec["sigma_i"])
+        taps = len(position_taps(spec["size"], spec["sigma_i"])[3])
     except ValueError as e:
         raise SpecError("sigma_i", f"too large for this size: {e}") from None
+    seconds = 0.0
+    if spec["start"] == "curve":
+        sigma = spec["sigma_i"] / 2 ** 0.5
+        seconds = parameters(spec) * _scalar_seconds(spec["size"], (sigma, sigma), "sigma_i")
+    step = step_visits(spec["size"], taps) / SWAP_RATE
+    swaps = step * spec["iterations"]
+    if spec["time_budget"]:
+        swaps = min(swaps, spec["time_budget"] + step * CHECK_EVERY)
+    _refuse_long("iterations", seconds + swaps, "lower iterations, sigma_i or the size, "
+                 "or set time_budget")
 
 
 def _envmap_check(spec):
@@ -197,25 +248,28 @@ def normalize(raw):
         raise SpecError("kind", f"must be one of {', '.join(KINDS)}, got {kind!r}")
     fields = fields_of(kind)
     names = {f.name for f in fields}
+    typed = {}               # field -> the alias the user wrote for it
     for alias, targets in ALIASES.items():
         if alias in raw and all(t in names for t in targets):
             value = raw.pop(alias)
-            try:
-                next(f for f in fields if f.name == targets[0]).check(value)
-            except SpecError as e:   # report it under the name the user wrote
-                raise SpecError(alias, str(e).split(": ", 1)[1]) from None
             for t in targets:
-                raw.setdefault(t, value)
+                if t not in raw:
+                    raw[t], typed[t] = value, alias
     unknown = sorted(set(raw) - names)
     if unknown:
         raise SpecError(unknown[0], f"unknown field for kind {kind} (allowed: {', '.join(sorted(names))})")
     spec = {"kind": kind}
-    for f in fields:
-        spec[f.name] = f.check(raw[f.name] if f.name in raw and raw[f.name] is not None else f.default)
-    if spec["layout"] == "stack" and spec["format"] not in STACK_FORMATS:
-        raise SpecError("layout", f"stack needs format {', '.join(STACK_FORMATS)}, got {spec['format']}")
-    if kind in CHECKS:
-        CHECKS[kind](spec)
+    try:
+        for f in fields:
+            spec[f.name] = f.check(raw[f.name] if f.name in raw and raw[f.name] is not None else f.default)
+        if spec["layout"] == "stack" and spec["format"] not in STACK_FORMATS:
+            raise SpecError("layout", f"stack needs format {', '.join(STACK_FORMATS)}, got {spec['format']}")
+        if kind in CHECKS:
+            CHECKS[kind](spec)
+    except SpecError as e:   # report it under the name the user wrote
+        if e.field in typed:
+            raise SpecError(typed[e.field], e.message) from None
+        raise
     return dict(sorted(spec.items()))
 
 

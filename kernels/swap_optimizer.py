@@ -12,9 +12,8 @@ import pyopencl as cl
 
 from stbn.kernels.device import context_for, describe, find_device, kernels
 from stbn.kernels.swap_optimizer_reference import (
-    NONE, PARTNER_RADIUS, PARTNERS, exact_sum, step_key)
+    CHECK_EVERY, NONE, PARTNER_RADIUS, PARTNERS, exact_sum, step_key)
 
-CHECK_EVERY = 32          # steps between reads of the swap counter
 STOP_SHARE = 1e-4         # stop when a window accepts at most this share of voxels
 
 

@@ -32,6 +32,7 @@ PROPOSER_SHARE = 1.0 / 64    # M = ceil(share * voxels) proposers per step
 STREAM_STEP = 3 << 40        # rng stream of step i: STREAM_STEP + i
 NONE = 0xFFFFFFFF            # "no claim" / "not improving"
 INDEX_BITS = 25              # candidate index bits of a key (M <= 2^25)
+CHECK_EVERY = 32             # steps between the host's reads of the swap counter
 
 
 def position_taps(size, sigma_i, temporal_weight=1.0):
@@ -48,6 +49,13 @@ def position_taps(size, sigma_i, temporal_weight=1.0):
         w = w * ((2**31 - 1) / top) if top > 2**31 - 1 else w
         weight = np.rint(w).astype(np.int64)
     return t.dx[keep], t.dy[keep], t.dz[keep], weight.astype(t.weight.dtype)
+
+
+def step_visits(size, taps):
+    """Tap visits of one step: each of the M proposers walks the taps around itself and
+    its K partners twice (old and new value), and accepting walks both footprints."""
+    n = size[0] * size[1] * size[2]
+    return (2 * PARTNERS + 2) * max(1, math.ceil(PROPOSER_SHARE * n)) * taps
 
 
 TABLE_BITS = 16             # L2 table: squared distance >> shift, below 2^16 entries

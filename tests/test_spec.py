@@ -44,7 +44,8 @@ def test_key_changes_with_any_field():
     ({"kind": "nope"}, "kind"),
     ({"kind": {}}, "kind"),
     ({"colour": 1}, "colour"),
-    ({"size": [4096, 4096, 1], "sigma": 64}, "sigma_xy"),   # kernel too large
+    ({"size": [4096, 4096, 1], "sigma": 64}, "sigma"),      # named as typed
+    ({"size": [4096, 4096, 1], "sigma_xy": 64}, "sigma_xy"),
 ])
 def test_bad_fields_are_named(raw, field):
     with pytest.raises(SpecError) as err:
