@@ -63,7 +63,7 @@ def main():
             "White rows: the stratified per-frame draw in a random arrangement (start random, "
             "0 steps); curve start rows: the curve-inversion start alone (0 steps). "
             "Defaults otherwise (temporal_weight 2). "
-            "Targets (REFERENCE.md, NVIDIA SDK VectorApp): vec2 signed 1.32e-2 / 0.0043 / 0.021 "
+            "Targets (NVIDIA SDK VectorApp, measured on the CI machine): vec2 signed 1.32e-2 / 0.0043 / 0.021 "
             "after 8.7 s; unitvec3 1.92e-2 / 0.0039 / 0.019 after 4.8 s. The 32x32x16 cases use "
             "--time-budget 1, which covers the start (scalar masks + sorting) and the swaps; "
             "the step count reached is in the steps column. "

@@ -1,11 +1,12 @@
 """Quality figures of a mask: spectra, temporal error and per-frame histograms.
 
-Definitions follow shared/REFERENCE.md so that our figures compare with the published
-ones. Masks are float arrays of shape (D, H, W) (scalar) or (D, H, W, C) (vector).
+The definitions are those of the STBN and FAST papers (the README gives them), so that
+our figures compare with the published ones. Masks are float arrays of shape (D, H, W)
+(scalar) or (D, H, W, C) (vector).
 """
 import numpy as np
 
-from stbn.rng import uniform
+from stbn.rng import STREAMS, uniform
 
 LOW = 0.125            # cycles per pixel / per frame: "low frequency" below this
 FAST_SIGMA = 1.3435    # spatial Gaussian of the FAST paper's temporal error script
@@ -60,12 +61,12 @@ def _half_spaces(v, thresholds, seed):
     the origin for unit vectors (dot(v, n) < 0), else dot(v - centre, n) < r (2u - 1)
     with the centre and radius r of the sphere around the values' bounding box (the
     same offset range for every direction, as in the FAST paper's script: this gives
-    its white-noise figures, REFERENCE.md).
+    its white-noise figures).
     """
-    d, h, w, c = v.shape
+    c = v.shape[-1]
     if c == 1:
         normals = np.ones((thresholds, 1))
-        return lambda z: (normals, (np.arange(thresholds) + uniform(seed, z, thresholds)) / thresholds)
+        return lambda z: (normals, (np.arange(thresholds) + uniform(seed, STREAMS["thresholds"] + z, thresholds)) / thresholds)
     unit = np.allclose(np.linalg.norm(v, axis=-1), 1.0, atol=1e-3)
     lo, hi = v.reshape(-1, c).min(axis=0), v.reshape(-1, c).max(axis=0)
     centre, radius = (lo + hi) / 2, np.linalg.norm(hi - lo) / 2
@@ -74,12 +75,12 @@ def _half_spaces(v, thresholds, seed):
         n = _random_directions(seed, z, thresholds, c)
         if unit:
             return n, np.zeros(thresholds)
-        return n, n @ centre + radius * (2 * uniform(seed, z, thresholds) - 1)
+        return n, n @ centre + radius * (2 * uniform(seed, STREAMS["thresholds"] + z, thresholds) - 1)
     return half_spaces
 
 
 def _random_directions(seed, stream, n, c):
-    g = uniform(seed, 1000 + stream, n * c * 2).reshape(n, c, 2)
+    g = uniform(seed, STREAMS["directions"] + stream, n * c * 2).reshape(n, c, 2)
     normal = np.sqrt(-2 * np.log(1 - g[..., 0])) * np.cos(2 * np.pi * g[..., 1])
     return normal / np.linalg.norm(normal, axis=1, keepdims=True)
 
@@ -97,7 +98,7 @@ def histogram_deviation(mask, bins=64):
     v = np.asarray(mask, dtype=np.float64)
     if v.ndim != 3:
         return float("nan")
-    d, h, w = v.shape
+    h, w = v.shape[1:]
     counts = np.stack([np.bincount(np.clip((f * bins).astype(int), 0, bins - 1).ravel(),
                                    minlength=bins) for f in v])
     expected = h * w / bins
@@ -125,4 +126,4 @@ def quality(mask):
 def white_noise(size, seed=0):
     """Unoptimised reference: i.i.d. uniform values of the same shape."""
     w, h, d = size
-    return uniform(seed, 77, w * h * d).reshape(d, h, w)
+    return uniform(seed, STREAMS["white_noise"], w * h * d).reshape(d, h, w)

@@ -17,12 +17,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stbn.rng import random_bits, uniform
+from stbn.rng import STREAMS, random_bits, uniform
 from stbn.spec import SpecError
 
 LUMINANCE = (0.3, 0.59, 0.11)
-STREAM_SHIFT = 1 << 40      # rng streams: per-frame lattice shifts / jitter
-STREAM_ORDER = 2 << 40      # per-frame start order of the samples
 
 
 @dataclass(frozen=True)
@@ -48,7 +46,7 @@ def _kronecker_alphas(k):
 
 def stratified(seed, frame, n, k):
     """(n, k) well-spread points in [0, 1)^k for one frame."""
-    u = uniform(seed, STREAM_SHIFT + frame, n + k)
+    u = uniform(seed, STREAMS["frame_shift"] + frame, n + k)
     if k == 1:
         return ((np.arange(n) + u[:n]) / n)[:, None]
     i = np.arange(n, dtype=np.float64)[:, None]
@@ -57,7 +55,7 @@ def stratified(seed, frame, n, k):
 
 def start_order(seed, frame, n):
     """A random permutation of range(n): which sample each pixel starts with."""
-    return np.argsort(random_bits(seed, STREAM_ORDER + frame, n))
+    return np.argsort(random_bits(seed, STREAMS["start_order"] + frame, n))
 
 
 def _sphere(t_z, t_phi, z_lo):
@@ -137,7 +135,7 @@ class EnvMap:
 
     def sample(self, t):
         """Directions (n, 3) and their densities for points t in [0, 1)^2."""
-        hm, wm = self.lum.shape
+        wm = self.lum.shape[1]
         row, f_row = _invert(self.rows, t[:, 0])
         col = np.empty_like(row)
         f_col = np.empty_like(t[:, 1])
@@ -222,7 +220,8 @@ def image_digest(path):
 
 
 def white(spec):
-    """Unoptimised values (D, H, W, C): the stratified draw in its random start order."""
+    """The random start: values (D, H, W, C), the stratified draw in its random start
+    order; the Draw itself; and the order (D, H*W), the sample each pixel starts with."""
     w, h, d = spec["size"]
     samples = draw(spec)
     order = np.stack([start_order(spec["seed"], z, w * h) for z in range(d)])

@@ -76,18 +76,15 @@ def decode_vector(spec, mask):
     return v * 2.0 - 1.0 if signed and spec["format"] in ("png8", "png16", "tiff16") else v
 
 
-MASK_SEEDS = 4 << 40           # rng stream of the start's extra scalar-mask seeds
-
-
 def _curve_start(spec, draw, device, progress):
     """Start ids (D, H*W) from k independent scalar STBN masks (curves.curve_start).
     Their sigmas are the vector energy's (sigma_i is exp(-d^2 / sigma_i^2), the scalar
     engine's exp(-d^2 / 2 sigma^2)); both engines are deterministic, so is the start."""
     from stbn.curves import curve_start, parameters
     from stbn.kernels.void_and_cluster import void_and_cluster_ranks
-    from stbn.rng import random_bits
+    from stbn.rng import STREAMS, random_bits
     k = parameters(spec)
-    seeds = [spec["seed"]] + [int(b >> 1) for b in random_bits(spec["seed"], MASK_SEEDS, k - 1)]
+    seeds = [spec["seed"]] + [int(b >> 1) for b in random_bits(spec["seed"], STREAMS["mask_seeds"], k - 1)]
     sigma = spec["sigma_i"] / 2 ** 0.5
     masks = [slice_ranks(void_and_cluster_ranks(spec["size"], sigma, sigma, 0.1, s,
                                                 device=device, progress=progress)[0])

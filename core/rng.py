@@ -7,6 +7,26 @@ versions.
 import numpy as np
 
 _M64 = np.uint64(0xFFFFFFFFFFFFFFFF)
+COUNTER_STEP = 0xD1B54A32D192ED03     # counter i is hashed as i * COUNTER_STEP + key
+MAX_COUNT = 1 << 24                   # frames, steps: more than any spec allows (1e7 steps)
+
+# Every random choice draws from its own streams: name -> (first stream, streams).
+# Mask streams take the mask's seed; analysis streams take analysis.ANALYSIS_SEED. No
+# two ranges of one family overlap (tests/test_house.py checks it).
+MASK_STREAMS = {
+    "pattern": (0, 1),                     # void and cluster: the start pattern
+    "white_noise": (77, 1),                # analysis.white_noise, the unoptimised reference
+    "frame_shift": (1 << 40, MAX_COUNT),   # + frame: lattice shift / jitter of a vector draw
+    "start_order": (2 << 40, MAX_COUNT),   # + frame: which drawn sample a pixel starts with
+    "swap_step": (3 << 40, MAX_COUNT),     # + step: proposers and partners of a swap step
+    "mask_seeds": (4 << 40, 1),            # seeds of the curve start's extra scalar masks
+}
+ANALYSIS_STREAMS = {
+    "thresholds": (0, MAX_COUNT),          # + frame: threshold offsets of the temporal error
+    "directions": (1 << 40, MAX_COUNT),    # + frame: normals of the vector half-spaces
+}
+STREAMS = {name: first for table in (MASK_STREAMS, ANALYSIS_STREAMS)
+           for name, (first, _) in table.items()}
 
 
 def splitmix64(x):
@@ -19,11 +39,16 @@ def splitmix64(x):
     return z ^ (z >> np.uint64(31))
 
 
+def stream_key(seed, stream):
+    """The hashed key of (seed, stream), as a Python int (kernels take it as an argument)."""
+    return int(splitmix64(np.uint64((int(seed) * 0x100000001B3 + int(stream)) & 0xFFFFFFFFFFFFFFFF)))
+
+
 def random_bits(seed, stream, n):
     """n uint64 values for (seed, stream): counter i hashed with a hashed key."""
-    key = splitmix64(np.uint64((int(seed) * 0x100000001B3 + int(stream)) & 0xFFFFFFFFFFFFFFFF))
+    key = np.uint64(stream_key(seed, stream))
     with np.errstate(over="ignore"):
-        return splitmix64(np.arange(n, dtype=np.uint64) * np.uint64(0xD1B54A32D192ED03) + key)
+        return splitmix64(np.arange(n, dtype=np.uint64) * np.uint64(COUNTER_STEP) + key)
 
 
 def uniform(seed, stream, n):

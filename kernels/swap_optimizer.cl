@@ -10,13 +10,13 @@
 //   accept:  a candidate whose footprint holds no smaller claim swaps its two pixels;
 //            accepted swaps are pairwise independent, so they may run in any order.
 //
-// Compile-time: C (components), K (partners), R (partner radius), L1 (1: L1 distance),
-// SHIFT (of squared L2 distances).
+// Compile-time, all from the host (swap_optimizer.py): C (components), K (partners),
+// R (partner radius), L1 (1: L1 distance), SHIFT (of squared L2 distances), NONE (no
+// claim), INDEX_BITS (candidate bits of a key), GOLDEN (the counter step of stbn.rng).
 // `geom`: [0..2] W, H, D, [3] tap count, then dx[T], dy[T], dz[T], weight[T].
-
-#define NONE 0xFFFFFFFFU
-#define INDEX_BITS 25
-#define GOLDEN 0xD1B54A32D192ED03UL
+#if !defined(C) || !defined(NONE) || !defined(INDEX_BITS) || !defined(GOLDEN)
+#error "swap_optimizer.cl is built by swap_optimizer.py, which defines its constants"
+#endif
 
 #define G_W (geom[0])
 #define G_H (geom[1])
@@ -168,7 +168,7 @@ __kernel void claim(__global const int *cand_p, __global const int *cand_q,
     atomic_min(claim + cand_q[g], cand_key[g]);
 }
 
-// stats[0] counts accepted swaps; stats[1] marks that the step accepted any.
+// stats[0] counts accepted swaps.
 __kernel void accept(geom_t geom, __global int *vals, __global int *ids,
                      __global const int *cand_p, __global const int *cand_q,
                      __global const uint *cand_key, __global const uint *claim,

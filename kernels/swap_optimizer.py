@@ -12,7 +12,8 @@ import pyopencl as cl
 
 from stbn.kernels.device import context_for, describe, find_device, kernels
 from stbn.kernels.swap_optimizer_reference import (
-    CHECK_EVERY, NONE, PARTNER_RADIUS, PARTNERS, exact_sum, step_key)
+    CHECK_EVERY, INDEX_BITS, NONE, PARTNER_RADIUS, PARTNERS, exact_sum, step_key)
+from stbn.rng import COUNTER_STEP
 
 STOP_SHARE = 1e-4         # stop when a window accepts at most this share of voxels
 
@@ -34,7 +35,9 @@ class SwapOptimizer:
         self.dev = find_device(device)
         self.ctx, self.queue = context_for(self.dev)
         defines = (("C", problem.components), ("K", PARTNERS), ("R", PARTNER_RADIUS),
-                   ("L1", int(problem.metric == "l1")), ("SHIFT", problem.shift))
+                   ("L1", int(problem.metric == "l1")), ("SHIFT", problem.shift),
+                   ("NONE", f"{NONE:#x}U"), ("INDEX_BITS", INDEX_BITS),
+                   ("GOLDEN", f"{COUNTER_STEP:#x}UL"))
         k = kernels(self.ctx, "swap_optimizer", defines)
         self.k_energy, self.k_propose = k["local_energy"], k["propose"]
         self.k_claim, self.k_accept = k["claim"], k["accept"]
@@ -53,7 +56,7 @@ class SwapOptimizer:
         self.cand_q_b = cl.Buffer(self.ctx, mf.READ_WRITE, 4 * m)
         self.cand_key_b = cl.Buffer(self.ctx, rw, hostbuf=np.full(m, NONE, dtype=np.uint32))
         self.claim_b = cl.Buffer(self.ctx, rw, hostbuf=np.full(n, NONE, dtype=np.uint32))
-        self.stats = np.zeros(2, dtype=np.uint32)
+        self.stats = np.zeros(1, dtype=np.uint32)      # accepted swaps
         self.stats_b = cl.Buffer(self.ctx, rw, hostbuf=self.stats)
         self.energy_b = cl.Buffer(self.ctx, mf.READ_WRITE, 8 * n)
         cand = (self.cand_p_b, self.cand_q_b, self.cand_key_b)

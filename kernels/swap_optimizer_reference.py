@@ -22,14 +22,13 @@ import math
 import numpy as np
 
 from stbn.kernels.taps import energy_taps
-from stbn.rng import random_bits, splitmix64
+from stbn.rng import STREAMS, random_bits, stream_key
 
 VALUE_SCALE = 1 << 12        # fixed point of the components (values in [-1, 1])
 VALUE_ONE = 1 << 15          # the value term's table at distance 0
 PARTNERS = 4                 # K: partners tried per proposer
 PARTNER_RADIUS = 3           # partners lie within +-R pixels in x and y
 PROPOSER_SHARE = 1.0 / 64    # M = ceil(share * voxels) proposers per step
-STREAM_STEP = 3 << 40        # rng stream of step i: STREAM_STEP + i
 NONE = 0xFFFFFFFF            # "no claim" / "not improving"
 INDEX_BITS = 25              # candidate index bits of a key (M <= 2^25)
 CHECK_EVERY = 32             # steps between the host's reads of the swap counter
@@ -142,7 +141,7 @@ class Problem:
     def candidates(self, seed, step):
         """Proposers p (M,) and partners q (M, K) of a step."""
         w, h, _ = self.size
-        words = random_bits(seed, STREAM_STEP + step, self.proposers * (PARTNERS + 1))
+        words = random_bits(seed, STREAMS["swap_step"] + step, self.proposers * (PARTNERS + 1))
         words = words.reshape(self.proposers, PARTNERS + 1)
         p = ((words[:, 0] >> np.uint64(32)) * np.uint64(self.n)) >> np.uint64(32)
         p = p.astype(np.int64)
@@ -209,6 +208,5 @@ def improvement_key(gain, index):
 
 
 def step_key(seed, step):
-    """The SplitMix64 key of random_bits(seed, STREAM_STEP + step, .) (for the device)."""
-    x = (int(seed) * 0x100000001B3 + STREAM_STEP + int(step)) & 0xFFFFFFFFFFFFFFFF
-    return int(splitmix64(np.uint64(x)))
+    """The key of random_bits(seed, swap step stream + step, .), for the device."""
+    return stream_key(seed, STREAMS["swap_step"] + int(step))

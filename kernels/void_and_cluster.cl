@@ -16,18 +16,19 @@
 // The step kernels run as one work-group looping over many steps (no per-step launch
 // or host round trip); the work-group's items share the splats and the rescans.
 //
-// `plan` (built by the host) holds the geometry and the taps:
-//   [0..2] W, H, D   [3] levels   [4..11] nodes per level (level 0 = voxels)
-//   [12..19] offset of each level in the tree buffer   [20] tap count
-//   [21..23] reach of the taps along x, y, z (points at least this far from every
+// `plan` (built by the host, make_plan) holds the geometry and the taps; L = MAX_LEVELS:
+//   [0..2] W, H, D   [3] levels   [4..4+L) nodes per level (level 0 = voxels)
+//   [4+L..4+2L) offset of each level in the tree buffer   [4+2L] tap count
+//   [5+2L..8+2L) reach of the taps along x, y, z (points at least this far from every
 //            edge need no wrap-around; the size itself where the kernel wraps)
 //   [PLAN_HEADER..] dx[n], dy[n], dz[n], weight[n]   (offsets in [0, size))
 //   then delta[n]: the linear-index step of each tap for such interior points
-
-// GROUP (the work-group size, a power of two) is set by the host at build time. With
-// GROUP 1, as on CPUs, the barriers vanish and each step is plain serial code.
-#ifndef GROUP
-#define GROUP 1
+//
+// The host defines at build time: GROUP (the work-group size, a power of two; with
+// GROUP 1, as on CPUs, the barriers vanish and each step is plain serial code),
+// FAN_BITS, OUT, MAX_LEVELS and PLAN_HEADER.
+#if !defined(GROUP) || !defined(FAN_BITS) || !defined(OUT) || !defined(MAX_LEVELS) || !defined(PLAN_HEADER)
+#error "void_and_cluster.cl is built by void_and_cluster.py, which defines its layout"
 #endif
 #if GROUP == 1
 #define BARRIER(flags)
@@ -35,35 +36,29 @@
 #define BARRIER(flags) barrier(flags)
 #endif
 
-#ifndef FAN_BITS
-#define FAN_BITS 4
-#endif
 #define FAN (1 << FAN_BITS)
 #define NONE 0xFFFFFFFFFFFFFFFFUL
-// Score of a voxel out of the search, set by the host: above every real score (at most
+// OUT, the score of a voxel out of the search, is above every real score (at most
 // 2^31), and low enough that the taps it still receives (at most their total, about
 // 2^30) cannot wrap it around. So the splats add without testing for it.
-#ifndef OUT
-#define OUT 0xB0000000U
-#endif
 #define BIAS 0x80000000U
-#define PLAN_HEADER 24
 
 #define P_W (plan[0])
 #define P_H (plan[1])
 #define P_D (plan[2])
 #define P_LEVELS (plan[3])
 #define P_COUNT(l) (plan[4 + (l)])
-#define P_OFFSET(l) (plan[12 + (l)])
-#define P_TAPS (plan[20])
+#define P_OFFSET(l) (plan[4 + MAX_LEVELS + (l)])
+#define P_TAPS (plan[4 + 2 * MAX_LEVELS])
+#define P_REACH (plan + 5 + 2 * MAX_LEVELS)
 #define P_DX (plan + PLAN_HEADER)
 #define P_DY (plan + PLAN_HEADER + P_TAPS)
 #define P_DZ (plan + PLAN_HEADER + 2 * P_TAPS)
 #define P_WEIGHT (plan + PLAN_HEADER + 3 * P_TAPS)
 #define P_DELTA (plan + PLAN_HEADER + 4 * P_TAPS)
-#define P_INTERIOR(x, y, z) ((x) >= plan[21] && (x) < P_W - plan[21] && \
-                             (y) >= plan[22] && (y) < P_H - plan[22] && \
-                             (z) >= plan[23] && (z) < P_D - plan[23])
+#define P_INTERIOR(x, y, z) ((x) >= P_REACH[0] && (x) < P_W - P_REACH[0] && \
+                             (y) >= P_REACH[1] && (y) < P_H - P_REACH[1] && \
+                             (z) >= P_REACH[2] && (z) < P_D - P_REACH[2])
 
 // Buffers never alias (restrict): the plan's fields and pointers stay in registers
 // instead of being reloaded after every store to scores or trees.

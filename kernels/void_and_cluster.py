@@ -13,8 +13,7 @@ from stbn.kernels.taps import ENERGY_BUDGET, MAX_TAPS, energy_taps
 from stbn.kernels.void_and_cluster_reference import initial_pattern, reorganisation_limit
 
 FAN_BITS = 4          # children per tree node: 2^FAN_BITS
-MAX_LEVELS = 8
-PLAN_HEADER = 24    # must match void_and_cluster.cl
+MAX_LEVELS = 8        # tree levels the plan has room for (16^8 nodes: any allowed size)
 STEPS_PER_LAUNCH = 16384
 # Scores of voxels out of the search (see OUT in the kernel): above every real score,
 # and never wrapped by the taps they still receive.
@@ -25,7 +24,7 @@ assert (1 << 31) < OUT and OUT + ENERGY_BUDGET + MAX_TAPS < (1 << 32)
 def make_plan(size, taps):
     """int32 array the kernels read as `plan`: sizes, tree layout, then the taps.
 
-    Returns (plan, tree levels, tree nodes).
+    Returns (plan, tree levels, tree nodes, header length).
     """
     w, h, d = size
     counts = [w * h * d]
@@ -40,11 +39,10 @@ def make_plan(size, taps):
     counts += [0] * (MAX_LEVELS - len(counts))
     header = [w, h, d, levels] + counts + offsets + [taps.count] + [
         _reach(taps.dx, w), _reach(taps.dy, h), _reach(taps.dz, d)]
-    header += [0] * (PLAN_HEADER - len(header))
     signed = lambda o, n: np.where(o > n // 2, o - n, o)  # noqa: E731
     delta = signed(taps.dx, w) + w * (signed(taps.dy, h) + h * signed(taps.dz, d))
     plan = np.concatenate([header, taps.dx, taps.dy, taps.dz, taps.weight, delta]).astype(np.int32)
-    return plan, levels, tree_nodes
+    return plan, levels, tree_nodes, len(header)
 
 
 def _reach(offsets, n):
@@ -74,16 +72,18 @@ def void_and_cluster_ranks(size, sigma_xy=1.9, sigma_z=1.9, density=0.1, seed=0,
     dev = find_device(device)
     ctx, queue = context_for(dev)
     lsize = group_size or _group_size(dev)
+    w, h, d = size
+    n = w * h * d
+    taps = energy_taps(size, sigma_xy, sigma_z)
+    plan, levels, tree_nodes, header = make_plan(size, taps)
+    # The kernels read the plan's layout from these defines: nothing to keep in sync.
     k = kernels(ctx, "void_and_cluster",
-                (("GROUP", lsize), ("FAN_BITS", FAN_BITS), ("OUT", f"{OUT:#x}U")))
+                (("GROUP", lsize), ("FAN_BITS", FAN_BITS), ("OUT", f"{OUT:#x}U"),
+                 ("MAX_LEVELS", MAX_LEVELS), ("PLAN_HEADER", header)))
     k_energy, k_scores, k_level = k["pattern_energy"], k["make_scores"], k["build_level"]
     k_reorg, k_rank = k["reorganise"], k["rank_steps"]
     progress = progress or (lambda phase, done, total: None)
 
-    w, h, d = size
-    n = w * h * d
-    taps = energy_taps(size, sigma_xy, sigma_z)
-    plan, levels, tree_nodes = make_plan(size, taps)
     ones = initial_pattern(n, density, seed)
     m = len(ones)
     bits = np.zeros(n, dtype=np.uint8)

@@ -7,12 +7,12 @@ scans the whole volume). Meant for small sizes and for reading.
 import numpy as np
 
 from stbn.kernels.taps import energy_taps
-from stbn.rng import random_subset
+from stbn.rng import STREAMS, random_subset
 
 
 def initial_pattern(n, density, seed):
     """Indices of the round(density * n) ones (at least one) of the start pattern."""
-    return random_subset(seed, 0, n, max(1, int(density * n + 0.5)))
+    return random_subset(seed, STREAMS["pattern"], n, max(1, int(density * n + 0.5)))
 
 
 def reorganisation_limit(n):

@@ -1,4 +1,4 @@
-"""Quality figures against their definitions (REFERENCE.md) and known values."""
+"""Quality figures against their definitions (the STBN and FAST papers) and known values."""
 import numpy as np
 
 from stbn import analysis
