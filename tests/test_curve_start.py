@@ -61,14 +61,14 @@ def test_one_parameter_start_is_the_talks_curve_inversion():
         assert (np.diff(angle) > 0).all()
 
 
-def test_kernels_match_reference_from_the_curve_start():
+def test_kernels_match_reference_from_the_curve_start(device):
     spec = _spec({"kind": "unitvec", "dim": 3})
     draw = distributions.draw(spec)
-    ids = _curve_start(spec, draw, None, None)
+    ids = _curve_start(spec, draw, device, None)
     fixed = to_fixed(np.take_along_axis(draw.values, ids[..., None], axis=1).reshape(-1, 3))
     ids = ids.reshape(-1).astype(np.int32)
     problem = Problem(spec["size"], 3, temporal_weight=2.0)
-    device = SwapOptimizer(problem, fixed, ids)
+    device = SwapOptimizer(problem, fixed, ids, device)
     assert device.energy() == problem.energy(fixed)
     swaps = 0
     for step in range(4):

@@ -2,6 +2,7 @@
 import math
 
 import pytest
+from conftest import write_exr
 
 from stbn.spec import SpecError, normalize, spec_key
 
@@ -56,14 +57,8 @@ def test_bad_fields_are_named(raw, field):
 
 
 def test_envmap_key_follows_the_image_content(tmp_path):
-    import numpy as np
-    import OpenImageIO as oiio
-
     def write(value):
-        out = oiio.ImageOutput.create(str(tmp_path / "sky.exr"))
-        out.open(str(tmp_path / "sky.exr"), oiio.ImageSpec(8, 4, 3, "float"))
-        out.write_image(np.full((4, 8, 3), value, dtype=np.float32))
-        out.close()
+        write_exr(tmp_path / "sky.exr", value)
 
     raw = {"kind": "envmap", "size": [8, 8, 2], "image": str(tmp_path / "sky.exr")}
     write(1.0)

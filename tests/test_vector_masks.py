@@ -3,8 +3,8 @@ import json
 import math
 
 import numpy as np
-import OpenImageIO as oiio
 import pytest
+from conftest import write_exr
 
 from stbn import distributions
 from stbn.client.cli import main
@@ -114,19 +114,11 @@ def test_analyze_decodes_vector_images(tmp_path, capsys):
     assert abs(shown["quality"]["lf_xy"] - rec["quality"]["lf_xy"]) < 1e-3
 
 
-def _write_env(path, rgb):
-    h, w, c = rgb.shape
-    out = oiio.ImageOutput.create(str(path))
-    assert out.open(str(path), oiio.ImageSpec(w, h, c, "float"))
-    out.write_image(np.ascontiguousarray(rgb, dtype=np.float32))
-    out.close()
-
-
 def test_envmap_density_follows_luminance(tmp_path):
     hm, wm = 12, 24
     rows, cols = np.meshgrid(np.arange(hm), np.arange(wm), indexing="ij")
     lum = 0.2 + (cols >= 16) * 3.0 + (rows < 4) * 1.5     # bright band and bright top
-    _write_env(tmp_path / "env.exr", np.repeat(lum[..., None], 3, axis=2))
+    write_exr(tmp_path / "env.exr", np.repeat(lum[..., None], 3, axis=2))
     out, rec = _make(tmp_path, "e", kind="envmap", image=str(tmp_path / "env.exr"),
                      size=[32, 32, 4], format="npy")
     assert len(rec["spec"]["image_sha256"]) == 64
@@ -153,7 +145,7 @@ def _bad_env(tmp_path, name, pixels=None, text=None):
     if text is not None:
         path.write_text(text)
     elif pixels is not None:
-        _write_env(path, pixels)
+        write_exr(path, pixels)
     return str(path)
 
 

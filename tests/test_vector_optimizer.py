@@ -1,12 +1,10 @@
 """The OpenCL swap optimiser against its NumPy reference, and its determinism."""
 import hashlib
 import json
-import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
+from conftest import run_cli
 
 from stbn.kernels.swap_optimizer import SwapOptimizer, optimise
 from stbn.kernels.swap_optimizer_reference import Problem, improvement_key, to_fixed
@@ -24,10 +22,10 @@ def _start(size, c, seed=1):
     ((5, 1, 4), 1, "l2"), ((1, 9, 2), 3, "l2"),                           # one pixel wide
     ((6, 5, 1), 2, "l2"), ((1, 1, 1), 3, "l2"),                           # D = 1, one voxel
 ])
-def test_kernels_match_reference(size, c, metric):
+def test_kernels_match_reference(size, c, metric, device):
     problem = Problem(size, c, metric=metric)
     fixed, ids = _start(size, c)
-    device = SwapOptimizer(problem, fixed, ids)
+    device = SwapOptimizer(problem, fixed, ids, device)
     energy = problem.energy(fixed)
     assert device.energy() == energy
     swaps = 0
@@ -86,9 +84,8 @@ def test_optimise_lowers_energy_and_stops():
 
 def _generate(tmp_path, name, threads, *flags):
     out = tmp_path / name
-    env = dict(os.environ, POCL_MAX_PTHREAD_COUNT=str(threads))
-    subprocess.run([sys.executable, "-m", "stbn.client.cli", "generate", *flags, "-q", "-o", str(out)],
-                   check=True, env=env, capture_output=True)
+    r = run_cli("generate", *flags, "-q", "-o", out, env={"POCL_MAX_PTHREAD_COUNT": str(threads)})
+    assert r.returncode == 0, r.stderr
     return out
 
 

@@ -28,8 +28,8 @@ def is_permutation(ranks):
 
 
 @pytest.mark.parametrize("size,sigma_xy,sigma_z,density,seed", CASES)
-def test_opencl_matches_reference(size, sigma_xy, sigma_z, density, seed):
-    got, facts = void_and_cluster_ranks(size, sigma_xy, sigma_z, density, seed)
+def test_opencl_matches_reference(size, sigma_xy, sigma_z, density, seed, device):
+    got, facts = void_and_cluster_ranks(size, sigma_xy, sigma_z, density, seed, device=device)
     want = reference_ranks(size, sigma_xy, sigma_z, density, seed)
     assert got.shape == (size[2], size[1], size[0])
     assert is_permutation(got)
@@ -39,9 +39,9 @@ def test_opencl_matches_reference(size, sigma_xy, sigma_z, density, seed):
 # GPUs run the step loop with 64 items. (PoCL 3.0 miscompiles the barrier loops at 2-16
 # items: wrong ranks or heap corruption, so the driver never uses those sizes.)
 @pytest.mark.parametrize("group", [32, 64, 128])
-def test_work_group_size_does_not_change_ranks(group):
+def test_work_group_size_does_not_change_ranks(group, device):
     size = (16, 16, 8)
-    got, facts = void_and_cluster_ranks(size, group_size=group)
+    got, facts = void_and_cluster_ranks(size, group_size=group, device=device)
     assert facts["work_group_size"] == group
     np.testing.assert_array_equal(got, reference_ranks(size))
 
