@@ -47,7 +47,7 @@ def test_boundary_sigmas_beat_white_noise(tmp_path, sigma):
     assert q["lf_xy"] < analysis.lf_xy(white) / 3 and q["lf_z"] < analysis.lf_z(white) / 3, q
 
 
-@pytest.mark.parametrize("sigma_i", [0.75, 8.4])
+@pytest.mark.parametrize("sigma_i", [0.75, pytest.param(8.4, marks=pytest.mark.slow)])
 def test_boundary_sigma_i_beats_white_noise(tmp_path, sigma_i):
     # Measured (unitvec --dim 2, 32x32x16, curve start, 4000 steps): sigma_i 0.75 lf_xy
     # 0.0028 lf_z 0.0090, 8.4: 0.0131 / 0.0112; white 0.045 / 0.132 (0.05: 0.82 / 0.13).

@@ -168,7 +168,9 @@ def test_bad_spec_is_422_with_the_cli_line(svc, raw):
 def test_limits_and_bad_bodies(svc):
     r = svc.http.post("/masks", json={"size": [4096, 4096, 1]})
     assert r.status_code == 413 and r.json()["detail"].startswith("size: W*H*D must be at most")
-    assert svc.http.post("/masks", json={"sigma": 9}).json()["detail"].startswith("sigma_xy: must be at most 8")
+    # The spec allows sigma_i up to 8.4; this server (--max-sigma 8 by default) less.
+    r = svc.http.post("/masks", json={"kind": "unitvec", "sigma_i": 8.2})
+    assert r.json()["detail"].startswith("sigma_i: must be at most 8")
     assert svc.http.post("/masks", json={"seed": 1, "pad": "x" * 20000}).status_code == 413
     r = svc.http.post("/masks", content=b"{not json", headers={"content-type": "application/json"})
     assert r.status_code == 422 and r.json()["detail"].startswith("body: ")
