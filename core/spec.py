@@ -23,7 +23,11 @@ MAX_VOXELS = 1 << 25
 # 7). Along Z (16x16x64): lf_z 0.038 at 0.5, 0.088 at 6, 0.21-0.23 at 0.05 and 64.
 SIGMA_RANGE = (0.5, 6.0)
 # The swap energy exp(-d^2 / sigma_i^2) is the Gaussian of sigma sigma_i / sqrt 2, and
-# the curve start runs the scalar engine with it: the same range, times sqrt 2.
+# the curve start runs the scalar engine with it: the same range, times sqrt 2. At
+# 32x32x16, 4000 steps, lf_xy / lf_z of unitvec 2, vector 2 signed, unitvec 3 (white
+# noise 0.044 / 0.131): curve start, 0.75: 0.0028 / 0.0090, 0.0062 / 0.034, 0.0044 /
+# 0.013; 8.4: 0.013 / 0.011, 0.014 / 0.047, 0.017 / 0.053; random start, 8.4: 0.024 /
+# 0.072, 0.025 / 0.071, 0.024 / 0.068; sigma_i 0.05 (curve): lf_xy 0.53-0.82.
 SIGMA_I_RANGE = (0.75, 8.4)
 # Float formats hold rank / count exactly only up to 2^24 levels (float32 mantissa);
 # larger frames (or volumes, ranks=volume) would not be permutations there.
@@ -136,8 +140,8 @@ def _scalar_seconds(size, sigma, field):
 
 def _refuse_long(field, seconds, advice):
     if seconds > MAX_SECONDS:
-        raise SpecError(field, f"this spec would take about {seconds / 60:.0f} min here (at most "
-                               f"{MAX_SECONDS // 60} min): {advice}")
+        raise SpecError(field, f"this spec would take about {seconds / 60:.0f} min on a 2-core "
+                               f"CPU (at most {MAX_SECONDS // 60} min): {advice}")
 
 
 def _scalar_check(spec):

@@ -61,7 +61,7 @@ def test_specs_that_would_take_hours_are_refused():
     huge = {"kind": "unitvec", "size": [4096, 4096, 2], "sigma_i": 8}
     with pytest.raises(SpecError) as e:
         normalize(huge)
-    assert e.value.field == "iterations" and re.search(r"about \d+ min here \(at most 20 min\)", str(e.value))
+    assert e.value.field == "iterations" and re.search(r"about \d+ min on a 2-core CPU \(at most 20 min\)", str(e.value))
     with pytest.raises(SpecError):                 # one window of steps alone is hours
         normalize({**huge, "time_budget": 60})
     long = {"kind": "unitvec", "size": [1024, 1024, 16], "iterations": 10**6}
@@ -72,7 +72,7 @@ def test_specs_that_would_take_hours_are_refused():
     normalize({"size": [512, 512, 128]})
     with pytest.raises(SpecError) as e:
         normalize({"size": [16384, 2048, 1], "sigma": 6})
-    assert e.value.field == "size" and "min here" in str(e.value)
+    assert e.value.field == "size" and "min on a 2-core CPU" in str(e.value)
 
 
 def test_progress_lines_when_stderr_is_not_a_terminal(tmp_path, capsys, monkeypatch):
