@@ -15,6 +15,7 @@ import time
 
 import httpx
 import pytest
+from conftest import run_cli, write_exr
 
 from stbn.spec import SpecError, normalize, spec_key
 
@@ -93,8 +94,7 @@ class Service:
 
 
 def cli(*args, env=None):
-    return subprocess.run(STBN + list(args), capture_output=True, text=True, timeout=120,
-                          env={**os.environ, **(env or {})})
+    return run_cli(*args, env=env, timeout=120)
 
 
 def check_files(svc, body):
@@ -387,24 +387,14 @@ def test_openapi_property_run_finds_no_server_error(tmp_path):
         s.stop()
 
 
-def _write_exr(path, value):
-    import numpy as np
-    import OpenImageIO as oiio
-    pixels = np.full((4, 8, 3), value, dtype=np.float32)
-    out = oiio.ImageOutput.create(str(path))
-    out.open(str(path), oiio.ImageSpec(8, 4, 3, "float"))
-    out.write_image(pixels)
-    out.close()
-
-
 def test_envmap_images_only_from_the_image_dir(svc, tmp_path):
     env = {"kind": "envmap", "size": [8, 8, 2], "iterations": 10, "format": "npy"}
     r = svc.http.post("/masks", json={**env, "image": "/etc/passwd"})
     assert r.status_code == 422 and r.json()["detail"].startswith("image: this server reads no images")
     images = tmp_path / "images"
     images.mkdir()
-    _write_exr(images / "sky.exr", 1.0)
-    _write_exr(tmp_path / "outside.exr", 1.0)
+    write_exr(images / "sky.exr", 1.0)
+    write_exr(tmp_path / "outside.exr", 1.0)
     s = Service(tmp_path / "cache", "--workers", "1", "--image-dir", str(images))
     try:
         for name in ("../outside.exr", str(tmp_path / "outside.exr"), "missing.exr"):
@@ -414,7 +404,7 @@ def test_envmap_images_only_from_the_image_dir(svc, tmp_path):
         assert first.status_code in (200, 202), first.text
         body = s.wait(first.json()["key"])
         assert body["spec"]["image_sha256"]
-        _write_exr(images / "sky.exr", 2.0)          # new content: a new mask, not the cached one
+        write_exr(images / "sky.exr", 2.0)          # new content: a new mask, not the cached one
         second = s.http.post("/masks", json={**env, "image": "sky.exr"})
         assert second.status_code in (200, 202) and second.json()["key"] != first.json()["key"]
     finally:
