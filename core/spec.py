@@ -15,20 +15,22 @@ from stbn import ENGINE_VERSION
 MAX_AXIS = 1 << 14
 MAX_VOXELS = 1 << 25
 # Energy sigmas outside this range give masks worse than white noise, so they are
-# refused (lf_xy, white noise about 0.048; lf_z at D = 64 about 0.22). Below 0.5 the
-# Gaussian stops reaching the diagonal neighbours (below 0.38 truncated), energies tie and
-# the lowest-index tie-break lays an ordered ramp: 64x64 lf_xy 0.62 at sigma 0.05-0.25,
-# 0.080 at 0.3, 0.0074 at 0.5. Above 6 the kernel is wider than the blue-noise band that
-# lf_xy measures: 64x64 lf_xy 0.011 at 6, 0.098 at 8, 0.86-0.99 at 20-64 (9x9: 0.64 at
-# 7). Along Z (16x16x64): lf_z 0.038 at 0.5, 0.088 at 6, 0.21-0.23 at 0.05 and 64.
-SIGMA_RANGE = (0.5, 6.0)
+# refused (lf_xy of white noise about 0.048; lf_z at D = 64 about 0.22). Small sigmas
+# leave energies tied, and the lowest-index tie-break lays an ordered ramp: 64x64 lf_xy
+# 0.62 at sigma 0.05-0.25 (one tap), 0.080 at 0.3; at 0.5 (nine taps) 0.0074 with the
+# default density but 0.058 with density 1e-6; at 0.7 (21 taps) 0.0012 even then. Above
+# 6 the kernel is wider than the blue-noise band that lf_xy measures: 64x64 lf_xy 0.011
+# at 6, 0.098 at 8, 0.86-0.99 at 20-64 (9x9: 0.64 at 7). Along Z (16x16x64): lf_z 0.088
+# at 6, 0.21-0.23 at 0.05 and 64. At the limits, 64x64x16: sigma 0.7 lf_xy 0.0004 lf_z
+# 0.013, sigma 6 lf_xy 0.011 lf_z 0.0028 (white 0.049 / 0.130).
+SIGMA_RANGE = (0.7, 6.0)
 # The swap energy exp(-d^2 / sigma_i^2) is the Gaussian of sigma sigma_i / sqrt 2, and
 # the curve start runs the scalar engine with it: the same range, times sqrt 2. At
 # 32x32x16, 4000 steps, lf_xy / lf_z of unitvec 2, vector 2 signed, unitvec 3 (white
-# noise 0.044 / 0.131): curve start, 0.75: 0.0028 / 0.0090, 0.0062 / 0.034, 0.0044 /
+# noise 0.044 / 0.131): curve start, 1.0: 0.0017 / 0.0095, 0.0032 / 0.026, 0.0031 /
 # 0.013; 8.4: 0.013 / 0.011, 0.014 / 0.047, 0.017 / 0.053; random start, 8.4: 0.024 /
 # 0.072, 0.025 / 0.071, 0.024 / 0.068; sigma_i 0.05 (curve): lf_xy 0.53-0.82.
-SIGMA_I_RANGE = (0.75, 8.4)
+SIGMA_I_RANGE = (1.0, 8.4)
 # Float formats hold rank / count exactly only up to 2^24 levels (float32 mantissa);
 # larger frames (or volumes, ranks=volume) would not be permutations there.
 MAX_FLOAT_LEVELS = 1 << 24

@@ -14,14 +14,15 @@ from stbn.spec import SpecError, normalize
 
 
 @pytest.mark.parametrize("raw,field,allowed", [
-    ({"sigma": 0.05}, "sigma", "[0.5, 6]"),
-    ({"sigma": 0.2}, "sigma", "[0.5, 6]"),
-    ({"sigma": 40, "size": [64, 64, 1]}, "sigma", "[0.5, 6]"),
-    ({"sigma_xy": 0.1}, "sigma_xy", "[0.5, 6]"),
-    ({"sigma_z": 64}, "sigma_z", "[0.5, 6]"),
-    ({"sigma": 1.9, "sigma_z": 0.3}, "sigma_z", "[0.5, 6]"),
-    ({"kind": "vector", "sigma_i": 0.05}, "sigma_i", "[0.75, 8.4]"),
-    ({"kind": "unitvec", "sigma_i": 64, "size": [256, 256, 1]}, "sigma_i", "[0.75, 8.4]"),
+    ({"sigma": 0.05}, "sigma", "[0.7, 6]"),
+    ({"sigma": 0.2}, "sigma", "[0.7, 6]"),
+    ({"sigma": 0.5, "density": 1e-6}, "sigma", "[0.7, 6]"),     # lf_xy 0.058: worse than white
+    ({"sigma": 40, "size": [64, 64, 1]}, "sigma", "[0.7, 6]"),
+    ({"sigma_xy": 0.1}, "sigma_xy", "[0.7, 6]"),
+    ({"sigma_z": 64}, "sigma_z", "[0.7, 6]"),
+    ({"sigma": 1.9, "sigma_z": 0.3}, "sigma_z", "[0.7, 6]"),
+    ({"kind": "vector", "sigma_i": 0.05}, "sigma_i", "[1, 8.4]"),
+    ({"kind": "unitvec", "sigma_i": 64, "size": [256, 256, 1]}, "sigma_i", "[1, 8.4]"),
 ])
 def test_degenerate_sigmas_are_refused_under_the_typed_name(raw, field, allowed):
     with pytest.raises(SpecError) as e:
@@ -33,24 +34,26 @@ def test_cli_names_sigma_when_sigma_was_typed(tmp_path, capsys):
     out = tmp_path / "o"
     assert cli.main(["generate", "scalar", "--sigma", "0.05", "-q", "-o", str(out)]) == 2
     err = capsys.readouterr().err.strip()
-    assert err.startswith("stbn: error: sigma: must be in [0.5, 6]") and len(err.splitlines()) == 1
+    assert err.startswith("stbn: error: sigma: must be in [0.7, 6]") and len(err.splitlines()) == 1
     assert not out.exists()
 
 
-@pytest.mark.parametrize("sigma", [0.5, 6.0])
-def test_boundary_sigmas_beat_white_noise(tmp_path, sigma):
-    # Measured (64x64x16): sigma 0.5 lf_xy 0.0040 lf_z 0.021, sigma 6 lf_xy 0.0107
-    # lf_z 0.0028; white noise lf_xy 0.049 lf_z 0.130.
-    rec = generate({"size": [64, 64, 16], "sigma": sigma, "format": "npy"}, tmp_path / "m")
+@pytest.mark.parametrize("sigma,density", [(0.7, 0.1), (0.7, 1e-6), (6.0, 0.1), (6.0, 1e-6)])
+def test_boundary_sigmas_beat_white_noise(tmp_path, sigma, density):
+    # Measured (64x64x16): sigma 0.7 lf_xy 0.0004 lf_z 0.013 (density 1e-6: 0.0012 /
+    # 0.011), sigma 6 lf_xy 0.0107 lf_z 0.0028; white noise lf_xy 0.049 lf_z 0.130. At
+    # sigma 0.5 and density 1e-6 lf_xy was 0.058, worse than white: 0.5 is refused.
+    rec = generate({"size": [64, 64, 16], "sigma": sigma, "density": density, "format": "npy"},
+                   tmp_path / "m")
     white = uniform(5, 77, 64 * 64 * 16).reshape(16, 64, 64)
     q = rec["quality"]
     assert q["lf_xy"] < analysis.lf_xy(white) / 3 and q["lf_z"] < analysis.lf_z(white) / 3, q
 
 
-@pytest.mark.parametrize("sigma_i", [0.75, pytest.param(8.4, marks=pytest.mark.slow)])
+@pytest.mark.parametrize("sigma_i", [1.0, pytest.param(8.4, marks=pytest.mark.slow)])
 def test_boundary_sigma_i_beats_white_noise(tmp_path, sigma_i):
-    # Measured (unitvec --dim 2, 32x32x16, curve start, 4000 steps): sigma_i 0.75 lf_xy
-    # 0.0028 lf_z 0.0090, 8.4: 0.0131 / 0.0112; white 0.045 / 0.132 (0.05: 0.82 / 0.13).
+    # Measured (unitvec --dim 2, 32x32x16, curve start, 4000 steps): sigma_i 1.0 lf_xy
+    # 0.0017 lf_z 0.0095, 8.4: 0.0131 / 0.0112; white 0.045 / 0.132 (0.05: 0.82 / 0.13).
     rec = generate({"kind": "unitvec", "dim": 2, "size": [32, 32, 16], "sigma_i": sigma_i,
                     "iterations": 200, "format": "npy"}, tmp_path / "m")
     q = rec["quality"]
