@@ -34,11 +34,15 @@ SIGMA_I_RANGE = (1.0, 8.4)
 # Float formats hold rank / count exactly only up to 2^24 levels (float32 mantissa);
 # larger frames (or volumes, ranks=volume) would not be permutations there.
 MAX_FLOAT_LEVELS = 1 << 24
-# Work bound: the estimated run time on the 2-core CI machine (rates measured there:
-# 512x512x128 scalar in 173 s; 32x32x16 vec2, 1216 swap steps in 0.93 s).
+# Work bound: the estimated run time on the 2-core CI machine, from rates measured there
+# (bench/limits.py). Void and cluster costs about (taps + SCALAR_OVERHEAD) / SCALAR_RATE
+# seconds per voxel (the searches and cache misses of large volumes are the overhead:
+# 128x128x64 2.6 s, 512x512x128 173 s, 128x128x16 at sigma 6 2.1 s), so no scalar spec
+# within MAX_VOXELS and SIGMA_RANGE reaches the bound; vector specs can by far.
 MAX_SECONDS = 1200
-SCALAR_RATE = 4e7     # (taps + 64 tree reads) per voxel per second, void and cluster
-SWAP_RATE = 2e8       # tap visits per second of the swap steps
+SCALAR_RATE = 2.5e8
+SCALAR_OVERHEAD = 1200
+SWAP_RATE = 2.8e8     # tap visits per second of the swap steps
 FORMATS = ("png8", "png16", "exr-half", "exr-float", "tiff16", "npy")
 STACK_FORMATS = ("exr-half", "exr-float", "tiff16")
 LAYOUTS = ("slices", "stack")
@@ -137,13 +141,7 @@ def _scalar_seconds(size, sigma, field):
         taps = energy_taps(size, *sigma)
     except ValueError as e:
         raise SpecError(field, f"too large for this size: {e}") from None
-    return size[0] * size[1] * size[2] * (taps.count + 64) / SCALAR_RATE
-
-
-def _refuse_long(field, seconds, advice):
-    if seconds > MAX_SECONDS:
-        raise SpecError(field, f"this spec would take about {seconds / 60:.0f} min on a 2-core "
-                               f"CPU (at most {MAX_SECONDS // 60} min): {advice}")
+    return size[0] * size[1] * size[2] * (taps.count + SCALAR_OVERHEAD) / SCALAR_RATE
 
 
 def _scalar_check(spec):
@@ -152,8 +150,6 @@ def _scalar_check(spec):
     if spec["format"] in ("npy", "exr-float") and levels > MAX_FLOAT_LEVELS:
         raise SpecError("size", f"{levels} ranks do not fit float32 exactly in {spec['format']} "
                                 f"(at most {MAX_FLOAT_LEVELS}); use png16 or tiff16, or fewer pixels")
-    seconds = _scalar_seconds(spec["size"], (spec["sigma_xy"], spec["sigma_z"]), "sigma_xy")
-    _refuse_long("size", seconds, "use a smaller size or sigma")
 
 
 def _exponent(value):
@@ -198,9 +194,12 @@ ENVMAP = [Field("image", None, _image, "lat-long EXR/HDR environment map to impo
                 "give it to insist on that content)", "HEX")]
 
 
-def _swap_check(spec):
-    """Estimate the run: the curve start's scalar masks, then the swap steps (with a time
+def estimated_seconds(spec):
+    """Run time of a spec on the 2-core CI machine (bench/limits.py checks the rates).
+    Vector kinds: the curve start's scalar masks, then the swap steps (with a time
     budget, at most the budget plus one window of steps before the host checks it)."""
+    if spec["kind"] == "scalar":
+        return _scalar_seconds(spec["size"], (spec["sigma_xy"], spec["sigma_z"]), "sigma_xy")
     from stbn.curves import parameters
     from stbn.kernels.swap_optimizer_reference import CHECK_EVERY, position_taps, step_visits
     try:
@@ -215,8 +214,15 @@ def _swap_check(spec):
     swaps = step * spec["iterations"]
     if spec["time_budget"]:
         swaps = min(swaps, spec["time_budget"] + step * CHECK_EVERY)
-    _refuse_long("iterations", seconds + swaps, "lower iterations, sigma_i or the size, "
-                 "or set time_budget")
+    return seconds + swaps
+
+
+def _swap_check(spec):
+    seconds = estimated_seconds(spec)
+    if seconds > MAX_SECONDS:
+        raise SpecError("iterations", f"this spec would take about {seconds / 60:.0f} min on a "
+                        f"2-core CPU (at most {MAX_SECONDS // 60} min): lower iterations, "
+                        "sigma_i or the size, or set time_budget")
 
 
 def _envmap_check(spec):

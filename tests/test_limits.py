@@ -10,7 +10,7 @@ from stbn import analysis, masks
 from stbn.client import cli
 from stbn.generate import generate
 from stbn.rng import uniform
-from stbn.spec import SpecError, normalize
+from stbn.spec import MAX_SECONDS, SpecError, estimated_seconds, normalize
 
 
 @pytest.mark.parametrize("raw,field,allowed", [
@@ -72,10 +72,10 @@ def test_specs_that_would_take_hours_are_refused():
         normalize(long)
     normalize({**long, "time_budget": 60})         # bounded by the budget instead
     normalize({"kind": "unitvec", "size": [128, 128, 64]})      # the defaults pass
-    normalize({"size": [512, 512, 128]})
-    with pytest.raises(SpecError) as e:
-        normalize({"size": [16384, 2048, 1], "sigma": 6})
-    assert e.value.field == "size" and "min on a 2-core CPU" in str(e.value)
+    # The slowest scalar spec within the limits stays below the bound (about 6 min).
+    worst = normalize({"size": [16384, 2048, 1], "sigma": 6, "format": "png16"})
+    assert 60 < estimated_seconds(worst) < MAX_SECONDS
+    assert estimated_seconds(normalize({"size": [512, 512, 128]})) < 300     # 173 s measured
 
 
 def test_progress_lines_when_stderr_is_not_a_terminal(tmp_path, capsys, monkeypatch):
