@@ -86,8 +86,9 @@ def _random_directions(seed, stream, n, c):
 
 
 def fast_temporal_error(mask, thresholds=FAST_THRESHOLDS, seed=ANALYSIS_SEED):
-    """Per frame, RMS over thresholds of the pixel std of EMA(Gaussian(binarized)),
-    computed by kernels/temporal_error.cl."""
+    """Per frame, RMS over thresholds of the pixel std of EMA(Gaussian(binarized)): blur,
+    then EMA over frames, as the definition reads. kernels/temporal_error.cl runs the
+    EMA first and blurs once per frame; both are linear, so the result is the same."""
     from stbn.kernels.temporal_error import temporal_error_curve
     v = _as_components(mask)
     return temporal_error_curve(v, _half_spaces(v, thresholds, seed), FAST_SIGMA, FAST_ALPHA)
