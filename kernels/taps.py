@@ -3,6 +3,13 @@
 The energy a point p gives to q is a 2-D Gaussian (sigma_xy) when q is in p's XY slice
 and a 1-D Gaussian (sigma_z) when q is in p's Z column. Offsets wrap (torus); where an
 axis is shorter than the kernel, the images that land on the same voxel are summed.
+
+4-D masks (W x H x D x T) add a 4th axis W in one of two groupings:
+  2x1x1  the XY slice, the Z column and the W column each carry their own Gaussian
+         (sigma_xy, sigma_z, sigma_w);
+  2x2    the XY slice and the ZW plane each carry a 2-D Gaussian (the ZW one has
+         sigma_z along Z and sigma_w along W).
+With T = 1 (3-D masks) there is no W term and the taps are those of the 3-D energy.
 Taps are integers so that energies can be added and removed exactly, in any order, on
 any device: the bytes of a mask cannot depend on floating-point rounding.
 """
@@ -22,15 +29,17 @@ MAX_TAPS = 1 << 16
 
 @dataclass(frozen=True)
 class Taps:
-    """Integer taps: voxel offsets (dx, dy, dz), each in [0, size), and weights.
+    """Integer taps: voxel offsets (dx, dy, dz, dt), each in [0, size), and weights.
 
-    Slice taps (dz = 0) come first in row-major order, then column taps (dx = dy = 0).
+    Slice taps (dz = dt = 0) come first in row-major order, then Z column taps, then the
+    W column taps (2x1x1) or the ZW plane taps in row-major (dt, dz) order (2x2).
     Offsets are distinct modulo the size, so one point's taps hit distinct voxels.
     """
     dx: np.ndarray  # int32
     dy: np.ndarray
     dz: np.ndarray
     weight: np.ndarray
+    dt: np.ndarray  # all 0 for 3-D masks
 
     @property
     def count(self):
@@ -50,13 +59,21 @@ def folded_gaussian(sigma, length):
     return folded
 
 
-def energy_taps(size, sigma_xy, sigma_z):
-    """Integer taps for a W x H x D torus. Raises ValueError if the kernel is too large.
+AXES = ("2x1x1", "2x2")
+
+
+def energy_taps(size, sigma_xy, sigma_z, sigma_w=None, axes=None):
+    """Integer taps for a W x H x D (x T) torus. Raises ValueError if the kernel is too
+    large. size has 3 entries, or 4 with axes in AXES (T = 1 gives the 3-D taps).
 
     Scaled so that all taps add up to about ENERGY_BUDGET: no voxel's energy (the sum
     of the taps that reach it, each at most once) can overflow 31 bits.
     """
-    w, h, d = size
+    w, h, d = size[:3]
+    t = size[3] if len(size) > 3 else 1
+    fourth = t > 1
+    if fourth and axes not in AXES:
+        raise ValueError(f"axes must be one of {', '.join(AXES)} for a 4-D size, got {axes!r}")
     with localcontext() as ctx:
         ctx.prec = PRECISION
         gx, gy = folded_gaussian(sigma_xy, w), folded_gaussian(sigma_xy, h)
@@ -69,14 +86,27 @@ def energy_taps(size, sigma_xy, sigma_z):
             raise ValueError(f"about {len(xs) * len(ys) * 3 // 4} kernel taps at this size "
                              f"(at most {MAX_TAPS})")
         plane = {(y, x): gy[y] * gx[x] for y in ys for x in xs if gy[y] * gx[x] >= TAIL}
-        plane[0, 0] += column[0] - 1
-        column = {z: column[z] for z in range(1, d) if column[z] > 0}
-        if len(plane) + len(column) > MAX_TAPS:
-            raise ValueError(f"{len(plane) + len(column)} kernel taps at this size (at most {MAX_TAPS})")
-        scale = ENERGY_BUDGET / (sum(plane.values()) + sum(column.values()))
+        extra = {}                                       # (dz, dt) -> value, beyond the slice
+        if fourth and axes == "2x2":                     # the ZW plane: a disc too
+            gw = folded_gaussian(sigma_w, t)
+            extra = {(z, u): column[z] * gw[u] for u in range(t) for z in range(d)
+                     if column[z] * gw[u] >= TAIL}
+            plane[0, 0] += extra.pop((0, 0), 0) - 1
+        else:
+            plane[0, 0] += column[0] - 1
+            extra = {(z, 0): column[z] for z in range(1, d) if column[z] > 0}
+            if fourth:
+                gw = folded_gaussian(sigma_w, t)
+                plane[0, 0] += gw[0] - 1
+                extra.update({(0, u): gw[u] for u in range(1, t) if gw[u] > 0})
+        if len(plane) + len(extra) > MAX_TAPS:
+            raise ValueError(f"{len(plane) + len(extra)} kernel taps at this size (at most {MAX_TAPS})")
+        scale = ENERGY_BUDGET / (sum(plane.values()) + sum(extra.values()))
         integer = lambda v: int((v * scale).to_integral_value(ROUND_HALF_EVEN))  # noqa: E731
-        # Row-major slice taps, then column taps: a fixed, documented tap order.
-        slice_taps = [(x, y, 0, integer(v)) for (y, x), v in sorted(plane.items())]
-        column_taps = [(0, 0, z, integer(v)) for z, v in sorted(column.items())]
-    taps = np.array([t for t in slice_taps + column_taps if t[3] > 0], dtype=np.int32).reshape(-1, 4)
-    return Taps(dx=taps[:, 0].copy(), dy=taps[:, 1].copy(), dz=taps[:, 2].copy(), weight=taps[:, 3].copy())
+        # Row-major slice taps, then the rest in (dt, dz) order: a fixed tap order.
+        slice_taps = [(x, y, 0, 0, integer(v)) for (y, x), v in sorted(plane.items())]
+        other_taps = [(0, 0, z, u, integer(v)) for (z, u), v in
+                      sorted(extra.items(), key=lambda item: (item[0][1], item[0][0]))]
+    taps = np.array([k for k in slice_taps + other_taps if k[4] > 0], dtype=np.int32).reshape(-1, 5)
+    return Taps(dx=taps[:, 0].copy(), dy=taps[:, 1].copy(), dz=taps[:, 2].copy(),
+                dt=taps[:, 3].copy(), weight=taps[:, 4].copy())

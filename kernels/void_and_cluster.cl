@@ -17,12 +17,14 @@
 // or host round trip); the work-group's items share the splats and the rescans.
 //
 // `plan` (built by the host, make_plan) holds the geometry and the taps; L = MAX_LEVELS:
-//   [0..2] W, H, D   [3] levels   [4..4+L) nodes per level (level 0 = voxels)
-//   [4+L..4+2L) offset of each level in the tree buffer   [4+2L] tap count
-//   [5+2L..8+2L) reach of the taps along x, y, z (points at least this far from every
-//            edge need no wrap-around; the size itself where the kernel wraps)
-//   [PLAN_HEADER..] dx[n], dy[n], dz[n], weight[n]   (offsets in [0, size))
+//   [0..3] W, H, D, T (T = 1: a 3-D mask)   [4] levels
+//   [5..5+L) nodes per level (level 0 = voxels)
+//   [5+L..5+2L) offset of each level in the tree buffer   [5+2L] tap count
+//   [6+2L..10+2L) reach of the taps along x, y, z, w (points at least this far from
+//            every edge need no wrap-around; the size itself where the kernel wraps)
+//   [PLAN_HEADER..] dx[n], dy[n], dz[n], dt[n], weight[n]   (offsets in [0, size))
 //   then delta[n]: the linear-index step of each tap for such interior points
+// Voxel (x, y, z, w) has the linear index ((w * D + z) * H + y) * W + x.
 //
 // The host defines at build time: GROUP (the work-group size, a power of two; with
 // GROUP 1, as on CPUs, the barriers vanish and each step is plain serial code),
@@ -46,19 +48,22 @@
 #define P_W (plan[0])
 #define P_H (plan[1])
 #define P_D (plan[2])
-#define P_LEVELS (plan[3])
-#define P_COUNT(l) (plan[4 + (l)])
-#define P_OFFSET(l) (plan[4 + MAX_LEVELS + (l)])
-#define P_TAPS (plan[4 + 2 * MAX_LEVELS])
-#define P_REACH (plan + 5 + 2 * MAX_LEVELS)
+#define P_T (plan[3])
+#define P_LEVELS (plan[4])
+#define P_COUNT(l) (plan[5 + (l)])
+#define P_OFFSET(l) (plan[5 + MAX_LEVELS + (l)])
+#define P_TAPS (plan[5 + 2 * MAX_LEVELS])
+#define P_REACH (plan + 6 + 2 * MAX_LEVELS)
 #define P_DX (plan + PLAN_HEADER)
 #define P_DY (plan + PLAN_HEADER + P_TAPS)
 #define P_DZ (plan + PLAN_HEADER + 2 * P_TAPS)
-#define P_WEIGHT (plan + PLAN_HEADER + 3 * P_TAPS)
-#define P_DELTA (plan + PLAN_HEADER + 4 * P_TAPS)
-#define P_INTERIOR(x, y, z) ((x) >= P_REACH[0] && (x) < P_W - P_REACH[0] && \
-                             (y) >= P_REACH[1] && (y) < P_H - P_REACH[1] && \
-                             (z) >= P_REACH[2] && (z) < P_D - P_REACH[2])
+#define P_DT (plan + PLAN_HEADER + 3 * P_TAPS)
+#define P_WEIGHT (plan + PLAN_HEADER + 4 * P_TAPS)
+#define P_DELTA (plan + PLAN_HEADER + 5 * P_TAPS)
+#define P_INTERIOR(x, y, z, t) ((x) >= P_REACH[0] && (x) < P_W - P_REACH[0] && \
+                                (y) >= P_REACH[1] && (y) < P_H - P_REACH[1] && \
+                                (z) >= P_REACH[2] && (z) < P_D - P_REACH[2] && \
+                                (t) >= P_REACH[3] && (t) < P_T - P_REACH[3])
 
 // Buffers never alias (restrict): the plan's fields and pointers stay in registers
 // instead of being reloaded after every store to scores or trees.
@@ -129,21 +134,23 @@ uint pop_min(__global const uint *restrict scores, __global ulong *restrict tree
     return (uint)top;
 }
 
-// Voxel that tap k of a point at (x, y, z) reaches (sign -1: walk it backwards).
-inline int tap_voxel(plan_t plan, int k, int x, int y, int z, int sign)
+// Voxel that tap k of a point at (x, y, z, t) reaches (sign -1: walk it backwards).
+inline int tap_voxel(plan_t plan, int k, int x, int y, int z, int t, int sign)
 {
-    int w = P_W, h = P_H, d = P_D;
-    x += sign * P_DX[k]; y += sign * P_DY[k]; z += sign * P_DZ[k];
+    int w = P_W, h = P_H, d = P_D, n = P_T;
+    x += sign * P_DX[k]; y += sign * P_DY[k]; z += sign * P_DZ[k]; t += sign * P_DT[k];
     x += x >= w ? -w : (x < 0 ? w : 0);
     y += y >= h ? -h : (y < 0 ? h : 0);
     z += z >= d ? -d : (z < 0 ? d : 0);
-    return (z * h + y) * w + x;
+    t += t >= n ? -n : (t < 0 ? n : 0);
+    return ((t * d + z) * h + y) * w + x;
 }
 
-#define COORDS(p) int x = (p) % P_W, y = ((p) / P_W) % P_H, z = (p) / (P_W * P_H); \
-                  int interior = P_INTERIOR(x, y, z)
+#define COORDS(p) int x = (p) % P_W, y = ((p) / P_W) % P_H, z = ((p) / (P_W * P_H)) % P_D, \
+                  t = (p) / (P_W * P_H * P_D); \
+                  int interior = P_INTERIOR(x, y, z, t)
 // Voxel that tap k of point p reaches: one add away from the edges, else wrapped.
-#define TAP(k, sign) (interior ? (int)(p) + (sign) * P_DELTA[k] : tap_voxel(plan, k, x, y, z, sign))
+#define TAP(k, sign) (interior ? (int)(p) + (sign) * P_DELTA[k] : tap_voxel(plan, k, x, y, z, t, sign))
 
 // Energy that the ones of `bits` put on every voxel (one work-item per voxel): tap k
 // carries energy from p to p + offset, so q hears from q - offset.

@@ -26,8 +26,9 @@ def make_plan(size, taps):
 
     Returns (plan, tree levels, tree nodes, header length).
     """
-    w, h, d = size
-    counts = [w * h * d]
+    w, h, d = size[:3]
+    t = size[3] if len(size) > 3 else 1
+    counts = [w * h * d * t]
     while counts[-1] > (1 << FAN_BITS):
         counts.append(-(-counts[-1] // (1 << FAN_BITS)))
     levels = len(counts) - 1
@@ -37,11 +38,13 @@ def make_plan(size, taps):
         offsets[level] = offsets[level - 1] + counts[level - 1]
     tree_nodes = max(1, sum(counts[1:]))
     counts += [0] * (MAX_LEVELS - len(counts))
-    header = [w, h, d, levels] + counts + offsets + [taps.count] + [
-        _reach(taps.dx, w), _reach(taps.dy, h), _reach(taps.dz, d)]
+    header = [w, h, d, t, levels] + counts + offsets + [taps.count] + [
+        _reach(taps.dx, w), _reach(taps.dy, h), _reach(taps.dz, d), _reach(taps.dt, t)]
     signed = lambda o, n: np.where(o > n // 2, o - n, o)  # noqa: E731
-    delta = signed(taps.dx, w) + w * (signed(taps.dy, h) + h * signed(taps.dz, d))
-    plan = np.concatenate([header, taps.dx, taps.dy, taps.dz, taps.weight, delta]).astype(np.int32)
+    delta = signed(taps.dx, w) + w * (signed(taps.dy, h) + h * (
+        signed(taps.dz, d) + d * signed(taps.dt, t)))
+    plan = np.concatenate([header, taps.dx, taps.dy, taps.dz, taps.dt, taps.weight,
+                           delta]).astype(np.int32)
     return plan, levels, tree_nodes, len(header)
 
 
@@ -63,8 +66,10 @@ def _group_size(dev):
 
 
 def void_and_cluster_ranks(size, sigma_xy=1.9, sigma_z=1.9, density=0.1, seed=0,
-                           device=None, progress=None, group_size=None):
-    """Volume ranks 0..N-1 (int32, shape (D, H, W)) and a dict of run facts.
+                           device=None, progress=None, group_size=None,
+                           sigma_w=None, axes=None):
+    """Volume ranks 0..N-1 (int32, shape (D, H, W), or (T, D, H, W) for a 4-D size)
+    and a dict of run facts. sigma_w and axes: the 4th axis's energy (taps.py).
 
     progress(phase, done, total) is called between kernel launches.
     """
@@ -72,9 +77,8 @@ def void_and_cluster_ranks(size, sigma_xy=1.9, sigma_z=1.9, density=0.1, seed=0,
     dev = find_device(device)
     ctx, queue = context_for(dev)
     lsize = group_size or _group_size(dev)
-    w, h, d = size
-    n = w * h * d
-    taps = energy_taps(size, sigma_xy, sigma_z)
+    n = int(np.prod(size))
+    taps = energy_taps(size, sigma_xy, sigma_z, sigma_w, axes)
     plan, levels, tree_nodes, header = make_plan(size, taps)
     # The kernels read the plan's layout from these defines: nothing to keep in sync.
     k = kernels(ctx, "void_and_cluster",
@@ -107,7 +111,7 @@ def void_and_cluster_ranks(size, sigma_xy=1.9, sigma_z=1.9, density=0.1, seed=0,
     k_energy(queue, (n,), None, plan_b, bits_b, energy_b)
     k_scores(queue, (n,), None, bits_b, energy_b, ones_b, zeros_b, np.int32(n))
     for level in range(1, levels + 1):
-        count = int(plan[4 + level])
+        count = int(plan[5 + level])
         for scores_b, tree_b in ((ones_b, tree_ones_b), (zeros_b, tree_zeros_b)):
             k_level(queue, (count,), None, plan_b, scores_b, tree_b, np.int32(level))
     queue.finish()
@@ -164,4 +168,4 @@ def void_and_cluster_ranks(size, sigma_xy=1.9, sigma_z=1.9, density=0.1, seed=0,
     timings["total"] = time.perf_counter() - t_start
     facts = {"device": describe(dev), "work_group_size": lsize, "taps": taps.count,
              "reorganise_moves": moves, "initial_ones": m, "timings": timings}
-    return ranks.reshape(d, h, w), facts
+    return ranks.reshape(tuple(size[::-1])), facts

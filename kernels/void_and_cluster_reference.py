@@ -26,7 +26,7 @@ class _Field:
     def __init__(self, size, taps, ones):
         self.size = size
         self.taps = taps
-        n = size[0] * size[1] * size[2]
+        n = int(np.prod(size))
         self.bits = np.zeros(n, dtype=bool)
         self.energy = np.zeros(n, dtype=np.int64)
         for p in ones:
@@ -34,10 +34,10 @@ class _Field:
 
     def toggle(self, p):
         """Add a one at p, or remove it; voxels hit by the taps gain or lose energy."""
-        w, h, d = self.size
-        x, y, z = p % w, (p // w) % h, p // (w * h)
+        w, h, d, n = (tuple(self.size) + (1,))[:4]
+        x, y, z, u = p % w, (p // w) % h, (p // (w * h)) % d, p // (w * h * d)
         t = self.taps
-        q = (((z + t.dz) % d) * h + (y + t.dy) % h) * w + (x + t.dx) % w
+        q = ((((u + t.dt) % n) * d + (z + t.dz) % d) * h + (y + t.dy) % h) * w + (x + t.dx) % w
         sign = -1 if self.bits[p] else 1
         self.bits[p] = not self.bits[p]
         self.energy[q] += sign * t.weight.astype(np.int64)
@@ -51,11 +51,11 @@ class _Field:
         return int(np.argmin(np.where(self.bits, np.iinfo(np.int64).max, self.energy)))
 
 
-def void_and_cluster_ranks(size, sigma_xy=1.9, sigma_z=1.9, density=0.1, seed=0):
-    """Volume ranks 0..N-1 as int32, shape (D, H, W)."""
-    w, h, d = size
-    n = w * h * d
-    taps = energy_taps(size, sigma_xy, sigma_z)
+def void_and_cluster_ranks(size, sigma_xy=1.9, sigma_z=1.9, density=0.1, seed=0,
+                           sigma_w=None, axes=None):
+    """Volume ranks 0..N-1 as int32, shape (D, H, W), or (T, D, H, W) for a 4-D size."""
+    n = int(np.prod(size))
+    taps = energy_taps(size, sigma_xy, sigma_z, sigma_w, axes)
     ones = initial_pattern(n, density, seed)
 
     # Phase 0: move tightest clusters into largest voids until they coincide.
@@ -86,4 +86,4 @@ def void_and_cluster_ranks(size, sigma_xy=1.9, sigma_z=1.9, density=0.1, seed=0)
         v = field.largest_void()
         ranks[v] = rank
         field.toggle(v)
-    return ranks.reshape(d, h, w).astype(np.int32)
+    return ranks.reshape(tuple(size[::-1])).astype(np.int32)
