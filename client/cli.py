@@ -5,6 +5,7 @@ Exit codes: 0 ok, 1 the work failed, 2 bad usage or input (one line on stderr).
 """
 import argparse
 import json
+import math
 import pathlib
 import sys
 import time
@@ -123,7 +124,7 @@ def print_report(record, out=sys.stdout):
         print(f"device    {record['device']}", file=out)
     for name, seconds in t.items():
         print(f"  {name:<16} {seconds:9.3f} s", file=out)
-    for name in ("lf_xy", "lf_z", "fast_error_last", "histogram_deviation"):
+    for name in ("lf_xy", "lf_z", "lf_w", "lf_zw", "fast_error_last", "histogram_deviation"):
         if name in q:
             print(f"  {name:<16} {_figure(q[name])}", file=out)
     if "fast_error" in q:
@@ -195,7 +196,14 @@ def _cmd_analyze(args):
             from stbn.generate import decode_vector
             mask = decode_vector(saved["spec"], mask)
         record.update(spec=saved.get("spec"), key=saved.get("key"), timings=saved.get("timings"))
-    record.update(quality=analysis.quality(mask), shape=list(mask.shape))
+    size = (record.get("spec") or {}).get("size") or []
+    if len(size) == 4:                        # a 4-D mask: frames in its frame_order
+        if mask.size != math.prod(size):
+            raise UsageError(f"path: {mask.size} values do not make the 4-D size {size} of {meta}")
+        mask = mask.reshape(tuple(size[::-1]))
+        record.update(quality=analysis.quality_4d(mask), shape=list(mask.shape))
+    else:
+        record.update(quality=analysis.quality(mask), shape=list(mask.shape))
     spec = record.get("spec") or {}
     pair = (spec.get("filter_xy", "none"), spec.get("filter_z", "none"))   # adapted to these
     asked = args.filter_xy is not None or args.filter_z is not None      # the user's filters
@@ -212,6 +220,46 @@ def _cmd_analyze(args):
     else:
         print(f"shape     {tuple(record['shape'])}")
         print_report(record)
+    return 0
+
+
+def _cmd_points(args):
+    from stbn import masks, points
+    try:
+        density = float(args.density)
+    except ValueError:
+        density = float("nan")
+    if not 0 < density <= 1:            # also NaN
+        raise UsageError(f"--density: must be in (0, 1], got {args.density!r}")
+    path = pathlib.Path(args.path)
+    if not path.exists():
+        raise UsageError(f"path: {path} does not exist")
+    out = pathlib.Path(args.output or (path if path.is_dir() else path.parent) / f"points.{args.format}")
+    if out.is_dir() or not out.parent.is_dir():
+        raise UsageError(f"output: {out} must be a file in an existing folder")
+    try:
+        mask = masks.load_mask(path)
+    except OSError as e:
+        raise UsageError(f"path: {e}") from None
+    meta = path / "mask.json" if path.is_dir() else path.parent / "mask.json"
+    saved = json.loads(meta.read_text()).get("spec") or {} if meta.exists() else {}
+    size = saved.get("size") or []
+    if saved.get("kind", "scalar") != "scalar" or (mask.ndim != 3 and len(size) != 4):
+        raise UsageError(f"path: points need a scalar mask, got kind {saved.get('kind', '?')} "
+                         f"of shape {mask.shape}")
+    frames = mask.reshape(-1, *mask.shape[-2:])
+    depth = size[2] if len(size) == 4 else frames.shape[0]
+    on = points.threshold(frames, density)
+    figures = points.quality(on, density, depth)
+    points.write_atomic(out, args.format, on, {"mask": str(path), "quality": figures})
+    print(f"wrote {figures['points']} points in {figures['frames']} frames to {out}", file=sys.stderr)
+    print(f"{'':<10} {'nn_mean':>9} {'nn_min':>9} {'lf_xy':>9} {'gap_mean':>9} {'gap_std':>9} "
+          f"{'never_on':>9}   (expected gap 1/P = {figures['gap_expected']:.3g})")
+    for name in ("mask", "white"):
+        q = figures[name]
+        print(f"{name:<10} " + " ".join(_figure(q[k]) for k in
+                                        ("nn_mean", "nn_min", "lf_xy", "gap_mean", "gap_std",
+                                         "pixels_never_on")))
     return 0
 
 
@@ -248,6 +296,17 @@ def build_parser():
                      help="... and this temporal filter: ema:ALPHA, box:N, gauss:SIGMA or none "
                           f"(default {FILTER_Z})")
     ana.set_defaults(func=_cmd_analyze)
+
+    pts = sub.add_parser("points", help="per-frame point sets of a thresholded scalar mask")
+    pts.add_argument("path", help="mask folder, .npy or image file")
+    pts.add_argument("--density", required=True, metavar="P",
+                     help="share of pixels on per frame: those with value < P, P in (0, 1]")
+    pts.add_argument("--format", default="csv", choices=("csv", "npy", "json"),
+                     help="csv: frame,x,y rows; npy: int64 (N, 3) rows; json: frames of [x, y] "
+                          "with the figures (default csv)")
+    pts.add_argument("-o", "--output", default=None,
+                     help="output file (default points.FORMAT beside the mask)")
+    pts.set_defaults(func=_cmd_points)
 
     dev = sub.add_parser("devices", help="list OpenCL devices")
     dev.set_defaults(func=_cmd_devices)

@@ -155,7 +155,26 @@ def quality(mask):
     }
 
 
+def quality_4d(mask):
+    """The figures of a 4-D scalar mask (T, D, H, W): lf over the XY slices, along the Z
+    and W columns and over the ZW planes (2-D, radial), the per-slice histograms, and the
+    FAST temporal error along Z (frame index z) averaged over w (sample index w)."""
+    m = np.asarray(mask, dtype=np.float64)
+    t, d, h, w = m.shape
+    finite = lambda x: float(x) if np.isfinite(x) else None  # noqa: E731
+    curves = [filtered_error(m[u])["error"] for u in range(t)]
+    curve = list(np.mean(curves, axis=0)) if all(len(c) for c in curves) else []
+    return {
+        "lf_xy": finite(lf_xy(m.reshape(t * d, h, w))),
+        "lf_z": finite(lf_z(m.transpose(1, 0, 2, 3).reshape(d, t * h, w))),
+        "lf_w": finite(lf_z(m.reshape(t, d * h, w))),
+        "lf_zw": finite(lf_xy(m.transpose(2, 3, 0, 1).reshape(h * w, t, d))),
+        "fast_error_last": finite(curve[-1]) if len(curve) else None,
+        "fast_error": [finite(x) for x in curve],
+        "histogram_deviation": finite(histogram_deviation(m.reshape(t * d, h, w))),
+    }
+
+
 def white_noise(size, seed=0):
     """Unoptimised reference: i.i.d. uniform values of the same shape."""
-    w, h, d = size
-    return uniform(seed, STREAMS["white_noise"], w * h * d).reshape(d, h, w)
+    return uniform(seed, STREAMS["white_noise"], int(np.prod(size))).reshape(tuple(size[::-1]))

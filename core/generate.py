@@ -28,17 +28,30 @@ def slice_ranks(volume_ranks):
 
 
 def scalar_engine(spec, device=None, progress=None):
-    """Values (D, H, W, 1) in [0, 1), the npy array, and the engine's facts."""
+    """File channels (frames, H, W, 1) in [0, 1), the npy array (D, H, W), or
+    (T, D, H, W) for a 4-D size, and the engine's facts."""
     from stbn.kernels.void_and_cluster import void_and_cluster_ranks
-    ranks, facts = void_and_cluster_ranks(
-        spec["size"], spec["sigma_xy"], spec["sigma_z"], spec["density"], spec["seed"],
-        device=device, progress=progress)
-    if spec["ranks"] == "slice":
-        values = slice_ranks(ranks) / float(ranks.shape[1] * ranks.shape[2])
+    if spec.get("time") == "stratified":
+        from stbn.stratified import stratified_ranks
+        ranks, facts = stratified_ranks(spec, device, progress)
+    else:
+        ranks, facts = void_and_cluster_ranks(
+            spec["size"], spec["sigma_xy"], spec["sigma_z"], spec["density"], spec["seed"],
+            device=device, progress=progress, sigma_w=spec.get("sigma_w"), axes=spec.get("axes"))
+    h, w = ranks.shape[-2:]
+    if spec["ranks"] == "slice":       # every XY slice, also of a 4-D mask
+        values = slice_ranks(ranks.reshape(-1, h, w)).reshape(ranks.shape) / float(h * w)
     else:
         values = ranks / float(ranks.size)
     values = masks.below_one(values, spec["format"])    # exr-half would round to 1.0
-    return {"channels": values[..., None], "values": values, "encoding": ENCODING, **facts}
+    if values.ndim == 4:
+        facts["frame_order"] = FRAME_ORDER
+    return {"channels": values.reshape(-1, h, w)[..., None], "values": values,
+            "encoding": ENCODING, **facts}
+
+
+FRAME_ORDER = ("4-D mask W x H x D x T: npy shape (T, D, H, W); image frame (and "
+               "subimage) k holds the XY slice (z, w) = (k % D, k // D), z fastest")
 
 
 VECTOR_ENCODING = (
@@ -165,7 +178,8 @@ def generate(raw_spec, out_dir, device=None, progress=None, report=False):
 
     progress("analysis", 0, 1)
     t1 = time.perf_counter()
-    quality = analysis.quality(result["values"])
+    quality = (analysis.quality_4d(result["values"]) if len(spec["size"]) == 4
+               else analysis.quality(result["values"]))
     timings["analysis"] = time.perf_counter() - t1
     progress("analysis", 1, 1)
 
@@ -193,6 +207,7 @@ def _record(spec, result, timings, quality, folder, names):
         "engine_version": stbn.ENGINE_VERSION,
         "stbn_version": stbn.__version__,
         "encoding": result.pop("encoding"),
+        **({"frame_order": result.pop("frame_order")} if "frame_order" in result else {}),
         "device": result.pop("device"),
         "engine": result,
         "timings": timings,

@@ -24,6 +24,7 @@ MASK_STREAMS = {
 ANALYSIS_STREAMS = {
     "thresholds": (0, MAX_COUNT),          # + frame: threshold offsets of the temporal error
     "directions": (1 << 40, MAX_COUNT),    # + frame: normals of the vector half-spaces
+    "white_points": (2 << 40, MAX_COUNT),  # + frame: white point sets beside `stbn points`
 }
 STREAMS = {name: first for table in (MASK_STREAMS, ANALYSIS_STREAMS)
            for name, (first, _) in table.items()}

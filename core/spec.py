@@ -11,6 +11,7 @@ from dataclasses import dataclass
 from typing import Any, Callable
 
 from stbn import ENGINE_VERSION, filters
+from stbn.kernels.taps import AXES
 
 MAX_AXIS = 1 << 14
 MAX_VOXELS = 1 << 25
@@ -84,25 +85,29 @@ def _choice(field, value, allowed):
 
 
 def parse_size(text):
-    """'WxHxD' (or 'WxH', D = 1) as a list of three ints."""
+    """'WxHxD' (or 'WxH', D = 1; or 'WxHxDxT', a 4-D mask) as a list of ints."""
     parts = str(text).lower().split("x")
     try:
         size = [int(p) for p in parts]
     except ValueError:
         size = None
-    if size is None or len(size) not in (2, 3):
-        raise SpecError("size", f"must be WxHxD with integers, got {text!r}")
+    if size is None or len(size) not in (2, 3, 4):
+        raise SpecError("size", f"must be WxHxD or WxHxDxT with integers, got {text!r}")
     return size + [1] * (3 - len(size))
 
 
 def check_size(value):
+    """[W, H, D] or [W, H, D, T]; T = 1 is the 3-D mask (the same spec, key and bytes)."""
     if isinstance(value, str):
         value = parse_size(value)
-    if not isinstance(value, (list, tuple)) or len(value) != 3:
-        raise SpecError("size", f"must be [W, H, D], got {value!r}")
+    if not isinstance(value, (list, tuple)) or len(value) not in (3, 4):
+        raise SpecError("size", f"must be [W, H, D] or [W, H, D, T], got {value!r}")
     size = [_integer("size", v, 1, MAX_AXIS) for v in value]
-    if size[0] * size[1] * size[2] > MAX_VOXELS:
-        raise SpecError("size", f"W*H*D must be at most {MAX_VOXELS}, got {size[0] * size[1] * size[2]}")
+    if size[3:] == [1]:
+        size = size[:3]
+    if math.prod(size) > MAX_VOXELS:
+        raise SpecError("size", f"{'*'.join('WHDT'[:len(size)])} must be at most {MAX_VOXELS}, "
+                                f"got {math.prod(size)}")
     return size
 
 
@@ -113,6 +118,10 @@ class Field:
     check: Callable[[Any], Any]
     help: str
     metavar: str = "V"      # how --help shows the value
+    # Fields added after masks were cached: left out of the canonical spec while None,
+    # so that older specs keep their keys. json_type: their type in the API schema.
+    optional: bool = False
+    json_type: str = "string"
 
 
 COMMON = [
@@ -132,21 +141,56 @@ SCALAR = [
     Field("density", 0.1, lambda v: _number("density", v, 0, 0.5), "initial pattern density", "D"),
     Field("ranks", "slice", lambda v: _choice("ranks", v, ("slice", "volume")),
           "slice: every frame an exact permutation; volume: global ranks", "{slice,volume}"),
+    # 4-D masks (size WxHxDxT) and stratified time: stbn.kernels.taps, stbn.stratified.
+    Field("axes", None, lambda v: v if v is None else _choice("axes", v, AXES),
+          "energy grouping of a 4-D size: 2x1x1 (XY, Z, W each their own Gaussian) or "
+          "2x2 (XY and ZW planes); default 2x1x1", "{2x1x1,2x2}", optional=True),
+    Field("sigma_w", None, lambda v: v if v is None else _number("sigma_w", v, *SIGMA_RANGE, lo_open=False),
+          "energy sigma along the 4th axis W of a 4-D size (default sigma_z)", "S",
+          optional=True, json_type="number"),
+    Field("time", None, lambda v: None if v in (None, "blue") else _choice("time", v, TIMES),
+          "blue: void and cluster over space and time; stratified: every pixel's D values "
+          "fall one in each of D strata of [0, 1), every frame blue", "{blue,stratified}",
+          optional=True),
 ]
+TIMES = ("blue", "stratified")
 
-def _scalar_seconds(size, sigma, field):
+def _scalar_seconds(size, sigma, field, sigma_w=None, axes=None):
     """Estimated seconds of one void-and-cluster run (every voxel splats its taps)."""
     from stbn.kernels.taps import energy_taps   # cheap: NumPy only
     try:
-        taps = energy_taps(size, *sigma)
+        taps = energy_taps(size, *sigma, sigma_w, axes)
     except ValueError as e:
         raise SpecError(field, f"too large for this size: {e}") from None
-    return size[0] * size[1] * size[2] * (taps.count + SCALAR_OVERHEAD) / SCALAR_RATE
+    return math.prod(size) * (taps.count + SCALAR_OVERHEAD) / SCALAR_RATE
 
 
 def _scalar_check(spec):
-    w, h, d = spec["size"]
-    levels = w * h * (d if spec["ranks"] == "volume" else 1)
+    """Combinations: the 4th axis's fields need a 4-D size, stratified time a 3-D one."""
+    size, shown = spec["size"], "x".join(map(str, spec["size"]))
+    if len(size) == 4:
+        spec["axes"] = spec["axes"] or "2x1x1"
+        spec["sigma_w"] = spec["sigma_z"] if spec["sigma_w"] is None else spec["sigma_w"]
+        if spec["time"] is not None:
+            raise SpecError("time", f"stratified needs a 3-D size WxHxD, got {shown}")
+        if (spec["filter_xy"], spec["filter_z"]) != ("none", "none"):
+            raise SpecError("filter_xy", f"filter-adapted masks need a 3-D size WxHxD, got {shown}")
+    else:
+        for name in ("axes", "sigma_w"):
+            if spec[name] is not None:
+                raise SpecError(name, f"needs a 4-D size WxHxDxT with T > 1, got {shown}")
+    if spec["time"] == "stratified":
+        w, h, d = size
+        if (w * h) % d:
+            raise SpecError("time", f"stratified needs D to divide W*H (D strata of equal "
+                                    f"size per frame), got {w}*{h} = {w * h} and D = {d}")
+        if spec["ranks"] != "slice":
+            raise SpecError("ranks", "stratified masks are ranked per frame: must be slice, "
+                                     f"got {spec['ranks']!r}")
+        if (spec["filter_xy"], spec["filter_z"]) != ("none", "none"):
+            raise SpecError("time", "stratified does not combine with filter_xy / filter_z")
+    w, h = size[:2]
+    levels = w * h * (math.prod(size[2:]) if spec["ranks"] == "volume" else 1)
     if spec["format"] in ("npy", "exr-float") and levels > MAX_FLOAT_LEVELS:
         raise SpecError("size", f"{levels} ranks do not fit float32 exactly in {spec['format']} "
                                 f"(at most {MAX_FLOAT_LEVELS}); use png16 or tiff16, or fewer pixels")
@@ -233,7 +277,8 @@ def estimated_seconds(spec):
     Vector kinds: the curve start's scalar masks, then the swap steps (with a time
     budget, at most the budget plus one window of steps before the host checks it)."""
     if spec["kind"] == "scalar":
-        return _scalar_seconds(spec["size"], (spec["sigma_xy"], spec["sigma_z"]), "sigma_xy")
+        return _scalar_seconds(spec["size"], (spec["sigma_xy"], spec["sigma_z"]), "sigma_xy",
+                               spec.get("sigma_w"), spec.get("axes"))
     from stbn.curves import parameters
     from stbn.kernels.swap_optimizer_reference import CHECK_EVERY, position_taps, step_visits
     try:
@@ -309,6 +354,8 @@ def normalize(raw):
     try:
         for f in fields:
             spec[f.name] = f.check(raw[f.name] if f.name in raw and raw[f.name] is not None else f.default)
+        if len(spec["size"]) == 4 and kind != "scalar":
+            raise SpecError("size", f"4-D sizes (WxHxDxT) are for scalar masks, got kind {kind}")
         if spec["layout"] == "stack" and spec["format"] not in STACK_FORMATS:
             raise SpecError("layout", f"stack needs format {', '.join(STACK_FORMATS)}, got {spec['format']}")
         _check_filters(spec)
@@ -318,7 +365,8 @@ def normalize(raw):
         if e.field in typed:
             raise SpecError(typed[e.field], e.message) from None
         raise
-    return dict(sorted(spec.items()))
+    optional = {f.name for f in fields if f.optional}
+    return dict(sorted((k, v) for k, v in spec.items() if not (k in optional and v is None)))
 
 
 def canonical_json(spec):

@@ -36,14 +36,15 @@ def spec_schema():
     for kind in kinds:
         for f in specs.fields_of(kind):
             d = f.default
-            props.setdefault(f.name, {"type": "array", "items": {"type": "integer"}} if isinstance(d, list)
+            props.setdefault(f.name, {"type": f.json_type} if d is None else
+                             {"type": "array", "items": {"type": "integer"}} if isinstance(d, list)
                              else {"type": "integer" if isinstance(d, int) else
                                    "number" if isinstance(d, float) else "string"})
     for alias in specs.ALIASES:
         props.setdefault(alias, {"type": "number"})
     # The common fields' ranges are public in stbn.spec; a kind's own checks are not.
     props["size"] = {"type": "array", "items": {"type": "integer", "minimum": 1, "maximum": specs.MAX_AXIS},
-                     "minItems": 3, "maxItems": 3}
+                     "minItems": 3, "maxItems": 4}
     props["format"] = {"type": "string", "enum": list(specs.FORMATS)}
     props["layout"] = {"type": "string", "enum": list(specs.LAYOUTS)}
     props["seed"] = {"type": "integer", "minimum": 0, "maximum": 2**63 - 1}
