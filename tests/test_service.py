@@ -183,6 +183,29 @@ def test_limits_and_bad_bodies(svc):
     assert big.returncode == 2 and "size: W*H*D must be at most" in big.stderr
 
 
+def test_4d_and_stratified_specs_through_the_service(svc):
+    """Issue 11's fields go through the spec: a 4-D mask, a stratified one, and the
+    impossible combinations as 422 with the CLI's line."""
+    four = {"size": "8x6x3x2", "axes": "2x2", "sigma_w": 2.5, "format": "png16"}
+    key = spec_key(four)
+    assert svc.http.post("/masks", json=four).status_code in (200, 202)
+    body = svc.wait(key)
+    assert len(body["files"]) == 3 * 2 + 1
+    check_files(svc, body)
+    record = json.loads(svc.http.get(f"/masks/{key}/files/mask.json").content)
+    assert record["spec"]["size"] == [8, 6, 3, 2] and record["spec"]["axes"] == "2x2"
+    assert "(z, w) = (k % D, k // D)" in record["frame_order"] and "lf_zw" in record["quality"]
+    strat = {"size": [8, 8, 4], "time": "stratified", "format": "npy"}
+    assert svc.http.post("/masks", json=strat).status_code in (200, 202)
+    assert svc.wait(spec_key(strat))["files"][0]["name"] == "mask.npy"
+    for raw in ({"size": [8, 8, 4], "axes": "2x2"}, {"size": [8, 8, 4, 2], "time": "stratified"},
+                {"size": [8, 8, 4], "sigma_w": 1.9}, {"kind": "vector", "size": [8, 8, 4, 2]}):
+        with pytest.raises(SpecError) as err:
+            normalize(raw)
+        r = svc.http.post("/masks", json=raw)
+        assert r.status_code == 422 and r.json() == {"detail": str(err.value)}
+
+
 def test_fifty_identical_posts_make_one_generation(svc):
     # 25 at once before the job starts and 25 at once while it runs (two workers idle).
     spec = {**TINY, "size": [64, 64, 16], "seed": 50}
