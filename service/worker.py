@@ -13,6 +13,7 @@ whose worker calls run_job() with the same store and cache, so the API stays the
 """
 import multiprocessing
 import os
+import pathlib
 import signal
 import socket
 import threading
@@ -104,6 +105,7 @@ def _drop_if_cancelled(store, cache, key):
 
 
 def _worker_main(cache_dir, lease_s, max_bytes, parent_pid, wake):
+    """wake: this worker's end of a socket pair; any byte on it means "look now"."""
     stopping = threading.Event()
     signal.signal(signal.SIGTERM, lambda *a: stopping.set())
     signal.signal(signal.SIGINT, signal.SIG_IGN)     # Ctrl-C is the parent's to handle
@@ -111,53 +113,80 @@ def _worker_main(cache_dir, lease_s, max_bytes, parent_pid, wake):
     store = Store(cache.root / "queue.sqlite3")
     owner = f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
     import stbn.generate  # noqa: F401 -- load the engine before the first job
+    wake.settimeout(POLL_S)
     while not stopping.is_set() and os.getppid() == parent_pid:
         claimed = store.claim(owner, lease_s)
         if claimed is None:
-            wake.wait(POLL_S)
-            wake.clear()
+            try:
+                if not wake.recv(4096):
+                    return           # the parent closed its end: it is gone
+            except (TimeoutError, InterruptedError):
+                pass
             continue
         run_job(store, cache, *claimed, owner, lease_s, stopping, parent_pid, max_bytes)
 
 
 class LocalRunner:
-    """Worker processes on this machine; dead ones are replaced."""
+    """Worker processes on this machine; dead ones are replaced.
+
+    Each worker has its own socket pair for wake-ups. The API thread only ever does a
+    non-blocking send on it, so no worker, however it died, can make submit() wait
+    (a shared multiprocessing.Event can: its set() waits for every sleeper to wake,
+    and one killed while asleep never does).
+    """
 
     def __init__(self, cache_dir, workers, lease_s, max_bytes=None):
-        self.args = (str(cache_dir), lease_s, max_bytes, os.getpid())
+        self.args = (str(pathlib.Path(cache_dir).resolve()), lease_s, max_bytes, os.getpid())
         self.count = workers
         self.ctx = multiprocessing.get_context("spawn")   # no OpenCL or threads inherited
-        self.wake = self.ctx.Event()
-        self.procs, self.stopping = [], threading.Event()
+        self.workers, self.stopping = [], threading.Event()   # [(process, our socket end)]
         self.watcher = threading.Thread(target=self._watch, daemon=True)
 
     def _spawn(self):
-        p = self.ctx.Process(target=_worker_main, args=self.args + (self.wake,), daemon=True)
+        ours, theirs = socket.socketpair()
+        ours.setblocking(False)
+        p = self.ctx.Process(target=_worker_main, args=self.args + (theirs,), daemon=True)
         p.start()
-        return p
+        theirs.close()              # the child has its own copy now
+        return p, ours
+
+    def _replace(self, worker):
+        p, ours = worker
+        if p.is_alive():
+            return worker
+        ours.close()
+        p.join()
+        return self._spawn()
 
     def _watch(self):
         while not self.stopping.wait(1.0):
-            self.procs = [p if p.is_alive() else self._spawn() for p in self.procs]
+            self.workers = [self._replace(w) for w in self.workers]
 
     def start(self):
-        self.procs = [self._spawn() for _ in range(self.count)]
+        self.workers = [self._spawn() for _ in range(self.count)]
         self.watcher.start()
 
     def submit(self, key):
-        self.wake.set()
+        for _, ours in list(self.workers):
+            try:
+                ours.send(b"!")
+            except OSError:         # full: it has a wake-up pending; dead: the watcher replaces it
+                pass
 
     def alive(self):
-        return sum(p.is_alive() for p in self.procs)
+        return sum(p.is_alive() for p, _ in self.workers)
 
     def stop(self, grace_s=5.0):
         self.stopping.set()
-        for p in self.procs:
+        if self.watcher.is_alive():
+            self.watcher.join()
+        workers, self.workers = self.workers, []
+        for p, _ in workers:
             p.terminate()            # SIGTERM: give the job back at its next progress call
         deadline = time.time() + grace_s
-        for p in self.procs:
+        for p, ours in workers:
             p.join(max(0.0, deadline - time.time()))
             if p.is_alive():
                 p.kill()
                 p.join()
-        self.procs, self.wake = [], None      # frees its semaphores before exit
+            ours.close()
