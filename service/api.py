@@ -65,15 +65,31 @@ def check_limits(spec, cfg):
 
 
 def _parse(body, cfg):
-    """(spec, key) of a request body. Specs that read an image are made anew each time
-    (the key holds the image's hash); the rest are cached by their bytes."""
-    if b"envmap" in body:                   # cheap test first: cache hits stay fast
-        raw = _json(body)
-        if isinstance(raw, dict) and raw.get("kind") == "envmap":
-            from stbn.service.config import server_image
-            spec = specs.normalize({**raw, "image": server_image(raw.get("image"), cfg.image_dir)})
-            return spec, specs.spec_key(spec)
+    """(spec, key) of a request body. The JSON is parsed first and its kind decides:
+    specs that read an image are made anew each time (the key holds the image's hash),
+    and only from the server's image folder; the rest are cached by their bytes."""
+    raw = _json(body)
+    if isinstance(raw, dict) and raw.get("kind") in IMAGE_KINDS:
+        return _parse_image_spec(raw, cfg)
     return _parse_cached(body)
+
+
+IMAGE_KINDS = ("envmap",)       # kinds whose spec names a file that the server reads
+# What a client may learn of a file it named: nothing about paths, existence or bytes.
+IMAGE_ERRORS = {"image": "must name a readable lat-long EXR or HDR file in the server's image folder",
+                "image_sha256": "does not match the content of the named image"}
+
+
+def _parse_image_spec(raw, cfg):
+    from stbn.service.config import server_image
+    path = server_image(raw.get("image"), cfg.image_dir)
+    try:
+        spec = specs.normalize({**raw, "image": path})
+    except specs.SpecError as e:
+        if e.field in IMAGE_ERRORS:
+            raise specs.SpecError(e.field, IMAGE_ERRORS[e.field]) from None
+        raise
+    return spec, specs.spec_key(spec)
 
 
 def _json(body):
@@ -85,7 +101,10 @@ def _json(body):
 
 @functools.lru_cache(maxsize=4096)
 def _parse_cached(body):
-    spec = specs.normalize(_json(body))
+    raw = _json(body)
+    if isinstance(raw, dict) and raw.get("kind") in IMAGE_KINDS:
+        raise AssertionError("image specs are never parsed from the cache")
+    spec = specs.normalize(raw)
     return spec, specs.spec_key(spec)
 
 

@@ -42,16 +42,24 @@ class Config:
                               "(STBN_TOKENS or --token-file) or pass --insecure")
 
 
-def server_image(path, image_dir):
-    """The absolute path of a client's `image` field: a file inside image_dir, or a
-    SpecError (the server reads no other files on a client's behalf)."""
+def server_image(name, image_dir):
+    """The absolute path of a client's `image` field: a name relative to image_dir that
+    stays inside it (symbolic links resolved), or a SpecError. The server reads no other
+    files on a client's behalf, and its errors name no path."""
     from stbn.spec import SpecError
     if image_dir is None:
         raise SpecError("image", "this server reads no images (start it with --image-dir DIR)")
-    if not isinstance(path, str) or not path:
+    if not isinstance(name, str) or not name:
         raise SpecError("image", "required: a file name inside the server's image folder")
+    try:
+        name.encode("utf-8")                     # lone surrogates cannot name a file
+        ok = "\0" not in name and not os.path.isabs(name)
+    except UnicodeEncodeError:
+        ok = False
+    if not ok:
+        raise SpecError("image", "must be a file name relative to the server's image folder")
     root = os.path.realpath(image_dir)
-    full = os.path.realpath(os.path.join(root, path))
+    full = os.path.realpath(os.path.join(root, name))
     if os.path.commonpath([root, full]) != root:
         raise SpecError("image", "must name a file inside the server's image folder")
     return full

@@ -1,13 +1,14 @@
 """The service under hostile use (issue 13): killed workers, bypass attempts, foreign
 origins, slow clients, lost data and bad flags, each against a real `stbn serve` on
 127.0.0.1 started by the test (helpers from test_service)."""
+import json
 import os
 import pathlib
 import signal
 import time
 
 from stbn.spec import spec_key
-from test_service import TINY, Service
+from test_service import TINY, Service, _write_exr, svc  # noqa: F401 (svc: the shared fixture)
 
 
 def _worker_pids(svc):
@@ -45,5 +46,40 @@ def test_a_worker_killed_while_idle_does_not_wedge_the_api(tmp_path):
         assert r.status_code in (200, 202), r.text
         assert s.http.get("/healthz", timeout=5).json()["workers"] == 1
         s.wait(spec_key(spec))
+    finally:
+        s.stop()
+
+
+def test_envmap_kind_spelled_with_an_escape_still_gets_the_image_checks(svc, tmp_path):
+    # No --image-dir: no image is read, however "envmap" is spelled in the JSON.
+    body = b'{"kind": "\\u0065nvmap", "size": [8, 8, 2], "iterations": 10, "image": "/etc/passwd"}'
+    r = svc.http.post("/masks", content=body, headers={"content-type": "application/json"})
+    assert r.status_code == 422
+    assert r.json()["detail"] == "image: this server reads no images (start it with --image-dir DIR)"
+
+
+def test_image_errors_reveal_no_path_existence_or_content(tmp_path):
+    images = tmp_path / "images"
+    images.mkdir()
+    _write_exr(images / "sky.exr", 1.0)
+    (images / "notes.exr").write_text("SECRET-CONTENT of a file that is no image\n")
+    _write_exr(tmp_path / "outside.exr", 1.0)
+    (images / "link.exr").symlink_to(tmp_path / "outside.exr")
+    env = {"kind": "envmap", "size": [8, 8, 2], "iterations": 10, "format": "npy"}
+    s = Service(tmp_path / "cache", "--workers", "0", "--image-dir", str(images))
+    try:
+        answers = {}
+        for name in ("missing.exr", "notes.exr", "../outside.exr", "link.exr", str(images / "sky.exr"),
+                     "sky.exr\0", "\ud800.exr", "."):
+            r = s.http.post("/masks", content=json.dumps({**env, "image": name}),   # \ud800 escaped
+                            headers={"content-type": "application/json"})
+            assert r.status_code == 422, (name, r.text)
+            detail = r.json()["detail"]
+            assert detail.startswith("image: ") and str(tmp_path) not in detail and "SECRET" not in detail
+            answers[name] = detail
+        assert answers["missing.exr"] == answers["notes.exr"] == answers["."]   # exists or not: one answer
+        r = s.http.post("/masks", json={**env, "image": "sky.exr", "image_sha256": "0" * 64})
+        assert r.status_code == 422 and str(tmp_path) not in r.text and r.json()["detail"].startswith("image_sha256: ")
+        assert s.http.post("/masks", json={**env, "image": "sky.exr"}).status_code == 202
     finally:
         s.stop()
