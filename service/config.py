@@ -83,7 +83,10 @@ def load_tokens(token_file=None):
             lines = pathlib.Path(token_file).read_text().splitlines()
         except OSError as e:
             raise ConfigError(f"--token-file: {e.strerror}: {token_file}") from None
-        tokens.update(t.strip() for t in lines if t.strip() and not t.strip().startswith("#"))
+        listed = {t.strip() for t in lines if t.strip() and not t.strip().startswith("#")}
+        if not listed:      # running open because a file lost its tokens is never meant
+            raise ConfigError(f"--token-file: {token_file} holds no tokens (only comments or blank lines)")
+        tokens.update(listed)
     return frozenset(tokens)
 
 

@@ -5,10 +5,11 @@ import json
 import os
 import pathlib
 import signal
+import subprocess
 import time
 
 from stbn.spec import spec_key
-from test_service import TINY, Service, _write_exr, svc  # noqa: F401 (svc: the shared fixture)
+from test_service import STBN, TINY, Service, _free_port, _write_exr, cli, svc  # noqa: F401 (svc: the shared fixture)
 
 
 def _worker_pids(svc):
@@ -83,3 +84,13 @@ def test_image_errors_reveal_no_path_existence_or_content(tmp_path):
         assert s.http.post("/masks", json={**env, "image": "sky.exr"}).status_code == 202
     finally:
         s.stop()
+
+
+def test_a_token_file_without_tokens_refuses_to_start(tmp_path):
+    tokens = tmp_path / "tokens"
+    tokens.write_text("# the service's tokens\n\n   \n# (all removed)\n")
+    r = subprocess.run(STBN + ["serve", "--port", str(_free_port()), "--cache", str(tmp_path / "cache"),
+                               "--token-file", str(tokens)], env={**os.environ, "STBN_TOKENS": ""},
+                       capture_output=True, text=True, timeout=30)   # starting open would time out
+    assert r.returncode == 2
+    assert r.stderr.strip() == f"stbn: error: --token-file: {tokens} holds no tokens (only comments or blank lines)"
