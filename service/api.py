@@ -5,12 +5,13 @@ are JSON {"detail": "field: message"}; spec errors carry the CLI's exact line.
 """
 import functools
 import hmac
+import ipaddress
 import json
 import math
 import time
 from typing import Literal
 
-from fastapi import FastAPI, Query, Request
+from fastapi import Depends, FastAPI, Query, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response, StreamingResponse
 from starlette.exceptions import HTTPException
@@ -108,6 +109,27 @@ def _parse_cached(body):
     return spec, specs.spec_key(spec)
 
 
+def host_allowed(host_header, bound):
+    """Whether a Host header names this server: an IP literal, a localhost name or the
+    bound name. DNS rebinding needs a name the attacker controls, so other names are
+    refused when no tokens protect the service."""
+    host = (host_header or "").strip().lower()
+    if host.startswith("["):
+        host = host[1:].partition("]")[0]
+    elif host.count(":") == 1:
+        host = host.partition(":")[0]
+    host = host.rstrip(".")
+    if not host:
+        return False
+    if host == "localhost" or host.endswith(".localhost") or host == bound.lower():
+        return True
+    try:
+        ipaddress.ip_address(host)
+        return True
+    except ValueError:
+        return False
+
+
 def _range(header, size):
     """(start, end) of a single 'bytes=' range, None to send everything, or 'bad'."""
     if not header or not header.startswith("bytes=") or "," in header:
@@ -139,8 +161,14 @@ async def _chunks(f, start, length):
 def create_app(cfg, store, cache, runner):
     # Handlers are async and call SQLite and the file system directly: each call is
     # short (WAL readers never wait), and a thread hop per request costs more.
+    def check_host(request: Request):
+        if not cfg.tokens and not host_allowed(request.headers.get("host"), cfg.host):
+            raise HTTPException(403, "host: this server answers only to its own address "
+                                "(IP, localhost or --host) unless it has tokens")
+
     app = FastAPI(title="stbn mask service", version=stbn.__version__,
-                  description="Spatiotemporal blue-noise masks, generated once and shared by key.")
+                  description="Spatiotemporal blue-noise masks, generated once and shared by key.",
+                  dependencies=[Depends(check_host)])
     touched = {}   # key -> when this process last stored its use (LRU), to write rarely
 
     @app.exception_handler(RequestValidationError)
@@ -224,6 +252,9 @@ def create_app(cfg, store, cache, runner):
         denied = authorize(request)
         if denied:
             return denied
+        media = request.headers.get("content-type", "").partition(";")[0].strip().lower()
+        if media != "application/json":       # no cross-site "simple" (form, text) POST
+            return _error(415, "content-type: must be application/json")
         declared = request.headers.get("content-length", "0")
         if not declared.isdigit() or int(declared) > cfg.max_body:
             return _error(413, f"body: must be at most {cfg.max_body} bytes")

@@ -94,3 +94,25 @@ def test_a_token_file_without_tokens_refuses_to_start(tmp_path):
                        capture_output=True, text=True, timeout=30)   # starting open would time out
     assert r.returncode == 2
     assert r.stderr.strip() == f"stbn: error: --token-file: {tokens} holds no tokens (only comments or blank lines)"
+
+
+def test_without_tokens_foreign_hosts_and_non_json_posts_are_refused(svc):
+    spec = {**TINY, "seed": 41}
+    key = spec_key(spec)
+    # A cross-site form or text/plain POST is a "simple" request: browsers send it anywhere.
+    r = svc.http.post("/masks", content=json.dumps(spec), headers={"content-type": "text/plain"})
+    assert r.status_code == 415 and r.json()["detail"] == "content-type: must be application/json"
+    assert svc.http.get(f"/masks/{key}").status_code == 404
+    # DNS rebinding: the browser talks to 127.0.0.1 but sends the attacker's name as Host.
+    evil = {"host": f"rebind.example:{svc.port}"}
+    r = svc.http.post("/masks", json=spec, headers=evil)
+    assert r.status_code == 403 and r.json()["detail"].startswith("host: ")
+    r = svc.http.post("/masks", json=spec, headers={"content-type": "application/json; charset=utf-8"})
+    assert r.status_code == 202
+    svc.wait(key)
+    assert svc.http.delete(f"/masks/{key}", headers=evil).status_code == 403
+    assert svc.http.get(f"/masks/{key}", headers=evil).status_code == 403
+    assert svc.http.get(f"/masks/{key}").json()["status"] == "ready"
+    for host in (f"localhost:{svc.port}", f"127.0.0.1:{svc.port}", "127.0.0.1"):
+        assert svc.http.get(f"/masks/{key}", headers={"host": host}).status_code == 200
+    assert svc.http.delete(f"/masks/{key}", headers={"host": f"localhost:{svc.port}"}).status_code == 204
