@@ -21,10 +21,29 @@ class JobEnded(Exception):
     """The job failed or was cancelled, or the server failed: exit code 1."""
 
 
+def _origin(url):
+    """(scheme, host, port) of an httpx.URL, default ports filled in."""
+    return url.scheme, url.host, url.port or {"http": 80, "https": 443}.get(url.scheme)
+
+
 def _client(args):
     import httpx
-    headers = {"Authorization": f"Bearer {args.token}"} if args.token else {}
-    return httpx.Client(base_url=args.server.rstrip("/"), headers=headers, timeout=60.0)
+
+    class ServerToken(httpx.Auth):
+        """The bearer token goes to the --server origin only: a server may list files
+        on other origins (files[].url), and those must not learn the token."""
+
+        def __init__(self, token, server):
+            self.token, self.origin = token, _origin(httpx.URL(server))
+
+        def auth_flow(self, request):
+            if _origin(request.url) == self.origin:
+                request.headers["Authorization"] = f"Bearer {self.token}"
+            yield request
+
+    server = args.server.rstrip("/")
+    auth = ServerToken(args.token, server) if args.token else None
+    return httpx.Client(base_url=server, auth=auth, timeout=60.0)
 
 
 def _retry_after(response, default=1.0):

@@ -1,11 +1,14 @@
 """The service under hostile use (issue 13): killed workers, bypass attempts, foreign
 origins, slow clients, lost data and bad flags, each against a real `stbn serve` on
 127.0.0.1 started by the test (helpers from test_service)."""
+import hashlib
+import http.server
 import json
 import os
 import pathlib
 import signal
 import subprocess
+import threading
 import time
 
 from stbn.spec import spec_key
@@ -116,3 +119,49 @@ def test_without_tokens_foreign_hosts_and_non_json_posts_are_refused(svc):
     for host in (f"localhost:{svc.port}", f"127.0.0.1:{svc.port}", "127.0.0.1"):
         assert svc.http.get(f"/masks/{key}", headers={"host": host}).status_code == 200
     assert svc.http.delete(f"/masks/{key}", headers={"host": f"localhost:{svc.port}"}).status_code == 204
+
+
+class _Recorder(http.server.ThreadingHTTPServer):
+    """A hostile server for the client: answers GET paths from `pages` and records the
+    headers of every request."""
+
+    def __init__(self, pages):
+        self.pages, self.seen = pages, []
+        recorder = self
+
+        class Handler(http.server.BaseHTTPRequestHandler):
+            def do_GET(self):
+                recorder.seen.append((self.path, dict(self.headers)))
+                body = recorder.pages.get(self.path)
+                self.send_response(200 if body is not None else 404)
+                self.send_header("content-type", "application/json")
+                self.send_header("content-length", str(len(body or b"")))
+                self.end_headers()
+                self.wfile.write(body or b"")
+
+            def log_message(self, *args):
+                pass
+
+        super().__init__(("127.0.0.1", 0), Handler)
+        self.url = f"http://127.0.0.1:{self.server_address[1]}"
+        threading.Thread(target=self.serve_forever, daemon=True).start()
+
+
+def test_the_client_sends_its_token_to_the_server_origin_only(tmp_path):
+    data = b"bytes of a file listed on another origin"
+    other = _Recorder({"/loot": data})
+    key = "ab" * 32
+    resource = {"key": key, "status": "ready", "files": [
+        {"name": "mask.npy", "bytes": len(data), "sha256": hashlib.sha256(data).hexdigest(),
+         "url": f"{other.url}/loot"}]}
+    server = _Recorder({f"/masks/{key}": json.dumps(resource).encode()})
+    try:
+        r = cli("fetch", key, "--server", server.url, "--token", "s3cret", "-o", str(tmp_path / "out"))
+        assert r.returncode == 0, r.stderr
+        assert (tmp_path / "out" / "mask.npy").read_bytes() == data
+        assert [h.get("Authorization") for _, h in server.seen] == ["Bearer s3cret"]
+        assert [p for p, _ in other.seen] == ["/loot"]
+        assert "Authorization" not in other.seen[0][1]
+    finally:
+        other.shutdown()
+        server.shutdown()
