@@ -184,7 +184,8 @@ def _cmd_serve(args):
             tokens=config.load_tokens(args.token_file), insecure=args.insecure,
             lease_s=args.lease_seconds, max_voxels=args.max_voxels, max_sigma=args.max_sigma,
             max_iterations=args.max_iterations, max_queue=args.max_queue,
-            image_dir=pathlib.Path(args.image_dir) if args.image_dir else None)
+            image_dir=pathlib.Path(args.image_dir) if args.image_dir else None,
+            client_timeout=args.client_timeout)
         cfg.check()
     except config.ConfigError as e:
         raise UsageError(str(e)) from None
@@ -227,6 +228,9 @@ def register(sub):
                      help=f"queued + running jobs before 503 (default {d.max_queue})")
     srv.add_argument("--image-dir", default=None,
                      help="folder of environment maps that envmap requests may name (default: none)")
+    srv.add_argument("--client-timeout", type=float, default=d.client_timeout,
+                     help="seconds a client has to send a whole request, head and body "
+                          f"(default {d.client_timeout:g}; then 408)")
     srv.set_defaults(func=_cmd_serve)
 
     req = sub.add_parser("request", help="get a mask from a service (made there once, then cached)")

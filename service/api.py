@@ -15,6 +15,7 @@ from fastapi import Depends, FastAPI, Query, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response, StreamingResponse
 from starlette.exceptions import HTTPException
+from starlette.requests import ClientDisconnect
 
 import stbn
 from stbn import spec as specs
@@ -259,10 +260,13 @@ def create_app(cfg, store, cache, runner):
         if not declared.isdigit() or int(declared) > cfg.max_body:
             return _error(413, f"body: must be at most {cfg.max_body} bytes")
         body = b""
-        async for chunk in request.stream():
-            body += chunk
-            if len(body) > cfg.max_body:
-                return _error(413, f"body: must be at most {cfg.max_body} bytes")
+        try:
+            async for chunk in request.stream():
+                body += chunk
+                if len(body) > cfg.max_body:
+                    return _error(413, f"body: must be at most {cfg.max_body} bytes")
+        except ClientDisconnect:     # gone, or cut off for being too slow (service.http)
+            return Response(status_code=400)
         return _post(body)
 
     def _post(body):

@@ -25,6 +25,7 @@ class Config:
     max_queue: int = 256              # queued + running jobs
     max_body: int = 16 * 1024
     image_dir: pathlib.Path | None = None   # envmap images are read from here only
+    client_timeout: float = 10.0      # a request must arrive whole within this (408)
 
     def check(self):
         if self.workers < 0:
@@ -35,6 +36,8 @@ class Config:
             raise ConfigError(f"--cache-max-bytes: must be >= 0, got {self.max_bytes}")
         if self.lease_s <= 0:
             raise ConfigError(f"--lease-seconds: must be > 0, got {self.lease_s}")
+        if not 0.1 <= self.client_timeout <= 3600:      # also false for nan
+            raise ConfigError(f"--client-timeout: must be in [0.1, 3600] seconds, got {self.client_timeout:g}")
         if self.image_dir is not None and not self.image_dir.is_dir():
             raise ConfigError(f"--image-dir: {self.image_dir} is not a folder")
         if not self.tokens and not self.insecure and not is_loopback(self.host):

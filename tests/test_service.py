@@ -31,7 +31,7 @@ def _free_port():
 class Service:
     """One `stbn serve` subprocess in its own process group (service and workers)."""
 
-    def __init__(self, cache, *flags, env=None):
+    def __init__(self, cache, *flags, env=None, preexec_fn=None):
         self.cache = pathlib.Path(cache)
         self.port = _free_port()
         self.url = f"http://127.0.0.1:{self.port}"
@@ -39,7 +39,7 @@ class Service:
         self.proc = subprocess.Popen(
             STBN + ["serve", "--port", str(self.port), "--cache", str(self.cache), *flags],
             env={**os.environ, **(env or {})}, stdout=self.log, stderr=subprocess.STDOUT,
-            start_new_session=True)
+            start_new_session=True, preexec_fn=preexec_fn)
         self.http = httpx.Client(base_url=self.url, timeout=30)
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline:

@@ -3,13 +3,19 @@ origins, slow clients, lost data and bad flags, each against a real `stbn serve`
 127.0.0.1 started by the test (helpers from test_service)."""
 import hashlib
 import http.server
+import itertools
 import json
 import os
 import pathlib
+import select
 import signal
+import socket
 import subprocess
 import threading
 import time
+
+import httpx
+import pytest
 
 from stbn.spec import spec_key
 from test_service import STBN, TINY, Service, _free_port, _write_exr, cli, svc  # noqa: F401 (svc: the shared fixture)
@@ -165,3 +171,89 @@ def test_the_client_sends_its_token_to_the_server_origin_only(tmp_path):
     finally:
         other.shutdown()
         server.shutdown()
+
+
+def _connect(svc):
+    return socket.create_connection(("127.0.0.1", svc.port), timeout=10)
+
+
+def _cut_off_after(sock, trickle=b"", seconds=12.0):
+    """Send `trickle` a byte every 0.2 s (nothing if empty) until the server answers or
+    closes; returns (seconds it took, what it answered). AssertionError if it never does."""
+    start = time.monotonic()
+    answer = b""
+    for i in itertools.count():
+        if time.monotonic() - start > seconds:
+            raise AssertionError(f"the server kept the connection open for {seconds} s")
+        try:
+            if trickle:
+                sock.sendall(trickle[i % len(trickle):i % len(trickle) + 1])
+            if select.select([sock], [], [], 0.2)[0]:
+                data = sock.recv(65536)
+                if not data:
+                    return time.monotonic() - start, answer
+                answer += data
+        except (ConnectionResetError, BrokenPipeError):
+            return time.monotonic() - start, answer
+
+
+@pytest.fixture(scope="module")
+def tight(tmp_path_factory):
+    """A service that gives clients 2 s per request, with at most 400 descriptors."""
+    import resource
+    def limit():
+        resource.setrlimit(resource.RLIMIT_NOFILE, (400, 400))
+    s = Service(tmp_path_factory.mktemp("tight") / "cache", "--workers", "1", "--client-timeout", "2",
+                preexec_fn=limit)
+    yield s
+    s.stop()
+
+
+def test_idle_and_trickling_clients_are_cut_off(tight):
+    idle = _connect(tight)
+    took, answer = _cut_off_after(idle)
+    assert 1.5 < took < 6 and answer.startswith(b"HTTP/1.1 408"), answer
+    head = _connect(tight)
+    head.sendall(b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\n")
+    took, answer = _cut_off_after(head, trickle=b"X-Slow: yes\r\n")
+    assert took < 6 and answer.startswith(b"HTTP/1.1 408"), answer
+    body = _connect(tight)
+    body.sendall(b"POST /masks HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
+                 b"Content-Length: 200\r\n\r\n{")
+    took, _ = _cut_off_after(body, trickle=b" ")
+    assert took < 6
+    for s in (idle, head, body):
+        s.close()
+    assert tight.http.get("/healthz").status_code == 200
+
+
+def test_huge_request_heads_are_refused(tight):
+    with _connect(tight) as s:
+        try:
+            s.sendall(b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\nX-Big: " + b"a" * (1 << 20) + b"\r\n\r\n")
+        except (ConnectionResetError, BrokenPipeError):
+            pass                               # cut off while sending: refused too
+        _, answer = _cut_off_after(s)
+        assert answer == b"" or answer.startswith(b"HTTP/1.1 431"), answer[:100]
+    r = tight.http.get("/healthz", headers={"X-Fine": "a" * 8000})
+    assert r.status_code == 200
+
+
+def test_a_flood_of_held_sockets_gets_503_not_500_and_passes(tight):
+    spec = {**TINY, "seed": 61}
+    tight.http.post("/masks", json=spec)
+    url = tight.wait(spec_key(spec))["files"][0]["url"]
+    flood = [_connect(tight) for _ in range(500)]     # more than the server's 400 descriptors
+    try:
+        with httpx.Client(base_url=tight.url, timeout=5) as fresh:
+            try:
+                status = fresh.get(url).status_code
+            except httpx.TransportError:                 # refused at once is fine too
+                status = None
+        assert status in (None, 200, 503)
+        time.sleep(3)                                   # the held sockets time out (2 s)
+        assert tight.http.get(url).status_code == 200
+        assert tight.http.get("/healthz").status_code == 200
+    finally:
+        for s in flood:
+            s.close()
