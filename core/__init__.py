@@ -9,4 +9,4 @@ __version__ = "0.1.0"
 
 # Bumped whenever an engine's output bytes change for the same request: it is part of
 # every cache key, so old cached masks are never served for a new engine.
-ENGINE_VERSION = "vc-1"
+ENGINE_VERSION = "vc-2"

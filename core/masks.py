@@ -77,7 +77,9 @@ def write_files(folder, channels, fmt, layout, npy_values):
         np.save(folder / "mask.npy", np.asarray(npy_values, dtype=np.float32))
         return ["mask.npy"]
     channels = np.asarray(channels)
-    attrs = {"Software": "stbn"}
+    # OpenImageIO stamps EXR and TIFF files with the current time unless told a date:
+    # a fixed one keeps the bytes (and sha256, ETag) of one spec the same on every run.
+    attrs = {"Software": "stbn", "DateTime": "1970:01:01 00:00:00"}
     if layout == "stack":
         name = f"mask.{EXTENSIONS[fmt]}"
         _write_image(folder / name, list(channels), fmt, attrs)

@@ -343,7 +343,9 @@ def create_app(cfg, store, cache, runner):
             return _error(503, f"name: {e}; the mask is being made again", {"Retry-After": "2"})
         touch(key)
         etag = f'"{expected[name]}"'
-        headers = {"ETag": etag, "Cache-Control": IMMUTABLE, "Accept-Ranges": "bytes"}
+        # mask.json holds run facts (timings) that a regeneration changes: revalidate it.
+        headers = {"ETag": etag, "Cache-Control": "no-cache" if name == RECORD else IMMUTABLE,
+                   "Accept-Ranges": "bytes"}
         match = request.headers.get("if-none-match")
         if match and (match.strip() == "*" or etag in [t.strip().removeprefix("W/") for t in match.split(",")]):
             f.close()

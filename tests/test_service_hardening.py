@@ -257,3 +257,22 @@ def test_a_flood_of_held_sockets_gets_503_not_500_and_passes(tight):
     finally:
         for s in flood:
             s.close()
+
+
+def test_a_regenerated_exr_or_tiff_has_the_same_bytes_and_etag(svc):
+    for fmt in ("exr-half", "tiff16"):
+        spec = {**TINY, "seed": 71, "format": fmt, "layout": "stack"}
+        key = spec_key(spec)
+        svc.http.post("/masks", json=spec)
+        first = svc.wait(key)["files"]
+        assert svc.http.delete(f"/masks/{key}").status_code == 204      # evicted
+        time.sleep(1.1)                                                  # a new second on the clock
+        assert svc.http.post("/masks", json=spec).status_code == 202
+        again = svc.wait(key)["files"]
+        assert again[0]["name"] == first[0]["name"] == ("mask.exr" if fmt.startswith("exr") else "mask.tif")
+        assert again[0]["sha256"] == first[0]["sha256"]
+        r = svc.http.get(again[0]["url"])
+        assert r.headers["etag"] == f'"{first[0]["sha256"]}"' and "immutable" in r.headers["cache-control"]
+        # mask.json holds this run's timings, so it may differ: it is never "immutable".
+        record = svc.http.get(again[-1]["url"])
+        assert again[-1]["name"] == "mask.json" and "immutable" not in record.headers["cache-control"]
