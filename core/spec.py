@@ -30,7 +30,10 @@ class SpecError(ValueError):
 def _number(field, value, lo, hi, lo_open=True):
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise SpecError(field, f"must be a number, got {value!r}")
-    v = float(value)
+    try:
+        v = float(value) + 0.0        # + 0.0: -0.0 is 0.0, so one value has one key
+    except OverflowError:             # an integer beyond any float: out of range
+        v = math.inf
     ok = math.isfinite(v) and (v > lo if lo_open else v >= lo) and v <= hi
     if not ok:
         raise SpecError(field, f"must be in {'(' if lo_open else '['}{lo:g}, {hi:g}], got {value!r}")

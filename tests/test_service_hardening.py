@@ -276,3 +276,24 @@ def test_a_regenerated_exr_or_tiff_has_the_same_bytes_and_etag(svc):
         # mask.json holds this run's timings, so it may differ: it is never "immutable".
         record = svc.http.get(again[-1]["url"])
         assert again[-1]["name"] == "mask.json" and "immutable" not in record.headers["cache-control"]
+
+
+def test_minus_zero_is_the_same_mask_as_zero(svc):
+    base = {**TINY, "kind": "vector", "iterations": 0, "seed": 81}
+    keys = set()
+    for field in ("temporal_weight", "time_budget"):
+        for zero in (0.0, -0.0, 0):
+            r = svc.http.post("/masks", json={**base, field: zero})
+            assert r.status_code in (200, 202), r.text
+            keys.add((field, r.json()["key"]))
+            assert r.json()["spec"][field] == 0 and str(r.json()["spec"][field]) == "0.0"
+    assert len({k for _, k in keys}) == 2          # one key per field: its zeros are one value
+
+
+def test_huge_integers_in_float_fields_are_422(svc):
+    for body in ({**TINY, "sigma": 10**400}, {**TINY, "sigma_z": -10**400},
+                 {**TINY, "kind": "vector", "temporal_weight": 10**400},
+                 {**TINY, "kind": "vector", "time_budget": 10**400}):
+        r = svc.http.post("/masks", json=body)
+        assert r.status_code == 422, (body, r.status_code)
+        assert " must be in " in r.json()["detail"]
