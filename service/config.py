@@ -34,8 +34,16 @@ class Config:
             raise ConfigError(f"--port: must be in [0, 65535], got {self.port}")
         if self.max_bytes is not None and self.max_bytes < 0:
             raise ConfigError(f"--cache-max-bytes: must be >= 0, got {self.max_bytes}")
-        if self.lease_s <= 0:
-            raise ConfigError(f"--lease-seconds: must be > 0, got {self.lease_s}")
+        # Written so that nan fails each test. A lease must outlast a few heartbeats
+        # (every lease/5 s, at least 0.2 s) and SQLite's pauses, or healthy jobs are lost.
+        if not 1 <= self.lease_s <= 86400:
+            raise ConfigError(f"--lease-seconds: must be in [1, 86400], got {self.lease_s:g}")
+        if not 0 < self.max_sigma <= 1e6:
+            raise ConfigError(f"--max-sigma: must be a number > 0, got {self.max_sigma:g}")
+        for flag, value, lo in (("--max-queue", self.max_queue, 1), ("--max-voxels", self.max_voxels, 1),
+                                ("--max-iterations", self.max_iterations, 0)):
+            if value < lo:
+                raise ConfigError(f"{flag}: must be >= {lo}, got {value}")
         if not 0.1 <= self.client_timeout <= 3600:      # also false for nan
             raise ConfigError(f"--client-timeout: must be in [0.1, 3600] seconds, got {self.client_timeout:g}")
         if self.image_dir is not None and not self.image_dir.is_dir():

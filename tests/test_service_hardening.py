@@ -297,3 +297,18 @@ def test_huge_integers_in_float_fields_are_422(svc):
         r = svc.http.post("/masks", json=body)
         assert r.status_code == 422, (body, r.status_code)
         assert " must be in " in r.json()["detail"]
+
+
+def test_bad_server_flags_refuse_to_start(tmp_path):
+    for flags, line in ((["--lease-seconds", "nan"], "--lease-seconds: must be in [1, 86400], got nan"),
+                        (["--lease-seconds", "inf"], "--lease-seconds: must be in [1, 86400], got inf"),
+                        (["--lease-seconds", "0.05"], "--lease-seconds: must be in [1, 86400], got 0.05"),
+                        (["--max-sigma", "nan"], "--max-sigma: must be a number > 0, got nan"),
+                        (["--max-sigma", "0"], "--max-sigma: must be a number > 0, got 0"),
+                        (["--max-queue", "-5"], "--max-queue: must be >= 1, got -5"),
+                        (["--max-voxels", "-1"], "--max-voxels: must be >= 1, got -1"),
+                        (["--max-iterations", "-1"], "--max-iterations: must be >= 0, got -1"),
+                        (["--client-timeout", "nan"], "--client-timeout: must be in [0.1, 3600] seconds, got nan")):
+        r = subprocess.run(STBN + ["serve", "--port", str(_free_port()), "--cache", str(tmp_path / "cache"), *flags],
+                           capture_output=True, text=True, timeout=20)   # starting anyway would time out
+        assert (r.returncode, r.stderr) == (2, f"stbn: error: {line}\n"), flags
