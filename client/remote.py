@@ -162,6 +162,12 @@ def _remote(command):
     def run(args):
         import httpx
         try:
+            url = httpx.URL(args.server)
+        except httpx.InvalidURL:
+            url = None
+        if url is None or url.scheme not in ("http", "https") or not url.host:
+            raise UsageError(f"server: must be an http:// or https:// URL, got {args.server!r}")
+        try:
             with _client(args) as client:
                 return command(client, args)
         except httpx.TransportError as e:

@@ -312,3 +312,12 @@ def test_bad_server_flags_refuse_to_start(tmp_path):
         r = subprocess.run(STBN + ["serve", "--port", str(_free_port()), "--cache", str(tmp_path / "cache"), *flags],
                            capture_output=True, text=True, timeout=20)   # starting anyway would time out
         assert (r.returncode, r.stderr) == (2, f"stbn: error: {line}\n"), flags
+
+
+def test_a_bad_server_url_is_a_usage_error(tmp_path):
+    for url in ("http://[::1", "ftp://127.0.0.1/", "file:///etc/passwd", "not-a-url", "http://"):
+        for args in (["status", "ab" * 32], ["fetch", "ab" * 32, "-o", str(tmp_path / "o")],
+                     ["request", "scalar", "-o", str(tmp_path / "o")]):
+            r = cli(*args, "--server", url)
+            assert (r.returncode, r.stderr) == (2, f"stbn: error: server: must be an http:// or https:// URL, "
+                                                   f"got {url!r}\n"), (url, args, r.stderr)
