@@ -131,9 +131,14 @@ def host_allowed(host_header, bound):
         return False
 
 
-def _range(header, size):
-    """(start, end) of a single 'bytes=' range, None to send everything, or 'bad'."""
+def _range(header, size, if_range=None, etag=None):
+    """(start, end) of a single 'bytes=' range, None to send everything, or 'bad'.
+
+    As RFC 9110 says: a Range that does not parse (bytes=10-5, several ranges) is
+    ignored, and so is any Range under an If-Range that is not our (strong) ETag."""
     if not header or not header.startswith("bytes=") or "," in header:
+        return None
+    if if_range is not None and if_range.strip() != etag:
         return None
     first, _, last = header[6:].strip().partition("-")
     try:
@@ -141,9 +146,16 @@ def _range(header, size):
             start, end = max(0, size - int(last)), size - 1
         else:
             start, end = int(first), min(int(last), size - 1) if last else size - 1
+            if last and int(last) < start:
+                return None
     except ValueError:
         return None
     return (start, end) if 0 <= start <= end and start < size else "bad"
+
+
+def _headers_only(response):
+    """A HEAD answer: the GET answer's status and headers (with its Content-Length)."""
+    return Response(status_code=response.status_code, headers=dict(response.headers))
 
 
 async def _chunks(f, start, length):
@@ -171,6 +183,13 @@ def create_app(cfg, store, cache, runner):
                   description="Spatiotemporal blue-noise masks, generated once and shared by key.",
                   dependencies=[Depends(check_host)])
     touched = {}   # key -> when this process last stored its use (LRU), to write rarely
+
+    @app.exception_handler(Exception)
+    async def _failed(request, exc):
+        # uvicorn logs the traceback; the client gets one line, and the connection is
+        # closed after it (a server error may have left this one in any state).
+        return _error(500, f"server: internal error ({type(exc).__name__}); see the service log",
+                      {"Connection": "close"})
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(request, exc):
@@ -293,6 +312,10 @@ def create_app(cfg, store, cache, runner):
     async def get_mask(key: str):
         return answer(lookup(key))
 
+    @app.head("/masks/{key}", include_in_schema=False)
+    async def head_mask(key: str):
+        return _headers_only(await get_mask(key))
+
     @app.delete("/masks/{key}", summary="Cancel a job, or evict a mask from the cache",
                 operation_id="delete_mask")
     async def delete_mask(key: str, request: Request):
@@ -328,6 +351,13 @@ def create_app(cfg, store, cache, runner):
 
     @app.get("/masks/{key}/files/{name}", summary="A file of a ready mask (ETag, Range)")
     async def get_file(key: str, name: str, request: Request):
+        return serve_file(key, name, request)
+
+    @app.head("/masks/{key}/files/{name}", include_in_schema=False)
+    async def head_file(key: str, name: str, request: Request):
+        return serve_file(key, name, request, body=False)
+
+    def serve_file(key, name, request, body=True):
         row = lookup(key)
         if row["status"] != "ready":
             return _error(404, f"name: mask {key} is {row['status']}; files appear when it is ready")
@@ -351,7 +381,7 @@ def create_app(cfg, store, cache, runner):
             f.close()
             return Response(status_code=304, headers=headers)
         size = f.seek(0, 2)
-        span = _range(request.headers.get("range"), size)
+        span = _range(request.headers.get("range"), size, request.headers.get("if-range"), etag)
         if span == "bad":
             f.close()
             return _error(416, f"range: must lie within the {size} bytes of {name}",
@@ -361,6 +391,10 @@ def create_app(cfg, store, cache, runner):
         if span:
             headers["Content-Range"] = f"bytes {start}-{end}/{size}"
         headers["Content-Length"] = str(length)
+        if not body:
+            f.close()
+            return Response(status_code=206 if span else 200, headers=headers,
+                            media_type=CONTENT_TYPES.get(name.rpartition(".")[2], "application/octet-stream"))
         return StreamingResponse(_chunks(f, start, length), status_code=206 if span else 200,
                                  media_type=CONTENT_TYPES.get(name.rpartition(".")[2], "application/octet-stream"),
                                  headers=headers)

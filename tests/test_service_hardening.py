@@ -10,6 +10,7 @@ import pathlib
 import select
 import signal
 import socket
+import sqlite3
 import subprocess
 import threading
 import time
@@ -321,3 +322,46 @@ def test_a_bad_server_url_is_a_usage_error(tmp_path):
             r = cli(*args, "--server", url)
             assert (r.returncode, r.stderr) == (2, f"stbn: error: server: must be an http:// or https:// URL, "
                                                    f"got {url!r}\n"), (url, args, r.stderr)
+
+
+def test_head_ranges_and_if_range(svc):
+    spec = {**TINY, "seed": 91}
+    key = spec_key(spec)
+    svc.http.post("/masks", json=spec)
+    svc.wait(key)
+    head = svc.http.head(f"/masks/{key}")
+    assert head.status_code == 200 and head.content == b""
+    assert int(head.headers["content-length"]) == len(svc.http.get(f"/masks/{key}").content)
+    url = f"/masks/{key}/files/mask.npy"
+    full = svc.http.get(url)
+    etag, data = full.headers["etag"], full.content
+    head = svc.http.head(url)
+    assert head.status_code == 200 and head.content == b"" and head.headers["etag"] == etag
+    assert int(head.headers["content-length"]) == len(data)
+    assert svc.http.head(f"/masks/{'0' * 64}/files/mask.npy").status_code == 404
+    # An invalid range is ignored (RFC 9110 14.2): the whole file, 200.
+    r = svc.http.get(url, headers={"Range": "bytes=10-5"})
+    assert r.status_code == 200 and r.content == data
+    assert svc.http.get(url, headers={"Range": f"bytes={len(data)}-"}).status_code == 416
+    # If-Range: the range only while the file is the one the client has.
+    r = svc.http.get(url, headers={"Range": "bytes=2-5", "If-Range": etag})
+    assert r.status_code == 206 and r.content == data[2:6]
+    for other in ('"' + "0" * 64 + '"', "W/" + etag, "Tue, 15 Dec 2026 00:00:00 GMT"):
+        r = svc.http.get(url, headers={"Range": "bytes=2-5", "If-Range": other})
+        assert r.status_code == 200 and r.content == data, other
+
+
+def test_a_server_error_is_one_json_line_and_closes_the_connection(tmp_path):
+    s = Service(tmp_path / "cache", "--workers", "0")
+    try:
+        with sqlite3.connect(s.cache / "queue.sqlite3") as db:
+            db.execute("DROP TABLE masks")            # a broken database under a live service
+        with socket.create_connection(("127.0.0.1", s.port), timeout=10) as c:
+            c.sendall(f"GET /masks/{'0' * 64} HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n".encode())
+            _, answer = _cut_off_after(c)
+        head, _, body = answer.partition(b"\r\n\r\n")
+        assert head.startswith(b"HTTP/1.1 500") and b"\r\nconnection: close" in head.lower(), head
+        assert json.loads(body)["detail"].startswith("server: internal error (OperationalError)")
+        assert "Traceback" in s.output()                # the log has the whole story
+    finally:
+        s.stop()
