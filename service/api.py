@@ -158,14 +158,16 @@ def _headers_only(response):
     return Response(status_code=response.status_code, headers=dict(response.headers))
 
 
-async def _chunks(f, start, length):
+async def _chunks(f, start, length, check):
     try:
         f.seek(start)
         while length > 0:
             block = f.read(min(length, 1 << 20))
-            if not block:
-                break
             length -= len(block)
+            if length == 0 or not block:
+                check(f)
+                if not block:
+                    break
             yield block
     finally:
         f.close()
@@ -223,8 +225,9 @@ def create_app(cfg, store, cache, runner):
             return None
 
     def regenerate(key, why):
-        # Only the row changes here: it is no longer ready, so nothing of the entry is
-        # served, and the worker that claims the job clears the folder.
+        # The entry goes first, so that no worker can adopt it as a finished one; then
+        # the row is queued again.
+        cache.discard(key)
         store.requeue(key, f"regenerating: {why}")
         runner.submit(key)
 
@@ -395,7 +398,13 @@ def create_app(cfg, store, cache, runner):
             f.close()
             return Response(status_code=206 if span else 200, headers=headers,
                             media_type=CONTENT_TYPES.get(name.rpartition(".")[2], "application/octet-stream"))
-        return StreamingResponse(_chunks(f, start, length), status_code=206 if span else 200,
+        def check(f):
+            # Before the last block leaves: had the file changed since its sha256 was
+            # checked, the client gets a cut-off body, never a 200 that fails its ETag.
+            if not cache.unchanged(key, name, f):
+                regenerate(key, f"{name} changed while it was sent")
+                raise Corrupt(f"{name} changed while it was sent")
+        return StreamingResponse(_chunks(f, start, length, check), status_code=206 if span else 200,
                                  media_type=CONTENT_TYPES.get(name.rpartition(".")[2], "application/octet-stream"),
                                  headers=headers)
 

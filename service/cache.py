@@ -70,6 +70,10 @@ class Cache:
             raise
         return f
 
+    def unchanged(self, key, name, f):
+        """Whether the open file f still holds the bytes whose sha256 was checked."""
+        return self._verified.get(self.entry(key) / name) == _signature(os.fstat(f.fileno()))
+
     def record(self, key, record_sha256):
         """The checked mask.json of a ready entry, its files checked too; raises Corrupt."""
         with self.open_file(key, RECORD, record_sha256) as f:
@@ -87,15 +91,18 @@ class Cache:
                 self.open_file(key, entry["name"], entry["sha256"]).close()
         return record
 
-    def sealed(self, key):
-        """(bytes, sha256 of mask.json) of a published entry, or None if there is none."""
+    def sealed(self, key, spec):
+        """(bytes, sha256 of mask.json) of a published entry of this key and spec, or
+        None. Its mask.json has no known sha256 yet, so it must at least say whose it is."""
         folder = self.entry(key)
         try:
             with open(folder / RECORD, "rb") as f:
                 record_sha256 = sha256_of(f)
                 record = json.load(f)
+            if record.get("key") != key or record.get("spec") != spec:
+                return None
             self.record(key, record_sha256)
-        except (OSError, ValueError, KeyError, Corrupt):
+        except (OSError, ValueError, KeyError, TypeError, AttributeError, Corrupt):
             return None
         nbytes = sum((folder / e["name"]).stat().st_size for e in record["files"])
         return nbytes + (folder / RECORD).stat().st_size, record_sha256

@@ -67,7 +67,7 @@ def run_job(store, cache, key, spec, owner, lease_s, stopping, parent_pid, max_b
     beat = threading.Thread(target=job.heartbeat, args=(parent_pid,), daemon=True)
     beat.start()
     try:
-        sealed = cache.sealed(key)     # published by a worker killed before it said so
+        sealed = cache.sealed(key, spec)     # published by a worker killed before it said so
         if sealed is None:
             cache.discard(key, staging=True)   # what a killed worker left
             gen = store.log_generation(key, owner)
@@ -77,7 +77,7 @@ def run_job(store, cache, key, spec, owner, lease_s, stopping, parent_pid, max_b
                 store.end_generation(gen, type(e).__name__)
                 raise
             store.end_generation(gen, "ready")
-            sealed = cache.sealed(key)
+            sealed = cache.sealed(key, spec)
             if sealed is None:
                 raise RuntimeError(f"{RECORD} or a file is missing after generation")
         if store.finish(key, owner, *sealed):

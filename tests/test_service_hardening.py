@@ -19,7 +19,7 @@ import httpx
 import pytest
 
 from stbn.spec import spec_key
-from test_service import STBN, TINY, Service, _free_port, _write_exr, cli, svc  # noqa: F401 (svc: the shared fixture)
+from test_service import STBN, TINY, Service, _free_port, _write_exr, check_files, cli, svc  # noqa: F401 (svc: the shared fixture)
 
 
 def _worker_pids(svc):
@@ -365,3 +365,52 @@ def test_a_server_error_is_one_json_line_and_closes_the_connection(tmp_path):
         assert "Traceback" in s.output()                # the log has the whole story
     finally:
         s.stop()
+
+
+def test_a_bit_flip_in_mask_json_is_never_adopted(svc):
+    spec = {**TINY, "seed": 3}
+    key = spec_key(spec)
+    svc.http.post("/masks", json=spec)
+    svc.wait(key)
+    path = svc.cache / "entries" / key / "mask.json"
+    text = path.read_bytes()
+    at = text.index(b'"seed": 3') + len(b'"seed": ')
+    path.write_bytes(text[:at] + bytes([text[at] ^ 1]) + text[at + 1:])     # '3' -> '2'
+    assert b'"seed": 2' in path.read_bytes()
+    assert svc.http.get(f"/masks/{key}").json()["status"] in ("queued", "running")    # detected
+    body = svc.wait(key)
+    record = svc.http.get(body["files"][-1]["url"]).json()
+    assert record["spec"]["seed"] == 3 and record["key"] == key
+    assert svc.generations(key) == 2                                  # made again, not adopted
+
+
+def test_a_file_changed_while_it_streams_never_comes_back_whole(svc):
+    spec = {"kind": "vector", "dim": 4, "size": [256, 128, 16], "iterations": 0, "start": "random",
+            "format": "npy", "seed": 8}
+    key = spec_key(spec)
+    svc.http.post("/masks", json=spec)
+    f = svc.wait(key, timeout=120)["files"][0]
+    assert f["bytes"] > 8_000_000
+    path = svc.cache / "entries" / key / f["name"]
+    with socket.socket() as c:
+        c.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 16384)    # the client reads slowly
+        c.connect(("127.0.0.1", svc.port))
+        c.sendall(f"GET {f['url']} HTTP/1.1\r\nHost: 127.0.0.1\r\nConnection: close\r\n\r\n".encode())
+        got = c.recv(65536)
+        with open(path, "r+b") as out:                 # in place, as a faulty disk or a person would
+            out.seek(f["bytes"] - 1)
+            last = out.read(1)
+            out.seek(f["bytes"] - 1)
+            out.write(bytes([last[0] ^ 0xFF]))
+        c.settimeout(30)
+        while True:
+            block = c.recv(1 << 20)
+            if not block:
+                break
+            got += block
+    head, _, data = got.partition(b"\r\n\r\n")
+    assert head.startswith(b"HTTP/1.1 200")
+    assert len(data) < f["bytes"] or hashlib.sha256(data).hexdigest() == f["sha256"]
+    assert len(data) < f["bytes"]                # cut off: the change came before the last block
+    body = svc.wait(key, timeout=120)            # and the mask is made again
+    check_files(svc, body)
