@@ -187,11 +187,14 @@ def load_envmap(path):
     st = os.stat(path) if os.path.isfile(path) else None
     if st is None:
         raise SpecError("image", f"{path} does not exist or is not a file")
-    return _load_envmap(os.path.abspath(path), st.st_mtime_ns, st.st_size)
+    # Keyed by what any write changes (ctime, inode), not only size and mtime, which
+    # `cp -p` keeps: a replaced image is never decoded from its old pixels.
+    return _load_envmap(os.path.abspath(path), (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns,
+                                                st.st_ctime_ns))
 
 
 @functools.lru_cache(maxsize=4)
-def _load_envmap(path, mtime_ns, size):
+def _load_envmap(path, signature):
     import OpenImageIO as oiio
     inp = oiio.ImageInput.open(path)
     if inp is None:

@@ -414,3 +414,42 @@ def test_a_file_changed_while_it_streams_never_comes_back_whole(svc):
     assert len(data) < f["bytes"]                # cut off: the change came before the last block
     body = svc.wait(key, timeout=120)            # and the mask is made again
     check_files(svc, body)
+
+
+def _write_half_lit_exr(path, left):
+    """An uncompressed 16x8 EXR lit on its left or right half: same bytes count either way."""
+    import numpy as np
+    import OpenImageIO as oiio
+    pixels = np.full((8, 16, 3), 0.05, dtype=np.float32)
+    (pixels[:, :8] if left else pixels[:, 8:])[...] = 4.0
+    spec = oiio.ImageSpec(16, 8, 3, "float")
+    spec.attribute("compression", "none")
+    out = oiio.ImageOutput.create(str(path))
+    out.open(str(path), spec)
+    out.write_image(pixels)
+    out.close()
+
+
+def test_an_image_replaced_with_the_same_size_and_mtime_is_read_anew(tmp_path):
+    images = tmp_path / "images"
+    images.mkdir()
+    sky = images / "sky.exr"
+    _write_half_lit_exr(sky, left=True)
+    before = sky.stat()
+    env = {"kind": "envmap", "size": [8, 8, 2], "iterations": 10, "format": "npy", "image": "sky.exr"}
+    s = Service(tmp_path / "cache", "--workers", "1", "--image-dir", str(images))
+    try:
+        first = s.wait(s.http.post("/masks", json=env).json()["key"])
+        _write_half_lit_exr(tmp_path / "new.exr", left=False)
+        sky.write_bytes((tmp_path / "new.exr").read_bytes())            # as `cp -p new.exr sky.exr`
+        os.utime(sky, ns=(before.st_atime_ns, before.st_mtime_ns))
+        assert (sky.stat().st_size, sky.stat().st_mtime_ns) == (before.st_size, before.st_mtime_ns)
+        second = s.wait(s.http.post("/masks", json=env).json()["key"])
+        assert second["key"] != first["key"]
+        served = s.http.get(f"/masks/{second['key']}/files/mask.npy").content
+    finally:
+        s.stop()
+    local = cli("generate", "envmap", "--image", str(sky), "--size", "8x8x2", "--iterations", "10",
+                "--format", "npy", "-o", str(tmp_path / "local"), "-q")
+    assert local.returncode == 0, local.stderr
+    assert served == (tmp_path / "local" / "mask.npy").read_bytes()    # made from the new pixels
