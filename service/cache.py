@@ -119,6 +119,43 @@ class Cache:
             shutil.rmtree(target, ignore_errors=True)
         self._records.pop(key, None)
 
+    def sweep(self, store, idle_since):
+        """Remove staging folders that no live job owns (a worker killed while writing
+        leaves one, and a DELETE then leaves no job to clear it). A folder counts as
+        left over once its key has no running job with a live lease and it has not
+        changed since idle_since."""
+        live = store.live_keys()
+        for path in self.entries.glob(".*"):
+            key = path.name[1:].partition(".")[0]
+            try:
+                old = path.stat().st_mtime < idle_since
+            except FileNotFoundError:
+                continue
+            if key not in live and old:
+                target = self.trash / f"{path.name.lstrip('.')}.{uuid.uuid4().hex}"
+                try:
+                    os.rename(path, target)
+                except FileNotFoundError:
+                    continue
+                shutil.rmtree(target, ignore_errors=True)
+
+    def adopt_orphans(self, store):
+        """Rows for published entries that have none (the queue file was lost), and
+        away with entries that cannot be adopted, so that the rows count every byte
+        on disk. An entry is adopted only if its mask.json's spec gives its key."""
+        from stbn.spec import spec_key
+        for folder in self.entries.iterdir():
+            key = folder.name
+            if not KEY_RE.fullmatch(key) or store.get(key) is not None:
+                continue
+            try:
+                spec = json.loads((folder / RECORD).read_bytes())["spec"]
+                sealed = self.sealed(key, spec) if spec_key(spec) == key else None
+            except Exception:        # unreadable, or a spec that no longer checks out
+                sealed = None
+            if sealed is None or not store.adopt(key, spec, *sealed):
+                self.discard(key)
+
     def evict(self, store, max_bytes, idle_since):
         """Drop least recently used ready entries until the cache fits max_bytes.
 

@@ -1,13 +1,19 @@
 """`stbn serve`: the API on uvicorn in this process, jobs in worker processes."""
+import logging
+import os
 import resource
 import shutil
 import signal
+import sqlite3
 import sys
+import threading
 import time
 
 from stbn.service.cache import Cache
 from stbn.service.store import Store
 from stbn.service.worker import LocalRunner
+
+log = logging.getLogger("stbn.service")
 
 
 def run(cfg):
@@ -15,10 +21,10 @@ def run(cfg):
     import uvicorn
     from stbn.service.api import create_app
     from stbn.service.http import guarded_protocol
+    logging.basicConfig(level=logging.INFO, stream=sys.stderr,
+                        format="stbn serve: %(levelname)s %(name)s: %(message)s")
     cache = Cache(cfg.cache_dir)
-    for leftover in cache.trash.iterdir():        # removals cut short by a crash
-        shutil.rmtree(leftover, ignore_errors=True)
-    store = Store(cache.root / "queue.sqlite3")
+    store = repair(cache, cfg.lease_s)
     if cfg.max_bytes is not None:                 # a smaller limit than last time
         cache.evict(store, cfg.max_bytes, time.time() - cfg.lease_s)
     runner = LocalRunner(cache.root, cfg.workers, cfg.lease_s, cfg.max_bytes)
@@ -26,6 +32,7 @@ def run(cfg):
     # `finally` then, so the workers give their jobs back instead of being orphaned.
     signal.signal(signal.SIGTERM, _exit)
     runner.start()
+    threading.Thread(target=_janitor, args=(cache, cfg.lease_s), daemon=True).start()
     try:
         app = create_app(cfg, store, cache, runner)
         print(f"stbn serve: http://{cfg.host}:{cfg.port}  cache {cache.root}  "
@@ -35,6 +42,50 @@ def run(cfg):
                     timeout_keep_alive=5)
     finally:
         runner.stop()
+
+
+def repair(cache, lease_s):
+    """The store, with the cache folder made whole again after crashes and accidents:
+    removals cut short, a lost or unreadable queue file (rebuilt from the entries on
+    disk), and staging folders that no live job owns."""
+    for leftover in cache.trash.iterdir():        # removals cut short by a crash
+        shutil.rmtree(leftover, ignore_errors=True)
+    path = cache.root / "queue.sqlite3"
+    if not path.exists():                         # lost: its -wal and -shm belong to nothing now
+        for suffix in ("-wal", "-shm", "-journal"):
+            _unlink(f"{path}{suffix}")
+    try:
+        store = Store(path)
+        store.check()
+    except sqlite3.DatabaseError as e:
+        aside = f"{path}.broken-{int(time.time())}"
+        log.error("%s is unreadable (%s); moved to %s, rebuilding the queue from the entries",
+                  path.name, e, os.path.basename(aside))
+        for suffix in ("", "-wal", "-shm", "-journal"):
+            if os.path.exists(f"{path}{suffix}"):
+                os.replace(f"{path}{suffix}", f"{aside}{suffix}")
+        store = Store(path)
+    cache.adopt_orphans(store)
+    cache.sweep(store, time.time() - lease_s)
+    return store
+
+
+def _unlink(name):
+    try:
+        os.unlink(name)
+    except FileNotFoundError:
+        pass
+
+
+def _janitor(cache, lease_s):
+    """Every lease, clear staging folders whose worker died (see Cache.sweep)."""
+    store = Store(cache.root / "queue.sqlite3")
+    while True:
+        time.sleep(lease_s)
+        try:
+            cache.sweep(store, time.time() - lease_s)
+        except Exception:
+            log.exception("sweeping the cache failed; trying again in %g s", lease_s)
 
 
 MAX_HEAD = 16 * 1024       # request line and headers, as most servers allow

@@ -61,6 +61,12 @@ class Store:
     def _tx(self):
         return _Transaction(self._db())
 
+    def check(self):
+        """Raise sqlite3.DatabaseError unless the file is a sound database."""
+        result = self._db().execute("PRAGMA quick_check").fetchone()[0]
+        if result != "ok":
+            raise sqlite3.DatabaseError(result)
+
     # -- reading -------------------------------------------------------------------
 
     def get(self, key):
@@ -87,7 +93,20 @@ class Store:
     def generations(self, key):
         return self._db().execute("SELECT COUNT(*) FROM generations WHERE key = ?", (key,)).fetchone()[0]
 
+    def live_keys(self):
+        """Keys of running jobs whose owner's lease has not run out."""
+        return {r[0] for r in self._db().execute(
+            "SELECT key FROM masks WHERE status = 'running' AND lease_until >= ?", (time.time(),))}
+
     # -- API side ------------------------------------------------------------------
+
+    def adopt(self, key, spec, nbytes, record_sha256):
+        """A ready row for an entry found on disk without one; False if a row exists."""
+        now = time.time()
+        with self._tx() as db:
+            return db.execute("INSERT OR IGNORE INTO masks (key, spec, status, progress, bytes, record_sha256, "
+                              "created, updated, last_used) VALUES (?, ?, 'ready', 1, ?, ?, ?, ?, ?)",
+                              (key, json.dumps(spec), nbytes, record_sha256, now, now, now)).rowcount > 0
 
     def submit(self, key, spec, max_active):
         """Queue key unless a job for it is active or ready (single flight).

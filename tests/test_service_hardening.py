@@ -453,3 +453,62 @@ def test_an_image_replaced_with_the_same_size_and_mtime_is_read_anew(tmp_path):
                 "--format", "npy", "-o", str(tmp_path / "local"), "-q")
     assert local.returncode == 0, local.stderr
     assert served == (tmp_path / "local" / "mask.npy").read_bytes()    # made from the new pixels
+
+
+def _on_disk(cache):
+    """Bytes of every file under entries/, staging folders included."""
+    return sum(p.stat().st_size for p in (cache / "entries").rglob("*") if p.is_file())
+
+
+def test_a_lost_or_broken_queue_file_is_rebuilt_from_the_entries(tmp_path):
+    cache = tmp_path / "cache"
+    specs = [{**TINY, "seed": 120 + n} for n in range(2)]
+    a = Service(cache, "--workers", "1")
+    try:
+        for spec in specs:
+            a.http.post("/masks", json=spec)
+        bodies = [a.wait(spec_key(spec)) for spec in specs]
+        a.kill9()                                     # leaves queue.sqlite3-wal and -shm
+    finally:
+        a.stop()
+    leftover = cache / "entries" / f".{spec_key(specs[0])}.x1y2z3"   # a killed worker's staging
+    leftover.mkdir()
+    (leftover / "mask.npy").write_bytes(b"half written")
+    os.utime(leftover, (time.time() - 60, time.time() - 60))
+    for damage in ("deleted", "garbage"):
+        db = cache / "queue.sqlite3"
+        if damage == "deleted":
+            db.unlink()
+            assert (cache / "queue.sqlite3-wal").exists()      # stale beside no database
+        else:
+            db.write_bytes(b"not a database, whatever happened to it\n" * 200)
+        b = Service(cache, "--workers", "1")
+        try:
+            health = b.http.get("/healthz").json()
+            assert health["jobs"]["ready"] == 2, (damage, health)
+            assert health["cache_bytes"] == _on_disk(cache)   # every byte on disk is counted
+            for body in bodies:
+                again = b.http.get(f"/masks/{body['key']}").json()
+                assert again["status"] == "ready" and again["files"] == body["files"]
+            assert not leftover.exists()
+        finally:
+            b.stop()
+
+
+def test_a_worker_killed_while_writing_then_deleted_leaves_no_staging(tmp_path):
+    s = Service(tmp_path / "cache", "--workers", "1", "--lease-seconds", "1")
+    try:
+        spec = {**TINY, "size": [128, 128, 32], "seed": 130}
+        key = spec_key(spec)
+        s.http.post("/masks", json=spec)
+        _until(lambda: s.http.get(f"/masks/{key}").json()["phase"], what="the job to run")
+        staging = s.cache / "entries" / f".{key}.abc123"       # what it leaves when killed writing
+        staging.mkdir()
+        (staging / "mask.npy").write_bytes(b"\0" * 1000)
+        for pid in _worker_pids(s):
+            os.kill(pid, signal.SIGKILL)
+        assert s.http.delete(f"/masks/{key}").json()["status"] == "cancelled"
+        _until(lambda: not staging.exists(), timeout=10, what="the staging folder to go")
+        assert not list((s.cache / "entries").glob(f"*{key}*"))
+    finally:
+        s.stop()
