@@ -7,7 +7,9 @@ import functools
 import hmac
 import ipaddress
 import json
+import logging
 import math
+import sqlite3
 import time
 from typing import Literal
 
@@ -20,7 +22,9 @@ from starlette.requests import ClientDisconnect
 import stbn
 from stbn import spec as specs
 from stbn.service.cache import KEY_RE, RECORD, Corrupt
-from stbn.service.store import STATUSES, QueueFull
+from stbn.service.store import STATUSES, QueueFull, storage_full
+
+log = logging.getLogger("stbn.service.api")
 
 IMMUTABLE = "public, max-age=31536000, immutable"
 CONTENT_TYPES = {"png": "image/png", "exr": "image/x-exr", "tif": "image/tiff",
@@ -186,6 +190,15 @@ def create_app(cfg, store, cache, runner):
                   dependencies=[Depends(check_host)])
     touched = {}   # key -> when this process last stored its use (LRU), to write rarely
 
+    @app.exception_handler(sqlite3.OperationalError)
+    async def _storage(request, exc):
+        if storage_full(exc):
+            log.warning("%s %s: %s", request.method, request.url.path, exc)
+            return _error(503, "storage: the server's disk is full; try again later", {"Retry-After": "30"})
+        log.error("%s %s failed", request.method, request.url.path, exc_info=exc)
+        return _error(500, f"server: internal error ({type(exc).__name__}); see the service log",
+                      {"Connection": "close"})
+
     @app.exception_handler(Exception)
     async def _failed(request, exc):
         # uvicorn logs the traceback; the client gets one line, and the connection is
@@ -214,7 +227,10 @@ def create_app(cfg, store, cache, runner):
         now = time.time()
         if now - touched.get(key, 0.0) > cfg.lease_s / 4:
             touched[key] = now
-            store.touch(key)
+            try:
+                store.touch(key)
+            except sqlite3.Error as e:      # serving must not depend on writing (full disk)
+                log.warning("could not record the use of %s: %s", key, e)
 
     def ready_record(row):
         """The checked record of a ready row; a corrupt entry is queued again (None)."""

@@ -5,6 +5,7 @@ Every process that shares the cache directory (API threads, workers, a second
 transactions, so one key has at most one owner; a claim is a lease that the owner's
 heartbeat renews, and a lease that runs out (the owner was killed) is claimed again.
 """
+import errno
 import json
 import sqlite3
 import threading
@@ -34,6 +35,13 @@ CREATE TABLE IF NOT EXISTS generations (
     started REAL NOT NULL, finished REAL, outcome TEXT
 );
 """
+
+
+def storage_full(e):
+    """Whether an error says the disk (or a quota) is full: nobody's fault, try later."""
+    if isinstance(e, OSError):
+        return e.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG) or "No space left" in str(e)
+    return isinstance(e, sqlite3.OperationalError) and "full" in str(e)
 
 
 class QueueFull(Exception):

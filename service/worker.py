@@ -11,19 +11,24 @@ LocalRunner is the embedded default: worker processes on this machine that poll 
 SQLite store. A distributed runner (Celery over Redis) would send a task in submit()
 whose worker calls run_job() with the same store and cache, so the API stays the same.
 """
+import logging
 import multiprocessing
 import os
 import pathlib
 import signal
 import socket
+import sqlite3
 import threading
 import time
 import uuid
 
 from stbn.service.cache import Cache, RECORD
-from stbn.service.store import Store
+from stbn.service.store import Store, storage_full
 
 POLL_S = 0.5           # an idle worker looks for work this often (submit() wakes it sooner)
+MAX_PAUSE_S = 60.0     # longest back-off of a worker that cannot write, or of a respawn
+QUICK_DEATH_S = 30.0   # a worker that dies younger than this is restarted with a back-off
+log = logging.getLogger("stbn.service.worker")
 
 
 class Interrupted(Exception):
@@ -91,6 +96,12 @@ def run_job(store, cache, key, spec, owner, lease_s, stopping, parent_pid, max_b
         else:
             store.release(key, owner)  # stopping: the next worker adopts or redoes it
     except Exception as e:
+        if storage_full(e):          # not the job's fault: give it back, the worker waits
+            try:
+                store.release(key, owner)
+            except sqlite3.Error:
+                pass                 # then its lease runs out instead
+            raise
         store.fail(key, owner, " ".join(f"{type(e).__name__}: {e}".split()))
     finally:
         job.over.set()
@@ -106,6 +117,7 @@ def _drop_if_cancelled(store, cache, key):
 
 def _worker_main(cache_dir, lease_s, max_bytes, parent_pid, wake):
     """wake: this worker's end of a socket pair; any byte on it means "look now"."""
+    logging.basicConfig(level=logging.INFO, format="stbn worker: %(levelname)s %(name)s: %(message)s")
     stopping = threading.Event()
     signal.signal(signal.SIGTERM, lambda *a: stopping.set())
     signal.signal(signal.SIGINT, signal.SIG_IGN)     # Ctrl-C is the parent's to handle
@@ -114,16 +126,26 @@ def _worker_main(cache_dir, lease_s, max_bytes, parent_pid, wake):
     owner = f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
     import stbn.generate  # noqa: F401 -- load the engine before the first job
     wake.settimeout(POLL_S)
+    pause = 0.0                      # back-off while the disk is full (or SQLite fails)
     while not stopping.is_set() and os.getppid() == parent_pid:
-        claimed = store.claim(owner, lease_s)
+        try:
+            claimed = store.claim(owner, lease_s)
+            if claimed is not None:
+                run_job(store, cache, *claimed, owner, lease_s, stopping, parent_pid, max_bytes)
+            pause = 0.0
+        except (OSError, sqlite3.Error) as e:
+            if not (storage_full(e) or isinstance(e, sqlite3.OperationalError)):
+                raise
+            pause = min(MAX_PAUSE_S, max(1.0, pause * 2))
+            log.warning("worker %s: %s; trying again in %g s", os.getpid(), e, pause)
+            stopping.wait(pause)
+            continue
         if claimed is None:
             try:
                 if not wake.recv(4096):
                     return           # the parent closed its end: it is gone
             except (TimeoutError, InterruptedError):
                 pass
-            continue
-        run_job(store, cache, *claimed, owner, lease_s, stopping, parent_pid, max_bytes)
 
 
 class LocalRunner:
@@ -150,17 +172,25 @@ class LocalRunner:
         theirs.close()              # the child has its own copy now
         return p, ours
 
-    def _replace(self, worker):
-        p, ours = worker
-        if p.is_alive():
-            return worker
-        ours.close()
-        p.join()
-        return self._spawn()
-
     def _watch(self):
+        # A worker that dies within QUICK_DEATH_S of its start (it crashes at once, e.g.
+        # it cannot open its files) is restarted later each time: 1, 2, 4 .. 60 s.
+        born = {i: time.monotonic() for i in range(len(self.workers))}
+        quick, due = {}, {}          # slot -> quick deaths in a row; slot -> restart time
         while not self.stopping.wait(1.0):
-            self.workers = [self._replace(w) for w in self.workers]
+            now = time.monotonic()
+            for i, (p, ours) in enumerate(self.workers):
+                if p.is_alive():
+                    continue
+                if i not in due:
+                    quick[i] = quick.get(i, 0) + 1 if now - born[i] < QUICK_DEATH_S else 0
+                    due[i] = now + (min(MAX_PAUSE_S, 2.0 ** (quick[i] - 1)) if quick[i] else 0.0)
+                if now >= due[i]:
+                    del due[i]
+                    ours.close()
+                    p.join()
+                    self.workers[i] = self._spawn()
+                    born[i] = time.monotonic()
 
     def start(self):
         self.workers = [self._spawn() for _ in range(self.count)]

@@ -512,3 +512,54 @@ def test_a_worker_killed_while_writing_then_deleted_leaves_no_staging(tmp_path):
         assert not list((s.cache / "entries").glob(f"*{key}*"))
     finally:
         s.stop()
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A real 4 MiB file system (tmpfs; mounting needs root, else the test is skipped)."""
+    where = tmp_path / "disk"
+    where.mkdir()
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=4m", "tmpfs", str(where)],
+                       capture_output=True, text=True)
+    if r.returncode != 0:
+        pytest.skip(f"cannot mount a small tmpfs here: {r.stderr.strip()}")
+    yield where
+    subprocess.run(["umount", "-l", str(where)], check=False)
+
+
+def _fill(disk):
+    """Take every free byte of the file system."""
+    with open(disk / "ballast", "wb", buffering=0) as f:
+        for block in (65536, 1):
+            try:
+                while True:
+                    f.write(b"\0" * block)
+            except OSError:
+                pass
+
+
+def test_a_full_disk_still_serves_and_workers_back_off(small_disk):
+    s = Service(small_disk / "cache", "--workers", "1", "--lease-seconds", "1")
+    try:
+        spec = {**TINY, "seed": 140}
+        key = spec_key(spec)
+        s.http.post("/masks", json=spec)
+        body = s.wait(key)
+        [worker] = _worker_pids(s)
+        waiting = s.http.post("/masks", json={**TINY, "seed": 141, "size": [64, 64, 16]}).json()["key"]
+        _fill(small_disk)
+        seen = set()
+        for _ in range(20):                # uses are recorded every lease / 4: that must fail
+            time.sleep(0.25)               # quietly, not the GET
+            check_files(s, s.http.get(f"/masks/{key}").json())
+            assert s.http.head(body["files"][0]["url"]).status_code == 200
+            seen.update(_worker_pids(s))
+        assert seen == {worker}                           # no crash loop: it waits, longer each time
+        assert "disk is full; trying again in 2 s" in s.output()
+        r = s.http.post("/masks", json={**TINY, "seed": 143})
+        assert r.status_code == 503 and r.json()["detail"].startswith("storage: "), r.text
+        assert s.http.get("/healthz").status_code == 200
+        (small_disk / "ballast").unlink()                 # room again: the waiting job is made
+        s.wait(waiting, timeout=120)
+    finally:
+        s.stop()
