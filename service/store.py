@@ -98,9 +98,6 @@ class Store:
             cache_bytes += (b or 0) if status == "ready" else 0
         return out, cache_bytes
 
-    def generations(self, key):
-        return self._db().execute("SELECT COUNT(*) FROM generations WHERE key = ?", (key,)).fetchone()[0]
-
     def live_keys(self):
         """Keys of running jobs whose owner's lease has not run out."""
         return {r[0] for r in self._db().execute(
