@@ -1,0 +1,118 @@
+"""What the routers share: the service's parts (one Context per app, reached through a
+dependency) and the checks that routes declare as FastAPI dependencies.
+
+Errors are raised as HTTPException(status, "field: message"), which FastAPI answers as
+JSON {"detail": "field: message"}: one style for every route.
+"""
+import hmac
+import ipaddress
+import logging
+import sqlite3
+import time
+from dataclasses import dataclass, field
+
+from fastapi import Depends, HTTPException, Request
+from starlette.requests import ClientDisconnect
+
+from stbn.service.cache import KEY_RE
+
+log = logging.getLogger("stbn.service")
+
+
+@dataclass
+class Context:
+    """The parts one app serves from (create_app puts it in app.state.stbn)."""
+    cfg: object
+    store: object
+    cache: object
+    runner: object
+    touched: dict = field(default_factory=dict)   # key -> when its use was last stored
+
+    def lookup(self, key):
+        """The row of key; 404 if there is none."""
+        row = self.store.get(key) if KEY_RE.fullmatch(key) else None
+        if row is None:
+            raise HTTPException(404, f"key: no mask {key} on this server")
+        return row
+
+    def touch(self, key):
+        """Store that key was used (for LRU eviction), at most every lease / 4."""
+        now = time.time()
+        if now - self.touched.get(key, 0.0) > self.cfg.lease_s / 4:
+            self.touched[key] = now
+            try:
+                self.store.touch(key)
+            except sqlite3.Error as e:      # serving must not depend on writing (full disk)
+                log.warning("could not record the use of %s: %s", key, e)
+
+    def regenerate(self, key, why):
+        """A ready entry is corrupt: make it again. The entry goes first, so that no
+        worker can adopt it as a finished one; then the row is queued again."""
+        self.cache.discard(key)
+        self.store.requeue(key, f"regenerating: {why}")
+        self.runner.submit(key)
+
+
+def context(request: Request) -> Context:
+    return request.app.state.stbn
+
+
+def host_allowed(host_header, bound):
+    """Whether a Host header names this server: an IP literal, a localhost name or the
+    bound name. DNS rebinding needs a name the attacker controls, so other names are
+    refused when no tokens protect the service."""
+    host = (host_header or "").strip().lower()
+    if host.startswith("["):
+        host = host[1:].partition("]")[0]
+    elif host.count(":") == 1:
+        host = host.partition(":")[0]
+    host = host.rstrip(".")
+    if not host:
+        return False
+    if host == "localhost" or host.endswith(".localhost") or host == bound.lower():
+        return True
+    try:
+        ipaddress.ip_address(host)
+        return True
+    except ValueError:
+        return False
+
+
+def check_host(request: Request, ctx: Context = Depends(context)):
+    """Every route: without tokens, only Host names that DNS rebinding cannot forge."""
+    if not ctx.cfg.tokens and not host_allowed(request.headers.get("host"), ctx.cfg.host):
+        raise HTTPException(403, "host: this server answers only to its own address "
+                            "(IP, localhost or --host) unless it has tokens")
+
+
+def require_token(request: Request, ctx: Context = Depends(context)):
+    """Routes that write: a bearer token from the server's list, if it has one."""
+    if not ctx.cfg.tokens:
+        return
+    scheme, _, token = request.headers.get("authorization", "").partition(" ")
+    if scheme.lower() != "bearer" or not token:
+        raise HTTPException(401, "authorization: this server needs 'Authorization: Bearer TOKEN'",
+                            {"WWW-Authenticate": "Bearer"})
+    if not any(hmac.compare_digest(token.strip().encode(), t.encode()) for t in ctx.cfg.tokens):
+        raise HTTPException(403, "authorization: token not accepted")
+
+
+async def json_body(request: Request, ctx: Context = Depends(context)) -> bytes:
+    """The body of a JSON request, at most cfg.max_body bytes. application/json only:
+    a cross-site form or text/plain POST needs no preflight, so it is refused."""
+    media = request.headers.get("content-type", "").partition(";")[0].strip().lower()
+    if media != "application/json":
+        raise HTTPException(415, "content-type: must be application/json")
+    limit = ctx.cfg.max_body
+    declared = request.headers.get("content-length", "0")
+    if not declared.isdigit() or int(declared) > limit:
+        raise HTTPException(413, f"body: must be at most {limit} bytes")
+    body = b""
+    try:
+        async for chunk in request.stream():
+            body += chunk
+            if len(body) > limit:
+                raise HTTPException(413, f"body: must be at most {limit} bytes")
+    except ClientDisconnect:     # gone, or cut off for being too slow (service.http)
+        raise HTTPException(400, "body: the client went away before sending it") from None
+    return body

@@ -1,0 +1,214 @@
+"""Routes of masks: ask for one, its status, cancel or evict it, the list, and health.
+
+Everything about specs comes from stbn.spec, so new kinds need nothing here; spec
+errors carry the CLI's exact line. Handlers are plain functions: FastAPI runs them in
+its thread pool, so SQLite and sha256 work never blocks the event loop.
+"""
+import functools
+import json
+import math
+from typing import Literal
+
+from fastapi import APIRouter, Depends, HTTPException, Query
+from fastapi.responses import JSONResponse, Response
+
+import stbn
+from stbn import spec as specs
+from stbn.service.cache import RECORD, Corrupt
+from stbn.service.deps import Context, context, json_body, require_token
+from stbn.service.store import STATUSES, QueueFull
+
+router = APIRouter()
+
+
+def spec_schema():
+    """JSON schema of a POST /masks body, built from the fields of every kind."""
+    kinds = list(specs.KINDS)
+    props = {"kind": {"type": "string", "enum": kinds}}
+    for kind in kinds:
+        for f in specs.fields_of(kind):
+            d = f.default
+            props.setdefault(f.name, {"type": "array", "items": {"type": "integer"}} if isinstance(d, list)
+                             else {"type": "integer" if isinstance(d, int) else
+                                   "number" if isinstance(d, float) else "string"})
+    for alias in specs.ALIASES:
+        props.setdefault(alias, {"type": "number"})
+    # The common fields' ranges are public in stbn.spec; a kind's own checks are not.
+    props["size"] = {"type": "array", "items": {"type": "integer", "minimum": 1, "maximum": specs.MAX_AXIS},
+                     "minItems": 3, "maxItems": 3}
+    props["format"] = {"type": "string", "enum": list(specs.FORMATS)}
+    props["layout"] = {"type": "string", "enum": list(specs.LAYOUTS)}
+    props["seed"] = {"type": "integer", "minimum": 0, "maximum": 2**63 - 1}
+    return {"type": "object", "properties": props, "additionalProperties": False,
+            "example": {"kind": kinds[0], "size": [64, 64, 16], "sigma": 1.9, "seed": 0,
+                        "format": "png16"}}
+
+
+def check_limits(spec, cfg):
+    """This server's limits (tighter than the spec's); SpecError naming the field."""
+    for name, value in spec.items():
+        if name == "size" and math.prod(value) > cfg.max_voxels:
+            raise specs.SpecError(name, f"W*H*D must be at most {cfg.max_voxels} on this server, "
+                                        f"got {math.prod(value)}")
+        if name.startswith("sigma") and isinstance(value, (int, float)) and value > cfg.max_sigma:
+            raise specs.SpecError(name, f"must be at most {cfg.max_sigma:g} on this server, got {value:g}")
+        if name == "iterations" and value > cfg.max_iterations:
+            raise specs.SpecError(name, f"must be at most {cfg.max_iterations} on this server, got {value}")
+
+
+def _parse(body, cfg):
+    """(spec, key) of a request body. The JSON is parsed first and its kind decides:
+    specs that read an image are made anew each time (the key holds the image's hash),
+    and only from the server's image folder; the rest are cached by their bytes."""
+    raw = _json(body)
+    if isinstance(raw, dict) and raw.get("kind") in IMAGE_KINDS:
+        return _parse_image_spec(raw, cfg)
+    return _parse_cached(body)
+
+
+IMAGE_KINDS = ("envmap",)       # kinds whose spec names a file that the server reads
+# What a client may learn of a file it named: nothing about paths, existence or bytes.
+IMAGE_ERRORS = {"image": "must name a readable lat-long EXR or HDR file in the server's image folder",
+                "image_sha256": "does not match the content of the named image"}
+
+
+def _parse_image_spec(raw, cfg):
+    from stbn.service.config import server_image
+    path = server_image(raw.get("image"), cfg.image_dir)
+    try:
+        spec = specs.normalize({**raw, "image": path})
+    except specs.SpecError as e:
+        if e.field in IMAGE_ERRORS:
+            raise specs.SpecError(e.field, IMAGE_ERRORS[e.field]) from None
+        raise
+    return spec, specs.spec_key(spec)
+
+
+def _json(body):
+    try:
+        return json.loads(body)
+    except (ValueError, RecursionError):
+        raise specs.SpecError("body", "must be a JSON object (the mask spec)") from None
+
+
+@functools.lru_cache(maxsize=4096)
+def _parse_cached(body):
+    raw = _json(body)
+    if isinstance(raw, dict) and raw.get("kind") in IMAGE_KINDS:
+        raise AssertionError("image specs are never parsed from the cache")
+    spec = specs.normalize(raw)
+    return spec, specs.spec_key(spec)
+
+
+def resource(ctx, row):
+    """The JSON of a mask; a ready entry found corrupt is queued again on the way."""
+    key = row["key"]
+    record = None
+    if row["status"] == "ready":
+        try:
+            record = ctx.cache.record(key, row["record_sha256"])
+        except Corrupt as e:
+            ctx.regenerate(key, e)
+            row = ctx.store.get(key) or row
+    out = {"key": key, "url": f"/masks/{key}", "status": row["status"],
+           "progress": row["progress"], "phase": row["phase"],
+           "phase_done": row["phase_done"], "phase_total": row["phase_total"],
+           "error": row["error"], "spec": json.loads(row["spec"]),
+           "created": row["created"], "updated": row["updated"],
+           "files": [], "quality": None, "timings": None}
+    if record is not None:
+        files = record["files"] + [{"name": RECORD, "bytes": row["bytes"] - sum(
+            f["bytes"] for f in record["files"]), "sha256": row["record_sha256"]}]
+        out["files"] = [{**f, "url": f"/masks/{key}/files/{f['name']}"} for f in files]
+        out.update(quality=record.get("quality"), timings=record.get("timings"),
+                   device=record.get("device"), engine_version=record.get("engine_version"))
+        ctx.touch(key)
+    return out
+
+
+def answer(ctx, row, accepted=200):
+    """The resource; while active with Retry-After (and `accepted` as the status)."""
+    body = resource(ctx, row)
+    if body["status"] in ("queued", "running"):
+        return JSONResponse(body, status_code=accepted,
+                            headers={"Location": body["url"], "Retry-After": "1"})
+    return JSONResponse(body)
+
+
+def headers_only(response):
+    """A HEAD answer: the GET answer's status and headers (with its Content-Length)."""
+    return Response(status_code=response.status_code, headers=dict(response.headers))
+
+
+LINKS = {"links": {name: {"operationId": op, "parameters": {"key": "$response.body#/key"}}
+                   for name, op in (("status", "get_mask"), ("cancel", "delete_mask"))}}
+
+
+@router.post("/masks", summary="Ask for a mask (200 ready, 202 queued)", operation_id="post_mask",
+             dependencies=[Depends(require_token)],
+             responses={200: LINKS, 202: {"description": "Queued or running", **LINKS}},
+             openapi_extra={"requestBody": {"required": True, "content": {
+                 "application/json": {"schema": spec_schema()}}}})
+def post_mask(body: bytes = Depends(json_body), ctx: Context = Depends(context)):
+    cfg, store = ctx.cfg, ctx.store
+    try:
+        spec, key = _parse(body, cfg)
+    except specs.SpecError as e:
+        raise HTTPException(422, str(e)) from None
+    try:
+        check_limits(spec, cfg)
+    except specs.SpecError as e:
+        raise HTTPException(413, str(e)) from None
+    row = store.get(key)
+    if row is None or row["status"] in ("failed", "cancelled"):
+        try:
+            row = store.submit(key, spec, cfg.max_queue)
+        except QueueFull:
+            raise HTTPException(503, f"queue: full ({cfg.max_queue} jobs); try again later",
+                                {"Retry-After": "5"}) from None
+        ctx.runner.submit(key)
+    return answer(ctx, row, accepted=202)
+
+
+@router.get("/masks/{key}", summary="Status, progress, files and figures of a mask",
+            operation_id="get_mask")
+def get_mask(key: str, ctx: Context = Depends(context)):
+    return answer(ctx, ctx.lookup(key))
+
+
+@router.head("/masks/{key}", include_in_schema=False)
+def head_mask(key: str, ctx: Context = Depends(context)):
+    return headers_only(get_mask(key, ctx))
+
+
+@router.delete("/masks/{key}", summary="Cancel a job, or evict a mask from the cache",
+               operation_id="delete_mask", dependencies=[Depends(require_token)])
+def delete_mask(key: str, ctx: Context = Depends(context)):
+    row = ctx.lookup(key)
+    if row["status"] in ("queued", "running"):
+        ctx.store.cancel(key)
+        return answer(ctx, ctx.store.get(key) or row)
+    if ctx.store.forget(key, row["status"]):
+        ctx.cache.discard(key)
+    return Response(status_code=204)
+
+
+@router.get("/masks", summary="List masks, newest first")
+def list_masks(offset: int = Query(0, ge=0, le=2**31), limit: int = Query(50, ge=1, le=500),
+               status: Literal[STATUSES] | None = None, ctx: Context = Depends(context)):
+    total, rows = ctx.store.list(offset, limit, status)
+    items = [{"key": r["key"], "url": f"/masks/{r['key']}", "status": r["status"],
+              "progress": r["progress"], "spec": json.loads(r["spec"]), "bytes": r["bytes"],
+              "created": r["created"], "updated": r["updated"]} for r in rows]
+    nxt = offset + len(rows)
+    more = f"/masks?offset={nxt}&limit={limit}" + (f"&status={status}" if status else "")
+    return {"items": items, "offset": offset, "limit": limit, "total": total,
+            "next": more if nxt < total else None}
+
+
+@router.get("/healthz", summary="Liveness, queue depth and cache size")
+def healthz(ctx: Context = Depends(context)):
+    jobs, cache_bytes = ctx.store.counts()
+    return {"ok": True, "engine_version": stbn.ENGINE_VERSION, "jobs": jobs,
+            "cache_bytes": cache_bytes, "cache_max_bytes": ctx.cfg.max_bytes,
+            "workers": ctx.runner.alive()}
