@@ -1,4 +1,5 @@
-"""The service commands: `stbn serve`, and the client `stbn request/status/fetch/cancel`.
+"""The client commands of the service: `stbn request/status/fetch/cancel`
+(`stbn serve` is stbn.service.command).
 
 Client exit codes: 0 ok, 1 the job failed or was cancelled (or the server failed),
 2 bad usage or input (the server's one line), 3 the server cannot be reached.
@@ -180,25 +181,6 @@ def _remote(command):
     return run
 
 
-def _cmd_serve(args):
-    from stbn.service import config
-    from stbn.service.server import run
-    try:
-        cfg = config.Config(
-            cache_dir=pathlib.Path(args.cache) if args.cache else config.default_cache_dir(),
-            host=args.host, port=args.port, workers=args.workers, max_bytes=args.cache_max_bytes,
-            tokens=config.load_tokens(args.token_file), insecure=args.insecure,
-            lease_s=args.lease_seconds, max_voxels=args.max_voxels, max_sigma=args.max_sigma,
-            max_iterations=args.max_iterations, max_queue=args.max_queue,
-            image_dir=pathlib.Path(args.image_dir) if args.image_dir else None,
-            client_timeout=args.client_timeout)
-        cfg.check()
-    except config.ConfigError as e:
-        raise UsageError(str(e)) from None
-    run(cfg)
-    return 0
-
-
 def _client_flags(p):
     p.add_argument("--server", default=os.environ.get("STBN_SERVER", DEFAULT_SERVER),
                    help=f"service URL (default $STBN_SERVER or {DEFAULT_SERVER})")
@@ -214,30 +196,8 @@ def _wait_flags(p):
 
 def register(sub):
     """Add serve, request, status, fetch and cancel to the `stbn` subcommands."""
-    from stbn.service.config import Config
-    d = Config(cache_dir=pathlib.Path("."))
-    srv = sub.add_parser("serve", help="run the mask service (REST API, queue, shared cache)")
-    srv.add_argument("--host", default=d.host, help=f"address to bind (default {d.host})")
-    srv.add_argument("--port", type=int, default=d.port, help=f"port (default {d.port})")
-    srv.add_argument("--cache", default=None, help="cache folder (default: the user cache folder)")
-    srv.add_argument("--workers", type=int, default=d.workers, help=f"worker processes (default {d.workers})")
-    srv.add_argument("--cache-max-bytes", type=int, default=None, help="evict least recently used masks above this")
-    srv.add_argument("--token-file", default=None, help="accepted bearer tokens, one per line (also $STBN_TOKENS)")
-    srv.add_argument("--insecure", action="store_true", help="allow a non-loopback address without tokens")
-    srv.add_argument("--lease-seconds", type=float, default=d.lease_s,
-                     help=f"a job whose worker is silent this long is run again (default {d.lease_s:g})")
-    srv.add_argument("--max-voxels", type=int, default=d.max_voxels, help=f"largest W*H*D (default {d.max_voxels})")
-    srv.add_argument("--max-sigma", type=float, default=d.max_sigma, help=f"largest sigma (default {d.max_sigma:g})")
-    srv.add_argument("--max-iterations", type=int, default=d.max_iterations,
-                     help=f"largest iterations, for kinds that have them (default {d.max_iterations})")
-    srv.add_argument("--max-queue", type=int, default=d.max_queue,
-                     help=f"queued + running jobs before 503 (default {d.max_queue})")
-    srv.add_argument("--image-dir", default=None,
-                     help="folder of environment maps that envmap requests may name (default: none)")
-    srv.add_argument("--client-timeout", type=float, default=d.client_timeout,
-                     help="seconds a client has to send a whole request, head and body "
-                          f"(default {d.client_timeout:g}; then 408)")
-    srv.set_defaults(func=_cmd_serve)
+    from stbn.service import command     # serve lives with the service
+    command.register(sub)
 
     req = sub.add_parser("request", help="get a mask from a service (made there once, then cached)")
     kinds = req.add_subparsers(dest="kind", required=True, parser_class=type(req))

@@ -4,9 +4,16 @@ import os
 import pathlib
 from dataclasses import dataclass, field
 
+from stbn.spec import SpecError
 
-class ConfigError(ValueError):
-    """A setting that prevents starting; str() is one line naming it."""
+
+class ConfigError(SpecError):
+    """A setting that prevents starting; str() is one line naming it. A SpecError
+    (bad input, one line), so the `stbn` command exits 2 with it."""
+
+    def __init__(self, line):
+        ValueError.__init__(self, line)
+        self.field = line.partition(":")[0]
 
 
 @dataclass(frozen=True)
