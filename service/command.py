@@ -35,12 +35,12 @@ def register(sub):
 def _cmd_serve(args):
     from stbn.service.server import run
     cfg = config.Config(
-        cache_dir=pathlib.Path(args.cache) if args.cache else config.default_cache_dir(),
+        cache_dir=(pathlib.Path(args.cache) if args.cache else config.default_cache_dir()).absolute(),
         host=args.host, port=args.port, workers=args.workers, max_bytes=args.cache_max_bytes,
         tokens=config.load_tokens(args.token_file), insecure=args.insecure,
         lease_s=args.lease_seconds, max_voxels=args.max_voxels, max_sigma=args.max_sigma,
         max_iterations=args.max_iterations, max_queue=args.max_queue,
-        image_dir=pathlib.Path(args.image_dir) if args.image_dir else None,
+        image_dir=pathlib.Path(args.image_dir).absolute() if args.image_dir else None,
         client_timeout=args.client_timeout)
     cfg.check()
     run(cfg)

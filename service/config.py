@@ -61,9 +61,10 @@ class Config:
 
 
 def server_image(name, image_dir):
-    """The absolute path of a client's `image` field: a name relative to image_dir that
-    stays inside it (symbolic links resolved), or a SpecError. The server reads no other
-    files on a client's behalf, and its errors name no path."""
+    """A client's `image` field as a clean name relative to image_dir (symbolic links
+    resolved), or a SpecError if it is not one or leads outside. The server runs in
+    image_dir (server.run), so this name is what its specs hold: it reads no other
+    files on a client's behalf, and neither its specs nor its errors name a path."""
     from stbn.spec import SpecError
     if image_dir is None:
         raise SpecError("image", "this server reads no images (start it with --image-dir DIR)")
@@ -80,7 +81,7 @@ def server_image(name, image_dir):
     full = os.path.realpath(os.path.join(root, name))
     if os.path.commonpath([root, full]) != root:
         raise SpecError("image", "must name a file inside the server's image folder")
-    return full
+    return os.path.relpath(full, root)
 
 
 def is_loopback(host):

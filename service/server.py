@@ -1,6 +1,7 @@
 """`stbn serve`: the API on uvicorn in this process, jobs in worker processes."""
 import logging
 import os
+import pathlib
 import resource
 import shutil
 import signal
@@ -23,7 +24,12 @@ def run(cfg):
     from stbn.service.http import guarded_protocol
     logging.basicConfig(level=logging.INFO, stream=sys.stderr,
                         format="stbn serve: %(levelname)s %(name)s: %(message)s")
-    cache = Cache(cfg.cache_dir)
+    cache = Cache(pathlib.Path(cfg.cache_dir).absolute())
+    if cfg.image_dir is not None:
+        # The service and its workers run in the image folder: envmap specs name their
+        # image relative to it (config.server_image), so that no spec, key, record or
+        # answer holds a path of this machine.
+        os.chdir(cfg.image_dir)
     store = repair(cache, cfg.lease_s)
     if cfg.max_bytes is not None:                 # a smaller limit than last time
         cache.evict(store, cfg.max_bytes, time.time() - cfg.lease_s)

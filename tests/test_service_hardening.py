@@ -447,6 +447,10 @@ def test_an_image_replaced_with_the_same_size_and_mtime_is_read_anew(tmp_path):
         second = s.wait(s.http.post("/masks", json=env).json()["key"])
         assert second["key"] != first["key"]
         served = s.http.get(f"/masks/{second['key']}/files/mask.npy").content
+        # Specs, answers and records name the image as the client did, never by a server path.
+        assert second["spec"]["image"] == "sky.exr"
+        assert str(tmp_path) not in s.http.get(second["files"][-1]["url"]).text
+        assert str(tmp_path) not in s.http.get("/masks").text
     finally:
         s.stop()
     local = cli("generate", "envmap", "--image", str(sky), "--size", "8x8x2", "--iterations", "10",
