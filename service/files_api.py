@@ -10,6 +10,7 @@ from stbn.service.deps import Context, context
 router = APIRouter()
 
 IMMUTABLE = "public, max-age=31536000, immutable"
+SMALL = 1 << 20                  # files (or ranges) up to this are sent from memory
 CONTENT_TYPES = {"png": "image/png", "exr": "image/x-exr", "tif": "image/tiff",
                  "npy": "application/octet-stream", "json": "application/json"}
 
@@ -109,5 +110,15 @@ def serve_file(ctx, key, name, request, body=True):
         if not ctx.cache.unchanged(key, name, f):
             ctx.regenerate(key, f"{name} changed while it was sent")
             raise Corrupt(f"{name} changed while it was sent")
+    if length <= SMALL:          # most frames: one read here, no thread hop per block
+        try:
+            f.seek(start)
+            data = f.read(length)
+            check(f)
+        except Corrupt as e:
+            raise HTTPException(503, f"name: {e}; the mask is being made again", {"Retry-After": "2"}) from None
+        finally:
+            f.close()
+        return Response(data, status_code=status, headers=headers, media_type=media)
     return StreamingResponse(_chunks(f, start, length, check), status_code=status,
                              media_type=media, headers=headers)
