@@ -102,6 +102,7 @@ def run_job(store, cache, key, spec, owner, lease_s, stopping, parent_pid, max_b
             except sqlite3.Error:
                 pass                 # then its lease runs out instead
             raise
+        log.error("job %s failed", key, exc_info=e)     # the traceback; the row gets one line
         store.fail(key, owner, " ".join(f"{type(e).__name__}: {e}".split()))
     finally:
         job.over.set()

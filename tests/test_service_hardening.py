@@ -567,3 +567,25 @@ def test_a_full_disk_still_serves_and_workers_back_off(small_disk):
         s.wait(waiting, timeout=120)
     finally:
         s.stop()
+
+
+def test_a_failed_job_has_one_line_in_its_row_and_a_traceback_in_the_log(tmp_path):
+    images = tmp_path / "images"
+    images.mkdir()
+    _write_half_lit_exr(images / "sky.exr", left=True)
+    env = {"kind": "envmap", "size": [8, 8, 2], "iterations": 10, "format": "npy", "image": "sky.exr"}
+    a = Service(tmp_path / "cache", "--workers", "0", "--image-dir", str(images))
+    try:
+        key = a.http.post("/masks", json=env).json()["key"]         # queued; nobody runs it yet
+    finally:
+        a.stop()
+    _write_half_lit_exr(images / "sky.exr", left=False)             # not the image of that key now
+    b = Service(tmp_path / "cache", "--workers", "1", "--image-dir", str(images))
+    try:
+        body = _until(lambda: (lambda r: r if r["status"] == "failed" else None)(
+            b.http.get(f"/masks/{key}").json()), what="the job to fail")
+        assert body["error"].startswith("SpecError: image_sha256: ") and "\n" not in body["error"]
+        log = _until(lambda: "Traceback" in b.output() and b.output(), timeout=10, what="the traceback")
+        assert f"job {key} failed" in log
+    finally:
+        b.stop()
