@@ -203,6 +203,8 @@ def build_parser():
 
     from stbn.client import remote      # serve, request, status, fetch, cancel
     remote.register(sub)
+    from stbn.client import scene_cli   # scene plan, build, request
+    scene_cli.register(sub)
     return parser
 
 

@@ -1,0 +1,128 @@
+"""`stbn scene plan | build | request`: every mask a scene samples, from one manifest.
+
+plan prints what would be made and why; build makes the masks here; request has a
+service make them (each cached under its own key) and downloads them. Both then write
+the same engine textures and scene.json. Exit codes as for the other commands: 2 for a
+bad manifest (one line naming the pass and the field, nothing written).
+"""
+import argparse
+import json
+import pathlib
+import sys
+import tempfile
+import time
+
+from stbn import scene
+from stbn.client.cli import ProgressBar, check_output
+
+
+def _fields_help():
+    lines = ["manifest fields (TOML, or the same structure as JSON; unknown fields are errors):"]
+    for name, default, meaning in scene.TOP_FIELDS:
+        lines.append(f"  {name:<10} {meaning}" + ("" if default is None else f" (default {default})"))
+    lines.append("each [[pass]]:")
+    for name, default, meaning in scene.PASS_FIELDS:
+        lines.append(f"  {name:<10} {meaning}" + ("" if default is None else f" (default {default})"))
+    lines.append("rules: depth follows filter_z (ema: the frames holding 95% of its weight, box/gauss: "
+                 "their taps, none: 1), rounded up to a power of two; only the sampling's components "
+                 "are stored, in the smallest format keeping `bits`; masks of one size, depth and "
+                 "format share textures; identical masks are stored once (other readers get an offset).")
+    return "\n".join(lines)
+
+
+def _plan(path):
+    return scene.plan(scene.parse(scene.load(path)))
+
+
+def _cmd_plan(args):
+    plan = _plan(args.file)
+    if args.json:
+        json.dump(plan, sys.stdout, indent=2)
+        print()
+    else:
+        from stbn.scene_output import describe
+        print("\n".join(describe(plan)))
+    return 0
+
+
+def _cmd_build(args):
+    from stbn.generate import generate
+    from stbn.scene_output import build, member_values
+    plan = _plan(args.file)                 # fails before any work or file
+    check_output(args.output)
+    bar = ProgressBar(enabled=not args.quiet)
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="stbn-scene-") as tmp:
+        def values_of(member):
+            folder = pathlib.Path(tmp) / member["key"]
+            generate(member["spec"], folder, device=args.device, progress=bar)
+            return member_values(folder)
+        try:
+            record = build(plan, args.output, values_of)
+        finally:
+            bar.close()
+    print(f"wrote {sum(len(t['files']) for t in record['textures'])} file(s) and scene.json to "
+          f"{args.output} in {time.perf_counter() - t0:.2f} s", file=sys.stderr)
+    return 0
+
+
+def _cmd_request(client, args):
+    from stbn.client import remote
+    from stbn.scene_output import build, member_values
+    raw = scene.load(args.file)
+    scene.plan(scene.parse(raw))            # the same one-line errors, before any I/O
+    check_output(args.output)
+    deadline = time.monotonic() + args.timeout
+    while True:
+        response = client.post("/scenes", json=raw)
+        if response.status_code != 503:
+            body = remote._check(response)
+            break
+        if time.monotonic() > deadline:
+            raise remote.JobEnded("timeout: the service stayed busy (raise --timeout)")
+        time.sleep(remote._retry_after(response))
+    bar = ProgressBar(enabled=not args.quiet)
+    with tempfile.TemporaryDirectory(prefix="stbn-scene-") as tmp:
+        def values_of(member):
+            key = member["key"]
+            resource = remote._wait(client, lambda: client.get(f"/masks/{key}"), deadline, bar)
+            remote.download(client, resource, pathlib.Path(tmp) / key)
+            return member_values(pathlib.Path(tmp) / key)
+        try:
+            record = build(body["plan"], args.output, values_of)
+        finally:
+            bar.close()
+    print(f"wrote {sum(len(t['files']) for t in record['textures'])} file(s) and scene.json to "
+          f"{args.output}", file=sys.stderr)
+    for m in body["members"]:
+        print(m["key"])
+    return 0
+
+
+def register(sub):
+    """Add `scene plan|build|request` to the `stbn` subcommands."""
+    from stbn.client import remote
+    top = sub.add_parser("scene", help="all masks of a scene from one manifest, as engine textures")
+    cmds = top.add_subparsers(dest="scene_command", required=True, parser_class=type(top))
+    fmt = argparse.RawDescriptionHelpFormatter
+    for name, helptext in (("plan", "print each mask, why its size, depth, channels and bits, its "
+                                    "bytes, and what is left out or shared"),
+                           ("build", "make the scene's masks here and write its textures"),
+                           ("request", "have a service make (or find) the masks, then write the textures")):
+        p = cmds.add_parser(name, help=helptext, description=helptext, epilog=_fields_help(),
+                            formatter_class=fmt)
+        p.add_argument("file", help="scene manifest (.toml, or .json)")
+        if name == "plan":
+            p.add_argument("--json", action="store_true", help="print the plan as JSON")
+            p.set_defaults(func=_cmd_plan)
+            continue
+        p.add_argument("-o", "--output", required=True, help="output folder")
+        p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+        if name == "build":
+            p.add_argument("--device", default=None, help="OpenCL device (as for generate)")
+            p.set_defaults(func=_cmd_build)
+        else:
+            remote._client_flags(p)
+            p.add_argument("--timeout", type=float, default=3600.0, help="seconds to wait for the masks")
+            p.set_defaults(func=remote._remote(_cmd_request))
+    return top

@@ -1,0 +1,408 @@
+"""Scenes: one manifest for every mask a renderer samples, planned down to what it uses.
+
+A manifest (TOML, or the same structure as JSON) lists the scene's passes. plan()
+turns it into mask specs (ordinary stbn.spec specs, so each mask has its own cache key
+and is shared with every other scene and with plain mask requests) and textures
+(which mask goes into which channel, format and file). build() writes the textures
+and scene.json atomically. The rules (all documented in MANIFEST_HELP and the README):
+
+- depth: the frames the pass's temporal filter looks at, rounded up to a power of two
+  (so `frame & (depth - 1)` indexes it): ema:ALPHA -> the last frames holding 95% of
+  its weight (ceil(ln 0.05 / ln(1 - ALPHA)); ema:0.1 -> 29 -> 32), box:N -> N,
+  gauss:SIGMA -> its 2 round(4 SIGMA) + 1 taps; none (a still) -> 1; at most max_depth.
+- channels: only the components the sampling has (scalar 1, vectorN N, unitvec2 2,
+  unitvec3 / hemisphere / cosine 3); pdfs are not stored (they are constants or z / pi).
+- bits: the smallest format keeping the bits the pass consumes: unorm 8 or 16 bits,
+  float R16F (11 bits) or R32F (24 bits); a scalar frame of N pixels has only N values,
+  so it never needs more than ceil(log2 N) bits.
+- spp > 1: sample s uses its own mask (seed + s), independent of the others.
+- identical masks (same spec) are stored once; each further pass that reads one gets a
+  different spatial offset (R2 sequence) so its noise is not the same as the first's.
+- masks of the same tile, depth and storage share textures: a 3-channel mask takes a
+  scalar into its 4th channel, 2-channel masks pair up (taking up to two scalars),
+  scalars go four to a texture; only a lone 3-channel mask in KTX2/DDS is padded.
+"""
+import hashlib
+import json
+import math
+import os
+import pathlib
+import re
+import shutil
+import sys
+
+from stbn import ENGINE_VERSION, filters
+from stbn import spec as specs
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:                                     # the same parser, before it joined the library
+    import tomli as tomllib
+
+LAYOUTS = ("ktx2", "dds", "stack-png", "slices")
+# sampling -> (spec fields, component names, components stored as c * 0.5 + 0.5 in unorm)
+SAMPLINGS = {
+    "scalar": ({"kind": "scalar"}, ("value",), False),
+    "vector2": ({"kind": "vector", "dim": 2}, ("x", "y"), None),
+    "vector3": ({"kind": "vector", "dim": 3}, ("x", "y", "z"), None),
+    "vector4": ({"kind": "vector", "dim": 4}, ("x", "y", "z", "w"), None),
+    "unitvec2": ({"kind": "unitvec", "dim": 2}, ("x", "y"), True),
+    "unitvec3": ({"kind": "unitvec", "dim": 3}, ("x", "y", "z"), True),
+    "hemisphere": ({"kind": "hemisphere"}, ("x", "y", "z"), True),
+    "cosine": ({"kind": "cosine"}, ("x", "y", "z"), True),
+}
+PDF = {"unitvec2": "1 / (2 pi) per radian", "unitvec3": "1 / (4 pi) per steradian",
+       "hemisphere": "1 / (2 pi) per steradian", "cosine": "z / pi per steradian"}
+MAX_TILE = 4096
+MAX_PASSES = 64
+MAX_SPP = 16
+MAX_DEPTH = 1024
+MAX_TEXT = 64
+MAX_SCENE_VOXELS = 1 << 26          # all masks of one scene together
+MAX_MANIFEST_BYTES = 1 << 20
+WINDOW_SHARE = 0.95
+NAME = re.compile(r"[A-Za-z0-9_-]{1,48}")
+R2 = (0.7548776662466927, 0.5698402909980532)   # plastic-number sequence: well spread offsets
+
+# (field, default, meaning): the manifest's whole vocabulary, shown by --help.
+TOP_FIELDS = [
+    ("tile", [64, 64], f"[W, H] of every mask, each in [1, {MAX_TILE}]"),
+    ("layout", "ktx2", "ktx2 (2-D array textures), dds (DX10 texture arrays), stack-png "
+                       "(frames stacked vertically), slices (one PNG per frame)"),
+    ("seed", 0, "base seed; sample s of a pass uses seed + s"),
+    ("max_depth", 64, f"most frames any mask gets, in [1, {MAX_DEPTH}]"),
+    ("pass", None, f"the passes: a list of 1 to {MAX_PASSES} tables ([[pass]] in TOML)"),
+]
+PASS_FIELDS = [
+    ("name", None, "required: the pass's name, 1-48 of A-Z a-z 0-9 _ -, unique"),
+    ("sampling", None, "required: " + ", ".join(SAMPLINGS)),
+    ("spp", 1, f"samples per pixel per frame, in [1, {MAX_SPP}]; each has its own mask"),
+    ("bits", 8, "bits of each value the pass consumes, in [1, 16] (unorm) or [1, 24] (float)"),
+    ("encoding", "unorm", "unorm (8/16-bit integers) or float (R16F/R32F; 1-channel "
+                          "samplings, ktx2 and dds only)"),
+    ("range", "unit", "vector2..4 only: unit [0, 1)^N or signed [-1, 1]^N"),
+    ("filter_xy", "none", "the pass's spatial denoiser: gauss:SIGMA, box:N, binomial:N, none"),
+    ("filter_z", "none", "its temporal accumulation: ema:ALPHA, box:N, gauss:SIGMA, none "
+                         "(a still); sets the depth"),
+    ("combine", "product", "how the two filters' losses combine: product or separate:W"),
+    ("tile", None, "[W, H] for this pass instead of the scene's"),
+    ("depth", None, "frames for this pass instead of the filter_z rule, in [1, max_depth]"),
+]
+
+
+class SceneError(specs.SpecError):
+    """A bad manifest; str() is one line naming the pass and the field."""
+
+
+def _show(value):
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _int(where, field, value, lo, hi):
+    if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
+        raise SceneError(where + field, f"must be an integer in [{lo}, {hi}], got {_show(value)}")
+    return value
+
+
+def _text(where, field, value, allowed=None):
+    if not isinstance(value, str) or len(value) > MAX_TEXT or "\0" in value:
+        raise SceneError(where + field, f"must be a text of at most {MAX_TEXT} characters "
+                                        f"without NUL, got {_show(value)}")
+    if allowed is not None and value not in allowed:
+        raise SceneError(where + field, f"must be one of {', '.join(allowed)}, got {_show(value)}")
+    return value
+
+
+def _tile(where, value):
+    if not isinstance(value, list) or len(value) != 2:
+        raise SceneError(where + "tile", f"must be [W, H], got {_show(value)}")
+    return [_int(where, "tile", v, 1, MAX_TILE) for v in value]
+
+
+def _unknown(where, raw, fields):
+    names = [f[0] for f in fields]
+    extra = [k for k in raw if k not in names]
+    if extra:
+        k = str(extra[0])
+        raise SceneError(where + (k if NAME.fullmatch(k) else _show(k)),
+                         f"unknown field (allowed: {', '.join(names)})")
+
+
+def load(path):
+    """The manifest of a .toml or .json file as a dict; SceneError if unreadable."""
+    path = pathlib.Path(path)
+    try:
+        with open(path, "rb") as f:
+            data = f.read(MAX_MANIFEST_BYTES + 1)
+    except OSError as e:
+        raise SceneError("manifest", f"cannot read {path}: {e.strerror}") from None
+    return loads(data, "json" if path.suffix.lower() == ".json" else "toml")
+
+
+def loads(data, syntax):
+    if len(data) > MAX_MANIFEST_BYTES:
+        raise SceneError("manifest", f"must be at most {MAX_MANIFEST_BYTES} bytes")
+    if b"\0" in data:
+        raise SceneError("manifest", "contains a NUL byte")
+    try:
+        text = data.decode("utf-8")
+        return json.loads(text) if syntax == "json" else tomllib.loads(text)
+    except UnicodeDecodeError:
+        raise SceneError("manifest", "is not UTF-8 text") from None
+    except (ValueError, RecursionError) as e:   # TOMLDecodeError and JSONDecodeError are ValueErrors
+        raise SceneError("manifest", f"not valid {syntax.upper()}: {str(e).splitlines()[0]}") from None
+
+
+def parse(raw):
+    """The checked manifest: every field present (defaults filled), passes as dicts."""
+    if not isinstance(raw, dict):
+        raise SceneError("manifest", "must be a table (a JSON object)")
+    _unknown("", raw, TOP_FIELDS)
+    scene = {"tile": _tile("", raw.get("tile", [64, 64])),
+             "layout": _text("", "layout", raw.get("layout", "ktx2"), LAYOUTS),
+             "seed": _int("", "seed", raw.get("seed", 0), 0, 2**63 - 1 - MAX_SPP),
+             "max_depth": _int("", "max_depth", raw.get("max_depth", 64), 1, MAX_DEPTH)}
+    passes = raw.get("pass")
+    if not isinstance(passes, list) or not 1 <= len(passes) <= MAX_PASSES:
+        raise SceneError("pass", f"must be a list of 1 to {MAX_PASSES} passes ([[pass]] tables), "
+                                 f"got {_show(passes)}")
+    scene["passes"], seen = [], set()
+    for i, p in enumerate(passes, 1):
+        where = f"pass {i}: "
+        if not isinstance(p, dict):
+            raise SceneError(f"pass {i}", f"must be a table, got {_show(p)}")
+        if "name" not in p or not isinstance(p["name"], str) or not NAME.fullmatch(p["name"]):
+            raise SceneError(where + "name", f"required, 1-48 of A-Z a-z 0-9 _ -, got {_show(p.get('name'))}")
+        where = f"pass {p['name']}: "
+        if p["name"] in seen:
+            raise SceneError(where + "name", "used by an earlier pass; names must be unique")
+        seen.add(p["name"])
+        scene["passes"].append(_pass(where, p, scene))
+    return scene
+
+
+def _pass(where, p, scene):
+    _unknown(where, p, PASS_FIELDS)
+    if "sampling" not in p:
+        raise SceneError(where + "sampling", f"required: one of {', '.join(SAMPLINGS)}")
+    out = {"name": p["name"], "sampling": _text(where, "sampling", p["sampling"], tuple(SAMPLINGS)),
+           "spp": _int(where, "spp", p.get("spp", 1), 1, MAX_SPP),
+           "encoding": _text(where, "encoding", p.get("encoding", "unorm"), ("unorm", "float"))}
+    top = 16 if out["encoding"] == "unorm" else 24
+    bits = p.get("bits", 8)
+    if out["encoding"] == "unorm" and isinstance(bits, int) and not isinstance(bits, bool) and 16 < bits <= 24:
+        raise SceneError(where + "bits", f"unorm keeps at most 16 bits, got {bits}; "
+                                         "encoding = \"float\" keeps up to 24 (R32F)")
+    out["bits"] = _int(where, "bits", bits, 1, top)
+    vector = SAMPLINGS[out["sampling"]][0]["kind"] == "vector"
+    if "range" in p and not vector:
+        raise SceneError(where + "range", "applies only to vector2, vector3 and vector4 sampling")
+    out["range"] = _text(where, "range", p.get("range", "unit"), ("unit", "signed")) if vector else None
+    for name in ("filter_xy", "filter_z", "combine"):
+        out[name] = _text(where, name, p.get(name, "none" if name != "combine" else "product"))
+    out["tile"] = _tile(where, p["tile"]) if "tile" in p else scene["tile"]
+    out["depth"] = _int(where, "depth", p["depth"], 1, scene["max_depth"]) if "depth" in p else None
+    channels = len(SAMPLINGS[out["sampling"]][1])
+    if out["encoding"] == "float":
+        if channels > 1:
+            raise SceneError(where + "encoding", f"float textures (R16F, R32F) have one channel; "
+                                                 f"{out['sampling']} has {channels}")
+        if scene["layout"] not in ("ktx2", "dds"):
+            raise SceneError(where + "encoding", f"float needs layout ktx2 or dds (PNG holds "
+                                                 f"8/16-bit integers), got layout {scene['layout']}")
+    return out
+
+
+def depth_rule(text, max_depth):
+    """(frames, why) for a temporal filter text (already checked)."""
+    f = filters.parse_z(text)
+    if f.is_none:
+        return 1, "no temporal filter (a still image): 1 frame"
+    if f.name == "ema":
+        a = f.param
+        window = 1 if a == 1 else max(1, math.ceil(math.log(1 - WINDOW_SHARE) / math.log(1 - a) - 1e-9))
+        why = f"{f} puts {WINDOW_SHARE:.0%} of its weight on the last {window} frame(s)"
+    else:
+        window = len(f.taps())
+        why = f"{f} sees {window} frame(s)"
+    depth = 1 << (window - 1).bit_length()
+    why += f" -> {depth} (a power of two: frame & (depth - 1) indexes it)" if depth != window else f" -> {depth}"
+    if depth > max_depth:
+        depth, why = max_depth, why + f", capped at max_depth {max_depth}"
+    return depth, why
+
+
+def _storage(p, size):
+    """(storage, bits kept, why) of a pass's values at tile size."""
+    bits, why = p["bits"], f"{p['bits']} bit(s) consumed"
+    if p["sampling"] == "scalar":
+        levels = size[0] * size[1]
+        need = max(1, (levels - 1).bit_length())
+        if need < bits:
+            bits, why = need, why + f", but a {size[0]}x{size[1]} frame has only {levels} values ({need} bits)"
+    if p["encoding"] == "float":
+        storage = "half" if bits <= 11 else "float"
+    else:
+        storage = "unorm8" if bits <= 8 else "unorm16"
+    return storage, bits, why + f" -> {storage}"
+
+
+RANK = {"unorm8": 0, "unorm16": 1, "half": 2, "float": 3}
+BYTES = {"unorm8": 1, "unorm16": 2, "half": 2, "float": 4}
+
+
+def _member_spec(where, p, size, depth, seed):
+    raw = {**SAMPLINGS[p["sampling"]][0], "size": [size[0], size[1], depth], "seed": seed,
+           "format": "npy", "filter_xy": p["filter_xy"], "filter_z": p["filter_z"],
+           "combine": p["combine"]}
+    if p["range"] is not None:
+        raw["range"] = p["range"]
+    try:
+        return specs.normalize(raw)
+    except SceneError:
+        raise
+    except specs.SpecError as e:
+        raise SceneError(where + e.field, str(e).split(": ", 1)[1]) from None
+
+
+def plan(scene):
+    """The plan of a parsed manifest: masks, textures, passes and notes (a JSON-able dict)."""
+    slots, masks, passes, notes = {}, {}, [], []
+    for p in scene["passes"]:
+        where = f"pass {p['name']}: "
+        w, h = p["tile"]
+        if p["depth"] is not None:
+            depth, depth_why = p["depth"], f"set by the pass (depth = {p['depth']})"
+        else:
+            try:
+                depth, depth_why = depth_rule(p["filter_z"], scene["max_depth"])
+            except filters.FilterError as e:
+                raise SceneError(where + "filter_z", str(e)) from None
+        storage, bits, bits_why = _storage(p, (w, h))
+        names = SAMPLINGS[p["sampling"]][1]
+        signed = SAMPLINGS[p["sampling"]][2] if p["range"] is None else p["range"] == "signed"
+        entry = {"name": p["name"], "sampling": p["sampling"], "spp": p["spp"], "size": [w, h],
+                 "depth": depth, "bits": bits, "storage": storage, "samples": [],
+                 "why": {"size": f"{w}x{h}: " + ("the pass's tile" if p["tile"] is not scene["tile"]
+                                                 else "the scene's tile"),
+                         "depth": depth_why, "bits": bits_why,
+                         "channels": f"{len(names)} ({', '.join(names)}): the components of "
+                                     f"{p['sampling']}" + (f"; pdf = {PDF[p['sampling']]} is not stored"
+                                                           if p["sampling"] in PDF else "")},
+                 "meaning": _meaning(p, names, signed, storage), "range": p["range"]}
+        for s in range(p["spp"]):
+            spec = _member_spec(where, p, (w, h), depth, scene["seed"] + s)
+            key = specs.spec_key(spec)
+            label = p["name"] if p["spp"] == 1 else f"{p['name']}_s{s}"
+            mask = masks.setdefault(key, {"key": key, "spec": spec, "sampling": p["sampling"],
+                                          "components": list(names), "signed": signed, "readers": []})
+            k = len(mask["readers"])
+            offset = [int((k * R2[0]) % 1.0 * w), int((k * R2[1]) % 1.0 * h)]
+            mask["readers"].append(label)
+            slot_id = (key, p["encoding"])
+            slot = slots.setdefault(slot_id, {"id": slot_id, "key": key, "label": label,
+                                              "storage": storage, "components": names,
+                                              "size": [w, h], "depth": depth})
+            if RANK[storage] > RANK[slot["storage"]]:
+                slot["storage"] = storage
+            entry["samples"].append({"key": key, "seed": scene["seed"] + s, "offset": offset,
+                                     "slot": slot_id})
+            if k:
+                notes.append(f"pass {label} reads the mask of {mask['readers'][0]} (same spec) "
+                             f"at offset ({offset[0]}, {offset[1]}) instead of storing a copy")
+        if p["spp"] > 1:
+            notes.append(f"pass {p['name']}: its {p['spp']} samples use {p['spp']} independent masks "
+                         f"(seeds {scene['seed']}..{scene['seed'] + p['spp'] - 1}), not copies")
+        if p["sampling"] in PDF:
+            notes.append(f"pass {p['name']}: pdf channel left out ({PDF[p['sampling']]})")
+        passes.append(entry)
+    textures = _pack(list(slots.values()), scene["layout"])
+    where_is = {}
+    for t in textures:
+        for c, (slot, _) in enumerate(t["channels_of"]):
+            if slot is not None:
+                where_is.setdefault(slot["id"], []).append((t, c))
+    for entry in passes:
+        for sample in entry["samples"]:
+            hits = where_is[sample.pop("slot")]
+            tex = hits[0][0]
+            sample.update(texture=tex["name"], format=tex["format"],
+                          channels="".join("rgba"[c] for _, c in hits))
+        stored = {t["storage"] for t in textures for s in entry["samples"] if t["name"] == s["texture"]}
+        if stored != {entry["storage"]}:
+            entry["why"]["bits"] += f"; stored as {'/'.join(sorted(stored))} (shared with a pass needing more)"
+    for t in textures:
+        if t["padding"]:
+            notes.append(f"texture {t['name']}: {t['padding']} channel(s) of zeros ({t['format']}: "
+                         "the formats have no 3-channel variant)")
+        t["channels"] = [None if s is None else {"mask": s["key"], "component": comp, "label": s["label"]}
+                         for s, comp in t.pop("channels_of")]
+    members = [{"key": m["key"], "spec": m["spec"], "sampling": m["sampling"],
+                "components": m["components"], "signed": m["signed"], "readers": m["readers"]}
+               for m in masks.values()]
+    total = sum(math.prod(m["spec"]["size"]) for m in members)
+    if total > MAX_SCENE_VOXELS:
+        raise SceneError("tile", f"the scene's masks hold {total} values; at most {MAX_SCENE_VOXELS}")
+    return {"engine_version": ENGINE_VERSION, "layout": scene["layout"], "tile": scene["tile"],
+            "seed": scene["seed"], "members": members, "textures": textures, "passes": passes,
+            "notes": notes, "bytes": sum(t["bytes"] for t in textures)}
+
+
+def _meaning(p, names, signed, storage):
+    """What each stored component means and how to decode it."""
+    if storage in ("half", "float"):
+        code = "the value as a float"
+    else:
+        b = 8 if storage == "unorm8" else 16
+        code = (f"unorm{b}: q = min(floor(c * {1 << b}), {(1 << b) - 1}); a UNORM fetch reads "
+                f"q / {(1 << b) - 1}; (q + 0.5) / {1 << b} is the centre of its interval")
+        code += ("; c = component * 0.5 + 0.5, so component = 2 c - 1" if signed else "; c = the value")
+    if p["sampling"] == "scalar":
+        what = {"value": "threshold in [0, 1): its rank in the frame / pixels (each frame an "
+                         "exact permutation)"}
+    else:
+        what = {n: f"component {n}" for n in names}
+    return {"components": what, "encoding": code}
+
+
+def _pack(slots, layout):
+    """Textures of slots: same tile, depth and storage may share one texture (see the
+    module docstring); floats stay alone (R16F/R32F have one channel)."""
+    from stbn.textures import FORMATS, format_for
+    groups = {}
+    for s in slots:
+        groups.setdefault((tuple(s["size"]), s["depth"], s["storage"]), []).append(s)
+    bins = []
+    for (size, depth, storage), group in groups.items():
+        if storage in ("half", "float"):
+            bins += [[s] for s in group]
+            continue
+        by = {c: [s for s in group if len(s["components"]) == c] for c in (1, 2, 3, 4)}
+        ones = by[1]
+        bins += [[s] for s in by[4]]
+        for s in by[3]:
+            bins.append([s] + ([ones.pop(0)] if ones else []))
+        twos = by[2]
+        while len(twos) >= 2:
+            bins.append([twos.pop(0), twos.pop(0)])
+        if twos:
+            bins.append(twos + [ones.pop(0) for _ in range(2)] if len(ones) >= 2 else twos)
+        while ones:
+            take = 4 if len(ones) >= 4 else 2 if len(ones) >= 2 else 1
+            bins.append([ones.pop(0) for _ in range(take)])
+    textures = []
+    for i, b in enumerate(bins):
+        storage, used = b[0]["storage"], sum(len(s["components"]) for s in b)
+        if layout in ("stack-png", "slices"):        # PNG has 1..4 channels: no padding
+            fmt, width = f"PNG {8 if storage == 'unorm8' else 16}-bit x{used}", used
+        else:
+            fmt = format_for(used, storage)
+            width = FORMATS[fmt][2]
+        channels_of = [(s, comp) for s in b for comp in s["components"]] + [(None, None)] * (width - used)
+        w, h = b[0]["size"]
+        textures.append({"name": f"tex{i}_" + "+".join(s["label"] for s in b), "format": fmt,
+                         "storage": storage, "size": [w, h], "layers": b[0]["depth"],
+                         "bytes": w * h * b[0]["depth"] * width * BYTES[storage],
+                         "padding": width - used, "channels_of": channels_of})
+    return textures

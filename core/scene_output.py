@@ -1,0 +1,148 @@
+"""A scene plan as text (`stbn scene plan`), and as files: textures plus scene.json.
+
+build() takes the plan (a dict, from stbn.scene.plan or from the service) and a function
+giving each member mask's values, so the local build and the service client write the
+same files from the same masks.
+"""
+import hashlib
+import json
+import os
+import pathlib
+import shutil
+
+import numpy as np
+
+from stbn import masks, textures
+
+RECORD = "scene.json"
+
+
+def index_rule(layout, size, depth):
+    w, h = size
+    if layout == "stack-png":
+        return (f"texel(x, y, frame) = image[row = (frame mod {depth}) * {h} + (y + offset.y) mod {h}]"
+                f"[column = (x + offset.x) mod {w}]")
+    where = "layer" if layout in ("ktx2", "dds") else "file _NNNN"
+    return (f"texel(pixel, frame) = mask[(pixel + offset) mod ({w}, {h})][frame mod {depth}] "
+            f"({where} = frame mod {depth})")
+
+
+def describe(plan):
+    """The plan as lines of text: masks, textures, passes, what was left out or shared."""
+    layout = plan["layout"]
+    out = [f"scene: {len(plan['passes'])} pass(es) -> {len(plan['members'])} mask(s) in "
+           f"{len(plan['textures'])} texture(s), {plan['bytes']} bytes, layout {layout}"
+           + (" (raw texel bytes; PNG files are compressed)" if "png" in layout or layout == "slices" else "")]
+    out.append("masks:")
+    for m in plan["members"]:
+        s = m["spec"]
+        size = "x".join(map(str, s["size"]))
+        filt = "" if s["filter_xy"] == s["filter_z"] == "none" else f" filters {s['filter_xy']} / {s['filter_z']}"
+        out.append(f"  {m['key'][:12]}  {s['kind']} {size} seed {s['seed']}{filt}  read by {', '.join(m['readers'])}")
+    out.append("textures:")
+    for t in plan["textures"]:
+        chans = ", ".join("0 (padding)" if c is None else f"{c['label']}.{c['component']}"
+                          for c in t["channels"])
+        out.append(f"  {t['name']}: {t['format']} {t['size'][0]}x{t['size'][1]}, {t['layers']} layer(s), "
+                   f"{t['bytes']} bytes; {'rgba'[:len(t['channels'])]} = {chans}")
+    out.append("passes:")
+    for p in plan["passes"]:
+        out.append(f"  {p['name']} ({p['sampling']}, spp {p['spp']}): "
+                   + "; ".join(f"{s['texture']}.{s['channels']} offset ({s['offset'][0]}, {s['offset'][1]})"
+                               for s in p["samples"]))
+        for k in ("size", "depth", "channels", "bits"):
+            out.append(f"      {k:<8} {p['why'][k]}")
+    out.append("left out / shared:")
+    out += [f"  - {n}" for n in plan["notes"]] or ["  - nothing"]
+    return out
+
+
+def _digest(path):
+    data = pathlib.Path(path).read_bytes()
+    return {"name": path.name, "bytes": len(data), "sha256": hashlib.sha256(data).hexdigest()}
+
+
+def record(plan, written):
+    """scene.json: what an engine needs to bind and index every pass (written: texture
+    name -> paths of its files)."""
+    files = {name: [p.name for p in paths] for name, paths in written.items()}
+    passes = []
+    for p in plan["passes"]:
+        passes.append({
+            "name": p["name"], "sampling": p["sampling"], "spp": p["spp"], "size": p["size"],
+            "layers": p["depth"], "bits": p["bits"], "components": p["meaning"]["components"],
+            "encoding": p["meaning"]["encoding"],
+            "index": index_rule(plan["layout"], p["size"], p["depth"]),
+            "samples": [{"sample": i, "texture": s["texture"], "files": files[s["texture"]],
+                         "format": s["format"], "channels": s["channels"], "offset": s["offset"],
+                         "mask_key": s["key"]} for i, s in enumerate(p["samples"])]})
+    texs = [{"name": t["name"], "format": t["format"], "size": t["size"], "layers": t["layers"],
+             "channels": {"rgba"[i]: (None if c is None else f"{c['label']}.{c['component']}")
+                          for i, c in enumerate(t["channels"])},
+             "files": [_digest(f) for f in written[t["name"]]]} for t in plan["textures"]]
+    return {"engine_version": plan["engine_version"], "layout": plan["layout"], "tile": plan["tile"],
+            "seed": plan["seed"], "passes": passes, "textures": texs,
+            "masks": [{"key": m["key"], "spec": m["spec"]} for m in plan["members"]],
+            "notes": plan["notes"]}
+
+
+def build(plan, out_dir, values_of):
+    """Write every texture of the plan and scene.json into out_dir, atomically.
+
+    values_of(member) -> float array (D, H, W, C) of the member's components."""
+    members = {m["key"]: m for m in plan["members"]}
+    cache = {}
+    staging = masks.staging_dir(out_dir)
+    try:
+        written = {}
+        for t in plan["textures"]:
+            used = [c for c in t["channels"] if c is not None]
+            w, h = t["size"]
+            values = np.empty((t["layers"], h, w, len(used)))
+            for i, c in enumerate(used):
+                m = members[c["mask"]]
+                if m["key"] not in cache:
+                    cache[m["key"]] = np.asarray(values_of(m), dtype=np.float64)
+                v = cache[m["key"]][..., m["components"].index(c["component"])]
+                signed_unorm = m["signed"] and t["storage"].startswith("unorm")
+                values[..., i] = v * 0.5 + 0.5 if signed_unorm else v
+            texels = textures.encode(values, t["storage"])
+            names = textures.write(staging, t["name"], texels, t["format"], plan["layout"])
+            written[t["name"]] = [staging / n for n in names]
+        masks.write_json(staging / RECORD, record(plan, written))
+        publish(staging, out_dir)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    return json.loads((pathlib.Path(out_dir) / RECORD).read_text())
+
+
+def publish(staging, out_dir):
+    """A new out_dir appears by one rename; into an existing one every file is renamed
+    into place, scene.json last, and the files the old scene.json listed that the new
+    scene lacks are removed (nothing else is touched)."""
+    staging, out_dir = pathlib.Path(staging), pathlib.Path(out_dir).absolute()
+    try:
+        os.rename(staging, out_dir)
+        return
+    except OSError:
+        if not out_dir.is_dir():
+            raise
+    names = sorted(os.listdir(staging), key=lambda n: n == RECORD)
+    try:
+        old = json.loads((out_dir / RECORD).read_text())
+        listed = {f["name"] for t in old["textures"] for f in t["files"]}
+    except (OSError, ValueError, KeyError, TypeError):
+        listed = set()
+    for name in names:
+        os.replace(staging / name, out_dir / name)
+    for name in listed - set(names):
+        if pathlib.Path(name).name == name:
+            (out_dir / name).unlink(missing_ok=True)
+    shutil.rmtree(staging, ignore_errors=True)
+
+
+def member_values(folder):
+    """Components (D, H, W, C) of a member mask generated (or downloaded) into folder."""
+    v = np.load(pathlib.Path(folder) / "mask.npy").astype(np.float64)
+    return v[..., None] if v.ndim == 3 else v
