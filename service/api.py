@@ -309,4 +309,6 @@ def create_app(cfg, store, cache, runner):
                                  media_type=CONTENT_TYPES.get(name.rpartition(".")[2], "application/octet-stream"),
                                  headers=headers)
 
+    from stbn.service.scenes_api import router as scenes_router   # POST /scenes
+    app.include_router(scenes_router(cfg, store, runner, authorize))
     return app
