@@ -13,6 +13,7 @@ import tempfile
 import time
 
 from stbn import scene
+from stbn.spec import SpecError
 from stbn.client.cli import ProgressBar, check_output
 
 
@@ -55,7 +56,10 @@ def _cmd_build(args):
     with tempfile.TemporaryDirectory(prefix="stbn-scene-") as tmp:
         def values_of(member):
             folder = pathlib.Path(tmp) / member["key"]
-            generate(member["spec"], folder, device=args.device, progress=bar)
+            try:
+                generate(member["spec"], folder, device=args.device, progress=bar)
+            except SpecError as e:            # e.g. a filter the engines cannot adapt to yet
+                raise scene.SceneError(f"pass {member['readers'][0]}: {e.field}", str(e).split(": ", 1)[1]) from None
             return member_values(folder)
         try:
             record = build(plan, args.output, values_of)
