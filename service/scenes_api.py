@@ -16,6 +16,35 @@ def _error(status, detail, headers=None):
     return JSONResponse({"detail": detail}, status_code=status, headers=headers)
 
 
+def manifest_schema():
+    """JSON schema of a POST /scenes body (the checks themselves are stbn.scene's)."""
+    tile = {"type": "array", "items": {"type": "integer", "minimum": 1, "maximum": scene.MAX_TILE},
+            "minItems": 2, "maxItems": 2}
+    text = {"type": "string", "maxLength": scene.MAX_TEXT}
+    passes = {"type": "object", "additionalProperties": False, "required": ["name", "sampling"],
+              "properties": {
+                  "name": {"type": "string", "pattern": "^[A-Za-z0-9_-]{1,48}$"},
+                  "sampling": {"type": "string", "enum": list(scene.SAMPLINGS)},
+                  "spp": {"type": "integer", "minimum": 1, "maximum": scene.MAX_SPP},
+                  "bits": {"type": "integer", "minimum": 1, "maximum": 24},
+                  "encoding": {"type": "string", "enum": ["unorm", "float"]},
+                  "range": {"type": "string", "enum": ["unit", "signed"]},
+                  "filter_xy": text, "filter_z": text, "combine": text, "tile": tile,
+                  "depth": {"type": "integer", "minimum": 1, "maximum": scene.MAX_DEPTH}}}
+    for name, _, meaning in scene.PASS_FIELDS:
+        passes["properties"][name]["description"] = meaning
+    top = {"type": "object", "additionalProperties": False, "required": ["pass"], "properties": {
+        "tile": tile, "layout": {"type": "string", "enum": list(scene.LAYOUTS)},
+        "seed": {"type": "integer", "minimum": 0, "maximum": 2**63 - 1 - scene.MAX_SPP},
+        "max_depth": {"type": "integer", "minimum": 1, "maximum": scene.MAX_DEPTH},
+        "pass": {"type": "array", "items": passes, "minItems": 1, "maxItems": scene.MAX_PASSES}},
+        "example": {"tile": [64, 64], "layout": "ktx2", "pass": [
+            {"name": "dither", "sampling": "scalar", "bits": 8, "depth": 16}]}}
+    for name, _, meaning in scene.TOP_FIELDS:
+        top["properties"][name]["description"] = meaning
+    return top
+
+
 def router(cfg, store, runner, authorize):
     """The /scenes routes; authorize(request) is the API's token check (None: allowed)."""
     from stbn.service.api import check_limits
@@ -24,7 +53,7 @@ def router(cfg, store, runner, authorize):
     @api.post("/scenes", summary="Plan a scene and queue its masks (200 all ready, 202 some queued)",
               operation_id="post_scene",
               openapi_extra={"requestBody": {"required": True, "content": {"application/json": {
-                  "schema": {"type": "object", "description": "a scene manifest (see `stbn scene plan --help`)"}}}}})
+                  "schema": manifest_schema()}}}})
     async def post_scene(request: Request):
         denied = authorize(request)
         if denied:

@@ -1,0 +1,120 @@
+"""POST /scenes and `stbn scene request` against a real `stbn serve` on 127.0.0.1."""
+import json
+
+import pytest
+
+from stbn import scene
+from test_service import Service, cli
+
+MANIFEST = {"tile": [12, 10], "pass": [
+    {"name": "dither", "sampling": "scalar", "depth": 4},
+    {"name": "shadow", "sampling": "unitvec2", "depth": 4, "spp": 2},
+    {"name": "alpha", "sampling": "scalar", "depth": 4, "bits": 4},     # dither's mask again
+]}
+
+
+@pytest.fixture(scope="module")
+def svc(tmp_path_factory):
+    s = Service(tmp_path_factory.mktemp("scenes") / "cache", "--workers", "2")
+    yield s
+    s.stop()
+
+
+def test_post_scenes_answers_with_the_plan_and_member_keys(svc):
+    r = svc.http.post("/scenes", json=MANIFEST)
+    assert r.status_code in (200, 202), r.text
+    body = r.json()
+    plan = scene.plan(scene.parse(MANIFEST))
+    assert body["plan"] == json.loads(json.dumps(plan))
+    assert [m["key"] for m in body["members"]] == [m["key"] for m in plan["members"]]
+    assert len(body["members"]) == 3                      # dither/alpha share one mask
+    for m in body["members"]:
+        ready = svc.wait(m["key"])
+        assert [f["name"] for f in ready["files"]] == ["mask.npy", "mask.json"]
+    again = svc.http.post("/scenes", json=MANIFEST)
+    assert again.status_code == 200 and again.json()["status"] == "ready"
+
+
+def test_members_are_shared_with_plain_requests_and_other_scenes(svc):
+    plan = scene.plan(scene.parse(MANIFEST))
+    first = plan["members"][0]
+    r = svc.http.post("/scenes", json=MANIFEST)
+    assert r.status_code in (200, 202)
+    svc.wait(first["key"])
+    plain = svc.http.post("/masks", json=first["spec"])
+    assert plain.json()["key"] == first["key"] and plain.status_code == 200
+    other = {"tile": [12, 10], "layout": "dds",
+             "pass": [{"name": "grain", "sampling": "scalar", "depth": 4, "bits": 8}]}
+    r = svc.http.post("/scenes", json=other)
+    assert r.status_code == 200 and r.json()["members"][0]["key"] == first["key"]
+    assert svc.generations(first["key"]) == 1
+
+
+def test_request_writes_the_same_files_as_a_local_build(svc, tmp_path):
+    path = tmp_path / "scene.toml"
+    path.write_text('tile = [12, 10]\n'
+                    '[[pass]]\nname = "dither"\nsampling = "scalar"\ndepth = 4\n'
+                    '[[pass]]\nname = "shadow"\nsampling = "unitvec2"\ndepth = 4\nspp = 2\n'
+                    '[[pass]]\nname = "alpha"\nsampling = "scalar"\ndepth = 4\nbits = 4\n')
+    r = cli("scene", "request", str(path), "-o", str(tmp_path / "remote"), "--server", svc.url, "-q")
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == [m["key"] for m in scene.plan(scene.parse(MANIFEST))["members"]]
+    r = cli("scene", "build", str(path), "-o", str(tmp_path / "local"), "-q")
+    assert r.returncode == 0, r.stderr
+    local = sorted(p.name for p in (tmp_path / "local").iterdir())
+    assert local == sorted(p.name for p in (tmp_path / "remote").iterdir())
+    for name in local:
+        assert (tmp_path / "local" / name).read_bytes() == (tmp_path / "remote" / name).read_bytes(), name
+
+
+@pytest.mark.parametrize("body,status,line", [
+    (b'{"pass": []}', 422, "pass: must be a list of 1 to 64"),
+    (b'{"pass": [{"name": "a", "sampling": "scalar", "bogus": 1}]}', 422, "pass a: bogus: unknown field"),
+    (b'{"pass": [{"name": "a", "sampling": "scalar"}, {"name": "a", "sampling": "scalar"}]}', 422,
+     "pass a: name: used by an earlier pass"),
+    (b'{"tile": [99999, 2], "pass": [{"name": "a", "sampling": "scalar"}]}', 422, "tile: must be an integer"),
+    (b'{"pass": [{"name": "a\\u0000", "sampling": "scalar"}]}', 422, "pass 1: name: required"),
+    (b'{"pass": [{"name": "a", "sampling": "scalar", "spp": 1e400}]}', 422, "pass a: spp: must be an integer"),
+    (b'[' * 5000, 422, "manifest: not valid JSON"),
+    (b'\x00{}', 422, "manifest: contains a NUL byte"),
+    (b'{"tile": [2048, 2048], "pass": [{"name": "a", "sampling": "scalar", "depth": 2}]}', 413,
+     "pass a: size: W*H*D must be at most"),
+    (b'{"pass": [' + b'{"name": "a", "sampling": "scalar"},' * 1000 + b'{}]}', 413, "body: must be at most"),
+])
+def test_bad_scenes_are_refused_with_one_line(svc, body, status, line):
+    before = svc.http.get("/masks").json()["total"]
+    r = svc.http.post("/scenes", content=body, headers={"content-type": "application/json"})
+    assert r.status_code == status, r.text
+    assert line in r.json()["detail"] and "\n" not in r.json()["detail"]
+    assert svc.http.get("/masks").json()["total"] == before          # nothing queued
+
+
+def test_request_of_a_bad_manifest_exits_2_before_any_io(tmp_path):
+    path = tmp_path / "bad.toml"
+    path.write_text('[[pass]]\nname = "a"\nsampling = "scalar"\nspp = 0\n')
+    r = cli("scene", "request", str(path), "-o", str(tmp_path / "out"), "--server", "http://127.0.0.1:9")
+    assert r.returncode == 2 and r.stderr.strip() == "stbn: error: pass a: spp: must be an integer in [1, 16], got 0"
+    assert not (tmp_path / "out").exists()
+
+
+def test_request_without_a_server_exits_3(tmp_path):
+    path = tmp_path / "ok.toml"
+    path.write_text('[[pass]]\nname = "a"\nsampling = "scalar"\n')
+    r = cli("scene", "request", str(path), "-o", str(tmp_path / "out"), "--server", "http://127.0.0.1:9")
+    assert r.returncode == 3 and "cannot reach" in r.stderr
+    assert not (tmp_path / "out").exists()
+
+
+def test_post_scenes_needs_a_token_where_the_server_has_them(tmp_path):
+    s = Service(tmp_path / "cache", "--workers", "0", env={"STBN_TOKENS": "s3cret"})
+    try:
+        assert s.http.post("/scenes", json=MANIFEST).status_code == 401
+        assert s.http.post("/scenes", json=MANIFEST, headers={"Authorization": "Bearer no"}).status_code == 403
+        r = s.http.post("/scenes", json=MANIFEST, headers={"Authorization": "Bearer s3cret"})
+        assert r.status_code == 202 and r.json()["status"] == "waiting"
+        assert {m["status"] for m in r.json()["members"]} == {"queued"}
+        schema = s.http.get("/openapi.json").json()["paths"]["/scenes"]["post"]
+        props = schema["requestBody"]["content"]["application/json"]["schema"]["properties"]
+        assert set(props) == {n for n, _, _ in scene.TOP_FIELDS}
+    finally:
+        s.stop()
