@@ -310,7 +310,8 @@ def plan(scene):
                                      "slot": slot_id})
             if k:
                 notes.append(f"pass {label} reads the mask of {mask['readers'][0]} (same spec) "
-                             f"at offset ({offset[0]}, {offset[1]}) instead of storing a copy")
+                             f"at offset ({offset[0]}, {offset[1]}) instead of storing a copy"
+                             + (" (a 1x1 tile has no other offset: the same values)" if w == h == 1 else ""))
         if p["spp"] > 1:
             notes.append(f"pass {p['name']}: its {p['spp']} samples use {p['spp']} independent masks "
                          f"(seeds {scene['seed']}..{scene['seed'] + p['spp'] - 1}), not copies")

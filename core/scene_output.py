@@ -8,6 +8,7 @@ import hashlib
 import json
 import os
 import pathlib
+import re
 import shutil
 
 import numpy as np
@@ -15,6 +16,8 @@ import numpy as np
 from stbn import masks, textures
 
 RECORD = "scene.json"
+SAFE_NAME = re.compile(r"tex[0-9]+_[A-Za-z0-9_+-]{1,240}")
+KEY = re.compile(r"[0-9a-f]{64}")
 
 
 def index_rule(layout, size, depth):
@@ -89,7 +92,14 @@ def record(plan, written):
 def build(plan, out_dir, values_of):
     """Write every texture of the plan and scene.json into out_dir, atomically.
 
-    values_of(member) -> float array (D, H, W, C) of the member's components."""
+    values_of(member) -> float array (D, H, W, C) of the member's components. The plan
+    may come from a server, so its names and keys are checked before any is a path."""
+    for t in plan["textures"]:
+        if not SAFE_NAME.fullmatch(str(t["name"])):
+            raise ValueError(f"plan: refusing texture name {t['name']!r}")
+    for m in plan["members"]:
+        if not KEY.fullmatch(str(m["key"])):
+            raise ValueError(f"plan: refusing mask key {m['key']!r}")
     members = {m["key"]: m for m in plan["members"]}
     cache = {}
     staging = masks.staging_dir(out_dir)

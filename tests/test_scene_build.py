@@ -277,3 +277,36 @@ def test_format_choice_and_encoding_edges():
     assert q.ravel().tolist() == [0, 128, 255, 255]
     with pytest.raises(ValueError):
         textures.png_images(np.zeros((1, 1, 1, 1), np.float32), stack=True)
+
+
+@pytest.mark.parametrize("field,value", [("name", "../../evil"), ("name", "tex0_a/b"), ("key", "../x")])
+def test_a_plan_from_elsewhere_cannot_name_paths(made, tmp_path, field, value):
+    plan, values = made
+    bad = json.loads(json.dumps(plan))
+    if field == "name":
+        bad["textures"][0]["name"] = value
+    else:
+        bad["members"][0]["key"] = value
+    with pytest.raises(ValueError, match="plan: refusing"):
+        build(bad, tmp_path / "s", lambda m: values[m["key"]])
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("tile", [[1, 1], [1, 7], [13, 1]])
+def test_one_pixel_tiles(tmp_path, tile):
+    plan = scene.plan(scene.parse({"tile": tile, "pass": [
+        {"name": "d", "sampling": "scalar", "depth": 3}, {"name": "e", "sampling": "scalar", "depth": 3},
+        {"name": "v", "sampling": "unitvec2", "depth": 2}]}))
+    values = {}
+    for m in plan["members"]:
+        generate(m["spec"], tmp_path / m["key"])
+        values[m["key"]] = member_values(tmp_path / m["key"])
+    record = build(plan, tmp_path / "out", lambda m: values[m["key"]])
+    for p in record["passes"]:
+        k, layers = read_ktx2(tmp_path / "out" / p["samples"][0]["files"][0])
+        assert (k.pixelWidth, k.pixelHeight, k.layerCount) == (tile[0], tile[1], p["layers"])
+        assert all(0 <= o < n for o, n in zip(p["samples"][0]["offset"], tile))
+    d = values[plan["members"][0]["key"]][..., 0]
+    # every frame of the scalar mask is still a permutation of its n values
+    n = tile[0] * tile[1]
+    assert all(sorted(np.round(f.ravel() * n).astype(int)) == list(range(n)) for f in d)
