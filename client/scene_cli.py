@@ -89,7 +89,10 @@ def _cmd_request(client, args):
     with tempfile.TemporaryDirectory(prefix="stbn-scene-") as tmp:
         def values_of(member):
             key = member["key"]
-            resource = remote._wait(client, lambda: client.get(f"/masks/{key}"), deadline, bar)
+            try:
+                resource = remote._wait(client, lambda: client.get(f"/masks/{key}"), deadline, bar)
+            except remote.JobEnded as e:
+                raise remote.JobEnded(f"pass {member['readers'][0]}: {e}") from None
             remote.download(client, resource, pathlib.Path(tmp) / key)
             return member_values(pathlib.Path(tmp) / key)
         try:
