@@ -1,6 +1,7 @@
 """Scene manifests and plans: the rules (depth, channels, bits, spp, sharing, packing)
 and hostile manifests. Nothing here generates a mask."""
 import json
+import pathlib
 
 import pytest
 
@@ -242,3 +243,14 @@ def test_plan_command(tmp_path, cli):
     for name, _, _ in scene.TOP_FIELDS + scene.PASS_FIELDS:
         assert f"  {name} " in r.stdout
     assert list(tmp_path.iterdir()) == [path]
+
+
+def test_the_example_scene():
+    path = pathlib.Path(__file__).resolve().parent.parent / "examples" / "studio.toml"
+    plan = scene.plan(scene.parse(scene.load(path)))
+    assert {p["depth"] for p in plan["passes"]} == {32}                  # ema:0.1
+    assert len(plan["members"]) == 5                                     # transparency = dither's mask
+    assert plan["passes"][1]["samples"][0]["key"] == plan["passes"][0]["samples"][0]["key"]
+    ao = next(m for m in plan["members"] if m["sampling"] == "cosine")
+    assert (ao["spec"]["filter_xy"], ao["spec"]["filter_z"]) == ("gauss:1.3435", "ema:0.1")
+    assert plan["bytes"] == 3 * 64 * 64 * 32 * 4
