@@ -290,7 +290,8 @@ def plan(scene):
                          "channels": f"{len(names)} ({', '.join(names)}): the components of "
                                      f"{p['sampling']}" + (f"; pdf = {PDF[p['sampling']]} is not stored"
                                                            if p["sampling"] in PDF else "")},
-                 "meaning": _meaning(p, names, signed, storage), "range": p["range"]}
+                 "components": _components(p["sampling"], names), "signed": signed,
+                 "range": p["range"]}
         for s in range(p["spp"]):
             spec = _member_spec(where, p, (w, h), depth, scene["seed"] + s)
             key = specs.spec_key(spec)
@@ -329,7 +330,8 @@ def plan(scene):
             hits = where_is[sample.pop("slot")]
             tex = hits[0][0]
             sample.update(texture=tex["name"], format=tex["format"],
-                          channels="".join("rgba"[c] for _, c in hits))
+                          channels="".join("rgba"[c] for _, c in hits),
+                          encoding=_encoding(tex["storage"], entry["signed"]))
         stored = {t["storage"] for t in textures for s in entry["samples"] if t["name"] == s["texture"]}
         if stored != {entry["storage"]}:
             entry["why"]["bits"] += f"; stored as {'/'.join(sorted(stored))} (shared with a pass needing more)"
@@ -350,21 +352,22 @@ def plan(scene):
             "notes": notes, "bytes": sum(t["bytes"] for t in textures)}
 
 
-def _meaning(p, names, signed, storage):
-    """What each stored component means and how to decode it."""
-    if storage in ("half", "float"):
-        code = "the value as a float"
-    else:
-        b = 8 if storage == "unorm8" else 16
-        code = (f"unorm{b}: q = min(floor(c * {1 << b}), {(1 << b) - 1}); a UNORM fetch reads "
-                f"q / {(1 << b) - 1}; (q + 0.5) / {1 << b} is the centre of its interval")
-        code += ("; c = component * 0.5 + 0.5, so component = 2 c - 1" if signed else "; c = the value")
-    if p["sampling"] == "scalar":
-        what = {"value": "threshold in [0, 1): its rank in the frame / pixels (each frame an "
+def _components(sampling, names):
+    if sampling == "scalar":
+        return {"value": "threshold in [0, 1): its rank in the frame / pixels (each frame an "
                          "exact permutation)"}
-    else:
-        what = {n: f"component {n}" for n in names}
-    return {"components": what, "encoding": code}
+    return {n: f"component {n}" + (f" (pdf = {PDF[sampling]})" if n == "z" and sampling == "cosine" else "")
+            for n in names}
+
+
+def _encoding(storage, signed):
+    """How a stored component decodes."""
+    if storage in ("half", "float"):
+        return "the value as a float"
+    b = 8 if storage == "unorm8" else 16
+    return (f"unorm{b}: q = min(floor(c * {1 << b}), {(1 << b) - 1}); a UNORM fetch reads "
+            f"q / {(1 << b) - 1}; (q + 0.5) / {1 << b} is the centre of its interval"
+            + ("; c = component * 0.5 + 0.5, so component = 2 c - 1" if signed else "; c = the value"))
 
 
 def _pack(slots, layout):

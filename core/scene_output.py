@@ -73,12 +73,11 @@ def record(plan, written):
     for p in plan["passes"]:
         passes.append({
             "name": p["name"], "sampling": p["sampling"], "spp": p["spp"], "size": p["size"],
-            "layers": p["depth"], "bits": p["bits"], "components": p["meaning"]["components"],
-            "encoding": p["meaning"]["encoding"],
+            "layers": p["depth"], "bits": p["bits"], "components": p["components"],
             "index": index_rule(plan["layout"], p["size"], p["depth"]),
             "samples": [{"sample": i, "texture": s["texture"], "files": files[s["texture"]],
-                         "format": s["format"], "channels": s["channels"], "offset": s["offset"],
-                         "mask_key": s["key"]} for i, s in enumerate(p["samples"])]})
+                         "format": s["format"], "channels": s["channels"], "encoding": s["encoding"],
+                         "offset": s["offset"], "mask_key": s["key"]} for i, s in enumerate(p["samples"])]})
     texs = [{"name": t["name"], "format": t["format"], "size": t["size"], "layers": t["layers"],
              "channels": {"rgba"[i]: (None if c is None else f"{c['label']}.{c['component']}")
                           for i, c in enumerate(t["channels"])},

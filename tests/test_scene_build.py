@@ -176,8 +176,15 @@ def test_scene_json_tells_the_engine_how_to_index(made, tmp_path):
     record = build(plan, tmp_path / "s", lambda m: values[m["key"]])
     ao = next(p for p in record["passes"] if p["name"] == "ao")
     assert ao["index"].startswith("texel(pixel, frame) = mask[(pixel + offset) mod (20, 16)][frame mod 4]")
-    assert ao["components"] == {"x": "component x", "y": "component y", "z": "component z"}
-    assert "component = 2 c - 1" in ao["encoding"] and ao["samples"][0]["channels"] == "rgb"
+    assert ao["components"] == {"x": "component x", "y": "component y",
+                                "z": "component z (pdf = z / pi per steradian)"}
+    assert "component = 2 c - 1" in ao["samples"][0]["encoding"] and ao["samples"][0]["channels"] == "rgb"
+    dither = next(p for p in record["passes"] if p["name"] == "dither")
+    grain = next(p for p in record["passes"] if p["name"] == "grain")
+    # grain asked for 8 bits, but its sample 0 is dither's 16-bit mask: each sample says so
+    assert dither["samples"][0]["encoding"].startswith("unorm16") and dither["samples"][0]["format"] == "R16"
+    assert grain["samples"][0]["encoding"].startswith("unorm16")
+    assert grain["samples"][1]["encoding"].startswith("unorm8") and grain["samples"][1]["format"] == "RGBA8"
     grain = next(p for p in record["passes"] if p["name"] == "grain")
     assert grain["samples"][0]["offset"] != [0, 0]      # reads dither's mask, elsewhere
     assert grain["samples"][0]["mask_key"] == next(p for p in record["passes"]
