@@ -41,7 +41,10 @@ def describe(plan):
         s = m["spec"]
         size = "x".join(map(str, s["size"]))
         filt = "" if s["filter_xy"] == s["filter_z"] == "none" else f" filters {s['filter_xy']} / {s['filter_z']}"
-        out.append(f"  {m['key'][:12]}  {s['kind']} {size} seed {s['seed']}{filt}  read by {', '.join(m['readers'])}")
+        stored = sum(t["bytes"] // len(t["channels"]) for t in plan["textures"]
+                     for c in t["channels"] if c and c["mask"] == m["key"])
+        out.append(f"  {m['key'][:12]}  {s['kind']} {size} seed {s['seed']}{filt}, {stored} bytes, "
+                   f"read by {', '.join(m['readers'])}")
     out.append("textures:")
     for t in plan["textures"]:
         chans = ", ".join("0 (padding)" if c is None else f"{c['label']}.{c['component']}"
