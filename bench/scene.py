@@ -31,8 +31,12 @@ from stbn.spec import normalize  # noqa: E402
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 
 
+def _files(folder):
+    return [p for p in pathlib.Path(folder).iterdir() if p.name not in ("mask.json", "scene.json")]
+
+
 def _folder_bytes(folder):
-    return sum(p.stat().st_size for p in pathlib.Path(folder).iterdir() if p.name not in ("mask.json", "scene.json"))
+    return sum(p.stat().st_size for p in _files(folder))
 
 
 def run_plan(plan, tmp):
@@ -46,12 +50,13 @@ def run_plan(plan, tmp):
         values[m["key"]] = member_values(tmp / m["key"])
     t0 = time.perf_counter()
     build(plan, tmp / "scene", lambda m: values[m["key"]])
-    return seconds, time.perf_counter() - t0, _folder_bytes(tmp / "scene"), plan["bytes"]
+    return (seconds, time.perf_counter() - t0, _folder_bytes(tmp / "scene"), plan["bytes"],
+            len(_files(tmp / "scene")))
 
 
 def run_by_hand(plan, size, tmp, label):
     """One default request per pass and sample (no sharing: each asked for by hand)."""
-    seconds, files, gpu, count = 0.0, 0, 0, 0
+    seconds, files, gpu, count, nfiles = 0.0, 0, 0, 0, 0
     for p in plan["passes"]:
         for s in p["samples"]:
             m = next(x for x in plan["members"] if x["key"] == s["key"])
@@ -65,11 +70,12 @@ def run_by_hand(plan, size, tmp, label):
             generate(spec, folder)
             seconds += time.perf_counter() - t0
             files += _folder_bytes(folder)
+            nfiles += len(_files(folder))
             channels = 1 if spec["kind"] == "scalar" else 4
             w, h, d = spec["size"]
             gpu += w * h * d * channels * 2
             count += 1
-    return seconds, files, gpu, count
+    return seconds, files, gpu, count, nfiles
 
 
 def main():
@@ -81,24 +87,26 @@ def main():
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         tmp = pathlib.Path(tmp)
-        gen, write, files, gpu = run_plan(plan, tmp)
+        gen, write, files, gpu, nfiles = run_plan(plan, tmp)
         base = (gen, files, gpu)
         rows.append(["plan (" + ", ".join(sorted({t["format"] for t in plan["textures"]})) + f", {plan['layout']})",
-                     len(plan["members"]), len(plan["textures"]), f"{gen:.1f}", f"{write:.2f}",
+                     len(plan["members"]), nfiles, f"{gen:.1f}", f"{write:.2f}",
                      files, gpu, "1.00", "1.00", "1.00"])
         print(" | ".join(map(str, rows[-1])), flush=True)
         for label, size in (("by hand, defaults (64x64x16 png16)", None),
                             (f"by hand, {w}x{h}x64 png16", [w, h, 64])):
-            secs, fbytes, gbytes, count = run_by_hand(plan, size, tmp, label.split(",")[1].strip()[:8])
-            rows.append([label, count, count, f"{secs:.1f}", "-", fbytes, gbytes,
+            secs, fbytes, gbytes, count, nfiles = run_by_hand(plan, size, tmp, label.split(",")[1].strip()[:8])
+            rows.append([label, count, nfiles, f"{secs:.1f}", "-", fbytes, gbytes,
                          f"{secs / base[0]:.2f}", f"{fbytes / base[1]:.2f}", f"{gbytes / base[2]:.2f}"])
             print(" | ".join(map(str, rows[-1])), flush=True)
-    headers = ["case", "masks", "files/textures", "generation s", "texture writing s", "file bytes",
+    headers = ["case", "masks", "files", "generation s", "texture writing s", "file bytes",
                "GPU bytes", "time ratio", "file ratio", "GPU ratio"]
     passes = ", ".join(f"{p['name']} ({p['sampling']}, spp {p['spp']}, {p['depth']} frames)" for p in plan["passes"])
     body = (table(headers, rows) + "\n\n"
             f"Scene: `examples/{pathlib.Path(args.manifest).name}`, "
             f"tile {w}x{h}: {passes}. Ratios are against the plan row, in this one run. "
+            f"Plan depth of the first pass: {plan['passes'][0]['why']['depth']}; the spec's "
+            "default depth is 16, the reference's 64. "
             "The plan's members were generated with filters none at the planned sizes (generate() "
             "refuses filtered specs until the filter-adapted engine lands). By-hand rows ask for "
             "every pass and sample separately, as a user without scenes would; their PNGs are "
