@@ -13,7 +13,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 
 import stbn
-from stbn.service import files_api, masks_api
+from stbn.service import files_api, masks_api, scenes_api
 from stbn.service.deps import Context, check_host
 from stbn.service.store import storage_full
 
@@ -38,6 +38,7 @@ def create_app(cfg, store, cache, runner):
     app.state.stbn = Context(cfg, store, cache, runner)
     app.include_router(masks_api.router)
     app.include_router(files_api.router)
+    app.include_router(scenes_api.router)
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(request, exc):
