@@ -1,4 +1,5 @@
-"""The service commands: `stbn serve`, and the client `stbn request/status/fetch/cancel`.
+"""The client commands of the service: `stbn request/status/fetch/cancel`
+(`stbn serve` is stbn.service.command).
 
 Client exit codes: 0 ok, 1 the job failed or was cancelled (or the server failed),
 2 bad usage or input (the server's one line), 3 the server cannot be reached.
@@ -21,10 +22,29 @@ class JobEnded(Exception):
     """The job failed or was cancelled, or the server failed: exit code 1."""
 
 
+def _origin(url):
+    """(scheme, host, port) of an httpx.URL, default ports filled in."""
+    return url.scheme, url.host, url.port or {"http": 80, "https": 443}.get(url.scheme)
+
+
 def _client(args):
     import httpx
-    headers = {"Authorization": f"Bearer {args.token}"} if args.token else {}
-    return httpx.Client(base_url=args.server.rstrip("/"), headers=headers, timeout=60.0)
+
+    class ServerToken(httpx.Auth):
+        """The bearer token goes to the --server origin only: a server may list files
+        on other origins (files[].url), and those must not learn the token."""
+
+        def __init__(self, token, server):
+            self.token, self.origin = token, _origin(httpx.URL(server))
+
+        def auth_flow(self, request):
+            if _origin(request.url) == self.origin:
+                request.headers["Authorization"] = f"Bearer {self.token}"
+            yield request
+
+    server = args.server.rstrip("/")
+    auth = ServerToken(args.token, server) if args.token else None
+    return httpx.Client(base_url=server, auth=auth, timeout=60.0)
 
 
 def _retry_after(response, default=1.0):
@@ -143,6 +163,12 @@ def _remote(command):
     def run(args):
         import httpx
         try:
+            url = httpx.URL(args.server)
+        except httpx.InvalidURL:
+            url = None
+        if url is None or url.scheme not in ("http", "https") or not url.host:
+            raise UsageError(f"server: must be an http:// or https:// URL, got {args.server!r}")
+        try:
             with _client(args) as client:
                 return command(client, args)
         except httpx.TransportError as e:
@@ -153,24 +179,6 @@ def _remote(command):
             print(f"stbn: failed: {e}", file=sys.stderr)
             return 1
     return run
-
-
-def _cmd_serve(args):
-    from stbn.service import config
-    from stbn.service.server import run
-    try:
-        cfg = config.Config(
-            cache_dir=pathlib.Path(args.cache) if args.cache else config.default_cache_dir(),
-            host=args.host, port=args.port, workers=args.workers, max_bytes=args.cache_max_bytes,
-            tokens=config.load_tokens(args.token_file), insecure=args.insecure,
-            lease_s=args.lease_seconds, max_voxels=args.max_voxels, max_sigma=args.max_sigma,
-            max_iterations=args.max_iterations, max_queue=args.max_queue,
-            image_dir=pathlib.Path(args.image_dir) if args.image_dir else None)
-        cfg.check()
-    except config.ConfigError as e:
-        raise UsageError(str(e)) from None
-    run(cfg)
-    return 0
 
 
 def _client_flags(p):
@@ -188,27 +196,8 @@ def _wait_flags(p):
 
 def register(sub):
     """Add serve, request, status, fetch and cancel to the `stbn` subcommands."""
-    from stbn.service.config import Config
-    d = Config(cache_dir=pathlib.Path("."))
-    srv = sub.add_parser("serve", help="run the mask service (REST API, queue, shared cache)")
-    srv.add_argument("--host", default=d.host, help=f"address to bind (default {d.host})")
-    srv.add_argument("--port", type=int, default=d.port, help=f"port (default {d.port})")
-    srv.add_argument("--cache", default=None, help="cache folder (default: the user cache folder)")
-    srv.add_argument("--workers", type=int, default=d.workers, help=f"worker processes (default {d.workers})")
-    srv.add_argument("--cache-max-bytes", type=int, default=None, help="evict least recently used masks above this")
-    srv.add_argument("--token-file", default=None, help="accepted bearer tokens, one per line (also $STBN_TOKENS)")
-    srv.add_argument("--insecure", action="store_true", help="allow a non-loopback address without tokens")
-    srv.add_argument("--lease-seconds", type=float, default=d.lease_s,
-                     help=f"a job whose worker is silent this long is run again (default {d.lease_s:g})")
-    srv.add_argument("--max-voxels", type=int, default=d.max_voxels, help=f"largest W*H*D (default {d.max_voxels})")
-    srv.add_argument("--max-sigma", type=float, default=d.max_sigma, help=f"largest sigma (default {d.max_sigma:g})")
-    srv.add_argument("--max-iterations", type=int, default=d.max_iterations,
-                     help=f"largest iterations, for kinds that have them (default {d.max_iterations})")
-    srv.add_argument("--max-queue", type=int, default=d.max_queue,
-                     help=f"queued + running jobs before 503 (default {d.max_queue})")
-    srv.add_argument("--image-dir", default=None,
-                     help="folder of environment maps that envmap requests may name (default: none)")
-    srv.set_defaults(func=_cmd_serve)
+    from stbn.service import command     # serve lives with the service
+    command.register(sub)
 
     req = sub.add_parser("request", help="get a mask from a service (made there once, then cached)")
     kinds = req.add_subparsers(dest="kind", required=True, parser_class=type(req))

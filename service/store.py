@@ -5,6 +5,7 @@ Every process that shares the cache directory (API threads, workers, a second
 transactions, so one key has at most one owner; a claim is a lease that the owner's
 heartbeat renews, and a lease that runs out (the owner was killed) is claimed again.
 """
+import errno
 import json
 import sqlite3
 import threading
@@ -36,6 +37,13 @@ CREATE TABLE IF NOT EXISTS generations (
 """
 
 
+def storage_full(e):
+    """Whether an error says the disk (or a quota) is full: nobody's fault, try later."""
+    if isinstance(e, OSError):
+        return e.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG) or "No space left" in str(e)
+    return isinstance(e, sqlite3.OperationalError) and "full" in str(e)
+
+
 class QueueFull(Exception):
     """No room for another active job."""
 
@@ -61,6 +69,12 @@ class Store:
     def _tx(self):
         return _Transaction(self._db())
 
+    def check(self):
+        """Raise sqlite3.DatabaseError unless the file is a sound database."""
+        result = self._db().execute("PRAGMA quick_check").fetchone()[0]
+        if result != "ok":
+            raise sqlite3.DatabaseError(result)
+
     # -- reading -------------------------------------------------------------------
 
     def get(self, key):
@@ -84,10 +98,20 @@ class Store:
             cache_bytes += (b or 0) if status == "ready" else 0
         return out, cache_bytes
 
-    def generations(self, key):
-        return self._db().execute("SELECT COUNT(*) FROM generations WHERE key = ?", (key,)).fetchone()[0]
+    def live_keys(self):
+        """Keys of running jobs whose owner's lease has not run out."""
+        return {r[0] for r in self._db().execute(
+            "SELECT key FROM masks WHERE status = 'running' AND lease_until >= ?", (time.time(),))}
 
     # -- API side ------------------------------------------------------------------
+
+    def adopt(self, key, spec, nbytes, record_sha256):
+        """A ready row for an entry found on disk without one; False if a row exists."""
+        now = time.time()
+        with self._tx() as db:
+            return db.execute("INSERT OR IGNORE INTO masks (key, spec, status, progress, bytes, record_sha256, "
+                              "created, updated, last_used) VALUES (?, ?, 'ready', 1, ?, ?, ?, ?, ?)",
+                              (key, json.dumps(spec), nbytes, record_sha256, now, now, now)).rowcount > 0
 
     def submit(self, key, spec, max_active):
         """Queue key unless a job for it is active or ready (single flight).

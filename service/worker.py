@@ -11,18 +11,24 @@ LocalRunner is the embedded default: worker processes on this machine that poll 
 SQLite store. A distributed runner (Celery over Redis) would send a task in submit()
 whose worker calls run_job() with the same store and cache, so the API stays the same.
 """
+import logging
 import multiprocessing
 import os
+import pathlib
 import signal
 import socket
+import sqlite3
 import threading
 import time
 import uuid
 
 from stbn.service.cache import Cache, RECORD
-from stbn.service.store import Store
+from stbn.service.store import Store, storage_full
 
 POLL_S = 0.5           # an idle worker looks for work this often (submit() wakes it sooner)
+MAX_PAUSE_S = 60.0     # longest back-off of a worker that cannot write, or of a respawn
+QUICK_DEATH_S = 30.0   # a worker that dies younger than this is restarted with a back-off
+log = logging.getLogger("stbn.service.worker")
 
 
 class Interrupted(Exception):
@@ -66,7 +72,7 @@ def run_job(store, cache, key, spec, owner, lease_s, stopping, parent_pid, max_b
     beat = threading.Thread(target=job.heartbeat, args=(parent_pid,), daemon=True)
     beat.start()
     try:
-        sealed = cache.sealed(key)     # published by a worker killed before it said so
+        sealed = cache.sealed(key, spec)     # published by a worker killed before it said so
         if sealed is None:
             cache.discard(key, staging=True)   # what a killed worker left
             gen = store.log_generation(key, owner)
@@ -76,7 +82,7 @@ def run_job(store, cache, key, spec, owner, lease_s, stopping, parent_pid, max_b
                 store.end_generation(gen, type(e).__name__)
                 raise
             store.end_generation(gen, "ready")
-            sealed = cache.sealed(key)
+            sealed = cache.sealed(key, spec)
             if sealed is None:
                 raise RuntimeError(f"{RECORD} or a file is missing after generation")
         if store.finish(key, owner, *sealed):
@@ -90,6 +96,13 @@ def run_job(store, cache, key, spec, owner, lease_s, stopping, parent_pid, max_b
         else:
             store.release(key, owner)  # stopping: the next worker adopts or redoes it
     except Exception as e:
+        if storage_full(e):          # not the job's fault: give it back, the worker waits
+            try:
+                store.release(key, owner)
+            except sqlite3.Error:
+                pass                 # then its lease runs out instead
+            raise
+        log.error("job %s failed", key, exc_info=e)     # the traceback; the row gets one line
         store.fail(key, owner, " ".join(f"{type(e).__name__}: {e}".split()))
     finally:
         job.over.set()
@@ -104,6 +117,8 @@ def _drop_if_cancelled(store, cache, key):
 
 
 def _worker_main(cache_dir, lease_s, max_bytes, parent_pid, wake):
+    """wake: this worker's end of a socket pair; any byte on it means "look now"."""
+    logging.basicConfig(level=logging.INFO, format="stbn worker: %(levelname)s %(name)s: %(message)s")
     stopping = threading.Event()
     signal.signal(signal.SIGTERM, lambda *a: stopping.set())
     signal.signal(signal.SIGINT, signal.SIG_IGN)     # Ctrl-C is the parent's to handle
@@ -111,53 +126,98 @@ def _worker_main(cache_dir, lease_s, max_bytes, parent_pid, wake):
     store = Store(cache.root / "queue.sqlite3")
     owner = f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
     import stbn.generate  # noqa: F401 -- load the engine before the first job
+    wake.settimeout(POLL_S)
+    pause = 0.0                      # back-off while the disk is full (or SQLite fails)
     while not stopping.is_set() and os.getppid() == parent_pid:
-        claimed = store.claim(owner, lease_s)
-        if claimed is None:
-            wake.wait(POLL_S)
-            wake.clear()
+        try:
+            claimed = store.claim(owner, lease_s)
+            if claimed is not None:
+                run_job(store, cache, *claimed, owner, lease_s, stopping, parent_pid, max_bytes)
+            pause = 0.0
+        except (OSError, sqlite3.Error) as e:
+            if not (storage_full(e) or isinstance(e, sqlite3.OperationalError)):
+                raise
+            pause = min(MAX_PAUSE_S, max(1.0, pause * 2))
+            log.warning("worker %s: %s; trying again in %g s", os.getpid(), e, pause)
+            stopping.wait(pause)
             continue
-        run_job(store, cache, *claimed, owner, lease_s, stopping, parent_pid, max_bytes)
+        if claimed is None:
+            try:
+                if not wake.recv(4096):
+                    return           # the parent closed its end: it is gone
+            except (TimeoutError, InterruptedError):
+                pass
 
 
 class LocalRunner:
-    """Worker processes on this machine; dead ones are replaced."""
+    """Worker processes on this machine; dead ones are replaced.
+
+    Each worker has its own socket pair for wake-ups. The API thread only ever does a
+    non-blocking send on it, so no worker, however it died, can make submit() wait
+    (a shared multiprocessing.Event can: its set() waits for every sleeper to wake,
+    and one killed while asleep never does).
+    """
 
     def __init__(self, cache_dir, workers, lease_s, max_bytes=None):
-        self.args = (str(cache_dir), lease_s, max_bytes, os.getpid())
+        self.args = (str(pathlib.Path(cache_dir).resolve()), lease_s, max_bytes, os.getpid())
         self.count = workers
         self.ctx = multiprocessing.get_context("spawn")   # no OpenCL or threads inherited
-        self.wake = self.ctx.Event()
-        self.procs, self.stopping = [], threading.Event()
+        self.workers, self.stopping = [], threading.Event()   # [(process, our socket end)]
         self.watcher = threading.Thread(target=self._watch, daemon=True)
 
     def _spawn(self):
-        p = self.ctx.Process(target=_worker_main, args=self.args + (self.wake,), daemon=True)
+        ours, theirs = socket.socketpair()
+        ours.setblocking(False)
+        p = self.ctx.Process(target=_worker_main, args=self.args + (theirs,), daemon=True)
         p.start()
-        return p
+        theirs.close()              # the child has its own copy now
+        return p, ours
 
     def _watch(self):
+        # A worker that dies within QUICK_DEATH_S of its start (it crashes at once, e.g.
+        # it cannot open its files) is restarted later each time: 1, 2, 4 .. 60 s.
+        born = {i: time.monotonic() for i in range(len(self.workers))}
+        quick, due = {}, {}          # slot -> quick deaths in a row; slot -> restart time
         while not self.stopping.wait(1.0):
-            self.procs = [p if p.is_alive() else self._spawn() for p in self.procs]
+            now = time.monotonic()
+            for i, (p, ours) in enumerate(self.workers):
+                if p.is_alive():
+                    continue
+                if i not in due:
+                    quick[i] = quick.get(i, 0) + 1 if now - born[i] < QUICK_DEATH_S else 0
+                    due[i] = now + (min(MAX_PAUSE_S, 2.0 ** (quick[i] - 1)) if quick[i] else 0.0)
+                if now >= due[i]:
+                    del due[i]
+                    ours.close()
+                    p.join()
+                    self.workers[i] = self._spawn()
+                    born[i] = time.monotonic()
 
     def start(self):
-        self.procs = [self._spawn() for _ in range(self.count)]
+        self.workers = [self._spawn() for _ in range(self.count)]
         self.watcher.start()
 
     def submit(self, key):
-        self.wake.set()
+        for _, ours in list(self.workers):
+            try:
+                ours.send(b"!")
+            except OSError:         # full: it has a wake-up pending; dead: the watcher replaces it
+                pass
 
     def alive(self):
-        return sum(p.is_alive() for p in self.procs)
+        return sum(p.is_alive() for p, _ in self.workers)
 
     def stop(self, grace_s=5.0):
         self.stopping.set()
-        for p in self.procs:
+        if self.watcher.is_alive():
+            self.watcher.join()
+        workers, self.workers = self.workers, []
+        for p, _ in workers:
             p.terminate()            # SIGTERM: give the job back at its next progress call
         deadline = time.time() + grace_s
-        for p in self.procs:
+        for p, ours in workers:
             p.join(max(0.0, deadline - time.time()))
             if p.is_alive():
                 p.kill()
                 p.join()
-        self.procs, self.wake = [], None      # frees its semaphores before exit
+            ours.close()
