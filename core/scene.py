@@ -87,6 +87,8 @@ PASS_FIELDS = [
     ("combine", "product", "how the two filters' losses combine: product or separate:W"),
     ("tile", None, "[W, H] for this pass instead of the scene's"),
     ("depth", None, "frames for this pass instead of the filter_z rule, in [1, max_depth]"),
+    ("time", "blue", "scalar only: blue, or stratified (each pixel's frames fall one in each "
+                     "of depth strata of [0, 1); depth must divide W*H)"),
 ]
 
 
@@ -199,6 +201,9 @@ def _pass(where, p, scene):
     if "range" in p and not vector:
         raise SceneError(where + "range", "applies only to vector2, vector3 and vector4 sampling")
     out["range"] = _text(where, "range", p.get("range", "unit"), ("unit", "signed")) if vector else None
+    if "time" in p and out["sampling"] != "scalar":
+        raise SceneError(where + "time", f"applies only to scalar sampling, got {out['sampling']}")
+    out["time"] = _text(where, "time", p.get("time", "blue"), specs.TIMES)
     for name in ("filter_xy", "filter_z", "combine"):
         out[name] = _text(where, name, p.get(name, "none" if name != "combine" else "product"))
     out["tile"] = _tile(where, p["tile"]) if "tile" in p else scene["tile"]
@@ -258,6 +263,8 @@ def _member_spec(where, p, size, depth, seed):
            "combine": p["combine"]}
     if p["range"] is not None:
         raw["range"] = p["range"]
+    if p["time"] != "blue":
+        raw["time"] = p["time"]
     try:
         return specs.normalize(raw)
     except SceneError:

@@ -290,3 +290,20 @@ def test_points_bad_paths(tmp_path, mask_dir):
     generate({"kind": "unitvec", "size": [4, 4, 2], "iterations": 10, "format": "npy"}, tmp_path / "vec")
     r = run_cli("points", tmp_path / "vec", "--density", "0.1")
     assert r.returncode == 2 and "points need a scalar mask, got kind unitvec" in r.stderr
+
+
+def test_scene_passes_take_stratified_time():
+    from stbn import scene
+    parsed = scene.parse({"tile": [16, 16], "pass": [
+        {"name": "st", "sampling": "scalar", "time": "stratified", "depth": 8}]})
+    spec = scene.plan(parsed)["members"][0]["spec"]
+    assert spec["time"] == "stratified" and spec["size"] == [16, 16, 8]
+    with pytest.raises(scene.SceneError) as e:
+        scene.plan(scene.parse({"tile": [5, 5], "pass": [
+            {"name": "st", "sampling": "scalar", "time": "stratified", "depth": 4}]}))
+    assert "time" in str(e.value) and "D to divide W*H" in str(e.value)
+    with pytest.raises(scene.SceneError) as e:
+        scene.parse({"tile": [16, 16], "pass": [{"name": "v", "sampling": "unitvec2", "time": "stratified"}]})
+    assert str(e.value).endswith("time: applies only to scalar sampling, got unitvec2")
+    plain = scene.plan(scene.parse({"tile": [16, 16], "pass": [{"name": "p", "sampling": "scalar", "depth": 8}]}))
+    assert "time" not in plain["members"][0]["spec"]
