@@ -52,6 +52,21 @@ def fig(q, name, digits=5):
     return "n/a" if v is None else f"{v:.{digits}f}" if digits else f"{v:.3e}"
 
 
+NOTES = """
+- lf_w is n/a at T = 4 (no frequency along W lies below 0.125 with 4 samples); lf_zw is
+  the radial low-frequency share over each pixel's D x T plane. 2x2 masks are blue over
+  that plane, not along Z alone (their lf_z is near white's at T = 4).
+- The SDK column: its ScalarApp (sc211 for 2x1x1, sc22 for 2x2) built with g++ 12 from
+  its public repository (a forced-include header for the MSVC-only calls and missing
+  includes; no change to its code), run in this same session right after our row. It
+  generates the 4-D mask and then crashes in its writer (signal 11), so its time is
+  until the crash and there is no mask of its to score. Ratio = its wall time / our
+  engine time.
+- Stratified: lf_xy about 35x plain STBN's (the target was 1.5x: not met), lf_z 10-15x,
+  FAST temporal error within 1.15x of plain; all far from white noise.
+"""
+
+
 def main():
     quick = "--quick" in sys.argv
     binary = sys.argv[sys.argv.index("--sdk") + 1] if "--sdk" in sys.argv else None
@@ -85,7 +100,7 @@ def main():
                      "", "", fig(white, "fast_error_last", 0), ""])
     body = table(["case", "wall s (whole command)", "engine s", "peak RSS MiB", "lf_xy", "lf_z",
                   "lf_w", "lf_zw", "FAST err @ last frame (along z, mean over w)",
-                  "NVIDIA SDK ScalarApp (same machine, same run)"], rows)
+                  "NVIDIA SDK ScalarApp (same machine, same run)"], rows) + "\n" + NOTES
     write_section("fourd", "4-D (2x1x1, 2x2) and stratified scalar masks (`stbn generate scalar`, npy)", body)
 
 
