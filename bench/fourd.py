@@ -55,7 +55,7 @@ def fig(q, name, digits=5):
 NOTES = """
 - lf_w is n/a at T = 4 (no frequency along W lies below 0.125 with 4 samples); lf_zw is
   the radial low-frequency share over each pixel's D x T plane. 2x2 masks are blue over
-  that plane, not along Z alone (their lf_z is near white's at T = 4).
+  that plane, not along Z alone (their lf_z is 0.6x white noise's at T = 4).
 - The SDK column: its ScalarApp (sc211 for 2x1x1, sc22 for 2x2) built with g++ 12 from
   its public repository (a forced-include header for the MSVC-only calls and missing
   includes; no change to its code), run in this same session right after our row. It
