@@ -30,7 +30,8 @@ def manifest_schema():
                   "encoding": {"type": "string", "enum": ["unorm", "float"]},
                   "range": {"type": "string", "enum": ["unit", "signed"]},
                   "filter_xy": text, "filter_z": text, "combine": text, "tile": tile,
-                  "depth": {"type": "integer", "minimum": 1, "maximum": scene.MAX_DEPTH}}}
+                  "depth": {"type": "integer", "minimum": 1, "maximum": scene.MAX_DEPTH},
+                  "time": {"type": "string", "enum": list(specs.TIMES)}}}
     for name, _, meaning in scene.PASS_FIELDS:
         passes["properties"][name]["description"] = meaning
     top = {"type": "object", "additionalProperties": False, "required": ["pass"], "properties": {
