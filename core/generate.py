@@ -10,7 +10,7 @@ import time
 import numpy as np
 
 import stbn
-from stbn import analysis, masks
+from stbn import analysis, baselines, masks
 from stbn.spec import normalize, spec_key
 
 ENCODING = ("value = rank / count (ranks per frame with ranks=slice, over the volume "
@@ -136,7 +136,8 @@ def vector_engine(spec, device=None, progress=None, report=False):
 # kind -> engine(spec, device, progress[, report]) returning channels, values,
 # encoding, facts. report=True asks for quality figures at checkpoints.
 ENGINES = {"scalar": scalar_engine, "vector": vector_engine, "unitvec": vector_engine,
-           "hemisphere": vector_engine, "cosine": vector_engine, "envmap": vector_engine}
+           "hemisphere": vector_engine, "cosine": vector_engine, "envmap": vector_engine,
+           **{k: baselines.baseline_engine for k in ("white", "bn2d", "bn2d-golden")}}
 
 
 def _file_entry(folder, name):

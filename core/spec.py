@@ -10,7 +10,7 @@ import math
 from dataclasses import dataclass
 from typing import Any, Callable
 
-from stbn import ENGINE_VERSION, filters
+from stbn import ENGINE_VERSION, baselines, filters
 
 MAX_AXIS = 1 << 14
 MAX_VOXELS = 1 << 25
@@ -206,14 +206,19 @@ def _envmap_check(spec):
     spec["image_sha256"] = digest
 
 
+# The talk's baselines (stbn.baselines): white has no fields of its own; the 2-D blue
+# noises take the scalar engine's sigma_xy and density.
+BN2D = [f for f in SCALAR if f.name in ("sigma_xy", "density")]
+BASELINES = {"white": FILTER, "bn2d": BN2D + FILTER, "bn2d-golden": BN2D + FILTER}
+
 # kind -> its fields beyond COMMON; other engines add theirs here.
 KINDS = {"scalar": SCALAR + FILTER, "vector": VECTOR + SWAP + FILTER,
          "unitvec": UNITVEC + SWAP + FILTER, "hemisphere": SWAP + FILTER,
-         "cosine": SWAP + FILTER, "envmap": ENVMAP + SWAP + FILTER}
+         "cosine": SWAP + FILTER, "envmap": ENVMAP + SWAP + FILTER, **BASELINES}
 VECTOR_KINDS = ("vector", "unitvec", "hemisphere", "cosine", "envmap")
 # kind -> a check of the whole spec, for limits that depend on several fields.
 CHECKS = {"scalar": _scalar_check, **{k: _swap_check for k in VECTOR_KINDS},
-          "envmap": _envmap_check}
+          "envmap": _envmap_check, **{k: baselines.baseline_check for k in BASELINES}}
 # Shorthands accepted on input and expanded before anything else: name -> fields.
 ALIASES = {"sigma": ("sigma_xy", "sigma_z")}
 
