@@ -166,6 +166,13 @@ def _cmd_analyze(args):
                 parse(text)
         except filters.FilterError as e:
             raise UsageError(f"{flag}: {e}") from None
+    if args.plot:                              # before any work: a missing extra is usage
+        from stbn import plots
+        try:
+            plots.pyplot()
+        except plots.PlotUnavailable as e:
+            raise UsageError(str(e)) from None
+        check_output(args.plot)
     path = pathlib.Path(args.path)
     if not path.exists():
         raise UsageError(f"path: {path} does not exist")
@@ -173,7 +180,7 @@ def _cmd_analyze(args):
         mask = masks.load_mask(path)
     except OSError as e:
         raise UsageError(f"path: {e}") from None
-    record = {}
+    record, engine = {}, {}
     meta = path / "mask.json" if path.is_dir() else path.parent / "mask.json"
     if meta.exists():                         # our own mask: show its run time too
         saved = json.loads(meta.read_text())
@@ -181,6 +188,7 @@ def _cmd_analyze(args):
             from stbn.generate import decode_vector
             mask = decode_vector(saved["spec"], mask)
         record.update(spec=saved.get("spec"), key=saved.get("key"), timings=saved.get("timings"))
+        engine = saved.get("engine") or {}
     record.update(quality=analysis.quality(mask), shape=list(mask.shape))
     spec = record.get("spec") or {}
     pair = (spec.get("filter_xy", "none"), spec.get("filter_z", "none"))   # adapted to these
@@ -192,6 +200,13 @@ def _cmd_analyze(args):
             record["filtered_error"] = analysis.filtered_error(mask, *pair)
         except filters.FilterError as e:       # only a hand-edited mask.json gets here
             raise UsageError(f"{meta}: filter: {e}") from None
+    if args.plot:
+        from stbn import plots
+        paths, notes = plots.analysis_figures(
+            mask, dict(record, engine=engine), args.plot,
+            args.filter_xy or FILTER_XY, args.filter_z or FILTER_Z)
+        for line in [f"wrote {p}" for p in paths] + notes:
+            print(line, file=sys.stderr)
     if args.json:
         json.dump(record, sys.stdout, indent=2)
         print()
@@ -233,6 +248,9 @@ def build_parser():
     ana.add_argument("--filter-z", metavar="G", default=None,
                      help="... and this temporal filter: ema:ALPHA, box:N, gauss:SIGMA or none "
                           f"(default {FILTER_Z})")
+    ana.add_argument("--plot", metavar="DIR", default=None,
+                     help="write PNG figures (frame, threshold points, spectra, error curves "
+                          "beside the baselines) into DIR; needs stbn[plot]")
     ana.set_defaults(func=_cmd_analyze)
 
     dev = sub.add_parser("devices", help="list OpenCL devices")

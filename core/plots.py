@@ -1,0 +1,187 @@
+"""PNG figures of masks and error curves (matplotlib, the optional extra stbn[plot]).
+
+What a rendering engineer looks at: one frame, the pixels below a 10% threshold (a
+point set that should look evenly spread), the XY power spectrum (a dark centre:
+little low-frequency power), a ZY slice through time and its spectrum; and error
+curves against frames or run time. Every PNG is written atomically.
+"""
+import os
+import pathlib
+import tempfile
+
+import numpy as np
+
+MISSING = "--plot needs matplotlib: pip install 'stbn[plot]'"
+
+
+class PlotUnavailable(ImportError):
+    """matplotlib is not installed; str() is the one line to show."""
+
+
+def pyplot():
+    try:
+        import matplotlib
+    except ImportError:
+        raise PlotUnavailable(MISSING) from None
+    matplotlib.use("Agg")                 # files only, never a window
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def save(fig, path):
+    """fig as a PNG at path, atomically (a temporary file renamed into place)."""
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".png", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            fig.savefig(f, format="png", dpi=100)
+        os.replace(tmp, path)
+    except BaseException:
+        os.unlink(tmp)
+        raise
+    finally:
+        pyplot().close(fig)
+    return path
+
+
+def log_spectrum(images):
+    """log10 of the mean power spectrum of images (..., A, B), DC removed, centred."""
+    a = np.asarray(images, dtype=np.float64)
+    a = a - a.mean(axis=(-2, -1), keepdims=True)
+    power = (np.abs(np.fft.fft2(a)) ** 2).reshape((-1,) + a.shape[-2:]).mean(axis=0)
+    power[0, 0] = np.nan                  # DC: shown blank
+    return np.fft.fftshift(np.log10(power + 1e-12))
+
+
+def threshold_points(frame, share=0.1):
+    """(ys, xs) of the pixels holding the lowest `share` of the frame's values."""
+    flat = frame.ravel()
+    count = max(1, int(round(share * flat.size)))
+    idx = np.argsort(flat, kind="stable")[:count]
+    return np.unravel_index(idx, frame.shape)
+
+
+def mask_figure(volume, title, path):
+    """Five panels of one scalar volume (D, H, W)."""
+    plt = pyplot()
+    d, h, w = volume.shape
+    fig, ax = plt.subplots(1, 5, figsize=(17, 3.8))
+    ax[0].imshow(volume[0], cmap="gray", interpolation="nearest")
+    ax[0].set_title("frame 0")
+    ys, xs = threshold_points(volume[0])
+    ax[1].scatter(xs, ys, s=max(0.5, 2000 / (w * h) ** 0.5), c="k", marker="s", linewidths=0)
+    ax[1].set_xlim(-0.5, w - 0.5)
+    ax[1].set_ylim(h - 0.5, -0.5)
+    ax[1].set_aspect("equal")
+    ax[1].set_title(f"10% threshold ({len(xs)} points)")
+    ax[2].imshow(log_spectrum(volume), cmap="magma", interpolation="nearest")
+    ax[2].set_title("DFT(XY) log power, mean of frames")
+    zy = volume[:, :, w // 2]                          # (D, H): time down, y across
+    ax[3].imshow(zy, cmap="gray", interpolation="nearest", aspect="auto")
+    ax[3].set_title(f"ZY slice at x = {w // 2}")
+    ax[3].set_ylabel("frame")
+    ax[4].imshow(log_spectrum(np.moveaxis(volume, 2, 0)), cmap="magma",
+                 interpolation="nearest", aspect="auto")
+    ax[4].set_title("DFT(ZY) log power, mean of x")
+    for a in ax:
+        a.set_xticks([])
+        a.set_yticks([])
+    fig.suptitle(title)
+    fig.tight_layout()
+    return save(fig, path)
+
+
+def curves_figure(curves, path, title, xlabel="frame", ylabel="error", log=True):
+    """curves: name -> sequence of y (against 0..n-1) or (x, y)."""
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for name, c in curves.items():
+        x, y = c if isinstance(c, tuple) else (np.arange(len(c)), c)
+        if len(y):
+            ax.plot(x, y, label=name, marker="." if len(y) < 40 else None)
+    if log:
+        ax.set_yscale("log")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    return save(fig, path)
+
+
+def checkpoints_figure(checkpoints, offset, path, title):
+    """Energy and (where recorded) the temporal error against run time."""
+    plt = pyplot()
+    t = np.array([c["seconds"] for c in checkpoints]) + offset
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    ax.plot(t, [c["energy"] for c in checkpoints], marker=".", color="C0", label="energy")
+    ax.set_xlabel("run time (s)")
+    ax.set_ylabel("normalised energy", color="C0")
+    err = [c.get("fast_error_last") for c in checkpoints]
+    if any(e is not None for e in err):
+        ax2 = ax.twinx()
+        ax2.plot([x for x, e in zip(t, err) if e is not None], [e for e in err if e is not None],
+                 marker=".", color="C1", label="temporal error @ last frame")
+        ax2.set_ylabel("temporal error @ last frame", color="C1")
+    ax.set_title(title)
+    ax.grid(True, alpha=0.3)
+    fig.tight_layout()
+    return save(fig, path)
+
+
+def baseline_curves(mask, filter_xy, filter_z, device=None):
+    """Temporal error curves of the baselines of mask's size: white, bn2d and
+    bn2d-golden for scalar masks; for vector masks white only, as the mask's own
+    values in a random arrangement per frame (the same value set)."""
+    from stbn import analysis, baselines
+    from stbn.generate import ENGINES
+    from stbn.spec import normalize
+    v = np.asarray(mask, dtype=np.float64)
+    d, h, w = v.shape[:3]
+    if v.ndim == 3:
+        out = {}
+        for kind in ("white", "bn2d", "bn2d-golden"):
+            spec = normalize({"kind": kind, "size": [w, h, d]})
+            values = ENGINES[kind](spec, device=device)["values"]
+            out[kind] = analysis.temporal_error(values, filter_xy, filter_z)
+        return out
+    order = baselines.white_ranks((w, h, d), 0).reshape(d, h * w)
+    shuffled = np.take_along_axis(v.reshape(d, h * w, -1), order[..., None], axis=1)
+    return {"white (values shuffled)": analysis.temporal_error(shuffled.reshape(v.shape),
+                                                               filter_xy, filter_z)}
+
+
+def analysis_figures(mask, record, out_dir, filter_xy, filter_z, device=None):
+    """The PNGs of `stbn analyze --plot`: mask panels per component, the temporal error
+    beside the baselines, and error against run time for anytime engines. Returns
+    the paths written and notes on figures left out."""
+    from stbn.kernels.temporal_error import TooLarge
+    out_dir = pathlib.Path(out_dir)
+    v = np.asarray(mask, dtype=np.float64)
+    spec = record.get("spec") or {}
+    name = f"{spec.get('kind', 'mask')} {'x'.join(str(s) for s in v.shape[2::-1][:3])}"
+    paths, notes = [], []
+    if v.ndim == 3:
+        paths.append(mask_figure(v, name, out_dir / "mask.png"))
+    else:
+        for c in range(v.shape[-1]):
+            paths.append(mask_figure(v[..., c], f"{name}, component {c}", out_dir / f"mask_c{c}.png"))
+    from stbn import analysis
+    try:
+        curves = {"this mask": analysis.temporal_error(v, filter_xy, filter_z)}
+        curves.update(baseline_curves(v, filter_xy, filter_z, device))
+        paths.append(curves_figure(curves, out_dir / "temporal_error.png",
+                                   f"{name}: temporal error ({filter_xy} + {filter_z})"))
+    except TooLarge as e:
+        notes.append(f"temporal_error.png: no figure: {e}")
+    points = (record.get("engine") or {}).get("checkpoints")
+    if points:
+        t = record.get("timings") or {}
+        offset = sum(t.get(k, 0.0) for k in ("draw", "start", "setup"))
+        paths.append(checkpoints_figure(points, offset, out_dir / "error_vs_time.png",
+                                        f"{name}: optimisation against run time"))
+    else:
+        notes.append("error_vs_time.png: no checkpoints in mask.json (not an anytime engine)")
+    return paths, notes
