@@ -258,6 +258,8 @@ def build_parser():
 
     from stbn.client import remote      # serve, request, status, fetch, cancel
     remote.register(sub)
+    from stbn.client import evaluate    # evaluate dither / ao
+    evaluate.register(sub)
     return parser
 
 
