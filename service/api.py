@@ -17,6 +17,7 @@ from starlette.exceptions import HTTPException
 
 import stbn
 from stbn import spec as specs
+from stbn.service import gallery
 from stbn.service.cache import KEY_RE, RECORD, Corrupt
 from stbn.service.store import STATUSES, QueueFull
 
@@ -309,4 +310,5 @@ def create_app(cfg, store, cache, runner):
                                  media_type=CONTENT_TYPES.get(name.rpartition(".")[2], "application/octet-stream"),
                                  headers=headers)
 
+    gallery.install(app, store, cache)     # / and /gallery pages, offline /docs and /redoc
     return app

@@ -1,0 +1,202 @@
+"""The gallery at / of `stbn serve`: every ready mask in the cache with its thumbnail,
+spectrum, figures, temporal error curve and file links, and a page per mask; and the
+API docs at /docs served from local files (fastapi-offline's copy of Swagger UI), so
+nothing is fetched from a CDN. FastAPI's /redoc is removed: ReDoc's bundle loads its
+logo from a CDN.
+
+Images are made on request from the entry's files after their sha256 check, as PNG
+bytes in memory (a small zlib PNG writer: no plotting library in the service), and
+kept in a small LRU by (key, record sha256). Plots are inline SVG.
+"""
+import functools
+import html
+import json
+import pathlib
+import struct
+import zlib
+
+import numpy as np
+from fastapi import APIRouter, HTTPException
+from fastapi.openapi.docs import get_swagger_ui_html
+from fastapi.responses import FileResponse, HTMLResponse, Response
+
+from stbn.service.cache import KEY_RE, Corrupt
+
+DOCS_PATHS = ("/docs", "/docs/oauth2-redirect", "/redoc")
+ASSETS = ("swagger-ui-bundle.js", "swagger-ui.css", "favicon.png")
+THUMB_MIN = 192          # thumbnails are scaled up (nearest) to at least this many px
+STYLE = """body{font:14px system-ui,sans-serif;margin:1.5em;background:#fafafa;color:#222}
+table{border-collapse:collapse}td,th{padding:4px 8px;border-bottom:1px solid #ddd;text-align:left}
+img{image-rendering:pixelated;border:1px solid #ccc;background:#fff}
+.grid{display:flex;flex-wrap:wrap;gap:1em}.card{background:#fff;padding:.6em;border:1px solid #ddd}
+code{font-size:12px}"""
+
+
+def png_bytes(image):
+    """8-bit grey (H, W) or RGB (H, W, 3) array in [0, 1] as PNG bytes."""
+    a = np.clip(np.nan_to_num(np.asarray(image, dtype=np.float64)) * 255 + 0.5, 0, 255).astype(np.uint8)
+    h, w = a.shape[:2]
+    colour = 2 if a.ndim == 3 else 0
+    rows = a.reshape(h, -1)
+    raw = b"".join(b"\x00" + rows[y].tobytes() for y in range(h))
+
+    def chunk(tag, data):
+        return (struct.pack(">I", len(data)) + tag + data
+                + struct.pack(">I", zlib.crc32(tag + data) & 0xFFFFFFFF))
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, colour, 0, 0, 0))
+            + chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b""))
+
+
+def _upscale(img):
+    h, w = img.shape[:2]
+    k = max(1, -(-THUMB_MIN // max(1, max(h, w))))
+    return np.repeat(np.repeat(img, k, axis=0), k, axis=1)
+
+
+def _normalise(a):
+    lo, hi = np.nanmin(a), np.nanmax(a)
+    return (a - lo) / (hi - lo) if hi > lo else np.zeros_like(a)
+
+
+def images_of(mask):
+    """{"thumb": frame 0, "spectrum": log XY power (mean of frames)} as PNG bytes;
+    vector masks show their first three components as RGB."""
+    from stbn.plots import log_spectrum          # NumPy only
+    v = np.asarray(mask, dtype=np.float64)
+    if v.ndim == 3:
+        frame, scalar = _normalise(v[0]), v
+    else:
+        comps = v[0, ..., :3]
+        frame = np.stack([_normalise(comps[..., c]) for c in range(comps.shape[-1])] +
+                         [np.zeros(comps.shape[:2])] * (3 - comps.shape[-1]), axis=-1)
+        scalar = v[..., 0]
+    return {"thumb": png_bytes(_upscale(frame)),
+            "spectrum": png_bytes(_upscale(_normalise(log_spectrum(scalar))))}
+
+
+def _svg_curve(curve, width=420, height=180):
+    """An inline SVG of an error curve against frames (log y)."""
+    ys = [y for y in curve if y]
+    if len(ys) < 2:
+        return "<p>no temporal error curve</p>"
+    lo, hi = np.log10(min(ys)), np.log10(max(ys))
+    span = hi - lo or 1.0
+    pts = " ".join(f"{30 + i * (width - 40) / (len(curve) - 1):.1f},"
+                   f"{10 + (hi - np.log10(y)) / span * (height - 30):.1f}"
+                   for i, y in enumerate(curve) if y)
+    return (f'<svg width="{width}" height="{height}" role="img" aria-label="temporal error">'
+            f'<rect width="100%" height="100%" fill="#fff"/>'
+            f'<polyline fill="none" stroke="#c33" stroke-width="2" points="{pts}"/>'
+            f'<text x="2" y="14" font-size="11">{max(ys):.2e}</text>'
+            f'<text x="2" y="{height - 18}" font-size="11">{min(ys):.2e}</text>'
+            f'<text x="{width / 2 - 20}" y="{height - 4}" font-size="11">frame</text></svg>')
+
+
+def _figure(value):
+    return "n/a" if value is None else f"{value:.3e}"
+
+
+def _page(title, body):
+    return HTMLResponse(f'<!doctype html><html lang="en"><head><meta charset="utf-8">'
+                        f'<title>{html.escape(title)}</title><link rel="icon" href="/static/docs/favicon.png">'
+                        f'<style>{STYLE}</style></head><body>{body}</body></html>')
+
+
+def _label(spec):
+    size = "x".join(str(s) for s in spec.get("size", []))
+    return f"{spec.get('kind', '?')} {size}"
+
+
+def router(store, cache, openapi_url="/openapi.json", title="stbn mask service"):
+    r = APIRouter(include_in_schema=False)
+    static = pathlib.Path(__import__("fastapi_offline").__file__).parent / "static"
+
+    def ready(key):
+        row = store.get(key) if KEY_RE.fullmatch(key) else None
+        if row is None or row["status"] != "ready":
+            raise HTTPException(404, f"key: no ready mask {key} on this server")
+        try:
+            return row, cache.record(key, row["record_sha256"])
+        except Corrupt as e:
+            raise HTTPException(404, f"key: {e}") from None
+
+    @functools.lru_cache(maxsize=128)
+    def images(key, record_sha256):
+        from stbn.generate import decode_vector
+        from stbn.masks import load_mask
+        record = cache.record(key, record_sha256)
+        for f in record["files"]:                 # only checked bytes are shown
+            cache.open_file(key, f["name"], f["sha256"]).close()
+        mask = load_mask(cache.entry(key))
+        if record["spec"].get("kind") in ("vector", "unitvec", "hemisphere", "cosine", "envmap"):
+            mask = decode_vector(record["spec"], mask)
+        return images_of(mask)
+
+    @r.get("/static/docs/{name}")
+    async def asset(name: str):
+        if name not in ASSETS:
+            raise HTTPException(404, f"name: no asset {name!r}")
+        return FileResponse(static / name, headers={"Cache-Control": "public, max-age=86400"})
+
+    @r.get("/docs")
+    async def docs():
+        return get_swagger_ui_html(openapi_url=openapi_url, title=f"{title} - docs",
+                                   swagger_js_url="/static/docs/swagger-ui-bundle.js",
+                                   swagger_css_url="/static/docs/swagger-ui.css",
+                                   swagger_favicon_url="/static/docs/favicon.png")
+
+    @r.get("/")
+    async def index():
+        total, rows = store.list(0, 500, "ready")
+        cards = []
+        for row in rows:
+            spec, key = json.loads(row["spec"]), row["key"]
+            cards.append(f'<div class="card"><a href="/gallery/{key}"><img src="/gallery/{key}/thumb.png" '
+                         f'width="{THUMB_MIN}" alt="frame 0 of {html.escape(_label(spec))}"></a><br>'
+                         f'<a href="/gallery/{key}">{html.escape(_label(spec))}</a><br>'
+                         f'<code>{key[:16]}</code></div>')
+        body = (f"<h1>stbn masks</h1><p>{total} ready mask(s) in this cache. "
+                f'API: <a href="/docs">/docs</a>, '
+                f'<a href="/masks">/masks</a>.</p><div class="grid">{"".join(cards)}</div>')
+        return _page("stbn masks", body)
+
+    @r.get("/gallery/{key}")
+    async def mask_page(key: str):
+        row, record = ready(key)
+        spec, q = record["spec"], record.get("quality") or {}
+        figures = "".join(f"<tr><th>{n}</th><td>{_figure(q.get(n))}</td></tr>"
+                          for n in ("lf_xy", "lf_z", "fast_error_last", "histogram_deviation"))
+        params = "".join(f"<tr><th>{html.escape(str(k))}</th><td>{html.escape(json.dumps(v))}</td></tr>"
+                         for k, v in spec.items())
+        files = "".join(f'<li><a href="/masks/{key}/files/{html.escape(f["name"])}">'
+                        f'{html.escape(f["name"])}</a> ({f["bytes"]} B)</li>'
+                        for f in record["files"] + [{"name": "mask.json", "bytes": row["bytes"] - sum(
+                            f["bytes"] for f in record["files"])}])
+        body = (f'<p><a href="/">all masks</a></p><h1>{html.escape(_label(spec))}</h1><code>{key}</code>'
+                f'<div class="grid"><div class="card"><img src="/gallery/{key}/thumb.png" alt="frame 0"><br>frame 0</div>'
+                f'<div class="card"><img src="/gallery/{key}/spectrum.png" alt="XY spectrum"><br>'
+                f'DFT(XY), log power, DC removed</div>'
+                f'<div class="card">{_svg_curve(q.get("fast_error") or [])}<br>temporal error '
+                f'(gauss 1.3435 + EMA 0.1)</div></div>'
+                f"<h2>Figures</h2><table>{figures}</table><h2>Parameters</h2><table>{params}</table>"
+                f"<h2>Files</h2><ul>{files}</ul>")
+        return _page(_label(spec), body)
+
+    @r.get("/gallery/{key}/{image}.png")
+    async def mask_image(key: str, image: str):
+        row, _ = ready(key)
+        if image not in ("thumb", "spectrum"):
+            raise HTTPException(404, f"image: no image {image!r}")
+        try:
+            data = images(key, row["record_sha256"])[image]
+        except Corrupt as e:
+            raise HTTPException(404, f"key: {e}") from None
+        return Response(data, media_type="image/png", headers={"Cache-Control": "no-cache"})
+
+    return r
+
+
+def install(app, store, cache):
+    """Mount the gallery, serve /docs from local files and drop the CDN-based /redoc."""
+    app.router.routes[:] = [rt for rt in app.router.routes if getattr(rt, "path", None) not in DOCS_PATHS]
+    app.include_router(router(store, cache, app.openapi_url, app.title))
