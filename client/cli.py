@@ -7,6 +7,7 @@ import argparse
 import json
 import pathlib
 import sys
+import time
 
 from stbn import spec as specs
 from stbn.analysis import FILTER_XY, FILTER_Z
@@ -61,14 +62,26 @@ def spec_from_args(kind, args):
     return raw
 
 
+PROGRESS_SECONDS = 5.0      # between progress lines when stderr is not a terminal
+
+
 class ProgressBar:
-    """One tqdm bar on stderr per phase."""
+    """One tqdm bar on stderr per phase; where stderr is not a terminal (a log, a CI
+    job), a plain line every PROGRESS_SECONDS instead."""
 
     def __init__(self, enabled=True):
         self.enabled, self.bar, self.phase = enabled, None, None
+        self.last_line = time.monotonic()
 
     def __call__(self, phase, done, total):
         if not self.enabled:
+            return
+        if not sys.stderr.isatty():
+            now = time.monotonic()
+            if now - self.last_line >= PROGRESS_SECONDS:
+                self.last_line = now
+                share = f" ({100 * done / total:.0f}%)" if total else ""
+                print(f"stbn: {phase} {done}/{total}{share}", file=sys.stderr, flush=True)
             return
         from tqdm import tqdm
         if phase != self.phase:
@@ -150,8 +163,9 @@ def _cmd_generate(args):
         record = generate(spec, args.output, device=args.device, progress=bar, report=args.report)
     finally:
         bar.close()
+    t = record["timings"]
     print(f"wrote {len(record['files'])} file(s) to {args.output} "
-          f"in {record['timings']['engine_wall'] + record['timings']['writing']:.2f} s", file=sys.stderr)
+          f"in {t['engine_wall'] + t['analysis'] + t['writing']:.2f} s", file=sys.stderr)
     if args.report:
         print_report(record)
     return 0

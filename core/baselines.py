@@ -16,17 +16,15 @@ biased value set.
 """
 import numpy as np
 
-from stbn.rng import random_bits
+from stbn.rng import STREAMS, random_bits
 
-WHITE_STREAM = 5 << 40       # rng streams: white's per-frame orders
-BN2D_SEEDS = 6 << 40         # bn2d's per-frame engine seeds
 GOLDEN = (5 ** 0.5 - 1) / 2  # golden ratio mod 1 (0.618...)
 
 
 def white_ranks(size, seed):
     """(D, H, W) int ranks: frame z is the order of H*W distinct hashes."""
     w, h, d = size
-    frames = [np.argsort(np.argsort(random_bits(seed, WHITE_STREAM + z, w * h)))
+    frames = [np.argsort(np.argsort(random_bits(seed, STREAMS["white_order"] + z, w * h)))
               for z in range(d)]
     return np.stack(frames).reshape(d, h, w)
 
@@ -41,8 +39,8 @@ def blue_2d(size, sigma, density, seed, device=None, progress=None):
 
 def bn2d_ranks(size, sigma, density, seed, device=None, progress=None):
     """(D, H, W) ranks: an independent 2-D blue noise per frame."""
-    w, h, d = size
-    seeds = [int(b >> np.uint64(1)) for b in random_bits(seed, BN2D_SEEDS, d)]
+    d = size[2]
+    seeds = [int(b >> np.uint64(1)) for b in random_bits(seed, STREAMS["bn2d_seeds"], d)]
     frames = []
     for z, s in enumerate(seeds):
         frames.append(blue_2d(size, sigma, density, s, device))
@@ -86,17 +84,26 @@ def baseline_engine(spec, device=None, progress=None, **_):
                                  "timings": {"total": time.perf_counter() - t0}})
 
 
+def estimated_seconds(spec):
+    """Run time on the 2-core CI machine: bn2d runs the 2-D engine once per frame,
+    bn2d-golden once, white is a sort per frame."""
+    from stbn.spec import _scalar_seconds
+    w, h, d = spec["size"]
+    if spec["kind"] == "white":
+        return w * h * d / 1e7
+    one = _scalar_seconds((w, h, 1), (spec["sigma_xy"], spec["sigma_xy"]), "sigma_xy")
+    return one * (d if spec["kind"] == "bn2d" else 1)
+
+
 def baseline_check(spec):
-    """Baselines are not optimised, so there is no filter to adapt them to."""
-    from stbn.spec import SpecError
+    """Baselines are not optimised, so there is no filter to adapt them to; and the
+    work bound of every kind (spec.MAX_SECONDS)."""
+    from stbn.spec import MAX_SECONDS, SpecError
     for name in ("filter_xy", "filter_z"):
         if spec[name] != "none":
             raise SpecError(name, f"must be none for kind {spec['kind']} (a baseline is "
                                   f"not optimised), got {spec[name]!r}")
-    if "sigma_xy" in spec:
-        from stbn.kernels.taps import energy_taps
-        w, h, _ = spec["size"]
-        try:
-            energy_taps((w, h, 1), spec["sigma_xy"], spec["sigma_xy"])
-        except ValueError as e:
-            raise SpecError("sigma_xy", f"too large for this size: {e}") from None
+    seconds = estimated_seconds(spec)
+    if seconds > MAX_SECONDS:
+        raise SpecError("size", f"this spec would take about {seconds / 60:.0f} min on a 2-core "
+                                f"CPU (at most {MAX_SECONDS // 60} min): lower the size or sigma_xy")

@@ -14,7 +14,7 @@ engines report for blue noise under TAA.
 """
 import numpy as np
 
-from stbn.rng import uniform
+from stbn.rng import STREAMS, uniform
 
 MOTION = (1, 2)            # moving camera: (x, y) pixels per frame
 BLUR_SIGMA = 1.3435        # FAST's spatial filter (self-convolved: STBN's sigma 1.9)
@@ -185,7 +185,7 @@ def ao_reference(hf, strata=AO_STRATA, seed=0):
     points, frame = surface(hf)
     shape = hf.shape
     n = shape[0] * shape[1]
-    rot = uniform(seed, 91, 2 * n).reshape(2, *shape)
+    rot = uniform(seed, STREAMS["ao_rotation"], 2 * n).reshape(2, *shape)
     total = np.zeros(shape)
     for i in range(strata):
         for j in range(strata):

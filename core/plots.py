@@ -65,7 +65,7 @@ def threshold_points(frame, share=0.1):
 def mask_figure(volume, title, path):
     """Five panels of one scalar volume (D, H, W)."""
     plt = pyplot()
-    d, h, w = volume.shape
+    h, w = volume.shape[1:]
     fig, ax = plt.subplots(1, 5, figsize=(17, 3.8))
     ax[0].imshow(volume[0], cmap="gray", interpolation="nearest")
     ax[0].set_title("frame 0")

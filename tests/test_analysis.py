@@ -1,4 +1,4 @@
-"""Quality figures against their definitions and known values."""
+"""Quality figures against their definitions (the STBN and FAST papers) and known values."""
 import math
 import os
 import subprocess
@@ -137,7 +137,9 @@ BEFORE = {(24, 20, 6): [0.08336560957753915, 0.07506447839238779, 0.069213233815
           (7, 5, 3): [0.05015231716083192, 0.04503990741456923, 0.04142486130580682],
           (13, 1, 4): [0.10922673607112449, 0.10061840763733655, 0.08999353816475975,
                        0.084249510784266]}
-BEFORE_VECTORS = [0.07081999863813401, 0.0641054568588639, 0.057933928631770895]
+# Vector half-space directions moved to their own rng stream (stbn.rng.STREAMS) after
+# 1e334a7, so the vector curve is pinned from that change on.
+BEFORE_VECTORS = [0.07158126184830928, 0.06467665486043878, 0.058525285546471933]
 
 
 def test_defaults_give_the_numbers_of_before():
