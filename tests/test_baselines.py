@@ -139,3 +139,11 @@ def test_service_makes_a_baseline_and_refuses_a_filtered_one(tmp_path):
         os.killpg(proc.pid, signal.SIGTERM)
         proc.wait(20)
         log.close()
+
+
+def test_work_estimate_counts_one_2d_run_per_bn2d_frame():
+    from stbn.spec import estimated_seconds
+    bn = estimated_seconds(normalize({"kind": "bn2d", "size": [256, 256, 32], "sigma_xy": 6}))
+    gold = estimated_seconds(normalize({"kind": "bn2d-golden", "size": [256, 256, 32], "sigma_xy": 6}))
+    assert bn == pytest.approx(32 * gold) and 0 < gold < 60
+    assert estimated_seconds(normalize({"kind": "white", "size": [512, 512, 128]})) < 60
