@@ -91,3 +91,17 @@ def test_evaluate_bad_input_is_one_line(cli, tmp_path):
         assert r.returncode == 2 and r.stderr.count("\n") == 1 and text in r.stderr, r.stderr
     r = cli("evaluate", "dither", "--size", "1024x1024x1")
     assert r.returncode == 2 and "smaller than the mask" in r.stderr
+
+
+def test_evaluate_dither_takes_an_image_file(cli, tmp_path):
+    import OpenImageIO as oiio
+    y, x = np.mgrid[0:40, 0:48]
+    img = np.stack([x / 48, y / 40, 0.5 + 0 * x], axis=-1).astype(np.float32)
+    out = oiio.ImageOutput.create(str(tmp_path / "ramp.png"))
+    out.open(str(tmp_path / "ramp.png"), oiio.ImageSpec(48, 40, 3, "uint8"))
+    out.write_image((img * 255).astype(np.uint8))
+    out.close()
+    r = cli("evaluate", "dither", tmp_path / "ramp.png", "--size", "8x8x4", "--frames", "6")
+    assert r.returncode == 0, r.stderr
+    assert "24x16 px" in r.stderr            # halved, cropped to whole mask tiles
+    assert set(_rows(r.stdout, "moving camera")) >= {"white", "bn2d", "bn2d-golden", "stbn"}

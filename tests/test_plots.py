@@ -78,3 +78,11 @@ def test_threshold_points_take_the_lowest_tenth():
     frame = np.arange(100.0).reshape(10, 10)[::-1]
     ys, xs = plots.threshold_points(frame)
     assert sorted(frame[ys, xs]) == list(range(10))
+
+
+def test_a_foreign_npy_mask_plots_without_mask_json(cli, tmp_path):
+    np.save(tmp_path / "v.npy", np.random.default_rng(2).random((4, 8, 8, 2)))
+    r = cli("analyze", tmp_path / "v.npy", "--plot", tmp_path / "fig")
+    assert r.returncode == 0, r.stderr
+    names = sorted(p.name for p in (tmp_path / "fig").iterdir())
+    assert names == ["mask_c0.png", "mask_c1.png", "temporal_error.png"]
