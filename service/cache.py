@@ -70,6 +70,10 @@ class Cache:
             raise
         return f
 
+    def unchanged(self, key, name, f):
+        """Whether the open file f still holds the bytes whose sha256 was checked."""
+        return self._verified.get(self.entry(key) / name) == _signature(os.fstat(f.fileno()))
+
     def record(self, key, record_sha256):
         """The checked mask.json of a ready entry, its files checked too; raises Corrupt."""
         with self.open_file(key, RECORD, record_sha256) as f:
@@ -87,15 +91,18 @@ class Cache:
                 self.open_file(key, entry["name"], entry["sha256"]).close()
         return record
 
-    def sealed(self, key):
-        """(bytes, sha256 of mask.json) of a published entry, or None if there is none."""
+    def sealed(self, key, spec):
+        """(bytes, sha256 of mask.json) of a published entry of this key and spec, or
+        None. Its mask.json has no known sha256 yet, so it must at least say whose it is."""
         folder = self.entry(key)
         try:
             with open(folder / RECORD, "rb") as f:
                 record_sha256 = sha256_of(f)
                 record = json.load(f)
+            if record.get("key") != key or record.get("spec") != spec:
+                return None
             self.record(key, record_sha256)
-        except (OSError, ValueError, KeyError, Corrupt):
+        except (OSError, ValueError, KeyError, TypeError, AttributeError, Corrupt):
             return None
         nbytes = sum((folder / e["name"]).stat().st_size for e in record["files"])
         return nbytes + (folder / RECORD).stat().st_size, record_sha256
@@ -111,6 +118,43 @@ class Cache:
                 continue
             shutil.rmtree(target, ignore_errors=True)
         self._records.pop(key, None)
+
+    def sweep(self, store, idle_since):
+        """Remove staging folders that no live job owns (a worker killed while writing
+        leaves one, and a DELETE then leaves no job to clear it). A folder counts as
+        left over once its key has no running job with a live lease and it has not
+        changed since idle_since."""
+        live = store.live_keys()
+        for path in self.entries.glob(".*"):
+            key = path.name[1:].partition(".")[0]
+            try:
+                old = path.stat().st_mtime < idle_since
+            except FileNotFoundError:
+                continue
+            if key not in live and old:
+                target = self.trash / f"{path.name.lstrip('.')}.{uuid.uuid4().hex}"
+                try:
+                    os.rename(path, target)
+                except FileNotFoundError:
+                    continue
+                shutil.rmtree(target, ignore_errors=True)
+
+    def adopt_orphans(self, store):
+        """Rows for published entries that have none (the queue file was lost), and
+        away with entries that cannot be adopted, so that the rows count every byte
+        on disk. An entry is adopted only if its mask.json's spec gives its key."""
+        from stbn.spec import spec_key
+        for folder in self.entries.iterdir():
+            key = folder.name
+            if not KEY_RE.fullmatch(key) or store.get(key) is not None:
+                continue
+            try:
+                spec = json.loads((folder / RECORD).read_bytes())["spec"]
+                sealed = self.sealed(key, spec) if spec_key(spec) == key else None
+            except Exception:        # unreadable, or a spec that no longer checks out
+                sealed = None
+            if sealed is None or not store.adopt(key, spec, *sealed):
+                self.discard(key)
 
     def evict(self, store, max_bytes, idle_since):
         """Drop least recently used ready entries until the cache fits max_bytes.

@@ -1,8 +1,8 @@
 """The gallery at / of `stbn serve`: every ready mask in the cache with its thumbnail,
 spectrum, figures, temporal error curve and file links, and a page per mask; and the
 API docs at /docs served from local files (fastapi-offline's copy of Swagger UI), so
-nothing is fetched from a CDN. FastAPI's /redoc is removed: ReDoc's bundle loads its
-logo from a CDN.
+nothing is fetched from a CDN (create_app turns FastAPI's own /docs and /redoc off;
+ReDoc stays off: its bundle loads its logo from a CDN).
 
 Images are made on request from the entry's files after their sha256 check, as PNG
 bytes in memory (a small zlib PNG writer: no plotting library in the service), and
@@ -16,13 +16,14 @@ import struct
 import zlib
 
 import numpy as np
-from fastapi import APIRouter, HTTPException
+from fastapi import APIRouter, Depends, HTTPException, Request
 from fastapi.openapi.docs import get_swagger_ui_html
 from fastapi.responses import FileResponse, HTMLResponse, Response
 
 from stbn.service.cache import KEY_RE, Corrupt
+from stbn.service.deps import Context, context
 
-DOCS_PATHS = ("/docs", "/docs/oauth2-redirect", "/redoc")
+INDEX_LIMIT = 500        # cards on the index page (newest first)
 ASSETS = ("swagger-ui-bundle.js", "swagger-ui.css", "favicon.png")
 THUMB_MIN = 192          # thumbnails are scaled up (nearest) to at least this many px
 STYLE = """body{font:14px system-ui,sans-serif;margin:1.5em;background:#fafafa;color:#222}
@@ -107,96 +108,97 @@ def _label(spec):
     return f"{spec.get('kind', '?')} {size}"
 
 
-def router(store, cache, openapi_url="/openapi.json", title="stbn mask service"):
-    r = APIRouter(include_in_schema=False)
-    static = pathlib.Path(__import__("fastapi_offline").__file__).parent / "static"
-
-    def ready(key):
-        row = store.get(key) if KEY_RE.fullmatch(key) else None
-        if row is None or row["status"] != "ready":
-            raise HTTPException(404, f"key: no ready mask {key} on this server")
-        try:
-            return row, cache.record(key, row["record_sha256"])
-        except Corrupt as e:
-            raise HTTPException(404, f"key: {e}") from None
-
-    @functools.lru_cache(maxsize=128)
-    def images(key, record_sha256):
-        from stbn.generate import decode_vector
-        from stbn.masks import load_mask
-        record = cache.record(key, record_sha256)
-        for f in record["files"]:                 # only checked bytes are shown
-            cache.open_file(key, f["name"], f["sha256"]).close()
-        mask = load_mask(cache.entry(key))
-        if record["spec"].get("kind") in ("vector", "unitvec", "hemisphere", "cosine", "envmap"):
-            mask = decode_vector(record["spec"], mask)
-        return images_of(mask)
-
-    @r.get("/static/docs/{name}")
-    async def asset(name: str):
-        if name not in ASSETS:
-            raise HTTPException(404, f"name: no asset {name!r}")
-        return FileResponse(static / name, headers={"Cache-Control": "public, max-age=86400"})
-
-    @r.get("/docs")
-    async def docs():
-        return get_swagger_ui_html(openapi_url=openapi_url, title=f"{title} - docs",
-                                   swagger_js_url="/static/docs/swagger-ui-bundle.js",
-                                   swagger_css_url="/static/docs/swagger-ui.css",
-                                   swagger_favicon_url="/static/docs/favicon.png")
-
-    @r.get("/")
-    async def index():
-        total, rows = store.list(0, 500, "ready")
-        cards = []
-        for row in rows:
-            spec, key = json.loads(row["spec"]), row["key"]
-            cards.append(f'<div class="card"><a href="/gallery/{key}"><img src="/gallery/{key}/thumb.png" '
-                         f'width="{THUMB_MIN}" alt="frame 0 of {html.escape(_label(spec))}"></a><br>'
-                         f'<a href="/gallery/{key}">{html.escape(_label(spec))}</a><br>'
-                         f'<code>{key[:16]}</code></div>')
-        body = (f"<h1>stbn masks</h1><p>{total} ready mask(s) in this cache. "
-                f'API: <a href="/docs">/docs</a>, '
-                f'<a href="/masks">/masks</a>.</p><div class="grid">{"".join(cards)}</div>')
-        return _page("stbn masks", body)
-
-    @r.get("/gallery/{key}")
-    async def mask_page(key: str):
-        row, record = ready(key)
-        spec, q = record["spec"], record.get("quality") or {}
-        figures = "".join(f"<tr><th>{n}</th><td>{_figure(q.get(n))}</td></tr>"
-                          for n in ("lf_xy", "lf_z", "fast_error_last", "histogram_deviation"))
-        params = "".join(f"<tr><th>{html.escape(str(k))}</th><td>{html.escape(json.dumps(v))}</td></tr>"
-                         for k, v in spec.items())
-        files = "".join(f'<li><a href="/masks/{key}/files/{html.escape(f["name"])}">'
-                        f'{html.escape(f["name"])}</a> ({f["bytes"]} B)</li>'
-                        for f in record["files"] + [{"name": "mask.json", "bytes": row["bytes"] - sum(
-                            f["bytes"] for f in record["files"])}])
-        body = (f'<p><a href="/">all masks</a></p><h1>{html.escape(_label(spec))}</h1><code>{key}</code>'
-                f'<div class="grid"><div class="card"><img src="/gallery/{key}/thumb.png" alt="frame 0"><br>frame 0</div>'
-                f'<div class="card"><img src="/gallery/{key}/spectrum.png" alt="XY spectrum"><br>'
-                f'DFT(XY), log power, DC removed</div>'
-                f'<div class="card">{_svg_curve(q.get("fast_error") or [])}<br>temporal error '
-                f'(gauss 1.3435 + EMA 0.1)</div></div>'
-                f"<h2>Figures</h2><table>{figures}</table><h2>Parameters</h2><table>{params}</table>"
-                f"<h2>Files</h2><ul>{files}</ul>")
-        return _page(_label(spec), body)
-
-    @r.get("/gallery/{key}/{image}.png")
-    async def mask_image(key: str, image: str):
-        row, _ = ready(key)
-        if image not in ("thumb", "spectrum"):
-            raise HTTPException(404, f"image: no image {image!r}")
-        try:
-            data = images(key, row["record_sha256"])[image]
-        except Corrupt as e:
-            raise HTTPException(404, f"key: {e}") from None
-        return Response(data, media_type="image/png", headers={"Cache-Control": "no-cache"})
-
-    return r
+router = APIRouter(include_in_schema=False)
+STATIC = pathlib.Path(__import__("fastapi_offline").__file__).parent / "static"
 
 
-def install(app, store, cache):
-    """Mount the gallery, serve /docs from local files and drop the CDN-based /redoc."""
-    app.router.routes[:] = [rt for rt in app.router.routes if getattr(rt, "path", None) not in DOCS_PATHS]
-    app.include_router(router(store, cache, app.openapi_url, app.title))
+def _ready(ctx, key):
+    row = ctx.store.get(key) if KEY_RE.fullmatch(key) else None
+    if row is None or row["status"] != "ready":
+        raise HTTPException(404, f"key: no ready mask {key} on this server")
+    try:
+        return row, ctx.cache.record(key, row["record_sha256"])
+    except Corrupt as e:
+        raise HTTPException(404, f"key: {e}") from None
+
+
+@functools.lru_cache(maxsize=128)
+def _images(cache, key, record_sha256):
+    from stbn.generate import decode_vector
+    from stbn.masks import load_mask
+    from stbn.spec import VECTOR_KINDS
+    record = cache.record(key, record_sha256)
+    for f in record["files"]:                 # only checked bytes are shown
+        cache.open_file(key, f["name"], f["sha256"]).close()
+    mask = load_mask(cache.entry(key))
+    if record["spec"].get("kind") in VECTOR_KINDS:
+        mask = decode_vector(record["spec"], mask)
+    return images_of(mask)
+
+
+@router.get("/static/docs/{name}")
+def asset(name: str):
+    if name not in ASSETS:
+        raise HTTPException(404, f"name: no asset {name!r}")
+    return FileResponse(STATIC / name, headers={"Cache-Control": "public, max-age=86400"})
+
+
+@router.get("/docs")
+def docs(request: Request):
+    app = request.app
+    return get_swagger_ui_html(openapi_url=app.openapi_url, title=f"{app.title} - docs",
+                               swagger_js_url="/static/docs/swagger-ui-bundle.js",
+                               swagger_css_url="/static/docs/swagger-ui.css",
+                               swagger_favicon_url="/static/docs/favicon.png")
+
+
+@router.get("/")
+def index(ctx: Context = Depends(context)):
+    total, rows = ctx.store.list(0, INDEX_LIMIT, "ready")
+    cards = []
+    for row in rows:
+        spec, key = json.loads(row["spec"]), row["key"]
+        cards.append(f'<div class="card"><a href="/gallery/{key}"><img src="/gallery/{key}/thumb.png" '
+                     f'width="{THUMB_MIN}" alt="frame 0 of {html.escape(_label(spec))}"></a><br>'
+                     f'<a href="/gallery/{key}">{html.escape(_label(spec))}</a><br>'
+                     f'<code>{key[:16]}</code></div>')
+    shown = f" (the newest {len(rows)} shown)" if total > len(rows) else ""
+    body = (f"<h1>stbn masks</h1><p>{total} ready mask(s) in this cache{shown}. "
+            f'API: <a href="/docs">/docs</a>, <a href="/masks">/masks</a>.</p>'
+            f'<div class="grid">{"".join(cards)}</div>')
+    return _page("stbn masks", body)
+
+
+@router.get("/gallery/{key}")
+def mask_page(key: str, ctx: Context = Depends(context)):
+    row, record = _ready(ctx, key)
+    spec, q = record["spec"], record.get("quality") or {}
+    figures = "".join(f"<tr><th>{n}</th><td>{_figure(q.get(n))}</td></tr>"
+                      for n in ("lf_xy", "lf_z", "fast_error_last", "histogram_deviation"))
+    params = "".join(f"<tr><th>{html.escape(str(k))}</th><td>{html.escape(json.dumps(v))}</td></tr>"
+                     for k, v in spec.items())
+    listed = record["files"] + [{"name": "mask.json", "bytes": row["bytes"] - sum(
+        f["bytes"] for f in record["files"])}]
+    files = "".join(f'<li><a href="/masks/{key}/files/{html.escape(f["name"])}">'
+                    f'{html.escape(f["name"])}</a> ({f["bytes"]} B)</li>' for f in listed)
+    body = (f'<p><a href="/">all masks</a></p><h1>{html.escape(_label(spec))}</h1><code>{key}</code>'
+            f'<div class="grid"><div class="card"><img src="/gallery/{key}/thumb.png" alt="frame 0"><br>frame 0</div>'
+            f'<div class="card"><img src="/gallery/{key}/spectrum.png" alt="XY spectrum"><br>'
+            f'DFT(XY), log power, DC removed</div>'
+            f'<div class="card">{_svg_curve(q.get("fast_error") or [])}<br>temporal error '
+            f'(gauss 1.3435 + EMA 0.1)</div></div>'
+            f"<h2>Figures</h2><table>{figures}</table><h2>Parameters</h2><table>{params}</table>"
+            f"<h2>Files</h2><ul>{files}</ul>")
+    return _page(_label(spec), body)
+
+
+@router.get("/gallery/{key}/{image}.png")
+def mask_image(key: str, image: str, ctx: Context = Depends(context)):
+    row, _ = _ready(ctx, key)
+    if image not in ("thumb", "spectrum"):
+        raise HTTPException(404, f"image: no image {image!r}")
+    try:
+        data = _images(ctx.cache, key, row["record_sha256"])[image]
+    except Corrupt as e:
+        raise HTTPException(404, f"key: {e}") from None
+    return Response(data, media_type="image/png", headers={"Cache-Control": "no-cache"})
