@@ -378,7 +378,7 @@ def _pack(slots, layout):
     for s in slots:
         groups.setdefault((tuple(s["size"]), s["depth"], s["storage"]), []).append(s)
     bins = []
-    for (size, depth, storage), group in groups.items():
+    for (_, _, storage), group in groups.items():
         if storage in ("half", "float"):
             bins += [[s] for s in group]
             continue
