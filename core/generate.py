@@ -27,17 +27,64 @@ def slice_ranks(volume_ranks):
     return ranks.reshape(d, h, w)
 
 
-def scalar_engine(spec, device=None, progress=None):
-    """Values (D, H, W, 1) in [0, 1), the npy array, and the engine's facts."""
+def scalar_engine(spec, device=None, progress=None, report=False):
+    """Values (D, H, W, 1) in [0, 1), the npy array, and the engine's facts. With
+    filters, the void-and-cluster ranks are the start of filter_swaps."""
     from stbn.kernels.void_and_cluster import void_and_cluster_ranks
+    t0 = time.perf_counter()
     ranks, facts = void_and_cluster_ranks(
         spec["size"], spec["sigma_xy"], spec["sigma_z"], spec["density"], spec["seed"],
         device=device, progress=progress)
+    count = ranks.shape[1] * ranks.shape[2] if spec["ranks"] == "slice" else ranks.size
     if spec["ranks"] == "slice":
-        values = slice_ranks(ranks) / float(ranks.shape[1] * ranks.shape[2])
-    else:
-        values = ranks / float(ranks.size)
+        ranks = slice_ranks(ranks)
+    if has_filters(spec):
+        t_start = time.perf_counter() - t0
+        ranks, facts = filter_swaps(spec, ranks.reshape(-1, 1), ranks.reshape(-1), count - 1,
+                                    t_start, device, progress,
+                                    lambda ids: ids.reshape(ranks.shape) / float(count), report)
+        ranks = ranks.reshape(spec["size"][::-1])
+    values = ranks / float(count)
     return {"channels": values[..., None], "values": values, "encoding": ENCODING, **facts}
+
+
+def has_filters(spec):
+    return spec["filter_xy"] != "none" or spec["filter_z"] != "none"
+
+
+def filter_swaps(spec, values, ids, top, t_start, device, progress, mask_of, report):
+    """Swap-optimise a start for the spec's filter loss (kernels/filter_loss.py).
+
+    values: (N, C) int32 (scalar ranks 0..top, or fixed-point vectors with top None);
+    ids: what each voxel carries along (returned permuted); mask_of(ids): the float
+    mask, for the figures at checkpoints when report is set. The time budget covers
+    the start (t_start seconds) as well as the swaps. Returns (ids, facts)."""
+    from stbn.kernels import filter_loss
+    from stbn.kernels.swap_optimizer import optimise
+    if top is None:
+        problem = filter_loss.vector_problem(spec, values.shape[1])
+    else:
+        problem = filter_loss.scalar_problem(spec, top)
+        values = values >> problem.shift
+
+    def figures(state_ids):
+        mask = mask_of(state_ids)
+        return {"fast_error_last": float(analysis.fast_temporal_error(mask)[-1]),
+                "error_last": float(analysis.temporal_error(
+                    mask, spec["filter_xy"], spec["filter_z"])[-1]),
+                "lf_xy": analysis.lf_xy(mask), "lf_z": analysis.lf_z(mask)}
+
+    budget = max(spec["time_budget"] - t_start, 1e-9) if spec["time_budget"] else 0.0
+    _, ids, facts = optimise(problem, np.ascontiguousarray(values, dtype=np.int32),
+                             np.ascontiguousarray(ids, dtype=np.int32), spec["seed"],
+                             spec["iterations"], budget, device, progress,
+                             figures if report else None)
+    facts["timings"]["start"] = t_start
+    facts["loss"] = {"filter_xy": spec["filter_xy"], "filter_z": spec["filter_z"],
+                     "combine": spec["combine"], "reach_xy": filter_loss.REACH_XY,
+                     "reach_z": filter_loss.REACH_Z, "check_taps": problem.check}
+    facts["identity"] = "spec (iterations, not time_budget, fixes the bytes)"
+    return ids, facts
 
 
 VECTOR_ENCODING = (
@@ -119,11 +166,15 @@ def vector_engine(spec, device=None, progress=None, report=False):
         return {"fast_error_last": float(analysis.fast_temporal_error(v)[-1]),
                 "lf_xy": analysis.lf_xy(v), "lf_z": analysis.lf_z(v)}
 
-    # The time budget covers the start as well as the swaps.
-    budget = max(spec["time_budget"] - t_start, 1e-9) if spec["time_budget"] else 0.0
-    _, ids, facts = optimise(problem, to_fixed(start.reshape(-1, c)), order.reshape(-1),
-                             spec["seed"], spec["iterations"], budget, device,
-                             progress, figures if report else None)
+    if has_filters(spec):
+        ids, facts = filter_swaps(spec, to_fixed(start.reshape(-1, c)), order.reshape(-1), None,
+                                  t_start, device, progress, samples, report)
+    else:
+        # The time budget covers the start as well as the swaps.
+        budget = max(spec["time_budget"] - t_start, 1e-9) if spec["time_budget"] else 0.0
+        _, ids, facts = optimise(problem, to_fixed(start.reshape(-1, c)), order.reshape(-1),
+                                 spec["seed"], spec["iterations"], budget, device,
+                                 progress, figures if report else None)
     values = samples(ids)
     pdf = np.take_along_axis(draw.pdf, ids.reshape(d, h * w).astype(np.int64), axis=1)
     facts["timings"]["draw"] = t_draw
@@ -152,12 +203,9 @@ def generate(raw_spec, out_dir, device=None, progress=None, report=False):
     their checkpoints (record["engine"]["checkpoints"]).
     """
     spec = normalize(raw_spec)
-    if spec["filter_xy"] != "none" or spec["filter_z"] != "none":   # until the engine lands
-        from stbn.spec import SpecError
-        raise SpecError("filter_xy", "filter-adapted generation is not available yet")
     progress = progress or (lambda phase, done, total: None)
     t0 = time.perf_counter()
-    options = {"report": True} if report and spec["kind"] != "scalar" else {}
+    options = {"report": True} if report and (spec["kind"] != "scalar" or has_filters(spec)) else {}
     result = ENGINES[spec["kind"]](spec, device=device, progress=progress, **options)
     timings = dict(result.pop("timings"))
     timings["engine_wall"] = time.perf_counter() - t0
@@ -165,6 +213,8 @@ def generate(raw_spec, out_dir, device=None, progress=None, report=False):
     progress("analysis", 0, 1)
     t1 = time.perf_counter()
     quality = analysis.quality(result["values"])
+    filtered = (analysis.filtered_error(result["values"], spec["filter_xy"], spec["filter_z"])
+                if has_filters(spec) else None)   # under the filters the mask was made for
     timings["analysis"] = time.perf_counter() - t1
     progress("analysis", 1, 1)
 
@@ -176,6 +226,8 @@ def generate(raw_spec, out_dir, device=None, progress=None, report=False):
                                   spec["layout"], npy_values=result.pop("values"))
         timings["writing"] = time.perf_counter() - t2
         record = _record(spec, result, timings, quality, staging, names)
+        if filtered:
+            record["filtered_error"] = filtered
         masks.write_json(staging / "mask.json", record)
         masks.publish(staging, out_dir)
     except BaseException:

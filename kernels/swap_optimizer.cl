@@ -11,10 +11,14 @@
 //            accepted swaps are pairwise independent, so they may run in any order.
 //
 // Compile-time: C (components), K (partners), R (partner radius), L1 (1: L1 distance),
-// SHIFT (of squared L2 distances).
+// SHIFT (of squared L2 distances), CHECK (accept checks the claims of the first CHECK
+// taps of each pixel; all taps when not defined).
 // `geom`: [0..2] W, H, D, [3] tap count, then dx[T], dy[T], dz[T], weight[T].
 
 #define NONE 0xFFFFFFFFU
+#ifndef CHECK
+#define CHECK G_TAPS
+#endif
 #define INDEX_BITS 25
 #define GOLDEN 0xD1B54A32D192ED03UL
 
@@ -182,7 +186,8 @@ __kernel void accept(geom_t geom, __global int *vals, __global int *ids,
     if (claim[p] < key || claim[q] < key) return;
     int xp = p % G_W, yp = (p / G_W) % G_H, zp = p / (G_W * G_H);
     int xq = q % G_W, yq = (q / G_W) % G_H;
-    for (int k = 0; k < G_TAPS; k++)
+    int checked = min(G_TAPS, CHECK);
+    for (int k = 0; k < checked; k++)
         if (claim[tap_from(geom, k, xp, yp, zp)] < key || claim[tap_from(geom, k, xq, yq, zp)] < key)
             return;
     for (int c = 0; c < C; c++) {

@@ -12,7 +12,7 @@ import pyopencl as cl
 
 from stbn.kernels.device import context_for, describe, find_device, kernels
 from stbn.kernels.swap_optimizer_reference import (
-    NONE, PARTNER_RADIUS, PARTNERS, exact_sum, step_key)
+    NONE, PARTNER_RADIUS, exact_sum, step_key)
 
 CHECK_EVERY = 32          # steps between reads of the swap counter
 STOP_SHARE = 1e-4         # stop when a window accepts at most this share of voxels
@@ -34,8 +34,10 @@ class SwapOptimizer:
         self.problem = problem
         self.dev = find_device(device)
         self.ctx, self.queue = context_for(self.dev)
-        defines = (("C", problem.components), ("K", PARTNERS), ("R", PARTNER_RADIUS),
+        defines = (("C", problem.components), ("K", problem.partners), ("R", PARTNER_RADIUS),
                    ("L1", int(problem.metric == "l1")), ("SHIFT", problem.shift))
+        if problem.check is not None:
+            defines += (("CHECK", problem.check),)
         k = kernels(self.ctx, "swap_optimizer", defines)
         self.k_energy, self.k_propose = k["local_energy"], k["propose"]
         self.k_claim, self.k_accept = k["claim"], k["accept"]
@@ -146,7 +148,7 @@ def optimise(problem, fixed, ids, seed, iterations, time_budget=0.0, device=None
         record()
     fixed, ids = opt.state()
     facts = {"device": describe(opt.dev), "steps": done, "swaps": swaps, "stopped": reason,
-             "proposers_per_step": problem.proposers, "partners": PARTNERS,
+             "proposers_per_step": problem.proposers, "partners": problem.partners,
              "taps": len(problem.weight), "energy": checkpoints[-1]["energy"],
              "checkpoints": checkpoints,
              "timings": {"setup": setup, "optimise": elapsed}}

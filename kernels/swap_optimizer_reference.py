@@ -15,7 +15,10 @@ frame (within PARTNER_RADIUS, toroidal) and keep the best. Improving candidates 
 key (size of the gain in half-octaves, then candidate index) and claim their two
 pixels with the smallest key. A candidate is applied when no pixel in its footprint
 ({p, q} plus all taps around them) is claimed by a smaller key: accepted swaps are
-then pairwise independent, so their gains add up exactly.
+then pairwise independent, so their gains add up exactly. A problem may check only
+its first `check` taps (filter_loss.py: wide losses, whose far taps are weak) and try
+`partners` partners instead of PARTNERS; the result is as deterministic, but accepted
+swaps may then interact through the unchecked taps.
 """
 import math
 
@@ -104,15 +107,18 @@ class Problem:
         self.table = value_table(components, self.exponent, sigma_s, metric)
         self.shift = table_layout(components, metric)[0]
         self.proposers = max(1, math.ceil(PROPOSER_SHARE * self.n))
+        self.check = None          # accept checks the claims at all taps
+        self.partners = PARTNERS
         assert self.proposers < (1 << INDEX_BITS)
 
-    def neighbours(self, p):
-        """(len(p), taps) voxels that the taps of voxels p reach."""
+    def neighbours(self, p, taps=None):
+        """(len(p), taps) voxels that the taps of voxels p reach (the first `taps`)."""
         w, h, d = self.size
         x, y, z = p % w, (p // w) % h, p // (w * h)
-        xx = (x[:, None] + self.dx) % w
-        yy = (y[:, None] + self.dy) % h
-        zz = (z[:, None] + self.dz) % d
+        t = slice(None, taps)
+        xx = (x[:, None] + self.dx[t]) % w
+        yy = (y[:, None] + self.dy[t]) % h
+        zz = (z[:, None] + self.dz[t]) % d
         return (zz * h + yy) * w + xx
 
     def local_energy(self, fixed):
@@ -134,8 +140,9 @@ class Problem:
     def candidates(self, seed, step):
         """Proposers p (M,) and partners q (M, K) of a step."""
         w, h, _ = self.size
-        words = random_bits(seed, STREAM_STEP + step, self.proposers * (PARTNERS + 1))
-        words = words.reshape(self.proposers, PARTNERS + 1)
+        k = self.partners
+        words = random_bits(seed, STREAM_STEP + step, self.proposers * (k + 1))
+        words = words.reshape(self.proposers, k + 1)
         p = ((words[:, 0] >> np.uint64(32)) * np.uint64(self.n)) >> np.uint64(32)
         p = p.astype(np.int64)
         span = np.uint64(2 * PARTNER_RADIUS + 1)
@@ -163,7 +170,8 @@ class Problem:
         candidate indices and the energy change."""
         p, q_all = self.candidates(seed, step)
         m = len(p)
-        d_all = self.deltas(fixed, np.repeat(p, PARTNERS), q_all.ravel()).reshape(m, PARTNERS)
+        k = self.partners
+        d_all = self.deltas(fixed, np.repeat(p, k), q_all.ravel()).reshape(m, k)
         best = np.argmin(d_all, axis=1)                 # first of equals
         q = q_all[np.arange(m), best]
         delta = d_all[np.arange(m), best]
@@ -175,7 +183,7 @@ class Problem:
         accepted = []
         for g in np.flatnonzero(live):
             pair = np.array([p[g], q[g]])
-            footprint = np.concatenate([pair, self.neighbours(pair).ravel()])
+            footprint = np.concatenate([pair, self.neighbours(pair, self.check).ravel()])
             if claim[footprint].min() >= keys[g]:
                 accepted.append(g)
         for g in accepted:

@@ -1,0 +1,136 @@
+"""The loss of filter-adapted masks, as integer taps and a value table for the swap
+optimiser (swap_optimizer.cl, whose NumPy reference is the specification).
+
+FAST's loss (Donnelly et al. 2024): every pair of voxels p != q adds W(p - q) K(v_p, v_q)
+with K = minus the value distance (|x - y| for scalars, the L2 or L1 distance for
+vectors) and W built from the filters' autocorrelations R (stbn.filters):
+    product     W(dx, dy, dz) = Rx(dx) Ry(dy) Rz(dz)
+    separate:w  W = w Rx(dx) Ry(dy) within a slice (dz = 0), (1 - w) Rz(dz) along a column.
+For scalars this is exact: the integral over thresholds t of (1[x<t] - 1[y<t])^2 is
+|x - y|, so minimising the loss minimises the mean, over thresholds, of the energy of
+the filtered thresholded frames, which is the temporal error's variance in the periodic
+steady state.
+
+The optimiser minimises sum W * table[distance], so the table is top - distance (an
+affine map of K: swaps within a frame keep every other term). Its integers make every
+swap's change exact and the bytes device-independent. W is tapered to a short
+footprint (loss_taps), and weights are quantised on the host from the Decimal autocorrelations: float64 products and
+divisions are correctly rounded in IEEE 754, so the taps are the same everywhere.
+"""
+import math
+
+import numpy as np
+
+from stbn import filters
+from stbn.kernels.swap_optimizer_reference import (
+    INDEX_BITS, PROPOSER_SHARE, Problem, table_layout)
+
+REACH_XY = 3             # taper half-widths of W (measured: bench/filters.py)
+REACH_Z = 8
+CHECK_TAPS = 64          # accepted swaps leave no claimed pixel on their largest taps
+WEIGHT_ONE = 1 << 20     # the largest tap
+TABLE_TOP = (1 << 16) - 1
+PARTNERS = 4             # partners tried per proposer
+
+
+def _axis(f, n, reach):
+    """float64 autocorrelation of filter f on a ring of n times the triangle
+    1 - d / (reach + 1) of the ring distance d, as (offsets, values), values > 0.
+    The reach is at most (n - 1) / 2 so that the triangle does not overlap itself on
+    the ring (then it is positive definite there too)."""
+    r = np.array([float(v) for v in f.autocorrelation(n)])
+    reach = min(reach, (n - 1) // 2)
+    d = np.arange(n)
+    r = r * np.maximum(0.0, 1 - np.minimum(d, n - d) / (reach + 1))
+    (off,) = np.nonzero(r > 0)
+    return off, r[off]
+
+
+def loss_taps(size, filter_xy, filter_z, combine):
+    """(dx, dy, dz, weight) int32 arrays of W without the voxel itself, largest first
+    (ties by dz, dy, dx). filter_xy, filter_z, combine: canonical spec texts.
+
+    Each axis's autocorrelation is tapered by a triangle (REACH_XY, REACH_Z): a
+    triangle is positive definite, so the tapered W stays positive semi-definite (a
+    plain cut at a weight level is not, and measured worse than the start)."""
+    w, h, d = size
+    fxy, fz = filters.parse_xy(filter_xy), filters.parse_z(filter_z)
+    mode, share = filters.parse_combine(combine)
+    (ox, rx), (oy, ry), (oz, rz) = (_axis(fxy, w, REACH_XY), _axis(fxy, h, REACH_XY),
+                                    _axis(fz, d, REACH_Z))
+    py, px = (a.ravel() for a in np.meshgrid(oy, ox, indexing="ij"))
+    pv = np.outer(ry, rx).ravel()
+    if mode == "product":
+        dz = np.repeat(oz, len(pv))
+        dy, dx = np.tile(py, len(oz)), np.tile(px, len(oz))
+        weight = np.outer(rz, pv).ravel()
+    else:
+        column = oz != 0
+        zero = np.zeros(int(column.sum()), dtype=np.int64)
+        dx, dy = np.concatenate([px, zero]), np.concatenate([py, zero])
+        dz = np.concatenate([np.zeros(len(px), dtype=np.int64), oz[column]])
+        weight = np.concatenate([share * pv, (1 - share) * rz[column]])
+    live = ((dx != 0) | (dy != 0) | (dz != 0)) & (weight > 0)
+    dx, dy, dz, weight = dx[live], dy[live], dz[live], weight[live]
+    if len(weight) == 0:
+        return tuple(np.zeros(0, dtype=np.int32) for _ in range(4))
+    q = np.rint(weight / weight.max() * WEIGHT_ONE).astype(np.int64)
+    order = np.lexsort((dx, dy, dz, -q))
+    order = order[q[order] > 0]
+    return tuple(a[order].astype(np.int32) for a in (dx, dy, dz, q))
+
+
+def scalar_table(top):
+    """(shift, table) for integer values 0..top: values are shifted right by `shift`
+    to index a uint16 table of top' - |difference|."""
+    shift = max(0, int(top).bit_length() - 16)
+    t = int(top) >> shift
+    return shift, (t - np.arange(t + 1)).astype(np.uint16)
+
+
+def vector_table(components, metric):
+    """(shift, table) for fixed-point vectors (swap_optimizer_reference): TABLE_TOP
+    (1 - distance / largest distance), indexed by the L1 distance, |difference| for
+    one component, or the squared L2 distance >> shift (square roots are correctly
+    rounded, so the table is the same everywhere)."""
+    shift, entries = table_layout(components, metric)
+    i = np.arange(entries, dtype=np.float64)
+    dist = i if components == 1 or metric == "l1" else np.sqrt(i * (1 << shift))
+    return shift, np.rint(TABLE_TOP * (1 - dist / dist[-1])).astype(np.uint16)
+
+
+class FilterProblem(Problem):
+    """A swap optimiser problem whose energy is the filter loss (same reference step)."""
+
+    def __init__(self, size, components, taps, table, shift=0, metric="l2", check=CHECK_TAPS):
+        self.size = tuple(size)
+        self.n = size[0] * size[1] * size[2]
+        self.components = components
+        self.metric = metric
+        self.exponent = None
+        self.dx, self.dy, self.dz, self.weight = taps
+        self.table, self.shift = table, shift
+        self.proposers = max(1, math.ceil(PROPOSER_SHARE * self.n))
+        self.check = min(check, len(self.weight))
+        self.partners = PARTNERS
+        assert self.proposers < (1 << INDEX_BITS)
+
+    def normalised(self, total):
+        """Mean over voxels of the weighted mean table value over its top: 1 - the
+        weighted mean distance over the largest distance (lower is better)."""
+        scale = self.n * float(self.table[0]) * float(self.weight.astype(np.int64).sum())
+        return 2.0 * total / scale if scale else 0.0
+
+
+def scalar_problem(spec, top):
+    """The problem of a scalar spec whose values are the integers 0..top."""
+    shift, table = scalar_table(top)
+    taps = loss_taps(spec["size"], spec["filter_xy"], spec["filter_z"], spec["combine"])
+    return FilterProblem(spec["size"], 1, taps, table, shift, "l1")
+
+
+def vector_problem(spec, components):
+    shift, table = vector_table(components, spec["distance"])
+    taps = loss_taps(spec["size"], spec["filter_xy"], spec["filter_z"], spec["combine"])
+    return FilterProblem(spec["size"], components, taps, table, shift, spec["distance"])
+

@@ -1,0 +1,183 @@
+"""Filter-adapted masks: the loss, its swap deltas, the device against the reference,
+determinism and the CLI."""
+import hashlib
+import json
+
+import numpy as np
+import pytest
+
+from stbn import filters
+from stbn.kernels.filter_loss import (
+    FilterProblem, loss_taps, scalar_table, vector_table)
+from stbn.kernels.swap_optimizer import SwapOptimizer
+from stbn.kernels.swap_optimizer_reference import to_fixed
+from stbn.rng import random_bits, uniform
+
+PRODUCT = ("gauss:1.3435", "ema:0.1", "product")
+
+
+def _scalar(size, loss=PRODUCT, seed=1):
+    """A problem and a start whose frames are permutations of 0..W*H-1."""
+    w, h, d = size
+    shift, table = scalar_table(w * h - 1)
+    problem = FilterProblem(size, 1, loss_taps(size, *loss), table, shift, "l1")
+    bits = random_bits(seed, 9, w * h * d).reshape(d, w * h)
+    ranks = np.argsort(np.argsort(bits, axis=1, kind="stable"), axis=1).astype(np.int32)
+    return problem, ranks.reshape(-1, 1), ranks.reshape(-1).copy()
+
+
+def _vector(size, c, loss=PRODUCT, metric="l2", seed=1):
+    shift, table = vector_table(c, metric)
+    problem = FilterProblem(size, c, loss_taps(size, *loss), table, shift, metric)
+    n = size[0] * size[1] * size[2]
+    v = uniform(seed, 2, n * c).reshape(n, c) * 2 - 1
+    return problem, to_fixed(v), np.arange(n, dtype=np.int32)
+
+
+def _dense_weights(problem):
+    """W as a dense (N, N) array from the taps (wrapping), for brute-force losses."""
+    w, h, d = problem.size
+    n = problem.n
+    dense = np.zeros((n, n))
+    p = np.arange(n)
+    r = problem.neighbours(p)
+    np.add.at(dense, (np.repeat(p, r.shape[1]), r.ravel()), np.tile(problem.weight, n))
+    return dense
+
+
+@pytest.mark.parametrize("loss", [PRODUCT, ("box:3", "none", "product"),
+                                  ("binomial:5", "box:3", "separate:0.25"),
+                                  ("none", "gauss:2", "product")])
+def test_loss_is_fast_loss_over_all_pairs(loss):
+    # energy = sum over unordered pairs of W (top - |x - y|): FAST's loss up to an
+    # affine map, with W symmetric (W(p, q) = W(q, p)) and no voxel paired with itself.
+    problem, fixed, _ = _scalar((7, 6, 5), loss)
+    dense = _dense_weights(problem)
+    assert np.array_equal(dense, dense.T) and not dense.diagonal().any()
+    v = fixed[:, 0].astype(np.int64)
+    top = int(problem.table[0])
+    brute = (dense * (top - np.abs(v[:, None] - v[None, :]))).sum() / 2
+    assert problem.energy(fixed) == int(brute)
+
+
+@pytest.mark.parametrize("make", [
+    lambda: _scalar((7, 5, 3)), lambda: _scalar((13, 11, 4), ("box:255", "ema:0.01", "product")),
+    lambda: _scalar((16, 16, 1), ("gauss:64", "none", "product")),
+    lambda: _vector((9, 7, 4), 3), lambda: _vector((8, 8, 3), 2, ("box:5", "box:3", "separate:0.5"), "l1"),
+])
+def test_swap_delta_equals_full_loss_difference(make):
+    problem, fixed, _ = make()
+    w, h, d = problem.size
+    bits = random_bits(3, 4, 200)
+    p = (bits % np.uint64(problem.n)).astype(np.int64)
+    q = (p // (w * h)) * (w * h) + ((bits >> np.uint64(32)) % np.uint64(w * h)).astype(np.int64)
+    deltas = problem.deltas(fixed, p, q)
+    before = problem.energy(fixed)
+    for a, b, delta in zip(p, q, deltas):
+        swapped = fixed.copy()
+        swapped[[a, b]] = swapped[[b, a]]
+        assert problem.energy(swapped) - before == delta
+
+
+@pytest.mark.parametrize("make", [
+    lambda: _scalar((1, 1, 1)), lambda: _scalar((7, 5, 3)), lambda: _scalar((16, 16, 1)),
+    lambda: _scalar((13, 11, 4)), lambda: _scalar((5, 1, 4), ("box:9", "ema:0.5", "product")),
+    lambda: _scalar((6, 7, 5), ("gauss:64", "box:255", "separate:0.7")),      # wider than the size
+    lambda: _vector((7, 5, 3), 3), lambda: _vector((1, 9, 2), 2), lambda: _vector((6, 5, 1), 4),
+    lambda: _vector((11, 9, 4), 1, ("binomial:3", "gauss:1", "product")),
+])
+def test_opencl_matches_reference(make):
+    problem, fixed, ids = make()
+    device = SwapOptimizer(problem, fixed, ids)
+    energy = problem.energy(fixed)
+    assert device.energy() == energy
+    swaps = 0
+    for step in range(5):
+        accepted, _ = problem.step(fixed, ids, 11, step)
+        device.step(11, step)
+        got_fixed, got_ids = device.state()
+        assert (got_ids == ids).all() and (got_fixed == fixed).all(), f"step {step}"
+        swaps += len(accepted)
+    assert device.swaps() == swaps and device.energy() == problem.energy(fixed)
+    if problem.size[0] * problem.size[1] > 4 and len(problem.weight):
+        assert swaps > 0
+
+
+def test_taps_are_symmetric_largest_first_and_fit_any_size():
+    for size, loss in (((128, 128, 64), PRODUCT), ((3, 2, 1), ("box:255", "none", "product")),
+                       ((1, 1, 9), ("gauss:64", "ema:0.001", "separate:1.0"))):
+        dx, dy, dz, weight = loss_taps(size, *loss)
+        assert (np.diff(weight) <= 0).all() and (weight > 0).all()
+        key = {(int(a), int(b), int(c)): int(v) for a, b, c, v in zip(dx, dy, dz, weight)}
+        w, h, d = size
+        for (a, b, c), v in key.items():
+            assert key[(-a) % w, (-b) % h, (-c) % d] == v and (a, b, c) != (0, 0, 0)
+    # separate:1 keeps only the slice, separate:0 only the column
+    assert not loss_taps((8, 8, 8), "gauss:1", "ema:0.1", "separate:1.0")[2].any()
+    dx, dy, _, _ = loss_taps((8, 8, 8), "gauss:1", "ema:0.1", "separate:0.0")
+    assert not dx.any() and not dy.any()
+
+
+def test_optimisation_keeps_every_frame_and_lowers_the_loss():
+    from stbn.kernels.swap_optimizer import optimise
+    problem, fixed, ids = _scalar((24, 20, 8))
+    before = problem.energy(fixed)
+    out, out_ids, facts = optimise(problem, fixed.copy(), ids.copy(), 5, 300)
+    assert problem.energy(out) < before and facts["swaps"] > 0
+    frames = lambda a: np.sort(a.reshape(8, -1), axis=1)  # noqa: E731
+    assert (frames(out_ids) == frames(ids)).all()
+
+
+def _digests(folder):
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.iterdir()) if p.name != "mask.json"}
+
+
+@pytest.mark.parametrize("flags", [
+    ("scalar", "--size", "24x20x6", "--filter-xy", "gauss:1.3435", "--filter-z", "ema:0.1",
+     "--iterations", "200", "--format", "npy"),
+    ("unitvec", "--dim", "3", "--size", "17x13x5", "--filter-xy", "box:3", "--filter-z",
+     "box:3", "--combine", "separate:0.5", "--iterations", "150", "--format", "png16"),
+])
+def test_same_bytes_for_one_and_two_threads(tmp_path, cli, flags):
+    runs = {}
+    for threads in ("1", "2"):
+        out = tmp_path / threads
+        r = cli("generate", *flags, "-q", "-o", out, env={"POCL_MAX_PTHREAD_COUNT": threads})
+        assert r.returncode == 0, r.stderr
+        runs[threads] = _digests(out)
+    assert runs["1"] == runs["2"] and runs["1"]
+    record = json.loads((tmp_path / "1" / "mask.json").read_text())
+    assert record["engine"]["swaps"] > 0 and record["filtered_error"]["error_last"] > 0
+    if flags[0] == "scalar":
+        mask = np.load(tmp_path / "1" / "mask.npy")
+        frames = np.sort((mask.reshape(6, -1) * 480).round().astype(int), axis=1)
+        assert (frames == np.arange(480)).all()          # flat: each frame a permutation
+
+
+def test_report_shows_error_against_time(tmp_path, cli):
+    r = cli("generate", "scalar", "--size", "16x16x4", "--filter-xy", "box:3", "--iterations",
+            "64", "--format", "npy", "-o", tmp_path / "m", "--report")
+    assert r.returncode == 0, r.stderr
+    assert "box:3 + none" in r.stdout and "steps" in r.stdout
+    points = json.loads((tmp_path / "m" / "mask.json").read_text())["engine"]["checkpoints"]
+    assert [c["steps"] for c in points] == [0, 32, 64] and all("error_last" in c for c in points)
+
+
+@pytest.mark.parametrize("flag,value,words", [
+    ("--filter-xy", "box:4", "filter_xy: box:N needs N odd"),
+    ("--filter-xy", "ema:0.1", "filter_xy: must be one of"),
+    ("--filter-z", "ema:2", "filter_z: ema:ALPHA needs ALPHA in (0, 1]"),
+    ("--filter-z", "gauss:-1", "filter_z: gauss:SIGMA needs SIGMA"),
+    ("--combine", "separate:1.5", "combine: must be product or separate:W"),
+])
+def test_bad_filter_flags_exit_2_with_one_line(tmp_path, cli, flag, value, words):
+    for kind in ("scalar", "cosine"):
+        r = cli("generate", kind, "--size", "8x8x2", flag, value, "-o", tmp_path / "m")
+        assert r.returncode == 2 and words in r.stderr, r.stderr
+        assert len(r.stderr.strip().splitlines()) == 1 and not (tmp_path / "m").exists()
+
+
+def test_filter_vocabulary_is_the_analysis_one():
+    # What generation adapts to is what `stbn analyze --filter-xy/--filter-z` scores.
+    assert str(filters.parse_xy("Gauss:1.34350")) == "gauss:1.3435"
