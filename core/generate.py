@@ -34,7 +34,7 @@ def scalar_engine(spec, device=None, progress=None, report=False):
     t0 = time.perf_counter()
     ranks, facts = void_and_cluster_ranks(
         spec["size"], spec["sigma_xy"], spec["sigma_z"], spec["density"], spec["seed"],
-        device=device, progress=progress)
+        device=device, progress=progress, taps=filter_energy(spec))
     count = ranks.shape[1] * ranks.shape[2] if spec["ranks"] == "slice" else ranks.size
     if spec["ranks"] == "slice":
         ranks = slice_ranks(ranks)
@@ -50,6 +50,14 @@ def scalar_engine(spec, device=None, progress=None, report=False):
 
 def has_filters(spec):
     return spec["filter_xy"] != "none" or spec["filter_z"] != "none"
+
+
+def filter_energy(spec):
+    """Void-and-cluster taps of the spec's filter loss, or None (the STBN Gaussians)."""
+    from stbn.kernels import filter_loss
+    if not has_filters(spec):
+        return None
+    return filter_loss.energy_taps(spec["size"], spec["filter_xy"], spec["filter_z"], spec["combine"])
 
 
 def filter_swaps(spec, values, ids, top, t_start, device, progress, mask_of, report):

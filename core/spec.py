@@ -121,14 +121,16 @@ def _image(value):
     return check_image(value)
 
 
-# The swap optimiser's schedule (vector kinds; scalar masks with filters).
-SCHEDULE = [
-    Field("iterations", 4000, lambda v: _integer("iterations", v, 0, 10**7),
-          "optimisation steps (part of the mask's identity)", "N"),
-    Field("time_budget", 0, lambda v: _number("time_budget", v, 0, 86400, lo_open=False),
-          "stop after this many seconds (0: no limit); the result then depends on speed",
-          "SECONDS"),
-]
+def schedule(iterations):
+    """The swap optimiser's schedule fields, with the kind's default step count (vector
+    kinds; scalar masks with filters, whose void-and-cluster start does most of it)."""
+    return [
+        Field("iterations", iterations, lambda v: _integer("iterations", v, 0, 10**7),
+              "optimisation steps (part of the mask's identity)", "N"),
+        Field("time_budget", 0, lambda v: _number("time_budget", v, 0, 86400, lo_open=False),
+              "stop after this many seconds (0: no limit); the result then depends on speed",
+              "SECONDS"),
+    ]
 
 # Vector kinds (swap optimiser): the energy and the optimisation schedule.
 SWAP = [
@@ -144,7 +146,7 @@ SWAP = [
     Field("start", "curve", lambda v: _choice("start", v, ("curve", "random")),
           "curve: a scalar STBN mask's ranks mapped along a curve through value space; "
           "random: a random arrangement", "{curve,random}"),
-]
+] + schedule(4000)
 VECTOR = [
     Field("dim", 2, lambda v: _integer("dim", v, 1, 4), "components", "{1,2,3,4}"),
     Field("range", "unit", lambda v: _choice("range", v, ("unit", "signed")),
@@ -211,9 +213,9 @@ def _envmap_check(spec):
 
 
 # kind -> its fields beyond COMMON; other engines add theirs here.
-KINDS = {"scalar": SCALAR + FILTER + SCHEDULE, "vector": VECTOR + SWAP + SCHEDULE + FILTER,
-         "unitvec": UNITVEC + SWAP + SCHEDULE + FILTER, "hemisphere": SWAP + SCHEDULE + FILTER,
-         "cosine": SWAP + SCHEDULE + FILTER, "envmap": ENVMAP + SWAP + SCHEDULE + FILTER}
+KINDS = {"scalar": SCALAR + FILTER + schedule(0), "vector": VECTOR + SWAP + FILTER,
+         "unitvec": UNITVEC + SWAP + FILTER, "hemisphere": SWAP + FILTER,
+         "cosine": SWAP + FILTER, "envmap": ENVMAP + SWAP + FILTER}
 VECTOR_KINDS = ("vector", "unitvec", "hemisphere", "cosine", "envmap")
 # kind -> a check of the whole spec, for limits that depend on several fields.
 CHECKS = {"scalar": _scalar_check, **{k: _swap_check for k in VECTOR_KINDS},

@@ -22,8 +22,9 @@ import math
 import numpy as np
 
 from stbn import filters
+from stbn.kernels.taps import ENERGY_BUDGET, Taps
 from stbn.kernels.swap_optimizer_reference import (
-    INDEX_BITS, PROPOSER_SHARE, Problem, table_layout)
+    INDEX_BITS, PROPOSER_SHARE, VALUE_SCALE, Problem, table_layout)
 
 REACH_XY = 3             # taper half-widths of W (measured: bench/filters.py)
 REACH_Z = 8
@@ -46,9 +47,8 @@ def _axis(f, n, reach):
     return off, r[off]
 
 
-def loss_taps(size, filter_xy, filter_z, combine):
-    """(dx, dy, dz, weight) int32 arrays of W without the voxel itself, largest first
-    (ties by dz, dy, dx). filter_xy, filter_z, combine: canonical spec texts.
+def _weights(size, filter_xy, filter_z, combine):
+    """float64 W as (dx, dy, dz, weight) with weight > 0, the voxel itself included.
 
     Each axis's autocorrelation is tapered by a triangle (REACH_XY, REACH_Z): a
     triangle is positive definite, so the tapered W stays positive semi-definite (a
@@ -64,20 +64,44 @@ def loss_taps(size, filter_xy, filter_z, combine):
         dz = np.repeat(oz, len(pv))
         dy, dx = np.tile(py, len(oz)), np.tile(px, len(oz))
         weight = np.outer(rz, pv).ravel()
-    else:
+    else:       # the voxel itself: both terms (it never changes a swap)
         column = oz != 0
         zero = np.zeros(int(column.sum()), dtype=np.int64)
         dx, dy = np.concatenate([px, zero]), np.concatenate([py, zero])
         dz = np.concatenate([np.zeros(len(px), dtype=np.int64), oz[column]])
         weight = np.concatenate([share * pv, (1 - share) * rz[column]])
-    live = ((dx != 0) | (dy != 0) | (dz != 0)) & (weight > 0)
-    dx, dy, dz, weight = dx[live], dy[live], dz[live], weight[live]
-    if len(weight) == 0:
-        return tuple(np.zeros(0, dtype=np.int32) for _ in range(4))
-    q = np.rint(weight / weight.max() * WEIGHT_ONE).astype(np.int64)
+    live = weight > 0
+    return dx[live], dy[live], dz[live], weight[live]
+
+
+def _quantised(dx, dy, dz, weight, scale):
+    """int32 (dx, dy, dz, weight) of rint(weight * scale) > 0, largest first (ties by
+    dz, dy, dx)."""
+    q = np.rint(weight * scale).astype(np.int64)
     order = np.lexsort((dx, dy, dz, -q))
     order = order[q[order] > 0]
     return tuple(a[order].astype(np.int32) for a in (dx, dy, dz, q))
+
+
+def loss_taps(size, filter_xy, filter_z, combine):
+    """(dx, dy, dz, weight) int32 arrays of W without the voxel itself (a swap never
+    changes its pairs with itself), largest first, the largest WEIGHT_ONE.
+    filter_xy, filter_z, combine: canonical spec texts."""
+    dx, dy, dz, weight = _weights(size, filter_xy, filter_z, combine)
+    own = (dx == 0) & (dy == 0) & (dz == 0)
+    dx, dy, dz, weight = dx[~own], dy[~own], dz[~own], weight[~own]
+    if len(weight) == 0:
+        return tuple(np.zeros(0, dtype=np.int32) for _ in range(4))
+    return _quantised(dx, dy, dz, weight, WEIGHT_ONE / weight.max())
+
+
+def energy_taps(size, filter_xy, filter_z, combine):
+    """W as void-and-cluster taps (taps.Taps, the voxel itself included, the total
+    within taps.ENERGY_BUDGET): the start of scalar masks, whose energy is then the
+    loss's binary energy at every threshold (void and cluster minimises it greedily)."""
+    dx, dy, dz, weight = _weights(size, filter_xy, filter_z, combine)
+    dx, dy, dz, q = _quantised(dx, dy, dz, weight, ENERGY_BUDGET / weight.sum())
+    return Taps(dx=dx, dy=dy, dz=dz, weight=q)
 
 
 def scalar_table(top):
@@ -88,14 +112,24 @@ def scalar_table(top):
     return shift, (t - np.arange(t + 1)).astype(np.uint16)
 
 
-def vector_table(components, metric):
+def vector_table(components, metric, angle=False):
     """(shift, table) for fixed-point vectors (swap_optimizer_reference): TABLE_TOP
     (1 - distance / largest distance), indexed by the L1 distance, |difference| for
-    one component, or the squared L2 distance >> shift (square roots are correctly
-    rounded, so the table is the same everywhere)."""
+    one component, or the squared L2 distance >> shift. angle: for unit vectors, the
+    distance is the angle 2 asin(L2 / 2): a random half-space through the origin
+    separates two directions with probability angle / pi, so as for scalars the loss
+    is the mean energy of the filtered binarized frames that the temporal error
+    measures. Square roots are correctly rounded; like the STBN table's exp(), asin
+    could differ in a last bit between platforms, which moves an entry only at an
+    exact rounding tie."""
     shift, entries = table_layout(components, metric)
     i = np.arange(entries, dtype=np.float64)
-    dist = i if components == 1 or metric == "l1" else np.sqrt(i * (1 << shift))
+    if components == 1 or metric == "l1":
+        dist = i
+    else:
+        dist = np.sqrt(i * (1 << shift))
+        if angle:
+            dist = 2 * np.arcsin(np.minimum(1.0, dist / (2 * VALUE_SCALE)))
     return shift, np.rint(TABLE_TOP * (1 - dist / dist[-1])).astype(np.uint16)
 
 
@@ -113,6 +147,10 @@ class FilterProblem(Problem):
         self.proposers = max(1, math.ceil(PROPOSER_SHARE * self.n))
         self.check = min(check, len(self.weight))
         self.partners = PARTNERS
+        top = int(table[0]) if len(table) else 0
+        linear = components == 1 and np.array_equal(table, top - np.arange(len(table)))
+        self.linear_top = top if linear else None
+        self.strata = True
         assert self.proposers < (1 << INDEX_BITS)
 
     def normalised(self, total):
@@ -130,7 +168,10 @@ def scalar_problem(spec, top):
 
 
 def vector_problem(spec, components):
-    shift, table = vector_table(components, spec["distance"])
+    """The problem of a vector spec (unit-vector kinds: the angle, see vector_table)."""
+    unit = spec["kind"] != "vector"
+    metric = "l2" if unit else spec["distance"]
+    shift, table = vector_table(components, metric, angle=unit and components > 1)
     taps = loss_taps(spec["size"], spec["filter_xy"], spec["filter_z"], spec["combine"])
-    return FilterProblem(spec["size"], components, taps, table, shift, spec["distance"])
+    return FilterProblem(spec["size"], components, taps, table, shift, metric)
 

@@ -11,7 +11,8 @@
 //            accepted swaps are pairwise independent, so they may run in any order.
 //
 // Compile-time: C (components), K (partners), R (partner radius), L1 (1: L1 distance),
-// SHIFT (of squared L2 distances), CHECK (accept checks the claims of the first CHECK
+// SHIFT (of squared L2 distances), STRATA (1: proposer g lies in voxels
+// [g n / m, (g + 1) n / m) instead of anywhere), LINEAR_TOP (optional, see TERM), CHECK (accept checks the claims of the first CHECK
 // taps of each pixel; all taps when not defined).
 // `geom`: [0..2] W, H, D, [3] tap count, then dx[T], dy[T], dz[T], weight[T].
 
@@ -74,6 +75,14 @@ inline uint distance_index(const int *a, __global const int *b)
 #endif
 }
 
+// The value term of a distance: the table's entry, or LINEAR_TOP - distance where the
+// table is that line (scalar filter losses): the same integers without the lookup.
+#ifdef LINEAR_TOP
+#define TERM(a, vr) (LINEAR_TOP - (int)distance_index(a, vr))
+#else
+#define TERM(a, vr) ((int)table[distance_index(a, vr)])
+#endif
+
 inline void load(int *v, __global const int *vals, int p)
 {
     for (int c = 0; c < C; c++) v[c] = vals[p * C + c];
@@ -92,7 +101,7 @@ long side_delta(geom_t geom, __global const int *vals, __global const ushort *ta
         int r = tap_from(geom, k, x, y, z);
         if (r == b) continue;
         __global const int *vr = vals + r * C;
-        sum += (long)G_WEIGHT[k] * ((int)table[distance_index(vb, vr)] - (int)table[distance_index(va, vr)]);
+        sum += (long)G_WEIGHT[k] * (TERM(vb, vr) - TERM(va, vr));
     }
     return sum;
 }
@@ -108,7 +117,7 @@ __kernel void local_energy(geom_t geom, __global const int *vals, __global const
     long sum = 0;
     COORDS(p);
     for (int k = 0; k < G_TAPS; k++)
-        sum += (long)G_WEIGHT[k] * table[distance_index(vp, vals + tap_from(geom, k, x, y, z) * C)];
+        sum += (long)G_WEIGHT[k] * TERM(vp, vals + tap_from(geom, k, x, y, z) * C);
     energy[p] = sum;
 }
 
@@ -133,7 +142,11 @@ __kernel void propose(geom_t geom, __global const int *vals, __global const usho
     int w = G_W, h = G_H, n = G_W * G_H * G_D;
     ulong counter = (ulong)g * (K + 1);
     ulong w0 = splitmix64(counter * GOLDEN + key);
+#if STRATA   // proposer g in its own stratum of voxels: neighbours share the cache
+    int p = (int)(((ulong)g * (ulong)n + (((w0 >> 32) * (ulong)n) >> 32)) / (ulong)m);
+#else
     int p = (int)(((w0 >> 32) * (ulong)n) >> 32);
+#endif
     int x = p % w, y = (p / w) % h, z = p / (w * h), zbase = z * w * h;
     int q[K], vq[K][C], vp[C];
     long delta[K];
@@ -150,9 +163,9 @@ __kernel void propose(geom_t geom, __global const int *vals, __global const usho
     for (int t = 0; t < G_TAPS; t++) {
         int r = tap_from(geom, t, x, y, z);
         __global const int *vr = vals + r * C;
-        int old = table[distance_index(vp, vr)];
+        int old = TERM(vp, vr);
         for (int k = 0; k < K; k++)
-            if (r != q[k]) delta[k] += (long)G_WEIGHT[t] * ((int)table[distance_index(vq[k], vr)] - old);
+            if (r != q[k]) delta[k] += (long)G_WEIGHT[t] * (TERM(vq[k], vr) - old);
     }
     long best = 0;
     int best_q = p;

@@ -35,9 +35,12 @@ class SwapOptimizer:
         self.dev = find_device(device)
         self.ctx, self.queue = context_for(self.dev)
         defines = (("C", problem.components), ("K", problem.partners), ("R", PARTNER_RADIUS),
-                   ("L1", int(problem.metric == "l1")), ("SHIFT", problem.shift))
+                   ("L1", int(problem.metric == "l1")), ("SHIFT", problem.shift),
+                   ("STRATA", int(problem.strata)))
         if problem.check is not None:
             defines += (("CHECK", problem.check),)
+        if problem.linear_top is not None:
+            defines += (("LINEAR_TOP", problem.linear_top),)
         k = kernels(self.ctx, "swap_optimizer", defines)
         self.k_energy, self.k_propose = k["local_energy"], k["propose"]
         self.k_claim, self.k_accept = k["claim"], k["accept"]

@@ -109,6 +109,8 @@ class Problem:
         self.proposers = max(1, math.ceil(PROPOSER_SHARE * self.n))
         self.check = None          # accept checks the claims at all taps
         self.partners = PARTNERS
+        self.linear_top = None     # table[i] = linear_top - i: the kernel skips lookups
+        self.strata = False        # True: proposer g in voxels [g n / M, (g + 1) n / M)
         assert self.proposers < (1 << INDEX_BITS)
 
     def neighbours(self, p, taps=None):
@@ -144,6 +146,9 @@ class Problem:
         words = random_bits(seed, STREAM_STEP + step, self.proposers * (k + 1))
         words = words.reshape(self.proposers, k + 1)
         p = ((words[:, 0] >> np.uint64(32)) * np.uint64(self.n)) >> np.uint64(32)
+        if self.strata:
+            g = np.arange(self.proposers, dtype=np.uint64)
+            p = (g * np.uint64(self.n) + p) // np.uint64(self.proposers)
         p = p.astype(np.int64)
         span = np.uint64(2 * PARTNER_RADIUS + 1)
         wk = words[:, 1:]

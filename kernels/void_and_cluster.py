@@ -65,10 +65,11 @@ def _group_size(dev):
 
 
 def void_and_cluster_ranks(size, sigma_xy=1.9, sigma_z=1.9, density=0.1, seed=0,
-                           device=None, progress=None, group_size=None):
+                           device=None, progress=None, group_size=None, taps=None):
     """Volume ranks 0..N-1 (int32, shape (D, H, W)) and a dict of run facts.
 
-    progress(phase, done, total) is called between kernel launches.
+    progress(phase, done, total) is called between kernel launches. taps: another
+    energy (a taps.Taps within ENERGY_BUDGET) instead of the STBN Gaussians.
     """
     t_start = time.perf_counter()
     dev = find_device(device)
@@ -82,7 +83,7 @@ def void_and_cluster_ranks(size, sigma_xy=1.9, sigma_z=1.9, density=0.1, seed=0,
 
     w, h, d = size
     n = w * h * d
-    taps = energy_taps(size, sigma_xy, sigma_z)
+    taps = energy_taps(size, sigma_xy, sigma_z) if taps is None else taps
     plan, levels, tree_nodes = make_plan(size, taps)
     ones = initial_pattern(n, density, seed)
     m = len(ones)

@@ -51,11 +51,12 @@ class _Field:
         return int(np.argmin(np.where(self.bits, np.iinfo(np.int64).max, self.energy)))
 
 
-def void_and_cluster_ranks(size, sigma_xy=1.9, sigma_z=1.9, density=0.1, seed=0):
-    """Volume ranks 0..N-1 as int32, shape (D, H, W)."""
+def void_and_cluster_ranks(size, sigma_xy=1.9, sigma_z=1.9, density=0.1, seed=0, taps=None):
+    """Volume ranks 0..N-1 as int32, shape (D, H, W). taps: another energy (a
+    taps.Taps, e.g. filter_loss.energy_taps) instead of the STBN Gaussians."""
     w, h, d = size
     n = w * h * d
-    taps = energy_taps(size, sigma_xy, sigma_z)
+    taps = energy_taps(size, sigma_xy, sigma_z) if taps is None else taps
     ones = initial_pattern(n, density, seed)
 
     # Phase 0: move tightest clusters into largest voids until they coincide.

@@ -8,7 +8,8 @@ import pytest
 
 from stbn import filters
 from stbn.kernels.filter_loss import (
-    FilterProblem, loss_taps, scalar_table, vector_table)
+    FilterProblem, energy_taps, loss_taps, scalar_table, vector_table)
+from stbn.kernels.taps import ENERGY_BUDGET, MAX_TAPS
 from stbn.kernels.swap_optimizer import SwapOptimizer
 from stbn.kernels.swap_optimizer_reference import to_fixed
 from stbn.rng import random_bits, uniform
@@ -116,6 +117,22 @@ def test_taps_are_symmetric_largest_first_and_fit_any_size():
     assert not loss_taps((8, 8, 8), "gauss:1", "ema:0.1", "separate:1.0")[2].any()
     dx, dy, _, _ = loss_taps((8, 8, 8), "gauss:1", "ema:0.1", "separate:0.0")
     assert not dx.any() and not dy.any()
+
+
+@pytest.mark.parametrize("size,loss", [
+    ((1, 1, 1), PRODUCT), ((7, 5, 3), PRODUCT), ((16, 16, 1), ("box:3", "none", "product")),
+    ((13, 11, 4), ("binomial:5", "ema:0.3", "separate:0.6")),
+    ((5, 6, 7), ("gauss:64", "box:255", "product")),                   # wider than the size
+])
+def test_void_and_cluster_start_matches_reference(size, loss):
+    # The scalar start: void and cluster whose energy is the loss's W (voxel included).
+    from stbn.kernels.void_and_cluster import void_and_cluster_ranks as device_ranks
+    from stbn.kernels.void_and_cluster_reference import void_and_cluster_ranks
+    taps = energy_taps(size, *loss)
+    assert int(taps.weight.astype(np.int64).sum()) <= ENERGY_BUDGET + MAX_TAPS
+    want = void_and_cluster_ranks(size, seed=3, taps=taps)
+    got, _ = device_ranks(size, seed=3, taps=taps)
+    np.testing.assert_array_equal(got, want)
 
 
 def test_optimisation_keeps_every_frame_and_lowers_the_loss():
