@@ -20,13 +20,16 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from results import table, write_section  # noqa: E402
+from results import peak_rss_mib, table, write_section  # noqa: E402
 
-from stbn import analysis  # noqa: E402
+from stbn import analysis, filters  # noqa: E402
 
 GAUSS, EMA = "gauss:1.3435", "ema:0.1"
-SCALAR_BUDGET = 44          # seconds of start + swaps: the whole command within 60 s
+SCALAR_BUDGET = 40          # seconds of start + swaps for the anytime rows (whole command < 60 s)
 VECTOR_BUDGET = 20
+HEADERS = ["case", "wall s (whole command)", "CPU s", "steps", "swaps",
+           f"error @last ({GAUSS} + {EMA})", "steady state", "lf_xy", "lf_z",
+           "hist. dev. (scalar) / static half-spaces (vectors)", "targets"]
 
 
 def run(kind, size, *flags):
@@ -47,102 +50,137 @@ def run(kind, size, *flags):
     return wall, usage.ru_utime + usage.ru_stime, record, values
 
 
-def filters_flags(fxy, fz):
-    return ["--filter-xy", fxy, "--filter-z", fz]
+def filters_flags(fxy, fz, combine="product"):
+    return ["--filter-xy", fxy, "--filter-z", fz, "--combine", combine]
 
 
 def error(values, fxy=GAUSS, fz=EMA):
     return float(analysis.temporal_error(values, fxy, fz)[-1])
 
 
-def headline(kind, size, extra, budget, target_ratio=None, target_error=None):
-    """Rows for white, today's mask and the adapted one; returns (rows, today's error)."""
-    rows = []
-    _, _, rec, today = run(kind, size, *extra)
+def steady(values, fxy=GAUSS, fz=EMA):
+    """The last frame's error with the mask played twice: the periodic steady state
+    (the first period's last frame can be better: every pixel has just seen each of
+    its values once)."""
+    return float(analysis.temporal_error(np.concatenate([values, values]), fxy, fz)[-1])
+
+
+def static(values, fxy=GAUSS, fz=EMA):
+    """Vectors: the last frame's error with the same 256 random half-spaces (through the
+    origin) in every frame, as a renderer with a static integrand sees; `stbn analyze`
+    draws them anew per frame, so pairs in different frames average out there."""
+    from stbn.kernels.temporal_error import temporal_error_curve
+    from stbn.rng import uniform
+    g = uniform(11, 3, 256 * values.shape[-1] * 2).reshape(256, values.shape[-1], 2)
+    n = np.sqrt(-2 * np.log(1 - g[..., 0])) * np.cos(2 * np.pi * g[..., 1])
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    curve = temporal_error_curve(values, lambda z: (n, np.zeros(256)),
+                                 filters.parse_xy(fxy), filters.parse_z(fz))
+    return float(curve[-1])
+
+
+def row(label, values, wall="", cpu="", rec=None, targets=""):
+    e = rec["engine"] if rec else {}
+    return [label, wall if wall == "" else f"{wall:.1f}", cpu if cpu == "" else f"{cpu:.1f}",
+            e.get("steps", ""), e.get("swaps", ""), f"{error(values):.3e}", f"{steady(values):.3e}",
+            f"{analysis.lf_xy(values):.4f}", f"{analysis.lf_z(values):.4f}",
+            f"{analysis.histogram_deviation(values):.3f}" if values.ndim == 3 else f"{static(values):.3e}",
+            targets]
+
+
+def scalar_rows(size):
     w, h, d = (int(v) for v in size.split("x"))
-    white = analysis.white_noise((w, h, d), seed=1) if kind == "scalar" else None
-    if white is not None:
-        rows.append([f"{kind} {size} white", "", "", "", "", f"{error(white):.3e}",
-                     f"{analysis.lf_xy(white):.4f}", f"{analysis.histogram_deviation(white):.3f}", ""])
-    base = error(today)
-    rows.append([f"{kind} {size} today (no filters)", f"{rec['timings']['engine_wall']:.1f}", "",
-                 "", "", f"{base:.3e}", f"{rec['quality']['lf_xy']:.4f}",
-                 _hist(rec), ""])
-    wall, cpu, rec, adapted = run(kind, size, *extra, *filters_flags(GAUSS, EMA),
-                                  "--time-budget", str(budget))
-    e = error(adapted)
-    met = []
-    if target_error is not None:
-        met.append(f"err <= {target_error:g}: {'yes' if e <= target_error else 'no'}")
-        met.append(f"lf_xy <= 0.0008: {'yes' if rec['quality']['lf_xy'] <= 0.0008 else 'no'}")
-        met.append(f"<= 60 s: {'yes' if wall <= 60 else 'no'}")
-        met.append(f"flat: {'yes' if rec['quality']['histogram_deviation'] == 0 else 'no'}")
-    if target_ratio is not None:
-        met.append(f"ratio {e / base:.3f} <= {target_ratio}: {'yes' if e <= target_ratio * base else 'no'}")
-    rows.append([f"{kind} {size} adapted {GAUSS} + {EMA}", f"{wall:.1f}", f"{cpu:.1f}",
-                 rec["engine"]["steps"], rec["engine"]["swaps"], f"{e:.3e}",
-                 f"{rec['quality']['lf_xy']:.4f}", _hist(rec), "; ".join(met)])
-    for r in rows:
-        print(" | ".join(str(c) for c in r), flush=True)
+    rows = [row(f"scalar {size} white", analysis.white_noise((w, h, d), seed=1))]
+    wall, cpu, rec, today = run("scalar", size)
+    rows.append(row(f"scalar {size} today (no filters)", today, wall, cpu, rec))
+    for label, extra in (("adapted", []),
+                         (f"adapted + swaps ({SCALAR_BUDGET} s budget)",
+                          ["--iterations", "100000", "--time-budget", str(SCALAR_BUDGET)])):
+        wall, cpu, rec, v = run("scalar", size, *filters_flags(GAUSS, EMA), *extra)
+        e = error(v)
+        met = (f"err <= 3.6e-3: {'yes' if e <= 3.6e-3 else 'no'}; "
+               f"lf_xy <= 0.0008: {'yes' if analysis.lf_xy(v) <= 0.0008 else 'no'}; "
+               f"<= 60 s: {'yes' if wall <= 60 else 'no'}; "
+               f"flat: {'yes' if analysis.histogram_deviation(v) == 0 else 'no'}")
+        rows.append(row(f"scalar {size} {label}", v, wall, cpu, rec, met))
     return rows
 
 
-def _hist(rec):
-    v = rec["quality"].get("histogram_deviation")
-    return "" if v is None else f"{v:.3f}"
+def vector_rows(kind, extra):
+    size = "64x64x32"
+    wall, cpu, rec, today = run(kind, size, *extra)
+    base = error(today)
+    rows = [row(f"{kind} {size} today (no filters)", today, wall, cpu, rec)]
+    for combine in ("product", "separate:1.0"):
+        wall, cpu, rec, v = run(kind, size, *extra, *filters_flags(GAUSS, EMA, combine),
+                                "--time-budget", str(VECTOR_BUDGET))
+        ratio = error(v) / base
+        rows.append(row(f"{kind} {size} adapted, {combine}", v, wall, cpu, rec,
+                        f"ratio {ratio:.3f} <= 0.85: {'yes' if ratio <= 0.85 else 'no'}"))
+    return rows
 
 
-def adaptation(size, fz, budget):
+def adaptation(size, fz):
     """Masks adapted to box:3 and to gauss, each scored under both filters."""
     scores = {}
-    for made in ("box:3", GAUSS):
-        _, _, _, v = run("scalar", size, *filters_flags(made, fz), "--time-budget", str(budget))
-        scores[made] = {scored: error(v, scored, fz) for scored in ("box:3", GAUSS)}
     _, _, _, today = run("scalar", size)
-    rows = []
-    for made, s in [("today (no filters)", {f: error(today, f, fz) for f in ("box:3", GAUSS)})] + list(scores.items()):
-        rows.append([f"scalar {size}, {fz}", made, f"{s['box:3']:.4e}", f"{s[GAUSS]:.4e}"])
+    scores["today (no filters)"] = {f: error(today, f, fz) for f in ("box:3", GAUSS)}
+    for made in ("box:3", GAUSS):
+        _, _, _, v = run("scalar", size, *filters_flags(made, fz))
+        scores[made] = {scored: error(v, scored, fz) for scored in ("box:3", GAUSS)}
+    rows = [[f"scalar {size}, z {fz}", made, f"{s['box:3']:.4e}", f"{s[GAUSS]:.4e}"]
+            for made, s in scores.items()]
     ok = (scores["box:3"]["box:3"] < scores[GAUSS]["box:3"]
           and scores[GAUSS][GAUSS] < scores["box:3"][GAUSS])
-    rows.append([f"scalar {size}, {fz}", "each wins under its own filter", "yes" if ok else "no", ""])
-    for r in rows:
-        print(" | ".join(str(c) for c in r), flush=True)
+    rows.append([f"scalar {size}, z {fz}", "each wins under its own filter", "yes" if ok else "no", ""])
     return rows
 
 
 def curve(kind, size, extra, budget):
     """Error against run time: the checkpoints of a --report run."""
-    _, _, rec, _ = run(kind, size, *extra, *filters_flags(GAUSS, EMA), "--time-budget",
-                       str(budget), "--report")
-    start = rec["timings"]["start"]
+    _, _, rec, _ = run(kind, size, *extra, *filters_flags(GAUSS, EMA), "--iterations", "100000",
+                       "--time-budget", str(budget), "--report")
+    start = rec["timings"].get("start", 0.0)
     return [[f"{kind} {size}", f"{start + c['seconds']:.1f}", c["steps"], c["swaps"],
              f"{c['error_last']:.3e}", f"{c['lf_xy']:.4f}"] for c in rec["engine"]["checkpoints"]]
+
+
+def show(rows):
+    for r in rows:
+        print(" | ".join(str(c) for c in r), flush=True)
+    return rows
 
 
 def main():
     quick = "--quick" in sys.argv
     big = "64x64x32" if quick else "128x128x64"
-    rows = headline("scalar", big, [], SCALAR_BUDGET, target_error=3.6e-3)
+    rows = show(scalar_rows(big))
     for kind, extra in (("unitvec", ["--dim", "3"]), ("cosine", [])):
-        rows += headline(kind, "64x64x32", extra, VECTOR_BUDGET, target_ratio=0.85)
-    adapt = adaptation("64x64x1", "none", 5) + adaptation("64x64x32", EMA, 15)
-    curves = curve("scalar", big, [], SCALAR_BUDGET)
+        rows += show(vector_rows(kind, extra))
+    adapt = show(adaptation("64x64x1", "none") + adaptation("64x64x32", EMA))
+    curves = show(curve("scalar", big, [], SCALAR_BUDGET))
     for kind, extra in (("unitvec", ["--dim", "3"]), ("cosine", [])):
-        curves += curve(kind, "64x64x32", extra, VECTOR_BUDGET)
+        curves += show(curve(kind, "64x64x32", extra, VECTOR_BUDGET))
     body = "\n\n".join([
-        table(["case", "wall s (whole command)", "CPU s", "steps", "swaps",
-               f"error @last ({GAUSS} + {EMA})", "lf_xy", "hist. dev.", "targets"], rows),
-        "Adaptation: error at the last frame of masks adapted to each spatial filter, "
-        "scored under each (lower is better):",
+        table(HEADERS, rows),
+        "Adaptation: error at the last frame of scalar masks adapted to each spatial filter "
+        "(default schedule), scored under each (lower is better):",
         table(["case", "adapted to", "scored under box:3", f"scored under {GAUSS}"], adapt),
-        "Error against run time (seconds from the start of the engine, start included; "
-        f"checkpoints of --report runs), {GAUSS} + {EMA}:",
+        "Error against run time (seconds since the engine started, the start included; "
+        f"checkpoints of --report runs with --time-budget), {GAUSS} + {EMA}:",
         table(["case", "s", "steps", "swaps", "error @last", "lf_xy"], curves),
-        f"Time budgets: scalar {SCALAR_BUDGET} s, vectors {VECTOR_BUDGET} s (start + swaps). "
-        "today = `stbn generate KIND` without filters (scalar: void and cluster; vectors: "
-        "4000 swap steps). FAST published 3.80e-3 for its product filter at 128x128x64 "
-        "(STBN 5.08e-3). Machine shared with other jobs: wall times are noisy, CPU times "
-        "are the sum over both cores."])
+        "today = `stbn generate KIND` without filters (scalar: void and cluster with the "
+        "STBN Gaussians; vectors: curve start + 4000 swap steps). adapted = the same "
+        "command with `--filter-xy gauss:1.3435 --filter-z ema:0.1` (scalar: void and "
+        "cluster with the loss's energy, no swaps by default; vectors: curve start, then "
+        f"the loss's swaps for {VECTOR_BUDGET} s). error @last: `stbn analyze` under that "
+        "filter pair (FAST's script; FAST published 3.80e-3 for its product filter at "
+        "128x128x64, STBN 5.08e-3). steady state: the last frame with the mask played "
+        "twice. Vector figures use random half-spaces drawn anew per frame, so only each "
+        "frame's spatial term counts there (the separate:1.0 rows); the static half-spaces "
+        "column scores vectors with the same half-spaces in every frame. Machine shared with "
+        "other jobs: wall times are noisy; CPU s is user + system over both cores. "
+        f"Bench peak RSS {peak_rss_mib():.0f} MiB."])
     write_section("filters", "Filter-adapted masks (`--filter-xy/--filter-z`)", body)
 
 

@@ -123,10 +123,11 @@ def print_report(record, out=sys.stdout):
         _print_curve("error", filtered["error"], out)
     points = (record.get("engine") or {}).get("checkpoints")
     if points:                                 # optimising engines: error against time
+        names = ("fast_error_last", "lf_xy", "lf_z") + (("error_last",) if "error_last" in points[0] else ())
         print(f"  {'seconds':>8} {'steps':>7} {'swaps':>8} {'energy':>9} {'fast_err':>9} "
-              f"{'lf_xy':>9} {'lf_z':>9}", file=out)
+              f"{'lf_xy':>9} {'lf_z':>9}" + (f" {'error':>9}" if len(names) > 3 else ""), file=out)
         for c in points:
-            figures = " ".join(_figure(c.get(k)) for k in ("fast_error_last", "lf_xy", "lf_z"))
+            figures = " ".join(_figure(c.get(k)) for k in names)
             print(f"  {c['seconds']:8.3f} {c['steps']:7d} {c['swaps']:8d} {c['energy']:9.6f} {figures}",
                   file=out)
 

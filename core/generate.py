@@ -75,12 +75,13 @@ def filter_swaps(spec, values, ids, top, t_start, device, progress, mask_of, rep
         problem = filter_loss.scalar_problem(spec, top)
         values = values >> problem.shift
 
+    fast = (spec["filter_xy"], spec["filter_z"]) == (analysis.FILTER_XY, analysis.FILTER_Z)
+
     def figures(state_ids):
         mask = mask_of(state_ids)
-        return {"fast_error_last": float(analysis.fast_temporal_error(mask)[-1]),
-                "error_last": float(analysis.temporal_error(
-                    mask, spec["filter_xy"], spec["filter_z"])[-1]),
-                "lf_xy": analysis.lf_xy(mask), "lf_z": analysis.lf_z(mask)}
+        own = float(analysis.temporal_error(mask, spec["filter_xy"], spec["filter_z"])[-1])
+        return {"fast_error_last": own if fast else float(analysis.fast_temporal_error(mask)[-1]),
+                "error_last": own, "lf_xy": analysis.lf_xy(mask), "lf_z": analysis.lf_z(mask)}
 
     budget = max(spec["time_budget"] - t_start, 1e-9) if spec["time_budget"] else 0.0
     _, ids, facts = optimise(problem, np.ascontiguousarray(values, dtype=np.int32),
@@ -221,8 +222,13 @@ def generate(raw_spec, out_dir, device=None, progress=None, report=False):
     progress("analysis", 0, 1)
     t1 = time.perf_counter()
     quality = analysis.quality(result["values"])
-    filtered = (analysis.filtered_error(result["values"], spec["filter_xy"], spec["filter_z"])
-                if has_filters(spec) else None)   # under the filters the mask was made for
+    filtered = None
+    if has_filters(spec):          # the error under the filters the mask was made for
+        if (spec["filter_xy"], spec["filter_z"]) == (analysis.FILTER_XY, analysis.FILTER_Z):
+            filtered = {"filter_xy": spec["filter_xy"], "filter_z": spec["filter_z"],
+                        "error_last": quality["fast_error_last"], "error": quality["fast_error"]}
+        else:
+            filtered = analysis.filtered_error(result["values"], spec["filter_xy"], spec["filter_z"])
     timings["analysis"] = time.perf_counter() - t1
     progress("analysis", 1, 1)
 

@@ -106,6 +106,11 @@ SCALAR = [
 
 def _scalar_check(spec):
     from stbn.kernels.taps import energy_taps   # cheap: NumPy only
+    if spec["filter_xy"] == spec["filter_z"] == "none":
+        for name in ("iterations", "time_budget"):     # void and cluster has no schedule
+            if spec[name]:
+                raise SpecError(name, "applies to scalar masks only with filter_xy or filter_z, "
+                                      f"got {spec[name]!r} with both none")
     try:
         energy_taps(spec["size"], spec["sigma_xy"], spec["sigma_z"])
     except ValueError as e:

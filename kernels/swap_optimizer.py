@@ -107,7 +107,8 @@ def optimise(problem, fixed, ids, seed, iterations, time_budget=0.0, device=None
     """Run up to `iterations` steps; returns (fixed, ids, facts).
 
     Stops early when a window of CHECK_EVERY steps accepts at most STOP_SHARE of the
-    voxels, or (time_budget > 0) once that many seconds of optimisation have passed:
+    voxels, or (time_budget > 0) once that many seconds of optimisation have passed or
+    the next batch (timed as the last one) would pass them:
     the only case where the result depends on the machine's speed. figures(ids),
     when given, adds quality figures to each checkpoint (its time is not counted).
     """
@@ -129,14 +130,19 @@ def optimise(problem, fixed, ids, seed, iterations, time_budget=0.0, device=None
         checkpoints.append(entry)
 
     record()
+    last = 0.0                       # seconds of the last batch
     while done < iterations:
+        if time_budget and done and elapsed + last > time_budget:
+            reason = "time_budget"   # the next batch would overrun the budget
+            break
         t0 = time.perf_counter()
         batch = min(CHECK_EVERY, iterations - done)
         for i in range(done, done + batch):
             opt.step(seed, i)
         done += batch
         swaps = opt.swaps()          # blocks until the batch is done
-        elapsed += time.perf_counter() - t0
+        last = time.perf_counter() - t0
+        elapsed += last
         progress("optimise", done, iterations)
         window, last_swaps = swaps - last_swaps, swaps
         if done in marks:

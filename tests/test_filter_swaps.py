@@ -195,6 +195,14 @@ def test_bad_filter_flags_exit_2_with_one_line(tmp_path, cli, flag, value, words
         assert len(r.stderr.strip().splitlines()) == 1 and not (tmp_path / "m").exists()
 
 
+def test_scalar_schedule_needs_filters():
+    from stbn.spec import SpecError, normalize
+    assert normalize({"filter_z": "ema:0.1", "iterations": 10})["iterations"] == 10
+    for field in ("iterations", "time_budget"):
+        with pytest.raises(SpecError, match=f"^{field}: applies to scalar masks only with"):
+            normalize({field: 5})
+
+
 def test_filter_vocabulary_is_the_analysis_one():
     # What generation adapts to is what `stbn analyze --filter-xy/--filter-z` scores.
     assert str(filters.parse_xy("Gauss:1.34350")) == "gauss:1.3435"
