@@ -38,12 +38,14 @@ def scalar_engine(spec, device=None, progress=None, report=False):
     count = ranks.shape[1] * ranks.shape[2] if spec["ranks"] == "slice" else ranks.size
     if spec["ranks"] == "slice":
         ranks = slice_ranks(ranks)
-    if has_filters(spec):
+    if loss_weighs_pairs(spec):
         t_start = time.perf_counter() - t0
+        start_facts = {k: v for k, v in facts.items() if k != "device"}
         ranks, facts = filter_swaps(spec, ranks.reshape(-1, 1), ranks.reshape(-1), count - 1,
                                     t_start, device, progress,
                                     lambda ids: ids.reshape(ranks.shape) / float(count), report)
         ranks = ranks.reshape(spec["size"][::-1])
+        facts["void_and_cluster"] = start_facts
     values = ranks / float(count)
     return {"channels": values[..., None], "values": values, "encoding": ENCODING, **facts}
 
@@ -52,10 +54,20 @@ def has_filters(spec):
     return spec["filter_xy"] != "none" or spec["filter_z"] != "none"
 
 
+def loss_weighs_pairs(spec):
+    """Whether the spec's filters weigh any pair of voxels. Identity filters (box:1,
+    none) or a zero share weigh none: every arrangement is then as good, and the
+    kind's own STBN engine runs (void and cluster would otherwise break all its ties
+    by index, a gradient)."""
+    from stbn.kernels import filter_loss
+    taps = filter_loss.loss_taps(spec["size"], spec["filter_xy"], spec["filter_z"], spec["combine"])
+    return has_filters(spec) and len(taps[3]) > 0
+
+
 def filter_energy(spec):
     """Void-and-cluster taps of the spec's filter loss, or None (the STBN Gaussians)."""
     from stbn.kernels import filter_loss
-    if not has_filters(spec):
+    if not loss_weighs_pairs(spec):
         return None
     return filter_loss.energy_taps(spec["size"], spec["filter_xy"], spec["filter_z"], spec["combine"])
 
@@ -84,10 +96,13 @@ def filter_swaps(spec, values, ids, top, t_start, device, progress, mask_of, rep
                 "error_last": own, "lf_xy": analysis.lf_xy(mask), "lf_z": analysis.lf_z(mask)}
 
     budget = max(spec["time_budget"] - t_start, 1e-9) if spec["time_budget"] else 0.0
+    spent = spec["time_budget"] and t_start >= spec["time_budget"]    # by the start alone
     _, ids, facts = optimise(problem, np.ascontiguousarray(values, dtype=np.int32),
                              np.ascontiguousarray(ids, dtype=np.int32), spec["seed"],
-                             spec["iterations"], budget, device, progress,
+                             0 if spent else spec["iterations"], budget, device, progress,
                              figures if report else None)
+    if spent:
+        facts["stopped"] = "time_budget"
     facts["timings"]["start"] = t_start
     facts["loss"] = {"filter_xy": spec["filter_xy"], "filter_z": spec["filter_z"],
                      "combine": spec["combine"], "reach_xy": filter_loss.REACH_XY,
@@ -175,7 +190,7 @@ def vector_engine(spec, device=None, progress=None, report=False):
         return {"fast_error_last": float(analysis.fast_temporal_error(v)[-1]),
                 "lf_xy": analysis.lf_xy(v), "lf_z": analysis.lf_z(v)}
 
-    if has_filters(spec):
+    if loss_weighs_pairs(spec):
         ids, facts = filter_swaps(spec, to_fixed(start.reshape(-1, c)), order.reshape(-1), None,
                                   t_start, device, progress, samples, report)
     else:

@@ -1,21 +1,23 @@
-"""The loss of filter-adapted masks, as integer taps and a value table for the swap
-optimiser (swap_optimizer.cl, whose NumPy reference is the specification).
+"""The loss of filter-adapted masks: integer taps and value tables for the swap
+optimiser (swap_optimizer.cl; its NumPy reference is the specification), and the same
+W as a void-and-cluster energy for the scalar start.
 
-FAST's loss (Donnelly et al. 2024): every pair of voxels p != q adds W(p - q) K(v_p, v_q)
-with K = minus the value distance (|x - y| for scalars, the L2 or L1 distance for
-vectors) and W built from the filters' autocorrelations R (stbn.filters):
+FAST's loss (Donnelly et al. 2024): every pair of voxels p != q adds W(p - q) K(v_p, v_q),
+K = minus the value distance (|x - y| for scalars; the angle for unit vectors; L2 or
+L1 for `vector`), W built from the filters' autocorrelations R (stbn.filters):
     product     W(dx, dy, dz) = Rx(dx) Ry(dy) Rz(dz)
     separate:w  W = w Rx(dx) Ry(dy) within a slice (dz = 0), (1 - w) Rz(dz) along a column.
 For scalars this is exact: the integral over thresholds t of (1[x<t] - 1[y<t])^2 is
-|x - y|, so minimising the loss minimises the mean, over thresholds, of the energy of
-the filtered thresholded frames, which is the temporal error's variance in the periodic
-steady state.
+|x - y|, so minimising the loss minimises the mean over thresholds of the energy of the
+filtered thresholded frames, the temporal error's variance in the periodic steady
+state. Void and cluster with W as its energy minimises those binary energies greedily,
+threshold by threshold: the start.
 
 The optimiser minimises sum W * table[distance], so the table is top - distance (an
-affine map of K: swaps within a frame keep every other term). Its integers make every
-swap's change exact and the bytes device-independent. W is tapered to a short
-footprint (loss_taps), and weights are quantised on the host from the Decimal autocorrelations: float64 products and
-divisions are correctly rounded in IEEE 754, so the taps are the same everywhere.
+affine map of K: swaps within a frame keep the sum of the weights). Its integers make
+every swap's change exact and the bytes device-independent. Weights are quantised on
+the host from the Decimal autocorrelations: float64 products and divisions are
+correctly rounded (IEEE 754), so the taps are the same everywhere.
 """
 import math
 
@@ -26,8 +28,8 @@ from stbn.kernels.taps import ENERGY_BUDGET, Taps
 from stbn.kernels.swap_optimizer_reference import (
     INDEX_BITS, PROPOSER_SHARE, VALUE_SCALE, Problem, table_layout)
 
-REACH_XY = 3             # taper half-widths of W (measured: bench/filters.py)
-REACH_Z = 8
+REACH_XY = 3             # taper half-widths of W: 7 x 7 x 17 = 833 taps at most; wider
+REACH_Z = 8              # (5, 16: 3993 taps) gained 3% error at 4x the start's time
 CHECK_TAPS = 64          # accepted swaps leave no claimed pixel on their largest taps
 WEIGHT_ONE = 1 << 20     # the largest tap
 TABLE_TOP = (1 << 16) - 1

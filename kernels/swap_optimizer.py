@@ -107,10 +107,12 @@ def optimise(problem, fixed, ids, seed, iterations, time_budget=0.0, device=None
     """Run up to `iterations` steps; returns (fixed, ids, facts).
 
     Stops early when a window of CHECK_EVERY steps accepts at most STOP_SHARE of the
-    voxels, or (time_budget > 0) once that many seconds of optimisation have passed or
-    the next batch (timed as the last one) would pass them:
-    the only case where the result depends on the machine's speed. figures(ids),
-    when given, adds quality figures to each checkpoint (its time is not counted).
+    voxels, or (time_budget > 0) before the steps would pass that many seconds of
+    optimisation (timed per step as the last batch; the first step runs alone to time
+    it): the only case where the result depends on the machine's speed.
+    Windows always end at multiples of CHECK_EVERY, so a budget that does not bind
+    gives the same result as none. figures(ids), when given, adds quality figures to
+    each checkpoint (its time is not counted).
     """
     progress = progress or (lambda phase, done, total: None)
     t_setup = time.perf_counter()
@@ -119,7 +121,7 @@ def optimise(problem, fixed, ids, seed, iterations, time_budget=0.0, device=None
     setup = time.perf_counter() - t_setup
     marks = _checkpoint_steps(iterations)
     stop_at = max(1, int(STOP_SHARE * problem.n))
-    checkpoints, elapsed, done, swaps, last_swaps = [], 0.0, 0, 0, 0
+    checkpoints, elapsed, done, swaps, window_start = [], 0.0, 0, 0, 0
     reason = "iterations"
 
     def record():
@@ -130,26 +132,30 @@ def optimise(problem, fixed, ids, seed, iterations, time_budget=0.0, device=None
         checkpoints.append(entry)
 
     record()
-    last = 0.0                       # seconds of the last batch
+    per_step = None                  # seconds, from the last batch
     while done < iterations:
-        if time_budget and done and elapsed + last > time_budget:
-            reason = "time_budget"   # the next batch would overrun the budget
-            break
+        batch = min(CHECK_EVERY - done % CHECK_EVERY, iterations - done)
+        if time_budget:
+            left = time_budget - elapsed
+            batch = min(batch, 1 if per_step is None else int(left / per_step))
+            if batch <= 0:
+                reason = "time_budget"
+                break
         t0 = time.perf_counter()
-        batch = min(CHECK_EVERY, iterations - done)
         for i in range(done, done + batch):
             opt.step(seed, i)
         done += batch
         swaps = opt.swaps()          # blocks until the batch is done
-        last = time.perf_counter() - t0
-        elapsed += last
+        per_step = (time.perf_counter() - t0) / batch
+        elapsed += per_step * batch
         progress("optimise", done, iterations)
-        window, last_swaps = swaps - last_swaps, swaps
         if done in marks:
             record()
-        if batch == CHECK_EVERY and window <= stop_at:
-            reason = "converged"
-            break
+        if done % CHECK_EVERY == 0:
+            window, window_start = swaps - window_start, swaps
+            if window <= stop_at:
+                reason = "converged"
+                break
         if time_budget and elapsed >= time_budget:
             reason = "time_budget"
             break

@@ -195,6 +195,24 @@ def test_bad_filter_flags_exit_2_with_one_line(tmp_path, cli, flag, value, words
         assert len(r.stderr.strip().splitlines()) == 1 and not (tmp_path / "m").exists()
 
 
+@pytest.mark.parametrize("kind,flags", [
+    ("scalar", ("--filter-xy", "box:1")), ("scalar", ("--filter-z", "box:1")),
+    ("unitvec", ("--filter-xy", "binomial:1", "--iterations", "50")),
+    ("cosine", ("--filter-xy", "gauss:1", "--filter-z", "ema:0.1", "--combine", "separate:0.0",
+                "--iterations", "50")),                  # a column term on D = 1: no pair
+])
+def test_filters_that_weigh_no_pair_give_todays_mask(tmp_path, cli, kind, flags):
+    # Every arrangement is then as good: the kind's own engine runs, not a tie-broken
+    # gradient.
+    base = ("generate", kind, "--size", "12x10x1", "--format", "npy", "-q")
+    extra = tuple(f for f in ("--iterations", "50") if kind != "scalar" and "--iterations" in flags)
+    r = cli(*base, *flags, "-o", tmp_path / "f")
+    assert r.returncode == 0, r.stderr
+    r = cli(*base, *extra, "-o", tmp_path / "t")
+    assert r.returncode == 0, r.stderr
+    assert _digests(tmp_path / "f") == _digests(tmp_path / "t")
+
+
 def test_scalar_schedule_needs_filters():
     from stbn.spec import SpecError, normalize
     assert normalize({"filter_z": "ema:0.1", "iterations": 10})["iterations"] == 10
@@ -206,3 +224,31 @@ def test_scalar_schedule_needs_filters():
 def test_filter_vocabulary_is_the_analysis_one():
     # What generation adapts to is what `stbn analyze --filter-xy/--filter-z` scores.
     assert str(filters.parse_xy("Gauss:1.34350")) == "gauss:1.3435"
+
+
+def test_generated_scalar_mask_equals_the_numpy_pipeline(tmp_path):
+    # generate(): void and cluster with the loss's energy, per-frame ranks, then the
+    # swaps, all on the device; here the same from the NumPy references.
+    from stbn.generate import generate, slice_ranks
+    from stbn.kernels.swap_optimizer import CHECK_EVERY, STOP_SHARE
+    from stbn.kernels.filter_loss import scalar_problem
+    from stbn.kernels.void_and_cluster_reference import void_and_cluster_ranks
+    from stbn.spec import normalize
+    spec = normalize({"size": [9, 7, 3], "filter_xy": "binomial:3", "filter_z": "ema:0.2",
+                      "iterations": 70, "seed": 4, "format": "npy"})
+    generate(spec, tmp_path / "m")
+    got = np.load(tmp_path / "m" / "mask.npy")
+    ranks = slice_ranks(void_and_cluster_ranks((9, 7, 3), seed=4, taps=energy_taps(
+        (9, 7, 3), "binomial:3", "ema:0.2", "product")))
+    problem = scalar_problem(spec, 62)
+    fixed, ids = ranks.reshape(-1, 1) >> problem.shift, ranks.reshape(-1).copy()
+    window = 0
+    for step in range(70):
+        window += len(problem.step(fixed, ids, 4, step)[0])
+        if (step + 1) % CHECK_EVERY == 0:
+            if window <= max(1, int(STOP_SHARE * problem.n)):
+                break
+            window = 0
+    want = (ids.reshape(3, 7, 9) / 63.0).astype(np.float32)
+    np.testing.assert_array_equal(got, want)
+    assert not np.array_equal(ids, ranks.reshape(-1))           # the swaps did something

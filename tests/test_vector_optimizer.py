@@ -81,7 +81,7 @@ def test_optimise_lowers_energy_and_stops():
     big = Problem((64, 64, 8), 3)
     fixed, ids = _start((64, 64, 8), 3)
     _, _, facts = optimise(big, fixed, ids, 0, 10**6, time_budget=0.01)
-    assert facts["stopped"] == "time_budget" and facts["steps"] == 32
+    assert facts["stopped"] == "time_budget" and 1 <= facts["steps"] < 32   # no overrun
 
 
 def _generate(tmp_path, name, threads, *flags):
