@@ -25,7 +25,7 @@ from results import peak_rss_mib, table, write_section  # noqa: E402
 from stbn import analysis, filters  # noqa: E402
 
 GAUSS, EMA = "gauss:1.3435", "ema:0.1"
-SCALAR_BUDGET = 40          # seconds of start + swaps for the anytime rows (whole command < 60 s)
+SCALAR_BUDGET = 30          # seconds of start + swaps for the anytime rows (whole command < 60 s)
 VECTOR_BUDGET = 20
 HEADERS = ["case", "wall s (whole command)", "CPU s", "steps", "swaps",
            f"error @last ({GAUSS} + {EMA})", "steady state", "lf_xy", "lf_z",
