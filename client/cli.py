@@ -7,6 +7,7 @@ import argparse
 import json
 import pathlib
 import sys
+import time
 
 from stbn import spec as specs
 from stbn.analysis import FILTER_XY, FILTER_Z
@@ -61,14 +62,26 @@ def spec_from_args(kind, args):
     return raw
 
 
+PROGRESS_SECONDS = 5.0      # between progress lines when stderr is not a terminal
+
+
 class ProgressBar:
-    """One tqdm bar on stderr per phase."""
+    """One tqdm bar on stderr per phase; where stderr is not a terminal (a log, a CI
+    job), a plain line every PROGRESS_SECONDS instead."""
 
     def __init__(self, enabled=True):
         self.enabled, self.bar, self.phase = enabled, None, None
+        self.last_line = time.monotonic()
 
     def __call__(self, phase, done, total):
         if not self.enabled:
+            return
+        if not sys.stderr.isatty():
+            now = time.monotonic()
+            if now - self.last_line >= PROGRESS_SECONDS:
+                self.last_line = now
+                share = f" ({100 * done / total:.0f}%)" if total else ""
+                print(f"stbn: {phase} {done}/{total}{share}", file=sys.stderr, flush=True)
             return
         from tqdm import tqdm
         if phase != self.phase:
@@ -120,6 +133,8 @@ def print_report(record, out=sys.stdout):
     if filtered:                               # the same under the user's filters
         print(f"  {'filters':<16} {filtered['filter_xy']} + {filtered['filter_z']}", file=out)
         print(f"  {'error_last':<16} {_figure(filtered['error_last'])}", file=out)
+        if filtered.get("no_figure"):
+            print(f"  {'':<16} no figure: {filtered['no_figure']}", file=out)
         _print_curve("error", filtered["error"], out)
     points = (record.get("engine") or {}).get("checkpoints")
     if points:                                 # optimising engines: error against time
@@ -149,8 +164,9 @@ def _cmd_generate(args):
         record = generate(spec, args.output, device=args.device, progress=bar, report=args.report)
     finally:
         bar.close()
+    t = record["timings"]
     print(f"wrote {len(record['files'])} file(s) to {args.output} "
-          f"in {record['timings']['engine_wall'] + record['timings']['writing']:.2f} s", file=sys.stderr)
+          f"in {t['engine_wall'] + t['analysis'] + t['writing']:.2f} s", file=sys.stderr)
     if args.report:
         print_report(record)
     return 0
@@ -181,9 +197,16 @@ def _cmd_analyze(args):
             mask = decode_vector(saved["spec"], mask)
         record.update(spec=saved.get("spec"), key=saved.get("key"), timings=saved.get("timings"))
     record.update(quality=analysis.quality(mask), shape=list(mask.shape))
-    if args.filter_xy is not None or args.filter_z is not None:   # the user's own filters
-        record["filtered_error"] = analysis.filtered_error(
-            mask, args.filter_xy or FILTER_XY, args.filter_z or FILTER_Z)
+    spec = record.get("spec") or {}
+    pair = (spec.get("filter_xy", "none"), spec.get("filter_z", "none"))   # adapted to these
+    asked = args.filter_xy is not None or args.filter_z is not None      # the user's filters
+    if asked:
+        pair = (args.filter_xy or FILTER_XY, args.filter_z or FILTER_Z)
+    if asked or pair != ("none", "none"):
+        try:
+            record["filtered_error"] = analysis.filtered_error(mask, *pair)
+        except filters.FilterError as e:       # only a hand-edited mask.json gets here
+            raise UsageError(f"{meta}: filter: {e}") from None
     if args.json:
         json.dump(record, sys.stdout, indent=2)
         print()
@@ -232,6 +255,8 @@ def build_parser():
 
     from stbn.client import remote      # serve, request, status, fetch, cancel
     remote.register(sub)
+    from stbn.client import scene_cli   # scene plan, build, request
+    scene_cli.register(sub)
     return parser
 
 

@@ -14,6 +14,35 @@ from stbn import ENGINE_VERSION, filters
 
 MAX_AXIS = 1 << 14
 MAX_VOXELS = 1 << 25
+# Energy sigmas outside this range give masks worse than white noise, so they are
+# refused (lf_xy of white noise about 0.048; lf_z at D = 64 about 0.22). Small sigmas
+# leave energies tied, and the lowest-index tie-break lays an ordered ramp: 64x64 lf_xy
+# 0.62 at sigma 0.05-0.25 (one tap), 0.080 at 0.3; at 0.5 (nine taps) 0.0074 with the
+# default density but 0.058 with density 1e-6; at 0.7 (21 taps) 0.0012 even then. Above
+# 6 the kernel is wider than the blue-noise band that lf_xy measures: 64x64 lf_xy 0.011
+# at 6, 0.098 at 8, 0.86-0.99 at 20-64 (9x9: 0.64 at 7). Along Z (16x16x64): lf_z 0.088
+# at 6, 0.21-0.23 at 0.05 and 64. At the limits, 64x64x16: sigma 0.7 lf_xy 0.0004 lf_z
+# 0.013, sigma 6 lf_xy 0.011 lf_z 0.0028 (white 0.049 / 0.130).
+SIGMA_RANGE = (0.7, 6.0)
+# The swap energy exp(-d^2 / sigma_i^2) is the Gaussian of sigma sigma_i / sqrt 2, and
+# the curve start runs the scalar engine with it: the same range, times sqrt 2. At
+# 32x32x16, 4000 steps, lf_xy / lf_z of unitvec 2, vector 2 signed, unitvec 3 (white
+# noise 0.044 / 0.131): curve start, 1.0: 0.0017 / 0.0095, 0.0032 / 0.026, 0.0031 /
+# 0.013; 8.4: 0.013 / 0.011, 0.014 / 0.047, 0.017 / 0.053; random start, 8.4: 0.024 /
+# 0.072, 0.025 / 0.071, 0.024 / 0.068; sigma_i 0.05 (curve): lf_xy 0.53-0.82.
+SIGMA_I_RANGE = (1.0, 8.4)
+# Float formats hold rank / count exactly only up to 2^24 levels (float32 mantissa);
+# larger frames (or volumes, ranks=volume) would not be permutations there.
+MAX_FLOAT_LEVELS = 1 << 24
+# Work bound: the estimated run time on the 2-core CI machine, from rates measured there
+# (bench/limits.py). Void and cluster costs about (taps + SCALAR_OVERHEAD) / SCALAR_RATE
+# seconds per voxel (the searches and cache misses of large volumes are the overhead:
+# 128x128x64 2.6 s, 512x512x128 173 s, 128x128x16 at sigma 6 2.1 s), so no scalar spec
+# within MAX_VOXELS and SIGMA_RANGE reaches the bound; vector specs can by far.
+MAX_SECONDS = 1200
+SCALAR_RATE = 2.5e8
+SCALAR_OVERHEAD = 1200
+SWAP_RATE = 2.8e8     # tap visits per second of the swap steps
 FORMATS = ("png8", "png16", "exr-half", "exr-float", "tiff16", "npy")
 STACK_FORMATS = ("exr-half", "exr-float", "tiff16")
 LAYOUTS = ("slices", "stack")
@@ -24,13 +53,16 @@ class SpecError(ValueError):
 
     def __init__(self, field, message):
         super().__init__(f"{field}: {message}")
-        self.field = field
+        self.field, self.message = field, message
 
 
 def _number(field, value, lo, hi, lo_open=True):
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise SpecError(field, f"must be a number, got {value!r}")
-    v = float(value)
+    try:
+        v = float(value) + 0.0        # + 0.0: -0.0 is 0.0, so one value has one key
+    except OverflowError:             # an integer beyond any float: out of range
+        v = math.inf
     ok = math.isfinite(v) and (v > lo if lo_open else v >= lo) and v <= hi
     if not ok:
         raise SpecError(field, f"must be in {'(' if lo_open else '['}{lo:g}, {hi:g}], got {value!r}")
@@ -96,25 +128,38 @@ COMMON = [
 ]
 
 SCALAR = [
-    Field("sigma_xy", 1.9, lambda v: _number("sigma_xy", v, 0, 64), "spatial energy sigma (px)", "S"),
-    Field("sigma_z", 1.9, lambda v: _number("sigma_z", v, 0, 64), "temporal energy sigma (frames)",
-          "S"),
+    Field("sigma_xy", 1.9, lambda v: _number("sigma_xy", v, *SIGMA_RANGE, lo_open=False),
+          "spatial energy sigma (px)", "S"),
+    Field("sigma_z", 1.9, lambda v: _number("sigma_z", v, *SIGMA_RANGE, lo_open=False),
+          "temporal energy sigma (frames)", "S"),
     Field("density", 0.1, lambda v: _number("density", v, 0, 0.5), "initial pattern density", "D"),
     Field("ranks", "slice", lambda v: _choice("ranks", v, ("slice", "volume")),
           "slice: every frame an exact permutation; volume: global ranks", "{slice,volume}"),
 ]
 
-def _scalar_check(spec):
+def _scalar_seconds(size, sigma, field):
+    """Estimated seconds of one void-and-cluster run (every voxel splats its taps)."""
     from stbn.kernels.taps import energy_taps   # cheap: NumPy only
+    try:
+        taps = energy_taps(size, *sigma)
+    except ValueError as e:
+        raise SpecError(field, f"too large for this size: {e}") from None
+    return size[0] * size[1] * size[2] * (taps.count + SCALAR_OVERHEAD) / SCALAR_RATE
+
+
+def _scalar_check(spec):
     if spec["filter_xy"] == spec["filter_z"] == "none":
         for name in ("iterations", "time_budget"):     # void and cluster has no schedule
             if spec[name]:
                 raise SpecError(name, "applies to scalar masks only with filter_xy or filter_z, "
                                       f"got {spec[name]!r} with both none")
-    try:
-        energy_taps(spec["size"], spec["sigma_xy"], spec["sigma_z"])
-    except ValueError as e:
-        raise SpecError("sigma_xy", f"too large for this size: {e}") from None
+    elif spec["iterations"]:
+        _swap_check(spec)                              # the filter loss's swaps
+    w, h, d = spec["size"]
+    levels = w * h * (d if spec["ranks"] == "volume" else 1)
+    if spec["format"] in ("npy", "exr-float") and levels > MAX_FLOAT_LEVELS:
+        raise SpecError("size", f"{levels} ranks do not fit float32 exactly in {spec['format']} "
+                                f"(at most {MAX_FLOAT_LEVELS}); use png16 or tiff16, or fewer pixels")
 
 
 def _exponent(value):
@@ -139,7 +184,7 @@ def schedule(iterations):
 
 # Vector kinds (swap optimiser): the energy and the optimisation schedule.
 SWAP = [
-    Field("sigma_i", 1.9, lambda v: _number("sigma_i", v, 0, 64),
+    Field("sigma_i", 1.9, lambda v: _number("sigma_i", v, *SIGMA_I_RANGE, lo_open=False),
           "position sigma of the energy (px)", "S"),
     Field("sigma_s", 1.0, lambda v: _number("sigma_s", v, 0, 64), "value sigma of the energy", "S"),
     Field("exponent", "auto", _exponent, "value distance exponent, auto = components / 3",
@@ -199,12 +244,51 @@ def _check_filters(spec):
                                    f"got {spec['combine']!r} with both none")
 
 
-def _swap_check(spec):
-    from stbn.kernels.swap_optimizer_reference import position_taps   # NumPy only
+def _loss_taps(spec):
+    """Taps of the spec's filter loss (kernels/filter_loss.py), or 0 where its filters
+    weigh no pair (then the kind's own engine runs)."""
+    if spec["filter_xy"] == spec["filter_z"] == "none":
+        return 0
+    from stbn.kernels.filter_loss import loss_taps   # NumPy only
+    return len(loss_taps(spec["size"], spec["filter_xy"], spec["filter_z"], spec["combine"])[3])
+
+
+def estimated_seconds(spec):
+    """Run time of a spec on the 2-core CI machine (bench/limits.py checks the rates).
+    Vector kinds: the curve start's scalar masks, then the swap steps (with a time
+    budget, at most the budget plus one window of steps before the host checks it).
+    With filters, void and cluster and the swaps use the filter loss's taps."""
+    from stbn.kernels.swap_optimizer_reference import CHECK_EVERY, position_taps, step_visits
+    loss = _loss_taps(spec)
+
+    def swap_seconds(taps):
+        step = step_visits(spec["size"], taps) / SWAP_RATE
+        swaps = step * spec["iterations"]
+        return min(swaps, spec["time_budget"] + step * CHECK_EVERY) if spec["time_budget"] else swaps
+
+    if spec["kind"] == "scalar":
+        if not loss:
+            return _scalar_seconds(spec["size"], (spec["sigma_xy"], spec["sigma_z"]), "sigma_xy")
+        w, h, d = spec["size"]
+        return w * h * d * (loss + 1 + SCALAR_OVERHEAD) / SCALAR_RATE + swap_seconds(loss)
+    from stbn.curves import parameters
     try:
-        position_taps(spec["size"], spec["sigma_i"])
+        taps = loss or len(position_taps(spec["size"], spec["sigma_i"])[3])
     except ValueError as e:
         raise SpecError("sigma_i", f"too large for this size: {e}") from None
+    seconds = 0.0
+    if spec["start"] == "curve":
+        sigma = spec["sigma_i"] / 2 ** 0.5
+        seconds = parameters(spec) * _scalar_seconds(spec["size"], (sigma, sigma), "sigma_i")
+    return seconds + swap_seconds(taps)
+
+
+def _swap_check(spec):
+    seconds = estimated_seconds(spec)
+    if seconds > MAX_SECONDS:
+        raise SpecError("iterations", f"this spec would take about {seconds / 60:.0f} min on a "
+                        f"2-core CPU (at most {MAX_SECONDS // 60} min): lower iterations, "
+                        "sigma_i or the size, or set time_budget")
 
 
 def _envmap_check(spec):
@@ -243,26 +327,29 @@ def normalize(raw):
         raise SpecError("kind", f"must be one of {', '.join(KINDS)}, got {kind!r}")
     fields = fields_of(kind)
     names = {f.name for f in fields}
+    typed = {}               # field -> the alias the user wrote for it
     for alias, targets in ALIASES.items():
         if alias in raw and all(t in names for t in targets):
             value = raw.pop(alias)
-            try:
-                next(f for f in fields if f.name == targets[0]).check(value)
-            except SpecError as e:   # report it under the name the user wrote
-                raise SpecError(alias, str(e).split(": ", 1)[1]) from None
             for t in targets:
-                raw.setdefault(t, value)
+                if t not in raw:
+                    raw[t], typed[t] = value, alias
     unknown = sorted(set(raw) - names)
     if unknown:
         raise SpecError(unknown[0], f"unknown field for kind {kind} (allowed: {', '.join(sorted(names))})")
     spec = {"kind": kind}
-    for f in fields:
-        spec[f.name] = f.check(raw[f.name] if f.name in raw and raw[f.name] is not None else f.default)
-    if spec["layout"] == "stack" and spec["format"] not in STACK_FORMATS:
-        raise SpecError("layout", f"stack needs format {', '.join(STACK_FORMATS)}, got {spec['format']}")
-    _check_filters(spec)
-    if kind in CHECKS:
-        CHECKS[kind](spec)
+    try:
+        for f in fields:
+            spec[f.name] = f.check(raw[f.name] if f.name in raw and raw[f.name] is not None else f.default)
+        if spec["layout"] == "stack" and spec["format"] not in STACK_FORMATS:
+            raise SpecError("layout", f"stack needs format {', '.join(STACK_FORMATS)}, got {spec['format']}")
+        _check_filters(spec)
+        if kind in CHECKS:
+            CHECKS[kind](spec)
+    except SpecError as e:   # report it under the name the user wrote
+        if e.field in typed:
+            raise SpecError(typed[e.field], e.message) from None
+        raise
     return dict(sorted(spec.items()))
 
 

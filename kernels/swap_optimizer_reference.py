@@ -25,16 +25,16 @@ import math
 import numpy as np
 
 from stbn.kernels.taps import energy_taps
-from stbn.rng import random_bits, splitmix64
+from stbn.rng import STREAMS, random_bits, stream_key
 
 VALUE_SCALE = 1 << 12        # fixed point of the components (values in [-1, 1])
 VALUE_ONE = 1 << 15          # the value term's table at distance 0
 PARTNERS = 4                 # K: partners tried per proposer
 PARTNER_RADIUS = 3           # partners lie within +-R pixels in x and y
 PROPOSER_SHARE = 1.0 / 64    # M = ceil(share * voxels) proposers per step
-STREAM_STEP = 3 << 40        # rng stream of step i: STREAM_STEP + i
 NONE = 0xFFFFFFFF            # "no claim" / "not improving"
 INDEX_BITS = 25              # candidate index bits of a key (M <= 2^25)
+CHECK_EVERY = 32             # steps between the host's reads of the swap counter
 
 
 def position_taps(size, sigma_i, temporal_weight=1.0):
@@ -51,6 +51,13 @@ def position_taps(size, sigma_i, temporal_weight=1.0):
         w = w * ((2**31 - 1) / top) if top > 2**31 - 1 else w
         weight = np.rint(w).astype(np.int64)
     return t.dx[keep], t.dy[keep], t.dz[keep], weight.astype(t.weight.dtype)
+
+
+def step_visits(size, taps):
+    """Tap visits of one step: each of the M proposers walks the taps around itself and
+    its K partners twice (old and new value), and accepting walks both footprints."""
+    n = size[0] * size[1] * size[2]
+    return (2 * PARTNERS + 2) * max(1, math.ceil(PROPOSER_SHARE * n)) * taps
 
 
 TABLE_BITS = 16             # L2 table: squared distance >> shift, below 2^16 entries
@@ -143,7 +150,7 @@ class Problem:
         """Proposers p (M,) and partners q (M, K) of a step."""
         w, h, _ = self.size
         k = self.partners
-        words = random_bits(seed, STREAM_STEP + step, self.proposers * (k + 1))
+        words = random_bits(seed, STREAMS["swap_step"] + step, self.proposers * (k + 1))
         words = words.reshape(self.proposers, k + 1)
         p = ((words[:, 0] >> np.uint64(32)) * np.uint64(self.n)) >> np.uint64(32)
         if self.strata:
@@ -214,6 +221,5 @@ def improvement_key(gain, index):
 
 
 def step_key(seed, step):
-    """The SplitMix64 key of random_bits(seed, STREAM_STEP + step, .) (for the device)."""
-    x = (int(seed) * 0x100000001B3 + STREAM_STEP + int(step)) & 0xFFFFFFFFFFFFFFFF
-    return int(splitmix64(np.uint64(x)))
+    """The key of random_bits(seed, swap step stream + step, .), for the device."""
+    return stream_key(seed, STREAMS["swap_step"] + int(step))

@@ -19,26 +19,30 @@
 // next to values of ~0.5.
 #pragma OPENCL EXTENSION cl_khr_fp64 : enable
 
-// out[s][x] <- temporal filter of (dot(value[x], normal[s]) < offset[s]) at frame z.
-// values (D, n, channels), normals (D, T, channels), offsets (D, T): every frame.
-__kernel void binarize_filter(__global const float *values, int n, int channels,
-                              __global const float *normals, __global const float *offsets,
-                              int z, __global const float *time_w, int time_taps,
+// Vector path, on a band image of `n` pixels: rows y_first, y_first + 1, ... (wrapped)
+// of w-pixel frame rows, h of them in a frame. out[s][i] <- temporal filter of
+// (dot(value, normal[s]) < offset[s]) at frame z for band pixel i.
+// values (D, h * w, channels), normals (D, T, channels), offsets (D, T): every frame.
+__kernel void binarize_filter(__global const float *values, int n, int w, int h, int y_first,
+                              int channels, __global const float *normals,
+                              __global const float *offsets, int z,
+                              __global const float *time_w, int time_taps,
                               __global float *out, float alpha, int mode)
 {
-    int x = get_global_id(0), s = get_global_id(1);
-    if (x >= n) return;
+    int i = get_global_id(0), s = get_global_id(1);
+    if (i >= n) return;
+    size_t x = (size_t)((y_first + i / w) % h) * w + i % w;    // pixel of the frame
     float acc = 0.0f;
     for (int k = 0; k < time_taps; k++) {
         size_t f = (size_t)(z - k);
-        __global const float *v = values + (f * n + x) * channels;
+        __global const float *v = values + (f * h * w + x) * channels;
         __global const float *m = normals + (f * THRESHOLDS + s) * channels;
         float p = 0.0f;
         for (int c = 0; c < channels; c++) p += v[c] * m[c];
         acc += time_w[k] * (p < offsets[f * THRESHOLDS + s] ? 1.0f : 0.0f);
     }
-    size_t i = (size_t)s * n + x;
-    out[i] = mode == 2 ? out[i] + alpha * (acc - out[i]) : acc;
+    size_t o = (size_t)s * n + i;
+    out[o] = mode == 2 ? out[o] + alpha * (acc - out[o]) : acc;
 }
 
 // Scalar path, one item per image row y of the band y0 .. y0 + rows - 1: for each
@@ -91,46 +95,47 @@ __kernel void scalar_filter(__global const int *first_on, int slots, int z, int 
     }
 }
 
-// Blur along one axis: taps are folded onto the axis (offsets in [0, len)), so it
-// wraps. Rows: stride 1, len w. Columns: stride w, len h. One item per pixel.
-__kernel void blur_axis(__global const float *src, __global float *dst, int w, int h,
-                        int columns, __global const int *offset,
-                        __global const float *weight, int taps)
+// Row blur: taps folded onto the row (offsets in [0, w)), so it wraps. One item per
+// pixel of images of w-pixel rows (`row` runs over all thresholds' images).
+__kernel void blur_rows(__global const float *src, __global float *dst, int w,
+                        __global const int *offset, __global const float *weight, int taps)
 {
     int x = get_global_id(0), row = get_global_id(1);
     if (x >= w) return;
     size_t base = (size_t)row * w;
     float acc = 0.0f;
-    if (columns) {
-        int y = row % h;
-        base -= (size_t)y * w;                 // start of this threshold's image
-        for (int k = 0; k < taps; k++) {
-            int yy = y + offset[k];
-            acc += weight[k] * src[base + (size_t)(yy >= h ? yy - h : yy) * w + x];
-        }
-        dst[base + (size_t)y * w + x] = acc;
-    } else {
-        for (int k = 0; k < taps; k++) {
-            int xx = x + offset[k];
-            acc += weight[k] * src[base + (xx >= w ? xx - w : xx)];
-        }
-        dst[base + x] = acc;
+    for (int k = 0; k < taps; k++) {
+        int xx = x + offset[k];
+        acc += weight[k] * src[base + (xx >= w ? xx - w : xx)];
     }
+    dst[base + x] = acc;
 }
 
-// sum(f) and sum(f^2) over image row y for threshold s of threshold-major images
-// (src[s * w * h + q]), into moments[(s * h + y) * 2 + {0, 1}].
-__kernel void row_moments(__global const float *src, int w, int h, __global double *moments)
+// Column blur and moments of band row y for threshold s: sum(f) and sum(f^2) over the
+// row into moments[(s * rows + y) * 2 + {0, 1}]. src holds src_rows rows per threshold
+// image, starting `shift` rows above the band's first row; a frame has h rows, and
+// band row y reads src rows (y + shift + offset) mod h (a band and its halo, or the
+// whole frame with shift 0). Taps are folded onto the column, so they wrap.
+__kernel void column_moments(__global const float *src, int w, int h, int src_rows, int rows,
+                             int shift, __global const int *offset,
+                             __global const float *weight, int taps,
+                             __global double *moments)
 {
     int s = get_global_id(0), y = get_global_id(1);
-    if (s >= THRESHOLDS || y >= h) return;
-    __global const float *row = src + (size_t)s * w * h + (size_t)y * w;
+    if (s >= THRESHOLDS || y >= rows) return;
+    __global const float *image = src + (size_t)s * src_rows * w;
     double m1 = 0.0, m2 = 0.0;
     for (int x = 0; x < w; x++) {
-        double f = row[x];
+        float acc = 0.0f;
+        for (int k = 0; k < taps; k++) {
+            int yy = y + shift + offset[k];          // < 2h: y + shift < src_rows <= h
+            yy -= yy >= h ? h : 0;
+            acc += weight[k] * image[(size_t)yy * w + x];
+        }
+        double f = acc;
         m1 += f;
         m2 += f * f;
     }
-    moments[((size_t)s * h + y) * 2] = m1;
-    moments[((size_t)s * h + y) * 2 + 1] = m2;
+    moments[((size_t)s * rows + y) * 2] = m1;
+    moments[((size_t)s * rows + y) * 2 + 1] = m2;
 }

@@ -4,9 +4,16 @@ import os
 import pathlib
 from dataclasses import dataclass, field
 
+from stbn.spec import SpecError
 
-class ConfigError(ValueError):
-    """A setting that prevents starting; str() is one line naming it."""
+
+class ConfigError(SpecError):
+    """A setting that prevents starting; str() is one line naming it. A SpecError
+    (bad input, one line), so the `stbn` command exits 2 with it."""
+
+    def __init__(self, line):
+        ValueError.__init__(self, line)
+        self.field = line.partition(":")[0]
 
 
 @dataclass(frozen=True)
@@ -25,6 +32,7 @@ class Config:
     max_queue: int = 256              # queued + running jobs
     max_body: int = 16 * 1024
     image_dir: pathlib.Path | None = None   # envmap images are read from here only
+    client_timeout: float = 10.0      # a request must arrive whole within this (408)
 
     def check(self):
         if self.workers < 0:
@@ -33,8 +41,18 @@ class Config:
             raise ConfigError(f"--port: must be in [0, 65535], got {self.port}")
         if self.max_bytes is not None and self.max_bytes < 0:
             raise ConfigError(f"--cache-max-bytes: must be >= 0, got {self.max_bytes}")
-        if self.lease_s <= 0:
-            raise ConfigError(f"--lease-seconds: must be > 0, got {self.lease_s}")
+        # Written so that nan fails each test. A lease must outlast a few heartbeats
+        # (every lease/5 s, at least 0.2 s) and SQLite's pauses, or healthy jobs are lost.
+        if not 1 <= self.lease_s <= 86400:
+            raise ConfigError(f"--lease-seconds: must be in [1, 86400], got {self.lease_s:g}")
+        if not 0 < self.max_sigma <= 1e6:
+            raise ConfigError(f"--max-sigma: must be a number > 0, got {self.max_sigma:g}")
+        for flag, value, lo in (("--max-queue", self.max_queue, 1), ("--max-voxels", self.max_voxels, 1),
+                                ("--max-iterations", self.max_iterations, 0)):
+            if value < lo:
+                raise ConfigError(f"{flag}: must be >= {lo}, got {value}")
+        if not 0.1 <= self.client_timeout <= 3600:      # also false for nan
+            raise ConfigError(f"--client-timeout: must be in [0.1, 3600] seconds, got {self.client_timeout:g}")
         if self.image_dir is not None and not self.image_dir.is_dir():
             raise ConfigError(f"--image-dir: {self.image_dir} is not a folder")
         if not self.tokens and not self.insecure and not is_loopback(self.host):
@@ -42,19 +60,28 @@ class Config:
                               "(STBN_TOKENS or --token-file) or pass --insecure")
 
 
-def server_image(path, image_dir):
-    """The absolute path of a client's `image` field: a file inside image_dir, or a
-    SpecError (the server reads no other files on a client's behalf)."""
+def server_image(name, image_dir):
+    """A client's `image` field as a clean name relative to image_dir (symbolic links
+    resolved), or a SpecError if it is not one or leads outside. The server runs in
+    image_dir (server.run), so this name is what its specs hold: it reads no other
+    files on a client's behalf, and neither its specs nor its errors name a path."""
     from stbn.spec import SpecError
     if image_dir is None:
         raise SpecError("image", "this server reads no images (start it with --image-dir DIR)")
-    if not isinstance(path, str) or not path:
+    if not isinstance(name, str) or not name:
         raise SpecError("image", "required: a file name inside the server's image folder")
+    try:
+        name.encode("utf-8")                     # lone surrogates cannot name a file
+        ok = "\0" not in name and not os.path.isabs(name)
+    except UnicodeEncodeError:
+        ok = False
+    if not ok:
+        raise SpecError("image", "must be a file name relative to the server's image folder")
     root = os.path.realpath(image_dir)
-    full = os.path.realpath(os.path.join(root, path))
+    full = os.path.realpath(os.path.join(root, name))
     if os.path.commonpath([root, full]) != root:
         raise SpecError("image", "must name a file inside the server's image folder")
-    return full
+    return os.path.relpath(full, root)
 
 
 def is_loopback(host):
@@ -75,7 +102,10 @@ def load_tokens(token_file=None):
             lines = pathlib.Path(token_file).read_text().splitlines()
         except OSError as e:
             raise ConfigError(f"--token-file: {e.strerror}: {token_file}") from None
-        tokens.update(t.strip() for t in lines if t.strip() and not t.strip().startswith("#"))
+        listed = {t.strip() for t in lines if t.strip() and not t.strip().startswith("#")}
+        if not listed:      # running open because a file lost its tokens is never meant
+            raise ConfigError(f"--token-file: {token_file} holds no tokens (only comments or blank lines)")
+        tokens.update(listed)
     return frozenset(tokens)
 
 

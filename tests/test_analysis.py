@@ -1,5 +1,8 @@
-"""Quality figures against their definitions and known values."""
+"""Quality figures against their definitions (the STBN and FAST papers) and known values."""
 import math
+import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -109,14 +112,21 @@ def test_no_low_frequency_bins_means_no_figure():
     assert not np.isnan(analysis.lf_z(analysis.white_noise((8, 8, 9))))
 
 
-def test_scalar_bands_give_the_same_curve_and_huge_vector_frames_no_figure(monkeypatch):
+def test_bands_give_the_same_curve_and_too_wide_frames_no_figure(monkeypatch):
     from stbn.kernels import temporal_error
-    mask = analysis.white_noise((20, 13, 5), seed=2)
-    whole = analysis.fast_temporal_error(mask)
-    monkeypatch.setattr(temporal_error, "STATE_BUDGET", 4 * 256 * 20 * 3)   # 3 rows a band
-    np.testing.assert_allclose(analysis.fast_temporal_error(mask), whole, rtol=1e-6)
-    vectors = np.random.default_rng(0).uniform(-1, 1, size=(3, 13, 20, 2))
-    q = analysis.quality(vectors)
+    mask = analysis.white_noise((20, 29, 5), seed=2)
+    vectors = np.random.default_rng(0).uniform(-1, 1, size=(3, 29, 20, 2))
+    # column reach 5, 1, 8 and 0 rows
+    pairs = [("gauss:1.3435", "ema:0.1"), ("box:3", "box:3"), ("gauss:2", "none"), ("none", "ema:0.5")]
+    whole = [analysis.temporal_error(m, *pair) for m in (mask, vectors) for pair in pairs]
+    row = 4 * 256 * 20                        # one row of every threshold's image
+    for budget in (row * 40, row * 36, row * 34):   # vector bands of 1 to 20 rows + halo
+        monkeypatch.setattr(temporal_error, "STATE_BUDGET", budget)
+        got = [analysis.temporal_error(m, *pair) for m in (mask, vectors) for pair in pairs]
+        for a, b in zip(got, whole):
+            np.testing.assert_allclose(a, b, rtol=1e-12)
+    monkeypatch.setattr(temporal_error, "STATE_BUDGET", row * 2)
+    q = analysis.quality(vectors)             # not even one row with its halo fits
     assert q["fast_error_last"] is None and q["fast_error"] == [] and q["lf_xy"] is not None
 
 
@@ -127,7 +137,9 @@ BEFORE = {(24, 20, 6): [0.08336560957753915, 0.07506447839238779, 0.069213233815
           (7, 5, 3): [0.05015231716083192, 0.04503990741456923, 0.04142486130580682],
           (13, 1, 4): [0.10922673607112449, 0.10061840763733655, 0.08999353816475975,
                        0.084249510784266]}
-BEFORE_VECTORS = [0.07081999863813401, 0.0641054568588639, 0.057933928631770895]
+# Vector half-space directions moved to their own rng stream (stbn.rng.STREAMS) after
+# 1e334a7, so the vector curve is pinned from that change on.
+BEFORE_VECTORS = [0.07158126184830928, 0.06467665486043878, 0.058525285546471933]
 
 
 def test_defaults_give_the_numbers_of_before():
@@ -244,3 +256,28 @@ def test_tall_narrow_frames(size):
     assert np.all(np.isfinite(curve)) and len(curve) == size[2]
     vectors = np.random.default_rng(0).uniform(-1, 1, size=(size[2], size[1], size[0], 2))
     assert np.all(np.isfinite(analysis.temporal_error(vectors, "box:3", "none")))
+
+
+def test_curves_do_not_depend_on_the_thread_count():
+    code = ("import json, numpy as np; from stbn import analysis; "
+            "m = analysis.white_noise((21, 17, 6), seed=9); "
+            "v = np.random.default_rng(2).uniform(-1, 1, size=(3, 11, 9, 2)); "
+            "print(json.dumps([list(analysis.temporal_error(m, 'box:3', 'gauss:1')), "
+            "list(analysis.temporal_error(m)), list(analysis.temporal_error(v, 'binomial:3', 'ema:0.2'))]))")
+    runs = [subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                           env={**os.environ, "POCL_MAX_PTHREAD_COUNT": n}).stdout
+            for n in ("1", "2")]
+    assert runs[0] == runs[1] and len(runs[0]) > 100
+
+
+def test_work_beyond_the_limit_gives_no_figure(monkeypatch):
+    from stbn.kernels import temporal_error
+    mask = analysis.white_noise((16, 16, 8), seed=1)
+    fine = analysis.temporal_error(mask, "box:15", "box:7")
+    # 256 px * (15 * 15 * (1+2+..+7, then 7 each) taps + 8 * 256) = 2,540,288 for this pair
+    monkeypatch.setattr(temporal_error, "WORK_LIMIT", 2_540_288)
+    np.testing.assert_array_equal(analysis.temporal_error(mask, "box:15", "box:7"), fine)
+    monkeypatch.setattr(temporal_error, "WORK_LIMIT", 2_540_287)
+    record = analysis.filtered_error(mask, "box:15", "box:7")
+    assert record["error"] == [] and record["error_last"] is None and "operations" in record["no_figure"]
+    assert "no_figure" not in analysis.filtered_error(mask, "box:3", "box:7")
