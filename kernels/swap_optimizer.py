@@ -12,7 +12,7 @@ import pyopencl as cl
 
 from stbn.kernels.device import context_for, describe, find_device, kernels
 from stbn.kernels.swap_optimizer_reference import (
-    CHECK_EVERY, INDEX_BITS, NONE, PARTNER_RADIUS, PARTNERS, exact_sum, step_key)
+    CHECK_EVERY, INDEX_BITS, NONE, PARTNER_RADIUS, exact_sum, step_key)
 from stbn.rng import COUNTER_STEP
 
 STOP_SHARE = 1e-4         # stop when a window accepts at most this share of voxels
@@ -34,10 +34,14 @@ class SwapOptimizer:
         self.problem = problem
         self.dev = find_device(device)
         self.ctx, self.queue = context_for(self.dev)
-        defines = (("C", problem.components), ("K", PARTNERS), ("R", PARTNER_RADIUS),
+        defines = (("C", problem.components), ("K", problem.partners), ("R", PARTNER_RADIUS),
                    ("L1", int(problem.metric == "l1")), ("SHIFT", problem.shift),
                    ("NONE", f"{NONE:#x}U"), ("INDEX_BITS", INDEX_BITS),
-                   ("GOLDEN", f"{COUNTER_STEP:#x}UL"))
+                   ("GOLDEN", f"{COUNTER_STEP:#x}UL"), ("STRATA", int(problem.strata)))
+        if problem.check is not None:
+            defines += (("CHECK", problem.check),)
+        if problem.linear_top is not None:
+            defines += (("LINEAR_TOP", problem.linear_top),)
         k = kernels(self.ctx, "swap_optimizer", defines)
         self.k_energy, self.k_propose = k["local_energy"], k["propose"]
         self.k_claim, self.k_accept = k["claim"], k["accept"]
@@ -104,9 +108,12 @@ def optimise(problem, fixed, ids, seed, iterations, time_budget=0.0, device=None
     """Run up to `iterations` steps; returns (fixed, ids, facts).
 
     Stops early when a window of CHECK_EVERY steps accepts at most STOP_SHARE of the
-    voxels, or (time_budget > 0) once that many seconds of optimisation have passed:
-    the only case where the result depends on the machine's speed. figures(ids),
-    when given, adds quality figures to each checkpoint (its time is not counted).
+    voxels, or (time_budget > 0) before the steps would pass that many seconds of
+    optimisation (timed per step as the last batch; the first step runs alone to time
+    it): the only case where the result depends on the machine's speed.
+    Windows always end at multiples of CHECK_EVERY, so a budget that does not bind
+    gives the same result as none. figures(ids), when given, adds quality figures to
+    each checkpoint (its time is not counted).
     """
     progress = progress or (lambda phase, done, total: None)
     t_setup = time.perf_counter()
@@ -115,7 +122,7 @@ def optimise(problem, fixed, ids, seed, iterations, time_budget=0.0, device=None
     setup = time.perf_counter() - t_setup
     marks = _checkpoint_steps(iterations)
     stop_at = max(1, int(STOP_SHARE * problem.n))
-    checkpoints, elapsed, done, swaps, last_swaps = [], 0.0, 0, 0, 0
+    checkpoints, elapsed, done, swaps, window_start = [], 0.0, 0, 0, 0
     reason = "iterations"
 
     def record():
@@ -126,21 +133,30 @@ def optimise(problem, fixed, ids, seed, iterations, time_budget=0.0, device=None
         checkpoints.append(entry)
 
     record()
+    per_step = None                  # seconds, from the last batch
     while done < iterations:
+        batch = min(CHECK_EVERY - done % CHECK_EVERY, iterations - done)
+        if time_budget:
+            left = time_budget - elapsed
+            batch = min(batch, 1 if per_step is None else int(left / per_step))
+            if batch <= 0:
+                reason = "time_budget"
+                break
         t0 = time.perf_counter()
-        batch = min(CHECK_EVERY, iterations - done)
         for i in range(done, done + batch):
             opt.step(seed, i)
         done += batch
         swaps = opt.swaps()          # blocks until the batch is done
-        elapsed += time.perf_counter() - t0
+        per_step = (time.perf_counter() - t0) / batch
+        elapsed += per_step * batch
         progress("optimise", done, iterations)
-        window, last_swaps = swaps - last_swaps, swaps
         if done in marks:
             record()
-        if batch == CHECK_EVERY and window <= stop_at:
-            reason = "converged"
-            break
+        if done % CHECK_EVERY == 0:
+            window, window_start = swaps - window_start, swaps
+            if window <= stop_at:
+                reason = "converged"
+                break
         if time_budget and elapsed >= time_budget:
             reason = "time_budget"
             break
@@ -148,7 +164,7 @@ def optimise(problem, fixed, ids, seed, iterations, time_budget=0.0, device=None
         record()
     fixed, ids = opt.state()
     facts = {"device": describe(opt.dev), "steps": done, "swaps": swaps, "stopped": reason,
-             "proposers_per_step": problem.proposers, "partners": PARTNERS,
+             "proposers_per_step": problem.proposers, "partners": problem.partners,
              "taps": len(problem.weight), "energy": checkpoints[-1]["energy"],
              "checkpoints": checkpoints,
              "timings": {"setup": setup, "optimise": elapsed}}
