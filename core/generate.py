@@ -10,7 +10,7 @@ import time
 import numpy as np
 
 import stbn
-from stbn import analysis, masks
+from stbn import analysis, baselines, masks
 from stbn.spec import normalize, spec_key
 
 ENCODING = ("value = rank / count (ranks per frame with ranks=slice, over the volume "
@@ -27,23 +27,34 @@ def slice_ranks(volume_ranks):
     return ranks.reshape(d, h, w)
 
 
-def scalar_engine(spec, device=None, progress=None):
+def scalar_engine(spec, device=None, progress=None, report=False):
     """File channels (frames, H, W, 1) in [0, 1), the npy array (D, H, W), or
-    (T, D, H, W) for a 4-D size, and the engine's facts."""
+    (T, D, H, W) for a 4-D size, and the engine's facts. With filters, the
+    void-and-cluster ranks are the start of filter_swaps."""
     from stbn.kernels.void_and_cluster import void_and_cluster_ranks
+    t0 = time.perf_counter()
+    filtered = has_filters(spec) and loss_weighs_pairs(spec)     # 3-D only (spec.py)
     if spec.get("time") == "stratified":
         from stbn.stratified import stratified_ranks
         ranks, facts = stratified_ranks(spec, device, progress)
     else:
         ranks, facts = void_and_cluster_ranks(
             spec["size"], spec["sigma_xy"], spec["sigma_z"], spec["density"], spec["seed"],
-            device=device, progress=progress, sigma_w=spec.get("sigma_w"), axes=spec.get("axes"))
+            device=device, progress=progress, taps=filter_energy(spec) if filtered else None,
+            sigma_w=spec.get("sigma_w"), axes=spec.get("axes"))
     h, w = ranks.shape[-2:]
+    count = h * w if spec["ranks"] == "slice" else ranks.size
     if spec["ranks"] == "slice":       # every XY slice, also of a 4-D mask
-        values = slice_ranks(ranks.reshape(-1, h, w)).reshape(ranks.shape) / float(h * w)
-    else:
-        values = ranks / float(ranks.size)
-    values = masks.below_one(values, spec["format"])    # exr-half would round to 1.0
+        ranks = slice_ranks(ranks.reshape(-1, h, w)).reshape(ranks.shape)
+    if filtered:
+        t_start = time.perf_counter() - t0
+        start_facts = {k: v for k, v in facts.items() if k != "device"}
+        ranks, facts = filter_swaps(spec, ranks.reshape(-1, 1), ranks.reshape(-1), count - 1,
+                                    t_start, device, progress,
+                                    lambda ids: ids.reshape(ranks.shape) / float(count), report)
+        ranks = ranks.reshape(spec["size"][::-1])
+        facts["void_and_cluster"] = start_facts
+    values = masks.below_one(ranks / float(count), spec["format"])    # exr-half would round to 1.0
     if values.ndim == 4:
         facts["frame_order"] = FRAME_ORDER
     return {"channels": values.reshape(-1, h, w)[..., None], "values": values,
@@ -52,6 +63,71 @@ def scalar_engine(spec, device=None, progress=None):
 
 FRAME_ORDER = ("4-D mask W x H x D x T: npy shape (T, D, H, W); image frame (and "
                "subimage) k holds the XY slice (z, w) = (k % D, k // D), z fastest")
+
+
+IDENTITY = ("the spec fixes the bytes, unless time_budget > 0: then they depend on the "
+            "machine's speed (steps records the steps done)")
+
+
+def has_filters(spec):
+    return spec["filter_xy"] != "none" or spec["filter_z"] != "none"
+
+
+def loss_weighs_pairs(spec):
+    """Whether the spec's filters weigh any pair of voxels. Identity filters (box:1,
+    none) or a zero share weigh none: every arrangement is then as good, and the
+    kind's own STBN engine runs (void and cluster would otherwise break all its ties
+    by index, a gradient)."""
+    from stbn.kernels import filter_loss
+    taps = filter_loss.loss_taps(spec["size"], spec["filter_xy"], spec["filter_z"], spec["combine"])
+    return has_filters(spec) and len(taps[3]) > 0
+
+
+def filter_energy(spec):
+    """Void-and-cluster taps of the spec's filter loss, or None (the STBN Gaussians)."""
+    from stbn.kernels import filter_loss
+    if not loss_weighs_pairs(spec):
+        return None
+    return filter_loss.energy_taps(spec["size"], spec["filter_xy"], spec["filter_z"], spec["combine"])
+
+
+def filter_swaps(spec, values, ids, top, t_start, device, progress, mask_of, report):
+    """Swap-optimise a start for the spec's filter loss (kernels/filter_loss.py).
+
+    values: (N, C) int32 (scalar ranks 0..top, or fixed-point vectors with top None);
+    ids: what each voxel carries along (returned permuted); mask_of(ids): the float
+    mask, for the figures at checkpoints when report is set. The time budget covers
+    the start (t_start seconds) as well as the swaps. Returns (ids, facts)."""
+    from stbn.kernels import filter_loss
+    from stbn.kernels.swap_optimizer import optimise
+    if top is None:
+        problem = filter_loss.vector_problem(spec, values.shape[1])
+    else:
+        problem = filter_loss.scalar_problem(spec, top)
+        values = values >> problem.shift
+
+    fast = (spec["filter_xy"], spec["filter_z"]) == (analysis.FILTER_XY, analysis.FILTER_Z)
+
+    def figures(state_ids):
+        mask = mask_of(state_ids)
+        own = float(analysis.temporal_error(mask, spec["filter_xy"], spec["filter_z"])[-1])
+        return {"fast_error_last": own if fast else float(analysis.fast_temporal_error(mask)[-1]),
+                "error_last": own, "lf_xy": analysis.lf_xy(mask), "lf_z": analysis.lf_z(mask)}
+
+    budget = max(spec["time_budget"] - t_start, 1e-9) if spec["time_budget"] else 0.0
+    spent = spec["time_budget"] and t_start >= spec["time_budget"]    # by the start alone
+    _, ids, facts = optimise(problem, np.ascontiguousarray(values, dtype=np.int32),
+                             np.ascontiguousarray(ids, dtype=np.int32), spec["seed"],
+                             0 if spent else spec["iterations"], budget, device, progress,
+                             figures if report else None)
+    if spent:
+        facts["stopped"] = "time_budget"
+    facts["timings"]["start"] = t_start
+    facts["loss"] = {"filter_xy": spec["filter_xy"], "filter_z": spec["filter_z"],
+                     "combine": spec["combine"], "reach_xy": filter_loss.REACH_XY,
+                     "reach_z": filter_loss.REACH_Z, "check_taps": problem.check}
+    facts["identity"] = IDENTITY
+    return ids, facts
 
 
 VECTOR_ENCODING = (
@@ -130,19 +206,22 @@ def vector_engine(spec, device=None, progress=None, report=False):
         return {"fast_error_last": float(analysis.fast_temporal_error(v)[-1]),
                 "lf_xy": analysis.lf_xy(v), "lf_z": analysis.lf_z(v)}
 
-    # The time budget covers the start as well as the swaps.
-    budget = max(spec["time_budget"] - t_start, 1e-9) if spec["time_budget"] else 0.0
-    _, ids, facts = optimise(problem, to_fixed(start.reshape(-1, c)), order.reshape(-1),
-                             spec["seed"], spec["iterations"], budget, device,
-                             progress, figures if report else None)
+    if loss_weighs_pairs(spec):
+        ids, facts = filter_swaps(spec, to_fixed(start.reshape(-1, c)), order.reshape(-1), None,
+                                  t_start, device, progress, samples, report)
+    else:
+        # The time budget covers the start as well as the swaps.
+        budget = max(spec["time_budget"] - t_start, 1e-9) if spec["time_budget"] else 0.0
+        _, ids, facts = optimise(problem, to_fixed(start.reshape(-1, c)), order.reshape(-1),
+                                 spec["seed"], spec["iterations"], budget, device,
+                                 progress, figures if report else None)
     values = samples(ids)
     if not draw.signed:         # [0, 1) also after float32 / half rounding
         values = masks.below_one(values, spec["format"])
     pdf = np.take_along_axis(draw.pdf, ids.reshape(d, h * w).astype(np.int64), axis=1)
     facts["timings"]["draw"] = t_draw
     facts["timings"]["start"] = t_start
-    facts["identity"] = ("the spec fixes the bytes, unless time_budget > 0: then they "
-                         "depend on the machine's speed (steps records the steps done)")
+    facts["identity"] = IDENTITY
     return {"channels": vector_channels(values, pdf.reshape(d, h, w), draw, spec["format"]),
             "values": values, "encoding": VECTOR_ENCODING, **facts}
 
@@ -150,7 +229,8 @@ def vector_engine(spec, device=None, progress=None, report=False):
 # kind -> engine(spec, device, progress[, report]) returning channels, values,
 # encoding, facts. report=True asks for quality figures at checkpoints.
 ENGINES = {"scalar": scalar_engine, "vector": vector_engine, "unitvec": vector_engine,
-           "hemisphere": vector_engine, "cosine": vector_engine, "envmap": vector_engine}
+           "hemisphere": vector_engine, "cosine": vector_engine, "envmap": vector_engine,
+           **{k: baselines.baseline_engine for k in ("white", "bn2d", "bn2d-golden")}}
 
 
 def _file_entry(folder, name):
@@ -166,12 +246,9 @@ def generate(raw_spec, out_dir, device=None, progress=None, report=False):
     their checkpoints (record["engine"]["checkpoints"]).
     """
     spec = normalize(raw_spec)
-    if spec["filter_xy"] != "none" or spec["filter_z"] != "none":   # until the engine lands
-        from stbn.spec import SpecError
-        raise SpecError("filter_xy", "filter-adapted generation is not available yet")
     progress = progress or (lambda phase, done, total: None)
     t0 = time.perf_counter()
-    options = {"report": True} if report and spec["kind"] != "scalar" else {}
+    options = {"report": True} if report and (spec["kind"] != "scalar" or has_filters(spec)) else {}
     result = ENGINES[spec["kind"]](spec, device=device, progress=progress, **options)
     timings = dict(result.pop("timings"))
     timings["engine_wall"] = time.perf_counter() - t0
@@ -180,6 +257,13 @@ def generate(raw_spec, out_dir, device=None, progress=None, report=False):
     t1 = time.perf_counter()
     quality = (analysis.quality_4d(result["values"]) if len(spec["size"]) == 4
                else analysis.quality(result["values"]))
+    filtered = None
+    if has_filters(spec):          # the error under the filters the mask was made for
+        if (spec["filter_xy"], spec["filter_z"]) == (analysis.FILTER_XY, analysis.FILTER_Z):
+            filtered = {"filter_xy": spec["filter_xy"], "filter_z": spec["filter_z"],
+                        "error_last": quality["fast_error_last"], "error": quality["fast_error"]}
+        else:
+            filtered = analysis.filtered_error(result["values"], spec["filter_xy"], spec["filter_z"])
     timings["analysis"] = time.perf_counter() - t1
     progress("analysis", 1, 1)
 
@@ -191,6 +275,8 @@ def generate(raw_spec, out_dir, device=None, progress=None, report=False):
                                   spec["layout"], npy_values=result.pop("values"))
         timings["writing"] = time.perf_counter() - t2
         record = _record(spec, result, timings, quality, staging, names)
+        if filtered:
+            record["filtered_error"] = filtered
         masks.write_json(staging / "mask.json", record)
         masks.publish(staging, out_dir)
     except BaseException:

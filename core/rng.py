@@ -20,11 +20,14 @@ MASK_STREAMS = {
     "start_order": (2 << 40, MAX_COUNT),   # + frame: which drawn sample a pixel starts with
     "swap_step": (3 << 40, MAX_COUNT),     # + step: proposers and partners of a swap step
     "mask_seeds": (4 << 40, 1),            # seeds of the curve start's extra scalar masks
+    "white_order": (5 << 40, MAX_COUNT),   # + frame: order of the baseline white's ranks
+    "bn2d_seeds": (6 << 40, 1),            # seeds of the baseline bn2d's per-frame masks
 }
 ANALYSIS_STREAMS = {
     "thresholds": (0, MAX_COUNT),          # + frame: threshold offsets of the temporal error
     "directions": (1 << 40, MAX_COUNT),    # + frame: normals of the vector half-spaces
-    "white_points": (2 << 40, MAX_COUNT),  # + frame: white point sets beside `stbn points`
+    "ao_rotation": (2 << 40, 1),           # evaluate: per-pixel rotation of the AO reference rays
+    "white_points": (3 << 40, MAX_COUNT),  # + frame: white point sets beside `stbn points`
 }
 STREAMS = {name: first for table in (MASK_STREAMS, ANALYSIS_STREAMS)
            for name, (first, _) in table.items()}

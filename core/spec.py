@@ -10,7 +10,7 @@ import math
 from dataclasses import dataclass
 from typing import Any, Callable
 
-from stbn import ENGINE_VERSION, filters
+from stbn import ENGINE_VERSION, baselines, filters
 from stbn.kernels.taps import AXES
 
 MAX_AXIS = 1 << 14
@@ -192,6 +192,13 @@ def _scalar_check(spec):
                                      f"got {spec['ranks']!r}")
         if (spec["filter_xy"], spec["filter_z"]) != ("none", "none"):
             raise SpecError("time", "stratified does not combine with filter_xy / filter_z")
+    if spec["filter_xy"] == spec["filter_z"] == "none":
+        for name in ("iterations", "time_budget"):     # void and cluster has no schedule
+            if spec[name]:
+                raise SpecError(name, "applies to scalar masks only with filter_xy or filter_z, "
+                                      f"got {spec[name]!r} with both none")
+    elif spec["iterations"]:
+        _swap_check(spec)                              # the filter loss's swaps
     w, h = size[:2]
     levels = w * h * (math.prod(size[2:]) if spec["ranks"] == "volume" else 1)
     if spec["format"] in ("npy", "exr-float") and levels > MAX_FLOAT_LEVELS:
@@ -208,6 +215,17 @@ def _image(value):
     return check_image(value)
 
 
+def schedule(iterations):
+    """The swap optimiser's schedule fields, with the kind's default step count (vector
+    kinds; scalar masks with filters, whose void-and-cluster start does most of it)."""
+    return [
+        Field("iterations", iterations, lambda v: _integer("iterations", v, 0, 10**7),
+              "optimisation steps (part of the mask's identity)", "N"),
+        Field("time_budget", 0, lambda v: _number("time_budget", v, 0, 86400, lo_open=False),
+              "stop after this many seconds (0: no limit); the result then depends on speed",
+              "SECONDS"),
+    ]
+
 # Vector kinds (swap optimiser): the energy and the optimisation schedule.
 SWAP = [
     Field("sigma_i", 1.9, lambda v: _number("sigma_i", v, *SIGMA_I_RANGE, lo_open=False),
@@ -222,12 +240,7 @@ SWAP = [
     Field("start", "curve", lambda v: _choice("start", v, ("curve", "random")),
           "curve: a scalar STBN mask's ranks mapped along a curve through value space; "
           "random: a random arrangement", "{curve,random}"),
-    Field("iterations", 4000, lambda v: _integer("iterations", v, 0, 10**7),
-          "optimisation steps (part of the mask's identity)", "N"),
-    Field("time_budget", 0, lambda v: _number("time_budget", v, 0, 86400, lo_open=False),
-          "stop after this many seconds (0: no limit); the result then depends on speed",
-          "SECONDS"),
-]
+] + schedule(4000)
 VECTOR = [
     Field("dim", 2, lambda v: _integer("dim", v, 1, 4), "components", "{1,2,3,4}"),
     Field("range", "unit", lambda v: _choice("range", v, ("unit", "signed")),
@@ -275,28 +288,46 @@ def _check_filters(spec):
                                    f"got {spec['combine']!r} with both none")
 
 
+def _loss_taps(spec):
+    """Taps of the spec's filter loss (kernels/filter_loss.py), or 0 where its filters
+    weigh no pair (then the kind's own engine runs)."""
+    if spec["filter_xy"] == spec["filter_z"] == "none":
+        return 0
+    from stbn.kernels.filter_loss import loss_taps   # NumPy only
+    return len(loss_taps(spec["size"], spec["filter_xy"], spec["filter_z"], spec["combine"])[3])
+
+
 def estimated_seconds(spec):
     """Run time of a spec on the 2-core CI machine (bench/limits.py checks the rates).
     Vector kinds: the curve start's scalar masks, then the swap steps (with a time
-    budget, at most the budget plus one window of steps before the host checks it)."""
-    if spec["kind"] == "scalar":
-        return _scalar_seconds(spec["size"], (spec["sigma_xy"], spec["sigma_z"]), "sigma_xy",
-                               spec.get("sigma_w"), spec.get("axes"))
-    from stbn.curves import parameters
+    budget, at most the budget plus one window of steps before the host checks it).
+    With filters, void and cluster and the swaps use the filter loss's taps."""
+    if spec["kind"] in BASELINES:
+        return baselines.estimated_seconds(spec)
     from stbn.kernels.swap_optimizer_reference import CHECK_EVERY, position_taps, step_visits
+    loss = _loss_taps(spec)
+
+    def swap_seconds(taps):
+        step = step_visits(spec["size"], taps) / SWAP_RATE
+        swaps = step * spec["iterations"]
+        return min(swaps, spec["time_budget"] + step * CHECK_EVERY) if spec["time_budget"] else swaps
+
+    if spec["kind"] == "scalar":
+        if not loss:
+            return _scalar_seconds(spec["size"], (spec["sigma_xy"], spec["sigma_z"]), "sigma_xy",
+                                   spec.get("sigma_w"), spec.get("axes"))
+        w, h, d = spec["size"]
+        return w * h * d * (loss + 1 + SCALAR_OVERHEAD) / SCALAR_RATE + swap_seconds(loss)
+    from stbn.curves import parameters
     try:
-        taps = len(position_taps(spec["size"], spec["sigma_i"])[3])
+        taps = loss or len(position_taps(spec["size"], spec["sigma_i"])[3])
     except ValueError as e:
         raise SpecError("sigma_i", f"too large for this size: {e}") from None
     seconds = 0.0
     if spec["start"] == "curve":
         sigma = spec["sigma_i"] / 2 ** 0.5
         seconds = parameters(spec) * _scalar_seconds(spec["size"], (sigma, sigma), "sigma_i")
-    step = step_visits(spec["size"], taps) / SWAP_RATE
-    swaps = step * spec["iterations"]
-    if spec["time_budget"]:
-        swaps = min(swaps, spec["time_budget"] + step * CHECK_EVERY)
-    return seconds + swaps
+    return seconds + swap_seconds(taps)
 
 
 def _swap_check(spec):
@@ -317,14 +348,19 @@ def _envmap_check(spec):
     spec["image_sha256"] = digest
 
 
+# The talk's baselines (stbn.baselines): white has no fields of its own; the 2-D blue
+# noises take the scalar engine's sigma_xy and density.
+BN2D = [f for f in SCALAR if f.name in ("sigma_xy", "density")]
+BASELINES = {"white": FILTER, "bn2d": BN2D + FILTER, "bn2d-golden": BN2D + FILTER}
+
 # kind -> its fields beyond COMMON; other engines add theirs here.
-KINDS = {"scalar": SCALAR + FILTER, "vector": VECTOR + SWAP + FILTER,
+KINDS = {"scalar": SCALAR + FILTER + schedule(0), "vector": VECTOR + SWAP + FILTER,
          "unitvec": UNITVEC + SWAP + FILTER, "hemisphere": SWAP + FILTER,
-         "cosine": SWAP + FILTER, "envmap": ENVMAP + SWAP + FILTER}
+         "cosine": SWAP + FILTER, "envmap": ENVMAP + SWAP + FILTER, **BASELINES}
 VECTOR_KINDS = ("vector", "unitvec", "hemisphere", "cosine", "envmap")
 # kind -> a check of the whole spec, for limits that depend on several fields.
 CHECKS = {"scalar": _scalar_check, **{k: _swap_check for k in VECTOR_KINDS},
-          "envmap": _envmap_check}
+          "envmap": _envmap_check, **{k: baselines.baseline_check for k in BASELINES}}
 # Shorthands accepted on input and expanded before anything else: name -> fields.
 ALIASES = {"sigma": ("sigma_xy", "sigma_z")}
 

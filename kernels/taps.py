@@ -39,7 +39,11 @@ class Taps:
     dy: np.ndarray
     dz: np.ndarray
     weight: np.ndarray
-    dt: np.ndarray  # all 0 for 3-D masks
+    dt: np.ndarray = None   # None: all 0 (3-D energies)
+
+    def __post_init__(self):
+        if self.dt is None:
+            object.__setattr__(self, "dt", np.zeros_like(self.dx))
 
     @property
     def count(self):

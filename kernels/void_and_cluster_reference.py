@@ -51,11 +51,13 @@ class _Field:
         return int(np.argmin(np.where(self.bits, np.iinfo(np.int64).max, self.energy)))
 
 
-def void_and_cluster_ranks(size, sigma_xy=1.9, sigma_z=1.9, density=0.1, seed=0,
+def void_and_cluster_ranks(size, sigma_xy=1.9, sigma_z=1.9, density=0.1, seed=0, taps=None,
                            sigma_w=None, axes=None):
-    """Volume ranks 0..N-1 as int32, shape (D, H, W), or (T, D, H, W) for a 4-D size."""
+    """Volume ranks 0..N-1 as int32, shape (D, H, W), or (T, D, H, W) for a 4-D size.
+    taps: another energy (a taps.Taps, e.g. filter_loss.energy_taps) instead of the
+    STBN Gaussians; sigma_w and axes: the 4th axis's (taps.py)."""
     n = int(np.prod(size))
-    taps = energy_taps(size, sigma_xy, sigma_z, sigma_w, axes)
+    taps = energy_taps(size, sigma_xy, sigma_z, sigma_w, axes) if taps is None else taps
     ones = initial_pattern(n, density, seed)
 
     # Phase 0: move tightest clusters into largest voids until they coincide.

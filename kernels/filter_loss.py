@@ -1,0 +1,179 @@
+"""The loss of filter-adapted masks: integer taps and value tables for the swap
+optimiser (swap_optimizer.cl; its NumPy reference is the specification), and the same
+W as a void-and-cluster energy for the scalar start.
+
+FAST's loss (Donnelly et al. 2024): every pair of voxels p != q adds W(p - q) K(v_p, v_q),
+K = minus the value distance (|x - y| for scalars; the angle for unit vectors; L2 or
+L1 for `vector`), W built from the filters' autocorrelations R (stbn.filters):
+    product     W(dx, dy, dz) = Rx(dx) Ry(dy) Rz(dz)
+    separate:w  W = w Rx(dx) Ry(dy) within a slice (dz = 0), (1 - w) Rz(dz) along a column.
+For scalars this is exact: the integral over thresholds t of (1[x<t] - 1[y<t])^2 is
+|x - y|, so minimising the loss minimises the mean over thresholds of the energy of the
+filtered thresholded frames, the temporal error's variance in the periodic steady
+state. Void and cluster with W as its energy minimises those binary energies greedily,
+threshold by threshold: the start.
+
+The optimiser minimises sum W * table[distance], so the table is top - distance (an
+affine map of K: swaps within a frame keep the sum of the weights). Its integers make
+every swap's change exact and the bytes device-independent. Weights are quantised on
+the host from the Decimal autocorrelations: float64 products and divisions are
+correctly rounded (IEEE 754), so the taps are the same everywhere.
+"""
+import math
+
+import numpy as np
+
+from stbn import filters
+from stbn.kernels.taps import ENERGY_BUDGET, Taps
+from stbn.kernels.swap_optimizer_reference import (
+    INDEX_BITS, PROPOSER_SHARE, VALUE_SCALE, Problem, table_layout)
+
+REACH_XY = 3             # taper half-widths of W: 7 x 7 x 17 = 833 taps at most; wider
+REACH_Z = 8              # (5, 16: 3993 taps) gained 3% error at 4x the start's time
+CHECK_TAPS = 64          # accepted swaps leave no claimed pixel on their largest taps
+WEIGHT_ONE = 1 << 20     # the largest tap
+TABLE_TOP = (1 << 16) - 1
+PARTNERS = 4             # partners tried per proposer
+
+
+def _axis(f, n, reach):
+    """float64 autocorrelation of filter f on a ring of n times the triangle
+    1 - d / (reach + 1) of the ring distance d, as (offsets, values), values > 0.
+    The reach is at most (n - 1) / 2 so that the triangle does not overlap itself on
+    the ring (then it is positive definite there too)."""
+    r = np.array([float(v) for v in f.autocorrelation(n)])
+    reach = min(reach, (n - 1) // 2)
+    d = np.arange(n)
+    r = r * np.maximum(0.0, 1 - np.minimum(d, n - d) / (reach + 1))
+    (off,) = np.nonzero(r > 0)
+    return off, r[off]
+
+
+def _weights(size, filter_xy, filter_z, combine):
+    """float64 W as (dx, dy, dz, weight) with weight > 0, the voxel itself included.
+
+    Each axis's autocorrelation is tapered by a triangle (REACH_XY, REACH_Z): a
+    triangle is positive definite, so the tapered W stays positive semi-definite (a
+    plain cut at a weight level is not, and measured worse than the start)."""
+    w, h, d = size
+    fxy, fz = filters.parse_xy(filter_xy), filters.parse_z(filter_z)
+    mode, share = filters.parse_combine(combine)
+    (ox, rx), (oy, ry), (oz, rz) = (_axis(fxy, w, REACH_XY), _axis(fxy, h, REACH_XY),
+                                    _axis(fz, d, REACH_Z))
+    py, px = (a.ravel() for a in np.meshgrid(oy, ox, indexing="ij"))
+    pv = np.outer(ry, rx).ravel()
+    if mode == "product":
+        dz = np.repeat(oz, len(pv))
+        dy, dx = np.tile(py, len(oz)), np.tile(px, len(oz))
+        weight = np.outer(rz, pv).ravel()
+    else:       # the voxel itself: both terms (it never changes a swap)
+        column = oz != 0
+        zero = np.zeros(int(column.sum()), dtype=np.int64)
+        dx, dy = np.concatenate([px, zero]), np.concatenate([py, zero])
+        dz = np.concatenate([np.zeros(len(px), dtype=np.int64), oz[column]])
+        weight = np.concatenate([share * pv, (1 - share) * rz[column]])
+    live = weight > 0
+    return dx[live], dy[live], dz[live], weight[live]
+
+
+def _quantised(dx, dy, dz, weight, scale):
+    """int32 (dx, dy, dz, weight) of rint(weight * scale) > 0, largest first (ties by
+    dz, dy, dx)."""
+    q = np.rint(weight * scale).astype(np.int64)
+    order = np.lexsort((dx, dy, dz, -q))
+    order = order[q[order] > 0]
+    return tuple(a[order].astype(np.int32) for a in (dx, dy, dz, q))
+
+
+def loss_taps(size, filter_xy, filter_z, combine):
+    """(dx, dy, dz, weight) int32 arrays of W without the voxel itself (a swap never
+    changes its pairs with itself), largest first, the largest WEIGHT_ONE.
+    filter_xy, filter_z, combine: canonical spec texts."""
+    dx, dy, dz, weight = _weights(size, filter_xy, filter_z, combine)
+    own = (dx == 0) & (dy == 0) & (dz == 0)
+    dx, dy, dz, weight = dx[~own], dy[~own], dz[~own], weight[~own]
+    if len(weight) == 0:
+        return tuple(np.zeros(0, dtype=np.int32) for _ in range(4))
+    return _quantised(dx, dy, dz, weight, WEIGHT_ONE / weight.max())
+
+
+def energy_taps(size, filter_xy, filter_z, combine):
+    """W as void-and-cluster taps (taps.Taps, the voxel itself included, the total
+    within taps.ENERGY_BUDGET): the start of scalar masks, whose energy is then the
+    loss's binary energy at every threshold (void and cluster minimises it greedily)."""
+    dx, dy, dz, weight = _weights(size, filter_xy, filter_z, combine)
+    dx, dy, dz, q = _quantised(dx, dy, dz, weight, ENERGY_BUDGET / weight.sum())
+    return Taps(dx=dx, dy=dy, dz=dz, weight=q)
+
+
+def scalar_table(top):
+    """(shift, table) for integer values 0..top: values are shifted right by `shift`
+    to index a uint16 table of top' - |difference|."""
+    shift = max(0, int(top).bit_length() - 16)
+    t = int(top) >> shift
+    return shift, (t - np.arange(t + 1)).astype(np.uint16)
+
+
+def vector_table(components, metric, angle=False):
+    """(shift, table) for fixed-point vectors (swap_optimizer_reference): TABLE_TOP
+    (1 - distance / largest distance), indexed by the L1 distance, |difference| for
+    one component, or the squared L2 distance >> shift. angle: for unit vectors, the
+    distance is the angle 2 asin(L2 / 2): a random half-space through the origin
+    separates two directions with probability angle / pi, so as for scalars the loss
+    is the mean energy of the filtered binarized frames that the temporal error
+    measures. Square roots are correctly rounded; like the STBN table's exp(), asin
+    could differ in a last bit between platforms, which moves an entry only at an
+    exact rounding tie."""
+    shift, entries = table_layout(components, metric)
+    i = np.arange(entries, dtype=np.float64)
+    if components == 1 or metric == "l1":
+        dist = i
+    else:
+        dist = np.sqrt(i * (1 << shift))
+        if angle:
+            dist = 2 * np.arcsin(np.minimum(1.0, dist / (2 * VALUE_SCALE)))
+    return shift, np.rint(TABLE_TOP * (1 - dist / dist[-1])).astype(np.uint16)
+
+
+class FilterProblem(Problem):
+    """A swap optimiser problem whose energy is the filter loss (same reference step)."""
+
+    def __init__(self, size, components, taps, table, shift=0, metric="l2", check=CHECK_TAPS):
+        self.size = tuple(size)
+        self.n = size[0] * size[1] * size[2]
+        self.components = components
+        self.metric = metric
+        self.exponent = None
+        self.dx, self.dy, self.dz, self.weight = taps
+        self.table, self.shift = table, shift
+        self.proposers = max(1, math.ceil(PROPOSER_SHARE * self.n))
+        self.check = min(check, len(self.weight))
+        self.partners = PARTNERS
+        top = int(table[0]) if len(table) else 0
+        linear = components == 1 and np.array_equal(table, top - np.arange(len(table)))
+        self.linear_top = top if linear else None
+        self.strata = True
+        assert self.proposers < (1 << INDEX_BITS)
+
+    def normalised(self, total):
+        """Mean over voxels of the weighted mean table value over its top: 1 - the
+        weighted mean distance over the largest distance (lower is better)."""
+        scale = self.n * float(self.table[0]) * float(self.weight.astype(np.int64).sum())
+        return 2.0 * total / scale if scale else 0.0
+
+
+def scalar_problem(spec, top):
+    """The problem of a scalar spec whose values are the integers 0..top."""
+    shift, table = scalar_table(top)
+    taps = loss_taps(spec["size"], spec["filter_xy"], spec["filter_z"], spec["combine"])
+    return FilterProblem(spec["size"], 1, taps, table, shift, "l1")
+
+
+def vector_problem(spec, components):
+    """The problem of a vector spec (unit-vector kinds: the angle, see vector_table)."""
+    unit = spec["kind"] != "vector"
+    metric = "l2" if unit else spec["distance"]
+    shift, table = vector_table(components, metric, angle=unit and components > 1)
+    taps = loss_taps(spec["size"], spec["filter_xy"], spec["filter_z"], spec["combine"])
+    return FilterProblem(spec["size"], components, taps, table, shift, metric)
+
