@@ -209,6 +209,10 @@ def _cmd_analyze(args):
     if len(size) == 4:                        # a 4-D mask: frames in its frame_order
         if mask.size != math.prod(size):
             raise UsageError(f"path: {mask.size} values do not make the 4-D size {size} of {meta}")
+        for flag, value in (("--filter-xy", args.filter_xy), ("--filter-z", args.filter_z),
+                            ("--plot", args.plot)):
+            if value is not None:
+                raise UsageError(f"{flag}: applies to 3-D masks; this one is 4-D {size}")
         mask = mask.reshape(tuple(size[::-1]))
         record.update(quality=analysis.quality_4d(mask), shape=list(mask.shape))
     else:

@@ -157,6 +157,9 @@ def test_4d_quality_beats_white_noise_on_each_axis(tmp_path):
     assert r.returncode == 0, r.stderr
     shown = json.loads(r.stdout)
     assert shown["shape"] == [16, 16, 16, 16] and shown["quality"]["lf_zw"] == pytest.approx(two["lf_zw"])
+    r = run_cli("analyze", tmp_path / "b", "--filter-xy", "box:3")
+    assert r.returncode == 2 and r.stderr.strip() == \
+        "stbn: error: --filter-xy: applies to 3-D masks; this one is 4-D [16, 16, 16, 16]"
 
 
 def test_4d_and_stratified_bytes_do_not_depend_on_threads(tmp_path):
