@@ -13,7 +13,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 
 import stbn
-from stbn.service import files_api, masks_api
+from stbn.service import files_api, masks_api, uploads_api
 from stbn.service.deps import Context, check_host
 from stbn.service.store import storage_full
 
@@ -38,6 +38,7 @@ def create_app(cfg, store, cache, runner):
     app.state.stbn = Context(cfg, store, cache, runner)
     app.include_router(masks_api.router)
     app.include_router(files_api.router)
+    app.include_router(uploads_api.router)
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(request, exc):
@@ -52,6 +53,13 @@ def create_app(cfg, store, cache, runner):
             return _error(503, "storage: the server's disk is full; try again later", {"Retry-After": "30"})
         log.error("%s %s failed", request.method, request.url.path, exc_info=exc)
         return _server_error(exc)
+
+    for unavailable in getattr(store, "unavailable", ()):     # Redis down or restarting
+        @app.exception_handler(unavailable)
+        async def _no_state(request, exc):
+            log.warning("%s %s: the job state is unreachable: %s", request.method, request.url.path, exc)
+            return _error(503, "state: the service's job store is unreachable; try again later",
+                          {"Retry-After": "5"})
 
     @app.exception_handler(Exception)
     async def _failed(request, exc):

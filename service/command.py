@@ -29,7 +29,28 @@ def register(sub):
     srv.add_argument("--client-timeout", type=float, default=d.client_timeout,
                      help="seconds a client has to send a whole request, head and body "
                           f"(default {d.client_timeout:g}; then 408)")
+    srv.add_argument("--broker", default=None,
+                     help="redis://HOST:PORT/DB: run jobs as Celery tasks on `stbn worker` processes, "
+                          "with the job state in Redis, shared by every API replica (default: the "
+                          "embedded SQLite queue and --workers local processes)")
+    srv.add_argument("--visibility-timeout", type=float, default=d.visibility_timeout,
+                     help="with --broker: a task a worker has not finished this long after it took it "
+                          f"(it died) is delivered again (default {d.visibility_timeout:g})")
     srv.set_defaults(func=_cmd_serve)
+
+    wrk = sub.add_parser("worker", help="run jobs of a `stbn serve --broker` service (any machine)")
+    wrk.add_argument("--broker", required=True, help="the service's redis://HOST:PORT/DB")
+    dest = wrk.add_mutually_exclusive_group(required=True)
+    dest.add_argument("--server", help="the service's URL: finished masks are uploaded to it")
+    dest.add_argument("--cache", help="the service's cache folder, mounted here: written directly")
+    wrk.add_argument("--token", default=None, help="bearer token for --server (default $STBN_TOKEN)")
+    wrk.add_argument("--lease-seconds", type=float, default=d.lease_s,
+                     help=f"as the service's (default {d.lease_s:g})")
+    wrk.add_argument("--visibility-timeout", type=float, default=d.visibility_timeout,
+                     help=f"as the service's (default {d.visibility_timeout:g})")
+    wrk.add_argument("--cache-max-bytes", type=int, default=None, help="with --cache: as the service's")
+    wrk.add_argument("--image-dir", default=None, help="as the service's: envmap images are read from here")
+    wrk.set_defaults(func=_cmd_worker)
 
 
 def _cmd_serve(args):
@@ -41,7 +62,36 @@ def _cmd_serve(args):
         lease_s=args.lease_seconds, max_voxels=args.max_voxels, max_sigma=args.max_sigma,
         max_iterations=args.max_iterations, max_queue=args.max_queue,
         image_dir=pathlib.Path(args.image_dir).absolute() if args.image_dir else None,
-        client_timeout=args.client_timeout)
+        client_timeout=args.client_timeout, broker=args.broker,
+        visibility_timeout=args.visibility_timeout)
     cfg.check()
     run(cfg)
+    return 0
+
+
+def _cmd_worker(args):
+    import logging
+    import os
+    import sys
+    from stbn.service.tasks import run_worker, uploader
+    config.check_broker(args.broker, args.visibility_timeout, args.lease_seconds)
+    if not 1 <= args.lease_seconds <= 86400:
+        raise config.ConfigError(f"--lease-seconds: must be in [1, 86400], got {args.lease_seconds:g}")
+    if args.server and not args.server.startswith(("http://", "https://")):
+        raise config.ConfigError(f"--server: must be an http:// or https:// URL, got {args.server!r}")
+    if args.cache_max_bytes is not None and not args.cache:
+        raise config.ConfigError("--cache-max-bytes: needs --cache")
+    if args.image_dir:
+        if not os.path.isdir(args.image_dir):
+            raise config.ConfigError(f"--image-dir: {args.image_dir} is not a folder")
+        os.chdir(args.image_dir)      # as `stbn serve`: specs name images relative to it
+    logging.basicConfig(level=logging.INFO, stream=sys.stderr,
+                        format="stbn worker: %(levelname)s %(name)s: %(message)s")
+    cache = upload = None
+    if args.cache:
+        from stbn.service.cache import Cache
+        cache = Cache(pathlib.Path(args.cache).absolute())
+    else:
+        upload = uploader(args.server, args.token or os.environ.get("STBN_TOKEN"))
+    run_worker(args.broker, args.visibility_timeout, args.lease_seconds, cache, upload, args.cache_max_bytes)
     return 0

@@ -33,6 +33,8 @@ class Config:
     max_body: int = 16 * 1024
     image_dir: pathlib.Path | None = None   # envmap images are read from here only
     client_timeout: float = 10.0      # a request must arrive whole within this (408)
+    broker: str | None = None         # redis://HOST:PORT/DB: Celery jobs, state in Redis
+    visibility_timeout: float = 3600.0   # a task unacknowledged this long is delivered again
 
     def check(self):
         if self.workers < 0:
@@ -53,11 +55,31 @@ class Config:
                 raise ConfigError(f"{flag}: must be >= {lo}, got {value}")
         if not 0.1 <= self.client_timeout <= 3600:      # also false for nan
             raise ConfigError(f"--client-timeout: must be in [0.1, 3600] seconds, got {self.client_timeout:g}")
+        check_broker(self.broker, self.visibility_timeout, self.lease_s)
         if self.image_dir is not None and not self.image_dir.is_dir():
             raise ConfigError(f"--image-dir: {self.image_dir} is not a folder")
         if not self.tokens and not self.insecure and not is_loopback(self.host):
             raise ConfigError(f"--host: {self.host} is reachable from other machines; set tokens "
                               "(STBN_TOKENS or --token-file) or pass --insecure")
+
+
+def check_broker(broker, visibility_timeout, lease_s):
+    """--broker is a Redis URL with a database number, and a task is not delivered
+    again before a dead worker's lease has run out (ConfigError otherwise)."""
+    if broker is None:
+        return
+    from urllib.parse import urlsplit
+    url = urlsplit(broker)
+    db = url.path.strip("/")
+    try:
+        url.port                       # raises ValueError unless a number in range
+    except ValueError:
+        db = "?"
+    if url.scheme not in ("redis", "rediss") or not url.hostname or (db and not db.isdigit()):
+        raise ConfigError(f"--broker: must be redis://HOST:PORT/DB (or rediss://), got {broker!r}")
+    if not 2 * lease_s <= visibility_timeout <= 7 * 86400:
+        raise ConfigError(f"--visibility-timeout: must be in [2 x --lease-seconds, 604800] seconds, "
+                          f"got {visibility_timeout:g}")
 
 
 def server_image(name, image_dir):

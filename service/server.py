@@ -30,19 +30,27 @@ def run(cfg):
         # image relative to it (config.server_image), so that no spec, key, record or
         # answer holds a path of this machine.
         os.chdir(cfg.image_dir)
-    store = repair(cache, cfg.lease_s)
+    if cfg.broker:
+        from stbn.service.redis_store import RedisStore
+        from stbn.service.tasks import CeleryRunner
+        store = RedisStore(cfg.broker)
+        repair(cache, cfg.lease_s, store)
+        runner = CeleryRunner(cfg.broker, cfg.visibility_timeout, store)
+    else:
+        store = repair(cache, cfg.lease_s)
+        runner = LocalRunner(cache.root, cfg.workers, cfg.lease_s, cfg.max_bytes)
     if cfg.max_bytes is not None:                 # a smaller limit than last time
         cache.evict(store, cfg.max_bytes, time.time() - cfg.lease_s)
-    runner = LocalRunner(cache.root, cfg.workers, cfg.lease_s, cfg.max_bytes)
     # uvicorn re-raises the SIGTERM it caught once it has shut down; exit through
     # `finally` then, so the workers give their jobs back instead of being orphaned.
     signal.signal(signal.SIGTERM, _exit)
     runner.start()
-    threading.Thread(target=_janitor, args=(cache, cfg.lease_s), daemon=True).start()
+    threading.Thread(target=_janitor, args=(cache, store, cfg.lease_s), daemon=True).start()
     try:
         app = create_app(cfg, store, cache, runner)
         print(f"stbn serve: http://{cfg.host}:{cfg.port}  cache {cache.root}  "
-              f"workers {cfg.workers}", file=sys.stderr, flush=True)
+              + (f"broker {_redacted(cfg.broker)}" if cfg.broker else f"workers {cfg.workers}"),
+              file=sys.stderr, flush=True)
         uvicorn.run(app, host=cfg.host, port=cfg.port, log_level="warning", access_log=False,
                     http=guarded_protocol(cfg.client_timeout, MAX_HEAD, max_connections()),
                     timeout_keep_alive=5)
@@ -50,12 +58,17 @@ def run(cfg):
         runner.stop()
 
 
-def repair(cache, lease_s):
+def repair(cache, lease_s, store=None):
     """The store, with the cache folder made whole again after crashes and accidents:
     removals cut short, a lost or unreadable queue file (rebuilt from the entries on
-    disk), and staging folders that no live job owns."""
+    disk), and staging folders that no live job owns. With a store given (Redis), only
+    the cache folder is repaired against it."""
     for leftover in cache.trash.iterdir():        # removals cut short by a crash
         shutil.rmtree(leftover, ignore_errors=True)
+    if store is not None:
+        cache.adopt_orphans(store)
+        cache.sweep(store, time.time() - lease_s)
+        return store
     path = cache.root / "queue.sqlite3"
     if not path.exists():                         # lost: its -wal and -shm belong to nothing now
         for suffix in ("-wal", "-shm", "-journal"):
@@ -83,9 +96,14 @@ def _unlink(name):
         pass
 
 
-def _janitor(cache, lease_s):
+def _redacted(url):
+    from urllib.parse import urlsplit
+    u = urlsplit(url)
+    return u._replace(netloc=f"{u.hostname}:{u.port}" if u.port else u.hostname).geturl()
+
+
+def _janitor(cache, store, lease_s):
     """Every lease, clear staging folders whose worker died (see Cache.sweep)."""
-    store = Store(cache.root / "queue.sqlite3")
     while True:
         time.sleep(lease_s)
         try:

@@ -8,8 +8,9 @@ A runner is what the API talks to; it has four methods:
     alive()       how many executors are up (shown by /healthz)
 
 LocalRunner is the embedded default: worker processes on this machine that poll the
-SQLite store. A distributed runner (Celery over Redis) would send a task in submit()
-whose worker calls run_job() with the same store and cache, so the API stays the same.
+SQLite store. The distributed runner (stbn.service.tasks.CeleryRunner) sends a Celery
+task in submit() whose worker (`stbn worker`) calls run_job() with the Redis store, so
+the API stays the same.
 """
 import logging
 import multiprocessing
@@ -18,6 +19,7 @@ import pathlib
 import signal
 import socket
 import sqlite3
+import tempfile
 import threading
 import time
 import uuid
@@ -58,20 +60,36 @@ class Job:
 
     def heartbeat(self, parent_pid):
         while not self.over.wait(max(0.2, self.lease_s / 5)):
-            if os.getppid() != parent_pid:
+            if parent_pid is not None and os.getppid() != parent_pid:
                 os._exit(1)      # the service died: stop now; the lease will run out
             if not self.store.heartbeat(self.key, self.owner, self.lease_s, self.progress,
                                         self.phase, self.done, self.total):
                 self.lost.set()
 
 
-def run_job(store, cache, key, spec, owner, lease_s, stopping, parent_pid, max_bytes=None):
-    """Make the entry for a claimed job and mark it ready (or failed)."""
+def run_job(store, cache, key, spec, owner, lease_s, stopping, parent_pid, max_bytes=None, upload=None):
+    """Make the entry for a claimed job and mark it ready (or failed).
+
+    parent_pid: exit if this process's parent is no longer it (None: never). upload:
+    a worker without the cache folder (cache is None) makes the mask in a folder of
+    its own and calls upload(key, owner, folder); the service publishes it and marks
+    it ready, or answers that the job is no longer ours (then it returns False)."""
     from stbn.generate import generate
     job = Job(store, key, owner, lease_s, stopping)
     beat = threading.Thread(target=job.heartbeat, args=(parent_pid,), daemon=True)
     beat.start()
     try:
+        if upload is not None:
+            with tempfile.TemporaryDirectory(prefix="stbn-job-") as tmp:
+                gen = store.log_generation(key, owner)
+                try:
+                    generate(spec, pathlib.Path(tmp) / key, progress=job)
+                except BaseException as e:
+                    store.end_generation(gen, type(e).__name__)
+                    raise
+                store.end_generation(gen, "ready")
+                upload(key, owner, pathlib.Path(tmp) / key)
+            return
         sealed = cache.sealed(key, spec)     # published by a worker killed before it said so
         if sealed is None:
             cache.discard(key, staging=True)   # what a killed worker left
@@ -96,10 +114,10 @@ def run_job(store, cache, key, spec, owner, lease_s, stopping, parent_pid, max_b
         else:
             store.release(key, owner)  # stopping: the next worker adopts or redoes it
     except Exception as e:
-        if storage_full(e):          # not the job's fault: give it back, the worker waits
+        if storage_full(e) or transient(e):   # not the job's fault: give it back, the worker waits
             try:
                 store.release(key, owner)
-            except sqlite3.Error:
+            except Exception:
                 pass                 # then its lease runs out instead
             raise
         log.error("job %s failed", key, exc_info=e)     # the traceback; the row gets one line
@@ -107,6 +125,13 @@ def run_job(store, cache, key, spec, owner, lease_s, stopping, parent_pid, max_b
     finally:
         job.over.set()
         beat.join()
+
+
+def transient(e):
+    """Whether an error is the network's or a peer's (the service, Redis): try later."""
+    import httpx
+    return isinstance(e, (httpx.TransportError, ConnectionError, TimeoutError)) or \
+        type(e).__module__.startswith("redis.") and "Connection" in type(e).__name__
 
 
 def _drop_if_cancelled(store, cache, key):
