@@ -1,0 +1,267 @@
+"""`stbn serve --broker` and `stbn worker` (issue 9): API replicas sharing job state in a
+real redis-server, real Celery worker processes, and the faults of a studio farm:
+killed workers, a Redis restart, a killed replica. Masks are tiny; every wait is bounded."""
+import concurrent.futures
+import hashlib
+import io
+import os
+import pathlib
+import shutil
+import signal
+import subprocess
+import tarfile
+import time
+
+import pytest
+from conftest import run_cli
+from test_service import STBN, TINY, Service, _free_port, check_files
+
+from stbn.spec import spec_key
+
+REDIS = shutil.which("redis-server")
+pytestmark = pytest.mark.skipif(REDIS is None, reason="redis-server is not installed (apt-get install redis-server)")
+LEASE = ["--lease-seconds", "2", "--visibility-timeout", "4"]
+SLOW = {**TINY, "size": [128, 128, 32]}        # a few seconds: long enough to be caught running
+
+
+class Redis:
+    """redis-server on a free loopback port, AOF on (fsync always), in its own folder."""
+
+    def __init__(self, folder):
+        self.folder = pathlib.Path(folder)
+        self.folder.mkdir(exist_ok=True)
+        self.port = _free_port()
+        self.url = f"redis://127.0.0.1:{self.port}/0"
+        self.start()
+
+    def start(self):
+        self.proc = subprocess.Popen(
+            [REDIS, "--port", str(self.port), "--bind", "127.0.0.1", "--dir", str(self.folder),
+             "--appendonly", "yes", "--appendfsync", "always", "--save", "", "--protected-mode", "yes"],
+            stdout=open(self.folder / "redis.log", "a"), stderr=subprocess.STDOUT)
+        from stbn.service.redis_store import RedisStore
+        self.store = RedisStore(self.url)
+        deadline = time.monotonic() + 20
+        while True:
+            try:
+                self.store.check()
+                return
+            except Exception:
+                assert self.proc.poll() is None and time.monotonic() < deadline, (self.folder / "redis.log").read_text()
+                time.sleep(0.05)
+
+    def kill9(self):
+        self.proc.kill()
+        self.proc.wait(10)
+
+    def stop(self):
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            self.proc.wait(10)
+
+
+class Worker:
+    """One `stbn worker` process (its own process group, so kill9 takes it whole)."""
+
+    def __init__(self, redis, *flags, env=None):
+        self.log = open(redis.folder.parent / f"worker-{_free_port()}.log", "w+")
+        self.proc = subprocess.Popen(STBN + ["worker", "--broker", redis.url, *LEASE, *flags],
+                                     env={**os.environ, **(env or {})}, stdout=self.log,
+                                     stderr=subprocess.STDOUT, start_new_session=True)
+        deadline = time.monotonic() + 60
+        while " ready." not in self.output():
+            assert self.proc.poll() is None, self.output()
+            assert time.monotonic() < deadline, f"stbn worker did not come up: {self.output()}"
+            time.sleep(0.1)
+
+    def output(self):
+        self.log.seek(0)
+        return self.log.read()
+
+    def kill9(self):
+        os.killpg(self.proc.pid, signal.SIGKILL)
+        self.proc.wait(10)
+
+    def stop(self):
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(20)
+            except subprocess.TimeoutExpired:
+                self.kill9()
+        self.log.close()
+
+
+@pytest.fixture
+def farm(tmp_path):
+    """Start and stop redis, replicas and workers: farm.api(), farm.worker(...)."""
+    class Farm:
+        redis = Redis(tmp_path / "redis")
+        cache = tmp_path / "cache"
+        started = []
+
+        def api(self, *flags, env=None):
+            s = Service(self.cache, "--broker", self.redis.url, *LEASE, *flags, env=env)
+            self.started.append(s)
+            return s
+
+        def worker(self, *flags, env=None):
+            w = Worker(self.redis, *(flags or ("--cache", str(self.cache))), env=env)
+            self.started.append(w)
+            return w
+    f = Farm()
+    yield f
+    for p in reversed(f.started):
+        p.stop()
+    f.redis.stop()
+
+
+def _running(svc, key, timeout=60):
+    deadline = time.monotonic() + timeout
+    while True:
+        body = svc.http.get(f"/masks/{key}").json()
+        if body["status"] == "running" and body["progress"] > 0:
+            return body
+        assert body["status"] in ("queued", "running") and time.monotonic() < deadline, body
+        time.sleep(0.05)
+
+
+def test_fifty_posts_over_two_replicas_make_one_generation(farm):
+    a, b = farm.api(), farm.api()
+    farm.worker()
+    spec = {**TINY, "seed": 7}
+    with concurrent.futures.ThreadPoolExecutor(16) as pool:
+        answers = list(pool.map(lambda i: (a, b)[i % 2].http.post("/masks", json=spec), range(50)))
+    assert {r.status_code for r in answers} <= {200, 202}
+    assert {r.json()["key"] for r in answers} == {spec_key(spec)}
+    body = b.wait(spec_key(spec), timeout=60)
+    check_files(a, body)
+    check_files(b, body)
+    time.sleep(1.0)         # duplicate deliveries, had there been any, would have run by now
+    assert farm.redis.store.generations(spec_key(spec)) == 1
+    for svc in (a, b):
+        health = svc.http.get("/healthz").json()
+        assert health["workers"] == 1 and health["jobs"]["ready"] == 1
+
+
+def test_a_worker_killed_mid_job_is_delivered_again_with_the_same_bytes(farm, tmp_path):
+    a = farm.api()
+    first = farm.worker()
+    key = a.http.post("/masks", json=SLOW).json()["key"]
+    _running(a, key)
+    first.kill9()                            # no ack: the message is handed out again
+    assert a.http.get(f"/masks/{key}/files/mask.npy").status_code == 404
+    farm.worker()
+    body = a.wait(key, timeout=120)
+    check_files(a, body)
+    assert farm.redis.store.generations(key) == 2
+    assert a.http.get(f"/masks/{key}").json()["error"] is None
+    local = run_cli("generate", "scalar", "--size", "128x128x32", "--format", "npy",
+                    "-o", tmp_path / "local", "-q", timeout=120)
+    assert local.returncode == 0, local.stderr
+    assert a.http.get(f"/masks/{key}/files/mask.npy").content == (tmp_path / "local" / "mask.npy").read_bytes()
+    assert not list((farm.cache / "entries").glob(f".{key}.*"))      # the killed one's staging is gone
+
+
+def test_a_redis_restart_loses_no_accepted_job(farm):
+    a = farm.api()
+    keys = [a.http.post("/masks", json={**TINY, "seed": 20 + n}).json()["key"] for n in range(3)]
+    farm.redis.kill9()                       # with appendfsync always, every 202 is on disk
+    down = a.http.post("/masks", json={**TINY, "seed": 99})
+    assert down.status_code == 503 and down.json()["detail"].startswith("state:")
+    assert a.http.get("/healthz").status_code == 503
+    farm.redis.start()
+    farm.worker()
+    for key in keys:
+        check_files(a, a.wait(key, timeout=60))
+    assert a.http.get("/healthz").json()["jobs"]["ready"] == 3
+
+
+def test_one_replica_killed_the_other_keeps_serving(farm):
+    a, b = farm.api(), farm.api()
+    farm.worker()
+    key = a.http.post("/masks", json={**TINY, "seed": 30}).json()["key"]
+    a.kill9()
+    check_files(b, b.wait(key, timeout=60))
+    other = b.http.post("/masks", json={**TINY, "seed": 31})
+    assert other.status_code in (200, 202)
+    check_files(b, b.wait(other.json()["key"], timeout=60))
+
+
+def test_a_remote_worker_uploads_and_every_replica_sees_progress_cancel_and_evict(farm):
+    env = {"STBN_TOKENS": "farm-token"}
+    auth = {"Authorization": "Bearer farm-token"}
+    a, b = farm.api(env=env), farm.api(env=env)
+    farm.worker("--server", a.url, "--token", "farm-token")
+    # Progress of a worker with no cache folder, seen by both replicas.
+    key = b.http.post("/masks", json=SLOW, headers=auth).json()["key"]
+    assert _running(a, key)["phase"] and _running(b, key)["phase"]
+    cancelled = a.http.delete(f"/masks/{key}", headers=auth)       # cancel from the other one
+    assert cancelled.status_code == 200 and cancelled.json()["status"] == "cancelled"
+    time.sleep(3)                            # the worker sees it at its next heartbeat
+    assert b.http.get(f"/masks/{key}").json()["status"] == "cancelled"
+    assert not (farm.cache / "entries" / key).exists()
+    # A finished mask arrives by upload; evicted from one replica, gone from both.
+    small = b.http.post("/masks", json={**TINY, "seed": 40}, headers=auth).json()["key"]
+    check_files(b, b.wait(small, timeout=60))
+    check_files(a, a.wait(small))
+    assert b.http.delete(f"/masks/{small}", headers=auth).status_code == 204
+    assert a.http.get(f"/masks/{small}").status_code == 404
+    assert not (farm.cache / "entries" / small).exists()
+
+
+def _tar(files):
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode="w:") as tar:
+        for name, data in files.items():
+            info = tarfile.TarInfo(name)
+            info.size = len(data)
+            tar.addfile(info, io.BytesIO(data))
+    return buf.getvalue()
+
+
+def test_an_upload_is_checked_file_by_file_and_published_whole(farm, tmp_path):
+    env = {"STBN_TOKENS": "farm-token"}
+    auth = {"Authorization": "Bearer farm-token"}
+    a = farm.api(env=env)
+    spec = {**TINY, "seed": 50}
+    key = a.http.post("/masks", json=spec, headers=auth).json()["key"]
+    outcome, normal = farm.redis.store.claim_key(key, "tester", 60)    # we play the worker
+    assert outcome == "claimed"
+    made = run_cli("generate", "scalar", "--size", "16x16x4", "--seed", "50", "--format", "npy",
+                   "-o", tmp_path / "made", "-q", timeout=120)
+    assert made.returncode == 0, made.stderr
+    files = {p.name: p.read_bytes() for p in (tmp_path / "made").iterdir()}
+    record = hashlib.sha256(files["mask.json"]).hexdigest()
+
+    def put(body, owner="tester", sha=record, headers=auth):
+        return a.http.put(f"/masks/{key}/upload", params={"owner": owner}, content=body,
+                          headers={**headers, "X-Record-SHA256": sha})
+    assert put(_tar(files), headers={}).status_code == 401
+    assert put(_tar(files), owner="someone-else").status_code == 409
+    assert put(_tar(files), sha="0" * 64).json()["detail"].startswith("mask.json: does not match")
+    flipped = {**files, "mask.npy": files["mask.npy"][:-1] + bytes([files["mask.npy"][-1] ^ 1])}
+    assert put(_tar(flipped)).json()["detail"] == "mask.npy: does not match its sha256 in mask.json"
+    assert put(_tar({**files, "extra.bin": b"x"})).status_code == 422
+    assert put(_tar({**files, "../escape": b"x"})).status_code == 422
+    assert put(b"not a tar at all").status_code == 422
+    assert a.http.get(f"/masks/{key}").json()["status"] == "running"
+    assert not (farm.cache / "entries" / key).exists()              # nothing was published
+    assert not list((farm.cache / "entries").glob(".*"))            # nor left behind
+    good = put(_tar(files))
+    assert good.status_code == 200, good.text
+    body = a.http.get(f"/masks/{key}").json()
+    assert body["status"] == "ready" and body["spec"] == normal
+    check_files(a, body)
+    assert put(_tar(files)).status_code == 409                      # done: no second publish
+
+
+def test_broker_flags_are_checked(tmp_path):
+    for flags, field in ((["--broker", "http://x"], "--broker"), (["--broker", "redis://h:99999/0"], "--broker"),
+                         (["--broker", "redis://h:1/0", "--visibility-timeout", "1"], "--visibility-timeout")):
+        r = run_cli("serve", "--cache", tmp_path / "c", *flags, timeout=60)
+        assert r.returncode == 2 and r.stderr.count("\n") == 1 and field in r.stderr, r.stderr
+    r = run_cli("worker", "--broker", "redis://h:1/0", "--server", "ftp://x", timeout=60)
+    assert r.returncode == 2 and "--server" in r.stderr, r.stderr
+    r = run_cli("worker", "--broker", "redis://h:1/0", timeout=60)
+    assert r.returncode == 2 and "--server" in r.stderr, r.stderr
