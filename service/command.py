@@ -1,5 +1,6 @@
 """`stbn serve`: its flags and their checks. It lives with the service, not the client;
 a bad setting is a ConfigError, which the `stbn` command shows as one line (exit 2)."""
+import os
 import pathlib
 
 from stbn.service import config
@@ -29,8 +30,8 @@ def register(sub):
     srv.add_argument("--client-timeout", type=float, default=d.client_timeout,
                      help="seconds a client has to send a whole request, head and body "
                           f"(default {d.client_timeout:g}; then 408)")
-    srv.add_argument("--broker", default=None,
-                     help="redis://HOST:PORT/DB: run jobs as Celery tasks on `stbn worker` processes, "
+    srv.add_argument("--broker", default=os.environ.get("STBN_BROKER"),
+                     help="redis://[:PASSWORD@]HOST:PORT/DB (also $STBN_BROKER): run jobs as Celery tasks on `stbn worker` processes, "
                           "with the job state in Redis, shared by every API replica (default: the "
                           "embedded SQLite queue and --workers local processes)")
     srv.add_argument("--visibility-timeout", type=float, default=d.visibility_timeout,
@@ -39,7 +40,8 @@ def register(sub):
     srv.set_defaults(func=_cmd_serve)
 
     wrk = sub.add_parser("worker", help="run jobs of a `stbn serve --broker` service (any machine)")
-    wrk.add_argument("--broker", required=True, help="the service's redis://HOST:PORT/DB")
+    wrk.add_argument("--broker", default=os.environ.get("STBN_BROKER"),
+                     help="the service's redis://[:PASSWORD@]HOST:PORT/DB (also $STBN_BROKER)")
     dest = wrk.add_mutually_exclusive_group(required=True)
     dest.add_argument("--server", help="the service's URL: finished masks are uploaded to it")
     dest.add_argument("--cache", help="the service's cache folder, mounted here: written directly")
@@ -71,9 +73,10 @@ def _cmd_serve(args):
 
 def _cmd_worker(args):
     import logging
-    import os
     import sys
     from stbn.service.tasks import run_worker, uploader
+    if not args.broker:
+        raise config.ConfigError("--broker: required (or $STBN_BROKER): the service's redis://HOST:PORT/DB")
     config.check_broker(args.broker, args.visibility_timeout, args.lease_seconds)
     if not 1 <= args.lease_seconds <= 86400:
         raise config.ConfigError(f"--lease-seconds: must be in [1, 86400], got {args.lease_seconds:g}")

@@ -46,6 +46,8 @@ def run(cfg):
     signal.signal(signal.SIGTERM, _exit)
     runner.start()
     threading.Thread(target=_janitor, args=(cache, store, cfg.lease_s), daemon=True).start()
+    if cfg.broker:
+        threading.Thread(target=_resender, args=(store, runner, cfg.visibility_timeout), daemon=True).start()
     try:
         app = create_app(cfg, store, cache, runner)
         print(f"stbn serve: http://{cfg.host}:{cfg.port}  cache {cache.root}  "
@@ -110,6 +112,29 @@ def _janitor(cache, store, lease_s):
             cache.sweep(store, time.time() - lease_s)
         except Exception:
             log.exception("sweeping the cache failed; trying again in %g s", lease_s)
+
+
+def _resender(store, runner, visibility_timeout):
+    """With --broker: a task for every job that has none any more. Redis delivers a dead
+    worker's task again after the visibility timeout; a job still queued, or running on
+    a lease that ran out, a timeout after that has lost its task (a replica killed
+    between storing the job and sending it, or a task given up after its retries), so
+    it is sent again, once per timeout. A needless one finds the job done and ends."""
+    sent = {}
+    while True:
+        time.sleep(min(visibility_timeout / 4, 60.0))
+        try:
+            now = time.time()
+            stale = now - visibility_timeout
+            for status in ("queued", "running"):
+                for row in store.list(0, 10_000, status)[1]:
+                    lost = row["updated"] < stale if status == "queued" else (row["lease_until"] or 0) < stale
+                    if lost and sent.get(row["key"], 0) < stale:
+                        log.warning("job %s has no task any more; sending it again", row["key"])
+                        runner.submit(row["key"])
+                        sent[row["key"]] = now
+        except Exception:
+            log.exception("looking for jobs without a task failed; trying again later")
 
 
 MAX_HEAD = 16 * 1024       # request line and headers, as most servers allow

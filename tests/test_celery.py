@@ -177,6 +177,18 @@ def test_a_redis_restart_loses_no_accepted_job(farm):
     assert a.http.get("/healthz").json()["jobs"]["ready"] == 3
 
 
+def test_a_job_whose_task_was_lost_is_sent_again(farm):
+    a = farm.api()
+    spec = {**TINY, "seed": 60}
+    # As if a replica died between storing the job and sending its task.
+    from stbn.spec import normalize
+    farm.redis.store.submit(spec_key(spec), normalize(spec), 10)
+    farm.worker()
+    time.sleep(2)
+    assert a.http.get(f"/masks/{spec_key(spec)}").json()["status"] == "queued"   # no task yet
+    check_files(a, a.wait(spec_key(spec), timeout=30))       # sent again after a visibility timeout
+
+
 def test_one_replica_killed_the_other_keeps_serving(farm):
     a, b = farm.api(), farm.api()
     farm.worker()
