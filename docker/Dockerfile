@@ -16,4 +16,5 @@ USER stbn
 WORKDIR /home/stbn
 VOLUME /cache
 EXPOSE 8000
-CMD ["stbn", "--help"]
+ENTRYPOINT ["stbn"]
+CMD ["--help"]

@@ -27,7 +27,7 @@ services:
       context: ..
       dockerfile: docker/Dockerfile
     image: stbn:latest
-    command: ["stbn", "serve", "--host", "0.0.0.0", "--port", "8000", "--cache", "/cache"]
+    command: ["serve", "--host", "0.0.0.0", "--port", "8000", "--cache", "/cache"]
     environment:
       <<: *broker
       STBN_TOKENS: ${STBN_TOKENS:?set STBN_TOKENS (bearer tokens, comma separated)}
@@ -50,7 +50,7 @@ services:
   worker:
     image: stbn:latest
     # Writes to the shared cache volume directly; scale with --scale worker=N.
-    command: ["stbn", "worker", "--cache", "/cache"]
+    command: ["worker", "--cache", "/cache"]
     environment: *broker
     volumes:
       - cache:/cache
