@@ -4,12 +4,19 @@ Cache hits: requests/s and p50/p99 latency with 32 concurrent keep-alive clients
 (a bare asyncio HTTP/1.1 client, so the clients take little of the CPU they share with
 the server). Jobs: time from POST to ready for 64x64x16 scalar masks.
 
-    python bench/service.py [--seconds 5] [--clients 32]
+With --celery (needs redis-server and stbn[celery]): `stbn serve --broker` with its
+state in a redis-server of its own, jobs per minute for a batch of 32 distinct 64x64x32
+masks on 1 `stbn worker` against 2, and cache-hit POSTs with the state in Redis.
+
+    python bench/service.py [--seconds 5] [--clients 32] [--celery]
 """
 import argparse
 import asyncio
 import json
+import os
 import pathlib
+import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -78,11 +85,108 @@ def post_to_ready(http, spec):
     return time.perf_counter() - t, r.json()
 
 
+def wait_up(http):
+    for _ in range(600):
+        try:
+            if http.get("/healthz").status_code == 200:
+                return
+        except httpx.TransportError:
+            pass
+        time.sleep(0.1)
+    raise SystemExit("the service did not come up")
+
+
+def batch(http, seeds):
+    """Seconds from the first POST of 32 distinct 64x64x32 masks to the last ready."""
+    t = time.perf_counter()
+    keys = [http.post("/masks", json={**BATCH, "seed": s}).json()["key"] for s in seeds]
+    for key in keys:
+        while (status := http.get(f"/masks/{key}").json()["status"]) != "ready":
+            assert status in ("queued", "running"), status
+            time.sleep(0.05)
+    return time.perf_counter() - t
+
+
+BATCH = {"kind": "scalar", "size": [64, 64, 32], "format": "png16"}
+
+
+def celery_main(args):
+    stbn = str(pathlib.Path(sys.executable).with_name("stbn"))
+    redis_server = shutil.which("redis-server")
+    if redis_server is None:
+        raise SystemExit("--celery needs redis-server (apt-get install redis-server)")
+    procs = []
+
+    def start(*cmd, **kw):
+        p = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL,
+                             stderr=subprocess.DEVNULL, **kw)
+        procs.append(p)
+        return p
+
+    def worker(broker, cache):
+        start(stbn, "worker", "--broker", broker, "--cache", cache)
+
+    with tempfile.TemporaryDirectory() as tmp:
+        rport, port = free_port(), free_port()
+        broker = f"redis://127.0.0.1:{rport}/0"
+        try:
+            start(redis_server, "--port", str(rport), "--bind", "127.0.0.1", "--dir", tmp,
+                  "--appendonly", "yes", "--appendfsync", "always", "--save", "")
+            start(stbn, "serve", "--port", str(port), "--cache", f"{tmp}/cache", "--broker", broker)
+            http = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=60)
+            wait_up(http)
+            worker(broker, f"{tmp}/cache")
+            while http.get("/healthz").json()["workers"] < 1:
+                time.sleep(0.2)
+            batch(http, [1000])                       # kernel build, first connections
+            rows = []
+            one = batch(http, range(32))
+            rows.append(["1 worker", f"{one:.1f}", f"{32 / one * 60:.0f}", "1.00"])
+            worker(broker, f"{tmp}/cache")
+            while http.get("/healthz").json()["workers"] < 2:
+                time.sleep(0.2)
+            batch(http, [1001, 1002])
+            two = batch(http, range(100, 132))
+            rows.append(["2 workers", f"{two:.1f}", f"{32 / two * 60:.0f}", f"{one / two:.2f}"])
+            body = json.dumps({**BATCH, "seed": 0}).encode()
+            hits = [["POST /masks (ready, 200), Redis state",
+                     *load(port, "POST", "/masks", args.clients, args.seconds, body)]]
+            # The same request against the embedded SQLite queue, in this run: the ratio
+            # is what this shared machine can tell.
+            lport = free_port()
+            start(stbn, "serve", "--port", str(lport), "--cache", f"{tmp}/local", "--workers", "1")
+            local = httpx.Client(base_url=f"http://127.0.0.1:{lport}", timeout=60)
+            wait_up(local)
+            batch(local, [0])
+            hits.append(["POST /masks (ready, 200), SQLite state",
+                         *load(lport, "POST", "/masks", args.clients, args.seconds, body)])
+        finally:
+            for p in reversed(procs):
+                os.killpg(p.pid, signal.SIGTERM)
+                p.wait(30)
+    text = (f"`stbn serve --broker` (state in redis-server, AOF, appendfsync always), workers "
+            f"`stbn worker --cache`, all on this machine's {os.cpu_count()} cores:\n\n"
+            "32 distinct 64x64x32 png16 scalar masks, first POST to last ready:\n\n"
+            + table(["workers", "batch s", "jobs/min", "speed-up"], rows)
+            + f"\n\nCache-hit POST /masks (200) with Redis state, {args.clients} keep-alive clients, "
+              f"{args.seconds:g} s:\n\n"
+            + table(["request", "req/s", "p50 ms", "p99 ms", "status"],
+                    [[name, f"{rps:.0f}", f"{p50:.1f}", f"{p99:.1f}", ",".join(map(str, sorted(st)))]
+                     for name, rps, p50, p99, st in hits])
+            + f"\n\nRedis / SQLite req/s: {hits[0][1] / hits[1][1]:.2f} (load average "
+              f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores while it ran)"
+            + f"\n\nbench peak RSS {peak_rss_mib():.0f} MiB")
+    write_section("service-celery", "Mask service on Celery over Redis", text)
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=5.0)
     ap.add_argument("--clients", type=int, default=32)
+    ap.add_argument("--celery", action="store_true", help="the Celery/Redis section instead")
     args = ap.parse_args()
+    if args.celery:
+        return celery_main(args)
     port = free_port()
     stbn = pathlib.Path(sys.executable).with_name("stbn")
     with tempfile.TemporaryDirectory() as tmp:
