@@ -26,6 +26,7 @@ from starlette.requests import ClientDisconnect
 
 from stbn.service.cache import KEY_RE, RECORD, sha256_of
 from stbn.service.deps import Context, context, require_token
+from stbn.service.store import storage_full
 
 router = APIRouter()
 MAX_FILES = 64
@@ -47,6 +48,16 @@ async def upload_mask(key: str, owner: str, request: Request, ctx: Context = Dep
     if declared is not None and (not declared.isdigit() or int(declared) > limit):
         raise HTTPException(413, f"body: must be at most {limit} bytes")
     await run_in_threadpool(_owned, ctx, key, owner)
+    try:
+        return await _receive(ctx, key, owner, record_sha256, request, limit)
+    except OSError as e:
+        if not storage_full(e):
+            raise
+        raise HTTPException(503, "storage: the server's disk is full; try again later",
+                            {"Retry-After": "30"}) from None
+
+
+async def _receive(ctx, key, owner, record_sha256, request, limit):
     fd, tar_path = tempfile.mkstemp(prefix=f".{key}.upload-", suffix=".tar", dir=ctx.cache.entries)
     try:
         size = 0

@@ -163,6 +163,21 @@ def test_a_worker_killed_mid_job_is_delivered_again_with_the_same_bytes(farm, tm
     assert not list((farm.cache / "entries").glob(f".{key}.*"))      # the killed one's staging is gone
 
 
+def test_a_worker_stopped_with_sigterm_gives_its_job_back(farm):
+    a = farm.api()
+    first = farm.worker()
+    key = a.http.post("/masks", json=SLOW).json()["key"]
+    _running(a, key)
+    first.proc.terminate()
+    first.proc.wait(30)                      # it stops at its next progress call
+    assert a.http.get(f"/masks/{key}").json()["status"] == "queued"
+    assert "sending it again" not in first.output() and "Traceback" not in first.output()
+    farm.worker()                            # takes the task the first one sent again
+    check_files(a, a.wait(key, timeout=120))
+    assert farm.redis.store.generations(key) == 2
+    assert farm.redis.store.get(key)["attempts"] == 1     # a job given back is not a death
+
+
 def test_a_redis_restart_loses_no_accepted_job(farm):
     a = farm.api()
     keys = [a.http.post("/masks", json={**TINY, "seed": 20 + n}).json()["key"] for n in range(3)]
@@ -235,7 +250,7 @@ def _tar(files):
 def test_an_upload_is_checked_file_by_file_and_published_whole(farm, tmp_path):
     env = {"STBN_TOKENS": "farm-token"}
     auth = {"Authorization": "Bearer farm-token"}
-    a = farm.api(env=env)
+    a = farm.api("--max-voxels", "1024", env=env)     # uploads up to 1024 * 64 B + 1 MiB
     spec = {**TINY, "seed": 50}
     key = a.http.post("/masks", json=spec, headers=auth).json()["key"]
     outcome, normal = farm.redis.store.claim_key(key, "tester", 60)    # we play the worker
@@ -257,6 +272,7 @@ def test_an_upload_is_checked_file_by_file_and_published_whole(farm, tmp_path):
     assert put(_tar({**files, "extra.bin": b"x"})).status_code == 422
     assert put(_tar({**files, "../escape": b"x"})).status_code == 422
     assert put(b"not a tar at all").status_code == 422
+    assert put(b"\0" * (3 << 20)).status_code == 413
     assert a.http.get(f"/masks/{key}").json()["status"] == "running"
     assert not (farm.cache / "entries" / key).exists()              # nothing was published
     assert not list((farm.cache / "entries").glob(".*"))            # nor left behind
