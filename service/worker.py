@@ -62,8 +62,13 @@ class Job:
         while not self.over.wait(max(0.2, self.lease_s / 5)):
             if parent_pid is not None and os.getppid() != parent_pid:
                 os._exit(1)      # the service died: stop now; the lease will run out
-            if not self.store.heartbeat(self.key, self.owner, self.lease_s, self.progress,
-                                        self.phase, self.done, self.total):
+            try:
+                renewed = self.store.heartbeat(self.key, self.owner, self.lease_s, self.progress,
+                                               self.phase, self.done, self.total)
+            except Exception as e:   # the store is away for a moment (full disk, Redis restart)
+                log.warning("job %s: could not renew the lease: %s", self.key, e)
+                continue
+            if not renewed:
                 self.lost.set()
 
 

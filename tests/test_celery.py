@@ -180,15 +180,18 @@ def test_a_worker_stopped_with_sigterm_gives_its_job_back(farm):
 
 def test_a_redis_restart_loses_no_accepted_job(farm):
     a = farm.api()
-    keys = [a.http.post("/masks", json={**TINY, "seed": 20 + n}).json()["key"] for n in range(3)]
+    farm.worker()
+    keys = [a.http.post("/masks", json=SLOW).json()["key"]]
+    _running(a, keys[0])                     # one job running, two waiting in Redis
+    keys += [a.http.post("/masks", json={**TINY, "seed": 20 + n}).json()["key"] for n in range(2)]
     farm.redis.kill9()                       # with appendfsync always, every 202 is on disk
     down = a.http.post("/masks", json={**TINY, "seed": 99})
     assert down.status_code == 503 and down.json()["detail"].startswith("state:")
     assert a.http.get("/healthz").status_code == 503
-    farm.redis.start()
-    farm.worker()
+    time.sleep(1)
+    farm.redis.start()                       # the worker and the replica reconnect
     for key in keys:
-        check_files(a, a.wait(key, timeout=60))
+        check_files(a, a.wait(key, timeout=90))
     assert a.http.get("/healthz").json()["jobs"]["ready"] == 3
 
 
