@@ -171,8 +171,11 @@ class RedisStore:
         self.r = redis.Redis.from_url(url, decode_responses=True, health_check_interval=30,
                                       socket_timeout=30, socket_connect_timeout=5)
         self._scripts = {name: self.r.register_script(_LIB + body) for name, body in _SCRIPTS.items()}
+        # Errors that mean "Redis is away for now" (the API answers 503): its own, and
+        # Celery's (kombu) when a task cannot be sent.
+        from kombu.exceptions import OperationalError
         self.unavailable = (redis.exceptions.ConnectionError, redis.exceptions.TimeoutError,
-                            redis.exceptions.BusyLoadingError)
+                            redis.exceptions.BusyLoadingError, OperationalError)
 
     def _run(self, name, key, *args):
         return self._scripts[name](args=[self.prefix, key, repr(time.time()), *args])

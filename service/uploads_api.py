@@ -46,7 +46,8 @@ async def upload_mask(key: str, owner: str, request: Request, ctx: Context = Dep
     limit = upload_limit(ctx.cfg)
     declared = request.headers.get("content-length")
     if declared is not None and (not declared.isdigit() or int(declared) > limit):
-        raise HTTPException(413, f"body: must be at most {limit} bytes")
+        # answered before the body is read: the connection cannot carry another request
+        raise HTTPException(413, f"body: must be at most {limit} bytes", {"Connection": "close"})
     await run_in_threadpool(_owned, ctx, key, owner)
     try:
         return await _receive(ctx, key, owner, record_sha256, request, limit)
@@ -66,7 +67,7 @@ async def _receive(ctx, key, owner, record_sha256, request, limit):
                 async for chunk in request.stream():
                     size += len(chunk)
                     if size > limit:
-                        raise HTTPException(413, f"body: must be at most {limit} bytes")
+                        raise HTTPException(413, f"body: must be at most {limit} bytes", {"Connection": "close"})
                     out.write(chunk)
             except ClientDisconnect:
                 raise HTTPException(400, "body: the worker went away before sending it") from None

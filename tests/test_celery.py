@@ -6,6 +6,7 @@ import hashlib
 import io
 import os
 import pathlib
+import re
 import shutil
 import signal
 import subprocess
@@ -150,9 +151,14 @@ def test_a_worker_killed_mid_job_is_delivered_again_with_the_same_bytes(farm, tm
     key = a.http.post("/masks", json=SLOW).json()["key"]
     _running(a, key)
     first.kill9()                            # no ack: the message is handed out again
+    task_id = re.search(r"Task stbn\.make_mask\[([0-9a-f-]+)\] received", first.output()).group(1)
     assert a.http.get(f"/masks/{key}/files/mask.npy").status_code == 404
-    farm.worker()
+    second = farm.worker()
     body = a.wait(key, timeout=120)
+    deadline = time.monotonic() + 15         # the same message, not a new one, came again
+    while f"[{task_id}] received" not in second.output():
+        assert time.monotonic() < deadline, second.output()
+        time.sleep(0.2)
     check_files(a, body)
     assert farm.redis.store.generations(key) == 2
     assert a.http.get(f"/masks/{key}").json()["error"] is None
