@@ -73,7 +73,7 @@ return 1""",
 if status ~= 'ready' then return 0 end
 move('ready', 'queued')
 redis.call('HSET', h, 'progress', 0, 'attempts', 0, 'bytes', 0)
-redis.call('HDEL', h, 'phase', 'phase_done', 'phase_total', 'owner', 'lease_until', 'record_sha256', 'error')
+redis.call('HDEL', h, 'phase', 'owner', 'lease_until', 'record_sha256', 'error')
 if ARGV[5] ~= '' then redis.call('HSET', h, 'error', ARGV[5]) end
 return 1""",
     "cancel": """

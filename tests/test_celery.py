@@ -302,3 +302,53 @@ def test_broker_flags_are_checked(tmp_path):
     assert r.returncode == 2 and "--server" in r.stderr, r.stderr
     r = run_cli("worker", "--broker", "redis://h:1/0", timeout=60)
     assert r.returncode == 2 and "--server" in r.stderr, r.stderr
+
+
+def _same_steps(store):
+    """One scripted history of jobs, its answers and rows without clocks."""
+    from stbn.service.store import QueueFull
+    out = []
+
+    def row(key):
+        r = store.get(key)
+        return r and {k: v for k, v in r.items() if k not in ("created", "updated", "last_used", "lease_until")}
+    for n in (1, 2):
+        out.append(row(store.submit(f"k{n}", {"n": n}, 5)["key"]))
+        time.sleep(0.01)
+    out.append(row(store.submit("k1", {"n": 1}, 5)["key"]))          # single flight
+    out.append(store.claim("o1", 30))                                  # the oldest: k1
+    out += [store.heartbeat("k1", "o1", 30, 0.4, "swap", 4, 10), store.heartbeat("k1", "o2", 30, 0.9, "x", 1, 1)]
+    out += [store.heartbeat("k1", "o1", 30, 0.2, "swap", 5, 10), row("k1"), sorted(store.live_keys())]
+    out += [store.finish("k1", "o1", 100, "a" * 64), store.finish("k1", "o1", 100, "a" * 64), store.counts()]
+    store.requeue("k1", "regenerating: gone")
+    out += [row("k1"), store.counts(), store.cancel("k2"), store.cancel("nope"), store.counts()]
+    out.append(row(store.submit("k2", {"n": 2}, 5)["key"]))           # a cancelled job is queued again
+    try:
+        store.submit("k3", {"n": 3}, 2)
+        out.append("no QueueFull")
+    except QueueFull:
+        out.append("QueueFull")
+    out.append(store.claim("o3", 30))
+    store.release("k1", "o3")
+    out.append(row("k1"))
+    out.append(store.claim("o4", 30))
+    store.fail("k1", "o4", "ValueError: bad")
+    out += [row("k1"), store.adopt("k4", {"n": 4}, 50, "b" * 64), store.adopt("k4", {"n": 4}, 50, "b" * 64)]
+    out += [store.counts(), store.eviction_candidates(time.time() + 1), store.drop_idle("k4", 0.0)]
+    out += [store.drop_idle("k4", time.time() + 1), store.counts()]
+    for n in range(3):                       # a job that keeps losing its worker fails
+        out.append(store.claim(f"dies{n}", -1))
+    out += [store.claim("last", 30), row("k2")]
+    total, rows = store.list(0, 10)
+    out += [total, [r["key"] for r in rows], store.list(0, 10, "failed")[0], store.forget("k2", "queued")]
+    out += [store.forget("k2", "failed"), row("k2"), store.counts()]
+    return out
+
+
+def test_the_redis_store_answers_as_the_sqlite_store(tmp_path):
+    from stbn.service.store import Store
+    redis = Redis(tmp_path / "redis")
+    try:
+        assert _same_steps(redis.store) == _same_steps(Store(tmp_path / "queue.sqlite3"))
+    finally:
+        redis.stop()
