@@ -113,6 +113,7 @@ def uploader(server, token=None):
     import tarfile
     import tempfile
     import httpx
+    from stbn.service.worker import Unavailable
     headers = {"Authorization": f"Bearer {token}"} if token else {}
     http = httpx.Client(base_url=server.rstrip("/"), headers=headers, timeout=120.0)
 
@@ -128,7 +129,7 @@ def uploader(server, token=None):
         if r.status_code == 409:
             return False
         if r.status_code in (502, 503, 504):
-            raise ConnectionError(f"server: {r.status_code} {r.text}")   # transient: sent again later
+            raise Unavailable(f"server: {r.status_code} {r.text}")   # sent again later
         if r.status_code != 200:
             raise RuntimeError(f"upload refused: {r.status_code} {r.text}")
         return True

@@ -132,11 +132,16 @@ def run_job(store, cache, key, spec, owner, lease_s, stopping, parent_pid, max_b
         beat.join()
 
 
+class Unavailable(Exception):
+    """A peer (the service a worker uploads to) is away for now: try later."""
+
+
 def transient(e):
     """Whether an error is the network's or a peer's (the service, Redis): try later."""
     import httpx
-    return isinstance(e, (httpx.TransportError, ConnectionError, TimeoutError)) or \
-        type(e).__module__.startswith("redis.") and "Connection" in type(e).__name__
+    return isinstance(e, (Unavailable, httpx.TransportError)) or \
+        type(e).__module__.startswith("redis.") and ("Connection" in type(e).__name__
+                                                     or "Timeout" in type(e).__name__)
 
 
 def _drop_if_cancelled(store, cache, key):
