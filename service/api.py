@@ -13,7 +13,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 
 import stbn
-from stbn.service import files_api, masks_api, uploads_api
+from stbn.service import files_api, gallery, masks_api, scenes_api, uploads_api
 from stbn.service.deps import Context, check_host
 from stbn.service.store import storage_full
 
@@ -34,11 +34,14 @@ def _server_error(exc):
 def create_app(cfg, store, cache, runner):
     app = FastAPI(title="stbn mask service", version=stbn.__version__,
                   description="Spatiotemporal blue-noise masks, generated once and shared by key.",
-                  dependencies=[Depends(check_host)])
+                  dependencies=[Depends(check_host)],
+                  docs_url=None, redoc_url=None)   # /docs from local files: gallery.py
     app.state.stbn = Context(cfg, store, cache, runner)
     app.include_router(masks_api.router)
     app.include_router(files_api.router)
     app.include_router(uploads_api.router)
+    app.include_router(scenes_api.router)
+    app.include_router(gallery.router)
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(request, exc):

@@ -1,0 +1,79 @@
+"""POST /scenes: a scene manifest in, its plan and one queued mask per member out.
+
+Each member is an ordinary mask spec, so it is queued, cached and served under its own
+key exactly as a POST /masks of the same spec would be (and shared with it); the
+client downloads the members from /masks/{key} and writes the engine textures itself.
+"""
+from fastapi import APIRouter, Depends, HTTPException
+from fastapi.responses import JSONResponse
+
+from stbn import scene
+from stbn import spec as specs
+from stbn.service.deps import Context, context, json_body, require_token
+from stbn.service.masks_api import check_limits
+from stbn.service.store import QueueFull
+
+router = APIRouter()
+
+
+def manifest_schema():
+    """JSON schema of a POST /scenes body (the checks themselves are stbn.scene's)."""
+    tile = {"type": "array", "items": {"type": "integer", "minimum": 1, "maximum": scene.MAX_TILE},
+            "minItems": 2, "maxItems": 2}
+    text = {"type": "string", "maxLength": scene.MAX_TEXT}
+    passes = {"type": "object", "additionalProperties": False, "required": ["name", "sampling"],
+              "properties": {
+                  "name": {"type": "string", "pattern": "^[A-Za-z0-9_-]{1,48}$"},
+                  "sampling": {"type": "string", "enum": list(scene.SAMPLINGS)},
+                  "spp": {"type": "integer", "minimum": 1, "maximum": scene.MAX_SPP},
+                  "bits": {"type": "integer", "minimum": 1, "maximum": 24},
+                  "encoding": {"type": "string", "enum": ["unorm", "float"]},
+                  "range": {"type": "string", "enum": ["unit", "signed"]},
+                  "filter_xy": text, "filter_z": text, "combine": text, "tile": tile,
+                  "depth": {"type": "integer", "minimum": 1, "maximum": scene.MAX_DEPTH}}}
+    for name, _, meaning in scene.PASS_FIELDS:
+        passes["properties"][name]["description"] = meaning
+    top = {"type": "object", "additionalProperties": False, "required": ["pass"], "properties": {
+        "tile": tile, "layout": {"type": "string", "enum": list(scene.LAYOUTS)},
+        "seed": {"type": "integer", "minimum": 0, "maximum": 2**63 - 1 - scene.MAX_SPP},
+        "max_depth": {"type": "integer", "minimum": 1, "maximum": scene.MAX_DEPTH},
+        "pass": {"type": "array", "items": passes, "minItems": 1, "maxItems": scene.MAX_PASSES}},
+        "example": {"tile": [64, 64], "layout": "ktx2", "pass": [
+            {"name": "dither", "sampling": "scalar", "bits": 8, "depth": 16}]}}
+    for name, _, meaning in scene.TOP_FIELDS:
+        top["properties"][name]["description"] = meaning
+    return top
+
+
+@router.post("/scenes", summary="Plan a scene and queue its masks (200 all ready, 202 some queued)",
+             operation_id="post_scene", dependencies=[Depends(require_token)],
+             openapi_extra={"requestBody": {"required": True, "content": {"application/json": {
+                 "schema": manifest_schema()}}}})
+def post_scene(body: bytes = Depends(json_body), ctx: Context = Depends(context)):
+    cfg, store = ctx.cfg, ctx.store
+    try:
+        plan = scene.plan(scene.parse(scene.loads(body, "json")))
+    except specs.SpecError as e:
+        raise HTTPException(422, str(e)) from None
+    for m in plan["members"]:
+        try:
+            check_limits(m["spec"], cfg)
+        except specs.SpecError as e:
+            raise HTTPException(413, f"pass {m['readers'][0]}: {e}") from None
+    members = []
+    for m in plan["members"]:
+        row = store.get(m["key"])
+        if row is None or row["status"] in ("failed", "cancelled"):
+            try:
+                row = store.submit(m["key"], m["spec"], cfg.max_queue)
+            except QueueFull:    # the members queued so far stay queued; sending again is safe
+                raise HTTPException(503, f"queue: full ({cfg.max_queue} jobs); try again later",
+                                    {"Retry-After": "5"}) from None
+            ctx.runner.submit(m["key"])
+        members.append({"key": m["key"], "url": f"/masks/{m['key']}", "status": row["status"],
+                        "readers": m["readers"]})
+    waiting = any(m["status"] != "ready" for m in members)
+    return JSONResponse({"plan": plan, "members": members,
+                         "status": "waiting" if waiting else "ready"},
+                        status_code=202 if waiting else 200,
+                        headers={"Retry-After": "1"} if waiting else None)
