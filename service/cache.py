@@ -5,6 +5,10 @@ reader never sees part of one. Before any byte is served its file's sha256 is co
 with the record; a file that fails is never served and its entry is thrown away.
 Throwing away is a rename into trash/ first, so the entry vanishes at once while open
 downloads keep reading their (unlinked) files.
+
+Scenes are small JSON records under scenes/KEY.json (KEY: the sha256 of the canonical
+plan), beside the entries, so every replica that shares the cache folder sees them,
+whichever job store (SQLite or Redis) it runs on.
 """
 import hashlib
 import json
@@ -40,8 +44,10 @@ class Cache:
         self.root = pathlib.Path(root)
         self.entries = self.root / "entries"
         self.trash = self.root / "trash"
+        self.scenes = self.root / "scenes"
         self.entries.mkdir(parents=True, exist_ok=True)
         self.trash.mkdir(exist_ok=True)
+        self.scenes.mkdir(exist_ok=True)
         self._verified = {}   # path -> signature of the bytes whose sha256 matched
         self._records = {}    # key -> (signature, parsed mask.json)
 
@@ -90,6 +96,40 @@ class Cache:
             if not known:         # one stat per file while its bytes are known good
                 self.open_file(key, entry["name"], entry["sha256"]).close()
         return record
+
+    def put_scene(self, plan):
+        """Record a scene plan; its key. The same plan twice is one record: the bytes
+        are canonical, and the file is written once, by a rename (never seen half-written)."""
+        data = json.dumps(plan, sort_keys=True, separators=(",", ":")).encode()
+        key = hashlib.sha256(data).hexdigest()
+        path = self.scenes / f"{key}.json"
+        if not path.exists():
+            tmp = self.scenes / f".{key}.{uuid.uuid4().hex}"
+            try:
+                tmp.write_bytes(data)
+                os.replace(tmp, path)
+            finally:
+                tmp.unlink(missing_ok=True)
+        return key
+
+    def scene(self, key):
+        """The plan of a recorded scene, or None (also for a key that is not a sha256)."""
+        if not KEY_RE.fullmatch(key):
+            return None
+        try:
+            return json.loads((self.scenes / f"{key}.json").read_bytes())
+        except (FileNotFoundError, ValueError):
+            return None
+
+    def scene_keys(self):
+        """Keys of the recorded scenes, newest first."""
+        found = []
+        for path in self.scenes.glob("*.json"):
+            try:
+                found.append((path.stat().st_mtime_ns, path.stem))
+            except FileNotFoundError:
+                continue
+        return [key for _, key in sorted(found, reverse=True) if KEY_RE.fullmatch(key)]
 
     def sealed(self, key, spec):
         """(bytes, sha256 of mask.json) of a published entry of this key and spec, or

@@ -3,8 +3,12 @@
 Each member is an ordinary mask spec, so it is queued, cached and served under its own
 key exactly as a POST /masks of the same spec would be (and shared with it); the
 client downloads the members from /masks/{key} and writes the engine textures itself.
+The plan itself is recorded in the cache folder under its scene key (Cache.put_scene),
+for GET /scenes and the gallery.
 """
-from fastapi import APIRouter, Depends, HTTPException
+import logging
+
+from fastapi import APIRouter, Depends, HTTPException, Query
 from fastapi.responses import JSONResponse
 
 from stbn import scene
@@ -14,6 +18,7 @@ from stbn.service.masks_api import check_limits
 from stbn.service.store import QueueFull
 
 router = APIRouter()
+log = logging.getLogger("stbn.service")
 
 
 def manifest_schema():
@@ -61,6 +66,12 @@ def post_scene(body: bytes = Depends(json_body), ctx: Context = Depends(context)
             check_limits(m["spec"], cfg)
         except specs.SpecError as e:
             raise HTTPException(413, f"pass {m['readers'][0]}: {e}") from None
+    try:           # before anything is queued: a scene that cannot be recorded queues nothing
+        key = ctx.cache.put_scene(plan)
+    except OSError as e:
+        log.warning("could not record a scene: %s", e)
+        raise HTTPException(503, "storage: could not record the scene; try again later",
+                            {"Retry-After": "30"}) from None
     members = []
     for m in plan["members"]:
         row = store.get(m["key"])
@@ -74,7 +85,49 @@ def post_scene(body: bytes = Depends(json_body), ctx: Context = Depends(context)
         members.append({"key": m["key"], "url": f"/masks/{m['key']}", "status": row["status"],
                         "readers": m["readers"]})
     waiting = any(m["status"] != "ready" for m in members)
-    return JSONResponse({"plan": plan, "members": members,
+    return JSONResponse({"key": key, "url": f"/scenes/{key}", "plan": plan, "members": members,
                          "status": "waiting" if waiting else "ready"},
                         status_code=202 if waiting else 200,
                         headers={"Retry-After": "1"} if waiting else None)
+
+
+def member_status(ctx, key):
+    """A member's status now; "absent" once it has been evicted or deleted."""
+    row = ctx.store.get(key)
+    return "absent" if row is None else row["status"]
+
+
+def lookup_scene(ctx, key):
+    """The recorded plan of key; 404 if there is none."""
+    plan = ctx.cache.scene(key)
+    if plan is None:
+        raise HTTPException(404, f"key: no scene {key} on this server")
+    return plan
+
+
+@router.get("/scenes", summary="List recorded scenes, newest first")
+def list_scenes(offset: int = Query(0, ge=0, le=2**31), limit: int = Query(50, ge=1, le=500),
+                ctx: Context = Depends(context)):
+    keys = ctx.cache.scene_keys()
+    items = []
+    for key in keys[offset:offset + limit]:
+        plan = ctx.cache.scene(key)
+        if plan is not None:         # removed meanwhile
+            items.append({"key": key, "url": f"/scenes/{key}",
+                          "passes": [p["name"] for p in plan["passes"]],
+                          "members": [m["key"] for m in plan["members"]]})
+    nxt = offset + limit
+    return {"items": items, "offset": offset, "limit": limit, "total": len(keys),
+            "next": f"/scenes?offset={nxt}&limit={limit}" if nxt < len(keys) else None}
+
+
+@router.get("/scenes/{key}", summary="A recorded scene: its plan and each member's status now",
+            operation_id="get_scene")
+def get_scene(key: str, ctx: Context = Depends(context)):
+    plan = lookup_scene(ctx, key)
+    members = [{"key": m["key"], "url": f"/masks/{m['key']}", "status": member_status(ctx, m["key"]),
+                "readers": m["readers"]} for m in plan["members"]]
+    now = {m["status"] for m in members}
+    return {"key": key, "url": f"/scenes/{key}", "plan": plan, "members": members,
+            "status": "ready" if now == {"ready"} else "waiting" if now & {"queued", "running"}
+            else "incomplete"}

@@ -224,6 +224,20 @@ def test_one_replica_killed_the_other_keeps_serving(farm):
     check_files(b, b.wait(other.json()["key"], timeout=60))
 
 
+def test_a_scene_posted_to_one_replica_is_seen_by_the_other(farm):
+    a, b = farm.api(), farm.api()
+    farm.worker()
+    manifest = {"tile": [8, 8], "pass": [{"name": "grain", "sampling": "scalar", "depth": 2}]}
+    posted = a.http.post("/scenes", json=manifest).json()
+    assert b.http.post("/scenes", json=manifest).json()["key"] == posted["key"]
+    assert len(list((farm.cache / "scenes").glob("*.json"))) == 1
+    b.wait(posted["members"][0]["key"], timeout=60)
+    seen = b.http.get(f"/scenes/{posted['key']}").json()
+    assert seen["status"] == "ready" and seen["plan"] == posted["plan"]
+    assert [i["key"] for i in a.http.get("/scenes").json()["items"]] == [posted["key"]]
+    assert f"/gallery/scenes/{posted['key']}" in b.http.get("/").text
+
+
 def test_a_remote_worker_uploads_and_every_replica_sees_progress_cancel_and_evict(farm):
     env = {"STBN_TOKENS": "farm-token"}
     auth = {"Authorization": "Bearer farm-token"}

@@ -67,6 +67,36 @@ def test_request_writes_the_same_files_as_a_local_build(svc, tmp_path):
         assert (tmp_path / "local" / name).read_bytes() == (tmp_path / "remote" / name).read_bytes(), name
 
 
+def test_a_posted_scene_is_recorded_once_and_listed(svc):
+    first = svc.http.post("/scenes", json=MANIFEST).json()
+    again = svc.http.post("/scenes", json=json.loads(json.dumps(MANIFEST)))   # same plan
+    key = first["key"]
+    assert again.json()["key"] == key and first["url"] == f"/scenes/{key}"
+    assert [p.name for p in (svc.cache / "scenes").iterdir()].count(f"{key}.json") == 1
+    assert not [p for p in (svc.cache / "scenes").iterdir() if p.name.startswith(".")]
+    listed = svc.http.get("/scenes").json()
+    assert [i["key"] for i in listed["items"]].count(key) == 1
+    item = next(i for i in listed["items"] if i["key"] == key)
+    assert item["passes"] == ["dither", "shadow", "alpha"] and len(item["members"]) == 3
+    for m in first["members"]:
+        svc.wait(m["key"])
+    got = svc.http.get(f"/scenes/{key}")
+    assert got.status_code == 200 and got.json()["status"] == "ready"
+    assert got.json()["plan"] == first["plan"]
+    assert [(m["key"], m["status"]) for m in got.json()["members"]] == [
+        (m["key"], "ready") for m in first["members"]]
+    other = svc.http.post("/scenes", json={**MANIFEST, "seed": 7}).json()
+    assert other["key"] != key and svc.http.get("/scenes").json()["items"][0]["key"] == other["key"]
+
+
+@pytest.mark.parametrize("path", ["/scenes/" + "0" * 64, "/scenes/..%2Fqueue.sqlite3",
+                                  "/scenes/" + "A" * 64, "/scenes/%2e%2e", "/scenes/x.json"])
+def test_unknown_or_hostile_scene_keys_are_404(svc, path):
+    r = svc.http.get(path)         # an encoded "/" leaves the route: FastAPI's own 404
+    detail = r.json()["detail"]
+    assert r.status_code == 404 and (detail == "Not Found" or detail.startswith("key: no scene")), r.text
+
+
 @pytest.mark.parametrize("body,status,line", [
     (b'{"pass": []}', 422, "pass: must be a list of 1 to 64"),
     (b'{"pass": [{"name": "a", "sampling": "scalar", "bogus": 1}]}', 422, "pass a: bogus: unknown field"),
@@ -82,11 +112,12 @@ def test_request_writes_the_same_files_as_a_local_build(svc, tmp_path):
     (b'{"pass": [' + b'{"name": "a", "sampling": "scalar"},' * 1000 + b'{}]}', 413, "body: must be at most"),
 ])
 def test_bad_scenes_are_refused_with_one_line(svc, body, status, line):
-    before = svc.http.get("/masks").json()["total"]
+    before = svc.http.get("/masks").json()["total"], svc.http.get("/scenes").json()["total"]
     r = svc.http.post("/scenes", content=body, headers={"content-type": "application/json"})
     assert r.status_code == status, r.text
     assert line in r.json()["detail"] and "\n" not in r.json()["detail"]
-    assert svc.http.get("/masks").json()["total"] == before          # nothing queued
+    after = svc.http.get("/masks").json()["total"], svc.http.get("/scenes").json()["total"]
+    assert after == before                                 # nothing queued or recorded
 
 
 def test_request_of_a_bad_manifest_exits_2_before_any_io(tmp_path):

@@ -570,6 +570,22 @@ def test_a_full_disk_still_serves_and_workers_back_off(small_disk):
         s.stop()
 
 
+def test_a_scene_on_a_full_disk_is_refused_and_queues_nothing(small_disk):
+    s = Service(small_disk / "cache", "--workers", "0")
+    try:
+        _fill(small_disk)
+        manifest = {"tile": [8, 8], "pass": [{"name": "a", "sampling": "scalar", "depth": 2}]}
+        r = s.http.post("/scenes", json=manifest)
+        assert r.status_code == 503 and r.json()["detail"].startswith("storage: "), r.text
+        assert s.http.get("/masks").json()["total"] == 0
+        assert list((small_disk / "cache" / "scenes").iterdir()) == []     # no half-written record
+        (small_disk / "ballast").unlink()
+        assert s.http.post("/scenes", json=manifest).status_code == 202
+        assert s.http.get("/scenes").json()["total"] == 1
+    finally:
+        s.stop()
+
+
 def test_a_failed_job_has_one_line_in_its_row_and_a_traceback_in_the_log(tmp_path):
     images = tmp_path / "images"
     images.mkdir()
