@@ -1,5 +1,6 @@
 """The gallery at / of `stbn serve`: every ready mask in the cache with its thumbnail,
-spectrum, figures, temporal error curve and file links, and a page per mask; and the
+spectrum, figures, temporal error curve and file links, and a page per mask; every
+recorded scene with its passes and members, and a page per scene; and the
 API docs at /docs served from local files (fastapi-offline's copy of Swagger UI), so
 nothing is fetched from a CDN (create_app turns FastAPI's own /docs and /redoc off;
 ReDoc stays off: its bundle loads its logo from a CDN).
@@ -22,6 +23,7 @@ from fastapi.responses import FileResponse, HTMLResponse, Response
 
 from stbn.service.cache import KEY_RE, Corrupt
 from stbn.service.deps import Context, context
+from stbn.service.scenes_api import lookup_scene, member_status
 
 INDEX_LIMIT = 500        # cards on the index page (newest first)
 ASSETS = ("swagger-ui-bundle.js", "swagger-ui.css", "favicon.png")
@@ -163,10 +165,60 @@ def index(ctx: Context = Depends(context)):
                      f'<a href="/gallery/{key}">{html.escape(_label(spec))}</a><br>'
                      f'<code>{key[:16]}</code></div>')
     shown = f" (the newest {len(rows)} shown)" if total > len(rows) else ""
+    scenes = ctx.cache.scene_keys()
+    scene_cards = []
+    for key in scenes[:INDEX_LIMIT]:
+        plan = ctx.cache.scene(key)
+        if plan is not None:
+            scene_cards.append(f'<div class="card"><a href="/gallery/scenes/{key}">scene '
+                               f'<code>{key[:16]}</code></a><br>{_passes_line(plan)}'
+                               f'{_members(ctx, plan, THUMB_MIN // 2)}</div>')
     body = (f"<h1>stbn masks</h1><p>{total} ready mask(s) in this cache{shown}. "
-            f'API: <a href="/docs">/docs</a>, <a href="/masks">/masks</a>.</p>'
-            f'<div class="grid">{"".join(cards)}</div>')
+            f'API: <a href="/docs">/docs</a>, <a href="/masks">/masks</a>, '
+            f'<a href="/scenes">/scenes</a>.</p>'
+            f'<div class="grid">{"".join(cards)}</div>'
+            f'<h2 id="scenes">Scenes</h2><p>{len(scenes)} scene(s) recorded.</p>'
+            f'<div class="grid">{"".join(scene_cards)}</div>')
     return _page("stbn masks", body)
+
+
+def _passes_line(plan):
+    return ", ".join(html.escape(f"{p['name']} ({p['sampling']}, spp {p['spp']})") for p in plan["passes"])
+
+
+def _members(ctx, plan, width):
+    """Each member: its thumbnail and a link to its page once ready, else its status."""
+    out = []
+    for m in plan["members"]:
+        key, status = m["key"], member_status(ctx, m["key"])
+        readers = html.escape(", ".join(m["readers"]))
+        shown = (f'<a href="/gallery/{key}"><img src="/gallery/{key}/thumb.png" width="{width}" '
+                 f'alt="frame 0 of the mask of {readers}"></a>' if status == "ready"
+                 else f"<code>{key[:16]}</code> {status}")
+        out.append(f'<span class="member">{shown}<br>{readers}</span>')
+    return f'<div class="grid">{"".join(out)}</div>'
+
+
+@router.get("/gallery/scenes/{key}")
+def scene_page(key: str, ctx: Context = Depends(context)):
+    plan = lookup_scene(ctx, key)
+    passes = "".join(
+        f"<tr><td>{html.escape(p['name'])}</td><td>{p['sampling']}</td><td>{p['spp']}</td>"
+        f"<td>{p['size'][0]}x{p['size'][1]}x{p['depth']}</td><td>{p['storage']}</td>"
+        f"<td>{html.escape(', '.join(sorted({s['texture'] for s in p['samples']})))}</td></tr>"
+        for p in plan["passes"])
+    textures = "".join(f"<li>{html.escape(t['name'])}: {html.escape(t['format'])}, {t['bytes']} B</li>"
+                       for t in plan["textures"])
+    notes = "".join(f"<li>{html.escape(n)}</li>" for n in plan["notes"])
+    body = (f'<p><a href="/">all masks</a> | <a href="/#scenes">all scenes</a></p>'
+            f'<h1>scene</h1><code>{key}</code> (<a href="/scenes/{key}">JSON</a>)'
+            f"<p>layout {html.escape(plan['layout'])}, engine {html.escape(str(plan['engine_version']))}, "
+            f"{plan['bytes']} B of textures</p>"
+            f"<h2>Passes</h2><table><tr><th>pass</th><th>sampling</th><th>spp</th><th>W x H x D</th>"
+            f"<th>storage</th><th>texture</th></tr>{passes}</table>"
+            f"<h2>Members</h2>{_members(ctx, plan, THUMB_MIN)}"
+            f"<h2>Textures</h2><ul>{textures}</ul><h2>Notes</h2><ul>{notes}</ul>")
+    return _page(f"scene {key[:16]}", body)
 
 
 @router.get("/gallery/{key}")

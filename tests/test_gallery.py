@@ -1,4 +1,4 @@
-"""The gallery (/ and /gallery/KEY) and the offline API docs of a real `stbn serve`,
+"""The gallery (/, /gallery/KEY and /gallery/scenes/KEY) and the offline API docs of a real `stbn serve`,
 over HTTP and in real headless Chromium (the Debian package, driven by Playwright):
 pages load, images render, no console errors, no request leaves 127.0.0.1, and a
 screenshot is kept in $STBN_TEST_ARTEFACTS (default test-artefacts/ in the checkout)."""
@@ -24,6 +24,8 @@ ARTEFACTS = pathlib.Path(os.environ.get("STBN_TEST_ARTEFACTS",
 SPECS = [{"kind": "scalar", "size": [16, 16, 4], "format": "png16"},
          {"kind": "unitvec", "dim": 3, "size": [16, 8, 4], "iterations": 20, "format": "npy"},
          {"kind": "white", "size": [12, 12, 2], "format": "exr-half"}]
+SCENE = {"tile": [8, 8], "pass": [{"name": "dither", "sampling": "scalar", "depth": 2},
+                                  {"name": "shadow", "sampling": "unitvec2", "depth": 2}]}
 
 
 @pytest.fixture(scope="module")
@@ -47,8 +49,10 @@ def server(tmp_path_factory):
                 time.sleep(0.1)
         for spec in SPECS:
             assert http.post("/masks", json=spec).status_code in (200, 202)
-        for spec in SPECS:
-            key = spec_key(spec)
+        scene = http.post("/scenes", json=SCENE)
+        assert scene.status_code in (200, 202), scene.text
+        http.scene = scene.json()
+        for key in [spec_key(s) for s in SPECS] + [m["key"] for m in http.scene["members"]]:
             while (body := http.get(f"/masks/{key}").json())["status"] != "ready":
                 assert body["status"] in ("queued", "running") and time.monotonic() < deadline + 120, body
                 time.sleep(0.1)
@@ -82,6 +86,20 @@ def test_index_and_mask_pages(server, tmp_path):
     assert server.get(f"/gallery/{spec_key(SPECS[0])}/other.png").status_code == 404
 
 
+def test_scenes_are_listed_with_their_members(server):
+    key, members = server.scene["key"], [m["key"] for m in server.scene["members"]]
+    page = server.get("/").text
+    assert f'href="/gallery/scenes/{key}"' in page and "dither (scalar, spp 1)" in page
+    detail = server.get(f"/gallery/scenes/{key}")
+    assert detail.status_code == 200 and "shadow" in detail.text and f"/scenes/{key}" in detail.text
+    for m in members:
+        assert f'href="/gallery/{m}"' in detail.text and f'src="/gallery/{m}/thumb.png"' in detail.text
+        assert f'src="/gallery/{m}/thumb.png"' in page
+    for bad in ["0" * 64, "..%2Fqueue.sqlite3", key.upper(), key + ".json", "%3Cscript%3E"]:
+        r = server.get(f"/gallery/scenes/{bad}")
+        assert r.status_code == 404 and r.headers["content-type"] == "application/json", bad
+
+
 def test_docs_need_no_cdn(server):
     r = server.get("/docs")
     assert r.status_code == 200
@@ -102,12 +120,13 @@ def _chromium():
 
 
 @pytest.mark.parametrize("path,ready", [("/", "img"), ("/gallery/{key}", "svg"),
+                                        ("/gallery/scenes/{scene}", ".member img"),
                                         ("/docs", ".opblock")])
 def test_pages_in_headless_chromium(server, path, ready):
     playwright = pytest.importorskip("playwright.sync_api")
     exe = _chromium()
     base = str(server.base_url).rstrip("/")
-    url = base + path.format(key=spec_key(SPECS[1]))
+    url = base + path.format(key=spec_key(SPECS[1]), scene=server.scene["key"])
     errors, outside = [], []
     with playwright.sync_playwright() as p:
         browser = p.chromium.launch(executable_path=exe, headless=True, args=["--no-sandbox"])
@@ -129,7 +148,8 @@ def test_pages_in_headless_chromium(server, path, ready):
             broken = page.evaluate("[...document.images].filter(i => !i.complete || !i.naturalWidth)"
                                    ".map(i => i.src)")
             ARTEFACTS.mkdir(parents=True, exist_ok=True)
-            name = path.strip("/").replace("/", "_").replace("{key}", "mask") or "index"
+            name = (path.strip("/").replace("/", "_").replace("{key}", "mask")
+                    .replace("{scene}", "scene") or "index")
             page.screenshot(path=str(ARTEFACTS / f"gallery-{name}.png"), full_page=True)
         finally:
             browser.close()
