@@ -47,7 +47,7 @@ def run_plan(plan, tmp):
         t0 = time.perf_counter()
         generate(spec, tmp / m["key"])
         seconds += time.perf_counter() - t0
-        values[m["key"]] = member_values(tmp / m["key"])
+        values[m["key"]] = member_values(tmp / m["key"], m)
     t0 = time.perf_counter()
     build(plan, tmp / "scene", lambda m: values[m["key"]])
     return (seconds, time.perf_counter() - t0, _folder_bytes(tmp / "scene"), plan["bytes"],
@@ -82,7 +82,7 @@ def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("manifest", nargs="?", default=str(ROOT / "examples" / "studio.toml"))
     args = parser.parse_args()
-    plan = scene.plan(scene.parse(scene.load(args.manifest)))
+    plan = scene.plan(scene.parse(scene.load(args.manifest)), scene.local_images(pathlib.Path(args.manifest).parent))
     w, h = plan["tile"]
     rows = []
     with tempfile.TemporaryDirectory() as tmp:

@@ -26,13 +26,15 @@ def _fields_help():
         lines.append(f"  {name:<10} {meaning}" + ("" if default is None else f" (default {default})"))
     lines.append("rules: depth follows filter_z (ema: the frames holding 95% of its weight, box/gauss: "
                  "their taps, none: 1), rounded up to a power of two; only the sampling's components "
-                 "are stored, in the smallest format keeping `bits`; masks of one size, depth and "
-                 "format share textures; identical masks are stored once (other readers get an offset).")
+                 "are stored (envmap: plus its pdf, R32F), in the smallest format keeping `bits`; "
+                 "masks of one size, depth and format share textures; identical masks are stored "
+                 "once (other readers get an offset).")
     return "\n".join(lines)
 
 
 def _plan(path):
-    return scene.plan(scene.parse(scene.load(path)))
+    """The plan of a manifest file; its passes' images are relative to its folder."""
+    return scene.plan(scene.parse(scene.load(path)), scene.local_images(pathlib.Path(path).parent))
 
 
 def _cmd_plan(args):
@@ -60,7 +62,7 @@ def _cmd_build(args):
                 generate(member["spec"], folder, device=args.device, progress=bar)
             except SpecError as e:            # e.g. a filter the engines cannot adapt to yet
                 raise scene.SceneError(f"pass {member['readers'][0]}: {e.field}", str(e).split(": ", 1)[1]) from None
-            return member_values(folder)
+            return member_values(folder, member)
         try:
             record = build(plan, args.output, values_of)
         finally:
@@ -74,7 +76,10 @@ def _cmd_request(client, args):
     from stbn.client import remote
     from stbn.scene_output import build, member_values
     raw = scene.load(args.file)
-    scene.plan(scene.parse(raw))            # the same one-line errors, before any I/O
+    parsed = scene.parse(raw)               # the same one-line errors, before any I/O;
+    local = [p for p in parsed["passes"] if p["image"] is None]   # images are the server's
+    if local:
+        scene.plan({**parsed, "passes": local})
     check_output(args.output)
     deadline = time.monotonic() + args.timeout
     while True:
@@ -94,7 +99,7 @@ def _cmd_request(client, args):
             except remote.JobEnded as e:
                 raise remote.JobEnded(f"pass {member['readers'][0]}: {e}") from None
             remote.download(client, resource, pathlib.Path(tmp) / key)
-            return member_values(pathlib.Path(tmp) / key)
+            return member_values(pathlib.Path(tmp) / key, member)
         try:
             record = build(body["plan"], args.output, values_of)
         finally:

@@ -165,6 +165,15 @@ def decode_vector(spec, mask):
     return v * 2.0 - 1.0 if signed and spec["format"] in ("png8", "png16", "tiff16") else v
 
 
+def decode_pdf(spec, mask):
+    """The pdf (D, H, W) of each texel of a vector mask read back from its files: the
+    EXR formats keep it raw in A (integer formats keep pdf / max pdf, npy none)."""
+    from stbn.distributions import components
+    if not spec["format"].startswith("exr") or components(spec) == 4:
+        raise ValueError(f"a {spec['format']} mask of {spec['kind']} keeps no raw pdf")
+    return np.asarray(mask)[..., 3]
+
+
 def _curve_start(spec, draw, device, progress):
     """Start ids (D, H*W) from k independent scalar STBN masks (curves.curve_start).
     Their sigmas are the vector energy's (sigma_i is exp(-d^2 / sigma_i^2), the scalar

@@ -180,6 +180,12 @@ def _read_image(path):
     return frames
 
 
+def load_channels(path):
+    """The frames (subimages) of one image file as (D, H, W, C) floats, channels as
+    stored (load_mask would read a grey-looking RGB as one channel)."""
+    return np.stack(_read_image(path))
+
+
 def load_mask(path):
     """A mask as float array (D, H, W) or (D, H, W, C) from our outputs or other tools':
     a .npy file, an image (subimages = frames), or a folder of npy / per-frame images."""

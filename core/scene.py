@@ -11,7 +11,11 @@ and scene.json atomically. The rules (all documented in MANIFEST_HELP and the RE
   its weight (ceil(ln 0.05 / ln(1 - ALPHA)); ema:0.1 -> 29 -> 32), box:N -> N,
   gauss:SIGMA -> its 2 round(4 SIGMA) + 1 taps; none (a still) -> 1; at most max_depth.
 - channels: only the components the sampling has (scalar 1, vectorN N, unitvec2 2,
-  unitvec3 / hemisphere / cosine 3); pdfs are not stored (they are constants or z / pi).
+  unitvec3 / hemisphere / cosine / envmap 3); pdfs are not stored (they are constants
+  or z / pi), except envmap's, which varies per texel: it gets an R32F texture of its
+  own (layer = frame, the same offset), the density per steradian of the stored
+  direction, so a sample weighs f(dir) L(dir) / pdf. The direction's texture keeps
+  `bits`; the pdf keeps 24 bits and half's range (65504) would not hold a sharp sun.
 - bits: the smallest format keeping the bits the pass consumes: unorm 8 or 16 bits,
   float R16F (11 bits) or R32F (24 bits); a scalar frame of N pixels has only N values,
   so it never needs more than ceil(log2 N) bits.
@@ -50,7 +54,10 @@ SAMPLINGS = {
     "unitvec3": ({"kind": "unitvec", "dim": 3}, ("x", "y", "z"), True),
     "hemisphere": ({"kind": "hemisphere"}, ("x", "y", "z"), True),
     "cosine": ({"kind": "cosine"}, ("x", "y", "z"), True),
+    "envmap": ({"kind": "envmap"}, ("x", "y", "z"), True),
 }
+ENVMAP_DIRECTIONS = ("z up: theta from +z, phi from +x towards +y; the image's row 0 is +z, "
+                     "its column 0 phi = 0 (u = phi / 2 pi)")
 PDF = {"unitvec2": "1 / (2 pi) per radian", "unitvec3": "1 / (4 pi) per steradian",
        "hemisphere": "1 / (2 pi) per steradian", "cosine": "z / pi per steradian"}
 MAX_TILE = 4096
@@ -58,6 +65,7 @@ MAX_PASSES = 64
 MAX_SPP = 16
 MAX_DEPTH = 1024
 MAX_TEXT = 64
+MAX_IMAGE_NAME = 1024
 MAX_SCENE_VOXELS = 1 << 26          # all masks of one scene together
 MAX_MANIFEST_BYTES = 1 << 20
 WINDOW_SHARE = 0.95
@@ -89,6 +97,10 @@ PASS_FIELDS = [
     ("depth", None, "frames for this pass instead of the filter_z rule, in [1, max_depth]"),
     ("time", "blue", "scalar only: blue, or stratified (each pixel's frames fall one in each "
                      "of depth strata of [0, 1); depth must divide W*H)"),
+    ("image", None, "envmap only, and required there: the lat-long EXR/HDR env map to "
+                    "importance-sample; `stbn scene build`/`plan`: a path relative to the "
+                    "manifest's folder; the service: a name in its --image-dir. Its pdf is "
+                    "stored as R32F (layouts ktx2, dds)"),
 ]
 
 
@@ -204,6 +216,7 @@ def _pass(where, p, scene):
     if "time" in p and out["sampling"] != "scalar":
         raise SceneError(where + "time", f"applies only to scalar sampling, got {out['sampling']}")
     out["time"] = _text(where, "time", p.get("time", "blue"), specs.TIMES)
+    out["image"] = _image_name(where, p, out["sampling"], scene["layout"])
     for name in ("filter_xy", "filter_z", "combine"):
         out[name] = _text(where, name, p.get(name, "none" if name != "combine" else "product"))
     out["tile"] = _tile(where, p["tile"]) if "tile" in p else scene["tile"]
@@ -217,6 +230,33 @@ def _pass(where, p, scene):
             raise SceneError(where + "encoding", f"float needs layout ktx2 or dds (PNG holds "
                                                  f"8/16-bit integers), got layout {scene['layout']}")
     return out
+
+
+def _image_name(where, p, sampling, layout):
+    """The pass's image name as written (read later, by plan()'s image_spec)."""
+    if sampling != "envmap":
+        if "image" in p:
+            raise SceneError(where + "image", f"applies only to envmap sampling, got {sampling}")
+        return None
+    if "image" not in p:
+        raise SceneError(where + "image", "required for envmap sampling: the lat-long EXR or HDR "
+                                          "env map to importance-sample")
+    name = p["image"]
+    if not isinstance(name, str) or not name or len(name) > MAX_IMAGE_NAME or "\0" in name:
+        raise SceneError(where + "image", f"must be a lat-long EXR or HDR file name of 1 to "
+                                          f"{MAX_IMAGE_NAME} characters without NUL, got {_show(name)}")
+    if layout not in ("ktx2", "dds"):
+        raise SceneError(where + "sampling", f"envmap stores its pdf as R32F floats, which need "
+                                             f"layout ktx2 or dds, got layout {layout}")
+    return name
+
+
+def local_images(folder):
+    """plan()'s image_spec for a manifest in folder: images are paths relative to it
+    (made absolute, so the spec reads the same file from any working folder)."""
+    def image_spec(raw):
+        return specs.normalize({**raw, "image": os.path.realpath(os.path.join(folder, raw["image"]))})
+    return image_spec
 
 
 def depth_rule(text, max_depth):
@@ -257,7 +297,7 @@ RANK = {"unorm8": 0, "unorm16": 1, "half": 2, "float": 3}
 BYTES = {"unorm8": 1, "unorm16": 2, "half": 2, "float": 4}
 
 
-def _member_spec(where, p, size, depth, seed):
+def _member_spec(where, p, size, depth, seed, image_spec):
     raw = {**SAMPLINGS[p["sampling"]][0], "size": [size[0], size[1], depth], "seed": seed,
            "format": "npy", "filter_xy": p["filter_xy"], "filter_z": p["filter_z"],
            "combine": p["combine"]}
@@ -265,16 +305,23 @@ def _member_spec(where, p, size, depth, seed):
         raw["range"] = p["range"]
     if p["time"] != "blue":
         raw["time"] = p["time"]
+    if p["image"] is not None:   # npy keeps no pdf: one EXR whose A is the raw pdf
+        raw.update(image=p["image"], format="exr-float", layout="stack")
     try:
-        return specs.normalize(raw)
+        return image_spec(raw) if p["image"] is not None else specs.normalize(raw)
     except SceneError:
         raise
     except specs.SpecError as e:
         raise SceneError(where + e.field, str(e).split(": ", 1)[1]) from None
 
 
-def plan(scene):
-    """The plan of a parsed manifest: masks, textures, passes and notes (a JSON-able dict)."""
+def plan(scene, image_spec=None):
+    """The plan of a parsed manifest: masks, textures, passes and notes (a JSON-able dict).
+
+    image_spec(raw spec) -> spec normalises the members that read an image (envmap):
+    local_images(folder) for a manifest file, the service's own for POST /scenes; by
+    default images are paths relative to the current folder."""
+    image_spec = image_spec or specs.normalize
     slots, masks, passes, notes = {}, {}, [], []
     for p in scene["passes"]:
         where = f"pass {p['name']}: "
@@ -296,15 +343,19 @@ def plan(scene):
                          "depth": depth_why, "bits": bits_why,
                          "channels": f"{len(names)} ({', '.join(names)}): the components of "
                                      f"{p['sampling']}" + (f"; pdf = {PDF[p['sampling']]} is not stored"
-                                                           if p["sampling"] in PDF else "")},
+                                                           if p["sampling"] in PDF else "")
+                                     + ("; its pdf per steradian in an R32F texture of its own"
+                                        if p["image"] is not None else "")},
                  "components": _components(p["sampling"], names), "signed": signed,
-                 "range": p["range"]}
+                 "range": p["range"], **({"image": p["image"]} if p["image"] is not None else {})}
         for s in range(p["spp"]):
-            spec = _member_spec(where, p, (w, h), depth, scene["seed"] + s)
+            spec = _member_spec(where, p, (w, h), depth, scene["seed"] + s, image_spec)
             key = specs.spec_key(spec)
             label = p["name"] if p["spp"] == 1 else f"{p['name']}_s{s}"
+            pdf = ["pdf"] if p["image"] is not None else []
             mask = masks.setdefault(key, {"key": key, "spec": spec, "sampling": p["sampling"],
-                                          "components": list(names), "signed": signed, "readers": []})
+                                          "components": list(names) + pdf, "signed": signed,
+                                          "readers": []})
             k = len(mask["readers"])
             offset = [int((k * R2[0]) % 1.0 * w), int((k * R2[1]) % 1.0 * h)]
             mask["readers"].append(label)
@@ -316,6 +367,11 @@ def plan(scene):
                 slot["storage"] = storage
             entry["samples"].append({"key": key, "seed": scene["seed"] + s, "offset": offset,
                                      "slot": slot_id})
+            if pdf:
+                slots.setdefault((key, "pdf"), {"id": (key, "pdf"), "key": key, "label": label,
+                                                "storage": "float", "components": ("pdf",),
+                                                "size": [w, h], "depth": depth})
+                entry["samples"][-1]["pdf_slot"] = (key, "pdf")
             if k:
                 notes.append(f"pass {label} reads the mask of {mask['readers'][0]} (same spec) "
                              f"at offset ({offset[0]}, {offset[1]}) instead of storing a copy"
@@ -325,6 +381,9 @@ def plan(scene):
                          f"(seeds {scene['seed']}..{scene['seed'] + p['spp'] - 1}), not copies")
         if p["sampling"] in PDF:
             notes.append(f"pass {p['name']}: pdf channel left out ({PDF[p['sampling']]})")
+        if p["image"] is not None:
+            notes.append(f"pass {p['name']}: pdf kept (it varies with the env map), as R32F "
+                         "in a texture of its own")
         passes.append(entry)
     textures = _pack(list(slots.values()), scene["layout"])
     where_is = {}
@@ -339,6 +398,10 @@ def plan(scene):
             sample.update(texture=tex["name"], format=tex["format"],
                           channels="".join("rgba"[c] for _, c in hits),
                           encoding=_encoding(tex["storage"], entry["signed"]))
+            if "pdf_slot" in sample:
+                (tex, c), = where_is[sample.pop("pdf_slot")]
+                sample["pdf"] = {"texture": tex["name"], "format": tex["format"], "channels": "rgba"[c],
+                                 "encoding": _encoding(tex["storage"], False)}
         stored = {t["storage"] for t in textures for s in entry["samples"] if t["name"] == s["texture"]}
         if stored != {entry["storage"]}:
             entry["why"]["bits"] += f"; stored as {'/'.join(sorted(stored))} (shared with a pass needing more)"
@@ -363,6 +426,10 @@ def _components(sampling, names):
     if sampling == "scalar":
         return {"value": "threshold in [0, 1): its rank in the frame / pixels (each frame an "
                          "exact permutation)"}
+    if sampling == "envmap":
+        return {**{n: f"component {n} of the unit direction ({ENVMAP_DIRECTIONS})" for n in names},
+                "pdf": "the direction's density per steradian (the env map's luminance / its "
+                       "integral over the sphere): weigh the sample by 1 / pdf"}
     return {n: f"component {n}" + (f" (pdf = {PDF[sampling]})" if n == "z" and sampling == "cosine" else "")
             for n in names}
 

@@ -54,8 +54,9 @@ def describe(plan):
     out.append("passes:")
     for p in plan["passes"]:
         out.append(f"  {p['name']} ({p['sampling']}, spp {p['spp']}): "
-                   + "; ".join(f"{s['texture']}.{s['channels']} offset ({s['offset'][0]}, {s['offset'][1]})"
-                               for s in p["samples"]))
+                   + "; ".join(f"{s['texture']}.{s['channels']}"
+                               + (f" + pdf {s['pdf']['texture']}.{s['pdf']['channels']}" if "pdf" in s else "")
+                               + f" offset ({s['offset'][0]}, {s['offset'][1]})" for s in p["samples"]))
         for k in ("size", "depth", "channels", "bits"):
             out.append(f"      {k:<8} {p['why'][k]}")
     out.append("left out / shared:")
@@ -80,7 +81,9 @@ def record(plan, written):
             "index": index_rule(plan["layout"], p["size"], p["depth"]),
             "samples": [{"sample": i, "texture": s["texture"], "files": files[s["texture"]],
                          "format": s["format"], "channels": s["channels"], "encoding": s["encoding"],
-                         "offset": s["offset"], "mask_key": s["key"]} for i, s in enumerate(p["samples"])]})
+                         "offset": s["offset"], "mask_key": s["key"],
+                         **({"pdf": {**s["pdf"], "files": files[s["pdf"]["texture"]]}} if "pdf" in s else {})}
+                        for i, s in enumerate(p["samples"])]})
     texs = [{"name": t["name"], "format": t["format"], "size": t["size"], "layers": t["layers"],
              "channels": {"rgba"[i]: (None if c is None else f"{c['label']}.{c['component']}")
                           for i, c in enumerate(t["channels"])},
@@ -154,7 +157,16 @@ def publish(staging, out_dir):
     shutil.rmtree(staging, ignore_errors=True)
 
 
-def member_values(folder):
-    """Components (D, H, W, C) of a member mask generated (or downloaded) into folder."""
-    v = np.load(pathlib.Path(folder) / "mask.npy").astype(np.float64)
-    return v[..., None] if v.ndim == 3 else v
+def member_values(folder, member):
+    """Values (D, H, W, C) of a member mask generated (or downloaded) into folder, in
+    the order of member["components"]: its components, then its pdf if it keeps one."""
+    from stbn.generate import decode_pdf, decode_vector
+    spec = member["spec"]
+    if spec["format"] != "npy" and spec["format"] not in masks.EXTENSIONS:
+        raise ValueError(f"plan: refusing mask format {spec['format']!r}")
+    if spec["format"] == "npy":
+        v = np.load(pathlib.Path(folder) / "mask.npy").astype(np.float64)
+        return v[..., None] if v.ndim == 3 else v
+    mask = masks.load_channels(pathlib.Path(folder) / f"mask.{masks.EXTENSIONS[spec['format']]}")
+    v = decode_vector(spec, mask)
+    return np.concatenate([v, decode_pdf(spec, mask)[..., None]], axis=-1) if "pdf" in member["components"] else v

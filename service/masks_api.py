@@ -63,7 +63,7 @@ def _parse(body, cfg):
     and only from the server's image folder; the rest are cached by their bytes."""
     raw = _json(body)
     if isinstance(raw, dict) and raw.get("kind") in IMAGE_KINDS:
-        return _parse_image_spec(raw, cfg)
+        return parse_image_spec(raw, cfg)
     return _parse_cached(body)
 
 
@@ -73,7 +73,7 @@ IMAGE_ERRORS = {"image": "must name a readable lat-long EXR or HDR file in the s
                 "image_sha256": "does not match the content of the named image"}
 
 
-def _parse_image_spec(raw, cfg):
+def parse_image_spec(raw, cfg):
     from stbn.service.config import server_image
     path = server_image(raw.get("image"), cfg.image_dir)
     try:

@@ -10,7 +10,7 @@ from fastapi.responses import JSONResponse
 from stbn import scene
 from stbn import spec as specs
 from stbn.service.deps import Context, context, json_body, require_token
-from stbn.service.masks_api import check_limits
+from stbn.service.masks_api import parse_image_spec, check_limits
 from stbn.service.store import QueueFull
 
 router = APIRouter()
@@ -31,7 +31,8 @@ def manifest_schema():
                   "range": {"type": "string", "enum": ["unit", "signed"]},
                   "filter_xy": text, "filter_z": text, "combine": text, "tile": tile,
                   "depth": {"type": "integer", "minimum": 1, "maximum": scene.MAX_DEPTH},
-                  "time": {"type": "string", "enum": list(specs.TIMES)}}}
+                  "time": {"type": "string", "enum": list(specs.TIMES)},
+                  "image": {"type": "string", "minLength": 1, "maxLength": scene.MAX_IMAGE_NAME}}}
     for name, _, meaning in scene.PASS_FIELDS:
         passes["properties"][name]["description"] = meaning
     top = {"type": "object", "additionalProperties": False, "required": ["pass"], "properties": {
@@ -53,7 +54,9 @@ def manifest_schema():
 def post_scene(body: bytes = Depends(json_body), ctx: Context = Depends(context)):
     cfg, store = ctx.cfg, ctx.store
     try:
-        plan = scene.plan(scene.parse(scene.loads(body, "json")))
+        # An envmap pass's image is a name in --image-dir, checked as POST /masks checks it.
+        plan = scene.plan(scene.parse(scene.loads(body, "json")),
+                          lambda raw: parse_image_spec(raw, cfg)[0])
     except specs.SpecError as e:
         raise HTTPException(422, str(e)) from None
     for m in plan["members"]:

@@ -60,7 +60,7 @@ def made(tmp_path_factory):
     values = {}
     for m in plan["members"]:
         generate(m["spec"], tmp / m["key"])
-        values[m["key"]] = member_values(tmp / m["key"])
+        values[m["key"]] = member_values(tmp / m["key"], m)
     return plan, values
 
 
@@ -307,7 +307,7 @@ def test_one_pixel_tiles(tmp_path, tile):
     values = {}
     for m in plan["members"]:
         generate(m["spec"], tmp_path / m["key"])
-        values[m["key"]] = member_values(tmp_path / m["key"])
+        values[m["key"]] = member_values(tmp_path / m["key"], m)
     record = build(plan, tmp_path / "out", lambda m: values[m["key"]])
     for p in record["passes"]:
         k, layers = read_ktx2(tmp_path / "out" / p["samples"][0]["files"][0])
