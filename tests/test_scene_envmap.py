@@ -85,6 +85,19 @@ def test_plan_keeps_the_pdf_in_an_r32f_texture(made):
     assert env["image"] == "sky.exr"
 
 
+def test_shared_and_spp_envmap_masks_keep_their_own_pdf(made):
+    folder, _, _ = made
+    env = {"sampling": "envmap", "image": "sky.exr", "depth": 2}
+    plan = scene.plan(scene.parse({"tile": [8, 6], "pass": [
+        {"name": "a", **env}, {"name": "b", **env}, {"name": "c", **env, "spp": 2}]}),
+        scene.local_images(folder))
+    a, b, c = (p["samples"] for p in plan["passes"])
+    assert len(plan["members"]) == 2 and c[0]["key"] == a[0]["key"] == b[0]["key"] != c[1]["key"]
+    assert a[0]["pdf"]["texture"] == b[0]["pdf"]["texture"] == c[0]["pdf"]["texture"] != c[1]["pdf"]["texture"]
+    assert a[0]["offset"] == [0, 0] and b[0]["offset"] != [0, 0]     # one offset for direction and pdf
+    assert sorted(t["format"] for t in plan["textures"]) == ["R32F", "R32F", "RGBA8", "RGBA8"]
+
+
 def test_member_values_carry_the_engines_pdf(made):
     folder, plan, values = made
     member = next(m for m in plan["members"] if m["sampling"] == "envmap")
