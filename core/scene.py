@@ -54,6 +54,10 @@ SAMPLINGS = {
 PDF = {"unitvec2": "1 / (2 pi) per radian", "unitvec3": "1 / (4 pi) per steradian",
        "hemisphere": "1 / (2 pi) per steradian", "cosine": "z / pi per steradian"}
 MAX_TILE = 4096
+# Swap steps of a filter-adapted vector member instead of the kind's 4000: at a 64x64x32
+# tile 4000 steps of the filter loss take about 4 min a mask on 2 cores (bench/scene.py),
+# and bench/filters.py measured the adaptation's gain (static half-spaces) after 96-182.
+FILTERED_VECTOR_STEPS = 256
 MAX_PASSES = 64
 MAX_SPP = 16
 MAX_DEPTH = 1024
@@ -252,12 +256,18 @@ RANK = {"unorm8": 0, "unorm16": 1, "half": 2, "float": 3}
 BYTES = {"unorm8": 1, "unorm16": 2, "half": 2, "float": 4}
 
 
+def _adapted_vector(p):
+    return p["sampling"] != "scalar" and (p["filter_xy"], p["filter_z"]) != ("none", "none")
+
+
 def _member_spec(where, p, size, depth, seed):
     raw = {**SAMPLINGS[p["sampling"]][0], "size": [size[0], size[1], depth], "seed": seed,
            "format": "npy", "filter_xy": p["filter_xy"], "filter_z": p["filter_z"],
            "combine": p["combine"]}
     if p["range"] is not None:
         raw["range"] = p["range"]
+    if _adapted_vector(p):
+        raw["iterations"] = FILTERED_VECTOR_STEPS
     try:
         return specs.normalize(raw)
     except SceneError:
@@ -316,6 +326,10 @@ def plan(scene):
         if p["spp"] > 1:
             notes.append(f"pass {p['name']}: its {p['spp']} samples use {p['spp']} independent masks "
                          f"(seeds {scene['seed']}..{scene['seed'] + p['spp'] - 1}), not copies")
+        if _adapted_vector(p):
+            notes.append(f"pass {p['name']}: filter-adapted {spec['kind']} mask with "
+                         f"{FILTERED_VECTOR_STEPS} swap steps (the kind's default 4000 takes minutes "
+                         "a mask under the filter loss)")
         if p["sampling"] in PDF:
             notes.append(f"pass {p['name']}: pdf channel left out ({PDF[p['sampling']]})")
         passes.append(entry)

@@ -41,6 +41,8 @@ def describe(plan):
         s = m["spec"]
         size = "x".join(map(str, s["size"]))
         filt = "" if s["filter_xy"] == s["filter_z"] == "none" else f" filters {s['filter_xy']} / {s['filter_z']}"
+        if filt and s.get("iterations"):
+            filt += f", {s['iterations']} swap steps"
         stored = sum(t["bytes"] // len(t["channels"]) for t in plan["textures"]
                      for c in t["channels"] if c and c["mask"] == m["key"])
         out.append(f"  {m['key'][:12]}  {s['kind']} {size} seed {s['seed']}{filt}, {stored} bytes, "

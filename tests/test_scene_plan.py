@@ -47,6 +47,18 @@ def test_filters_go_into_every_member_spec():
         assert m["key"] == spec_key(m["spec"])
 
 
+def test_filtered_vector_members_get_fewer_swap_steps():
+    p = plan_of([{"name": "ao", "sampling": "cosine", "filter_z": "ema:0.1"},
+                 {"name": "sh", "sampling": "unitvec2"},
+                 {"name": "d", "sampling": "scalar", "filter_z": "ema:0.1"}])
+    steps = {m["readers"][0]: m["spec"]["iterations"] for m in p["members"]}
+    assert steps == {"ao": scene.FILTERED_VECTOR_STEPS, "sh": 4000, "d": 0}   # unfiltered: the default
+    assert f"pass ao: filter-adapted cosine mask with {scene.FILTERED_VECTOR_STEPS} swap steps" in \
+        "\n".join(p["notes"])
+    assert not any(n.startswith("pass sh: filter-adapted") for n in p["notes"])
+    assert f"{scene.FILTERED_VECTOR_STEPS} swap steps, " in "\n".join(describe(p))
+
+
 def test_member_key_is_the_plain_mask_key():
     p = one(depth=4)
     plain = normalize({"kind": "scalar", "size": [16, 16, 4], "format": "npy"})
