@@ -13,7 +13,7 @@ FILTERED = {"filter_xy": f"gauss:{ev.BLUR_SIGMA}", "filter_z": f"ema:{ev.ALPHA}"
 
 def _masks(specs, seed, device, note):
     """name -> values of each spec (via stbn.generate, as any mask); a spec that
-    generate() refuses (filter-adapted before its engine lands) is skipped with a note."""
+    generate() refuses (e.g. over the work bound at a large --size) is skipped with a note."""
     from stbn.generate import generate
     from stbn.masks import load_mask
     from stbn.spec import SpecError

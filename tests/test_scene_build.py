@@ -2,7 +2,6 @@
 PNG). Every texel is compared with the member mask's own values."""
 import enum
 import json
-import shutil
 import struct
 
 import numpy as np
@@ -230,22 +229,13 @@ def test_cli_build_is_the_same_bytes(made, tmp_path, cli):
         assert (tmp_path / "cli" / f.name).read_bytes() == f.read_bytes(), f.name
 
 
-def test_filtered_pass_builds_or_names_the_pass(tmp_path, cli):
-    """Filtered masks come from the filter-adapted engine; until it lands, generate()
-    refuses them and the build says which pass needs one (nothing written)."""
+def test_filtered_pass_builds(tmp_path, cli):
+    """Filtered masks come from the filter-adapted engine."""
     path = tmp_path / "f.toml"
     path.write_text('tile = [4, 4]\n[[pass]]\nname = "taa"\nsampling = "scalar"\nfilter_z = "ema:0.5"\n')
     r = cli("scene", "build", path, "-o", tmp_path / "out", "-q")
-    try:
-        generate({"kind": "scalar", "size": [4, 4, 1], "filter_z": "ema:0.5", "format": "npy"},
-                 tmp_path / "probe")
-    except ValueError as e:
-        assert r.returncode == 2 and r.stderr.strip() == f"stbn: error: pass taa: {e}"
-        assert not (tmp_path / "out").exists()
-    else:
-        shutil.rmtree(tmp_path / "probe")
-        assert r.returncode == 0, r.stderr
-        assert json.loads((tmp_path / "out" / "scene.json").read_text())["passes"][0]["layers"] == 8
+    assert r.returncode == 0, r.stderr
+    assert json.loads((tmp_path / "out" / "scene.json").read_text())["passes"][0]["layers"] == 8
 
 
 STORAGE = {"u1": "unorm8", "<u2": "unorm16", "<f2": "half", "<f4": "float"}

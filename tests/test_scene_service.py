@@ -120,15 +120,11 @@ def test_post_scenes_needs_a_token_where_the_server_has_them(tmp_path):
         s.stop()
 
 
-def test_a_member_that_fails_names_its_pass_and_writes_nothing(svc, tmp_path):
-    """A filtered mask fails on the server until the filter-adapted engine lands; the
-    request then says which pass needed it. Once it lands, the scene simply builds."""
+def test_a_filtered_scene_builds_through_the_service(svc, tmp_path):
+    """A filtered member is made on the server by the filter-adapted engine."""
     path = tmp_path / "taa.toml"
     path.write_text('tile = [4, 4]\n[[pass]]\nname = "taa"\nsampling = "scalar"\nfilter_z = "ema:0.5"\n')
     r = cli("scene", "request", str(path), "-o", str(tmp_path / "out"), "--server", svc.url, "-q",
             "--timeout", "60")
-    if r.returncode == 0:
-        assert (tmp_path / "out" / "scene.json").exists()
-    else:
-        assert r.returncode == 1 and r.stderr.startswith("stbn: failed: pass taa: "), r.stderr
-        assert "filter" in r.stderr and not (tmp_path / "out").exists()
+    assert r.returncode == 0, r.stderr
+    assert json.loads((tmp_path / "out" / "scene.json").read_text())["passes"][0]["layers"] == 8
