@@ -68,10 +68,10 @@ def _rows(stdout, camera):
 def test_evaluate_dither_stbn_below_white(cli, tmp_path):
     r = cli("evaluate", "dither", "--size", "32x32x16", "--frames", "32", "--plot", tmp_path / "p")
     assert r.returncode == 0, r.stderr
-    assert "skipped stbn filter-adapted" in r.stderr or "stbn filter-adapted" in r.stdout
+    assert "skipped" not in r.stderr, r.stderr
     for camera in ("still camera", "moving camera"):
         rows = _rows(r.stdout, camera)
-        assert set(rows) >= {"white", "bn2d", "bn2d-golden", "stbn"}
+        assert set(rows) >= {"white", "bn2d", "bn2d-golden", "stbn", "stbn filter-adapted"}
         assert rows["stbn"][-1] < 0.5 * rows["white"][-1]
     assert sorted(p.name for p in (tmp_path / "p").iterdir()) == ["dither_moving.png", "dither_still.png"]
 
@@ -81,6 +81,7 @@ def test_evaluate_ao_stbn_below_white(cli):
     assert r.returncode == 0, r.stderr
     rows = _rows(r.stdout, "still camera")
     assert rows["stbn cosine"][-1] < 0.8 * rows["white"][-1]
+    assert "stbn cosine filter-adapted" in rows and "skipped" not in r.stderr, r.stderr
 
 
 def test_evaluate_bad_input_is_one_line(cli, tmp_path):
