@@ -5,9 +5,8 @@ mask by hand at today's defaults.
 
 Rows:
 - plan: the scene's members (deduplicated, depth from filter_z, only used channels,
-  smallest format) written as its layout. Until the filter-adapted engine lands,
-  generate() refuses filtered specs, so the bench generates the same sizes with the
-  filters set to none (the timing of filtered generation will differ).
+  smallest format, filter-adapted as `stbn scene build` makes them) written as its
+  layout; each member's generation time is listed under the table.
 - by hand, defaults: one `stbn generate KIND` per pass and sample with every default
   (64x64x16, png16: 16-bit grey for scalars, 16-bit RGBA for vectors).
 - by hand, tile x 64: the scene's tile with the reference's 64 frames, png16.
@@ -40,18 +39,19 @@ def _folder_bytes(folder):
 
 
 def run_plan(plan, tmp):
-    """(generation s, build s, file bytes, GPU bytes) of the plan, members unfiltered."""
-    values, seconds = {}, 0.0
+    """(generation s, build s, file bytes, GPU bytes, files, per-member s) of the plan."""
+    values, seconds, each = {}, 0.0, []
     for m in plan["members"]:
-        spec = dict(m["spec"], filter_xy="none", filter_z="none", combine="product")
         t0 = time.perf_counter()
-        generate(spec, tmp / m["key"])
-        seconds += time.perf_counter() - t0
+        generate(m["spec"], tmp / m["key"])
+        each.append((m, time.perf_counter() - t0))
+        seconds += each[-1][1]
+        print(f"  {m['spec']['kind']} {m['key'][:12]}: {each[-1][1]:.1f} s", flush=True)
         values[m["key"]] = member_values(tmp / m["key"])
     t0 = time.perf_counter()
     build(plan, tmp / "scene", lambda m: values[m["key"]])
     return (seconds, time.perf_counter() - t0, _folder_bytes(tmp / "scene"), plan["bytes"],
-            len(_files(tmp / "scene")))
+            len(_files(tmp / "scene")), each)
 
 
 def run_by_hand(plan, size, tmp, label):
@@ -87,7 +87,7 @@ def main():
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         tmp = pathlib.Path(tmp)
-        gen, write, files, gpu, nfiles = run_plan(plan, tmp)
+        gen, write, files, gpu, nfiles, each = run_plan(plan, tmp)
         base = (gen, files, gpu)
         rows.append(["plan (" + ", ".join(sorted({t["format"] for t in plan["textures"]})) + f", {plan['layout']})",
                      len(plan["members"]), nfiles, f"{gen:.1f}", f"{write:.2f}",
@@ -107,8 +107,10 @@ def main():
             f"tile {w}x{h}: {passes}. Ratios are against the plan row, in this one run. "
             f"Plan depth of the first pass: {plan['passes'][0]['why']['depth']}; the spec's "
             "default depth is 16, the reference's 64. "
-            "The plan's members were generated with filters none at the planned sizes (generate() "
-            "refuses filtered specs until the filter-adapted engine lands). By-hand rows ask for "
+            "The plan's members are filter-adapted (each pass's filters; vector members with "
+            f"{scene.FILTERED_VECTOR_STEPS} swap steps); generation s of each: "
+            + ", ".join(f"{m['spec']['kind']} ({', '.join(m['readers'])}) {t:.1f}" for m, t in each)
+            + ". By-hand rows ask for "
             "every pass and sample separately, as a user without scenes would; their PNGs are "
             f"16-bit. Peak RSS {peak_rss_mib():.0f} MiB. Machine shared with other jobs: times are noisy.")
     write_section("scene", "Scenes: a plan against masks asked for by hand", body)
