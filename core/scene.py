@@ -61,6 +61,10 @@ ENVMAP_DIRECTIONS = ("z up: theta from +z, phi from +x towards +y; the image's r
 PDF = {"unitvec2": "1 / (2 pi) per radian", "unitvec3": "1 / (4 pi) per steradian",
        "hemisphere": "1 / (2 pi) per steradian", "cosine": "z / pi per steradian"}
 MAX_TILE = 4096
+# Swap steps of a filter-adapted vector member instead of the kind's 4000: at a 64x64x32
+# tile 4000 steps of the filter loss take about 4 min a mask on 2 cores (bench/scene.py),
+# and bench/filters.py measured the adaptation's gain (static half-spaces) after 96-182.
+FILTERED_VECTOR_STEPS = 256
 MAX_PASSES = 64
 MAX_SPP = 16
 MAX_DEPTH = 1024
@@ -297,6 +301,10 @@ RANK = {"unorm8": 0, "unorm16": 1, "half": 2, "float": 3}
 BYTES = {"unorm8": 1, "unorm16": 2, "half": 2, "float": 4}
 
 
+def _adapted_vector(p):
+    return p["sampling"] != "scalar" and (p["filter_xy"], p["filter_z"]) != ("none", "none")
+
+
 def _member_spec(where, p, size, depth, seed, image_spec):
     raw = {**SAMPLINGS[p["sampling"]][0], "size": [size[0], size[1], depth], "seed": seed,
            "format": "npy", "filter_xy": p["filter_xy"], "filter_z": p["filter_z"],
@@ -307,6 +315,8 @@ def _member_spec(where, p, size, depth, seed, image_spec):
         raw["time"] = p["time"]
     if p["image"] is not None:   # npy keeps no pdf: one EXR whose A is the raw pdf
         raw.update(image=p["image"], format="exr-float", layout="stack")
+    if _adapted_vector(p):
+        raw["iterations"] = FILTERED_VECTOR_STEPS
     try:
         return image_spec(raw) if p["image"] is not None else specs.normalize(raw)
     except SceneError:
@@ -379,6 +389,10 @@ def plan(scene, image_spec=None):
         if p["spp"] > 1:
             notes.append(f"pass {p['name']}: its {p['spp']} samples use {p['spp']} independent masks "
                          f"(seeds {scene['seed']}..{scene['seed'] + p['spp'] - 1}), not copies")
+        if _adapted_vector(p):
+            notes.append(f"pass {p['name']}: filter-adapted {spec['kind']} mask with "
+                         f"{FILTERED_VECTOR_STEPS} swap steps (the kind's default 4000 takes minutes "
+                         "a mask under the filter loss)")
         if p["sampling"] in PDF:
             notes.append(f"pass {p['name']}: pdf channel left out ({PDF[p['sampling']]})")
         if p["image"] is not None:
