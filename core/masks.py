@@ -116,13 +116,14 @@ def staging_dir(out_dir):
     return pathlib.Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
 
 
-def publish(staging, out_dir):
+def publish(staging, out_dir, record="mask.json", listed=None):
     """Move a finished staging folder to out_dir atomically.
 
     A new out_dir appears whole (one rename). Into an existing folder every file is
-    renamed into place, mask.json last, so no file is ever seen half written; files
-    of the mask it replaces (listed in the old mask.json) that the new one lacks are
-    removed, other files are left alone.
+    renamed into place, the record (mask.json, or a scene's scene.json) last, so no
+    file is ever seen half written; files of what it replaces (listed(old record) -
+    default: the record's "files") that the new one lacks are removed, other files are
+    left alone.
     """
     staging, out_dir = pathlib.Path(staging), pathlib.Path(out_dir).absolute()
     try:
@@ -131,20 +132,23 @@ def publish(staging, out_dir):
     except OSError:
         if not out_dir.is_dir():
             raise
-    names = sorted(os.listdir(staging), key=lambda n: n == "mask.json")
-    stale = set(_listed_files(out_dir / "mask.json")) - set(names)
+    names = sorted(os.listdir(staging), key=lambda n: n == record)
+    stale = set(_listed_files(out_dir / record, listed or _record_files)) - set(names)
     for name in names:
         os.replace(staging / name, out_dir / name)
-    for name in stale:          # frames of the mask this one replaced; nothing else
+    for name in stale:          # files of what this one replaced; nothing else
         (out_dir / name).unlink(missing_ok=True)
     shutil.rmtree(staging, ignore_errors=True)
 
 
-def _listed_files(record_path):
-    """File names a mask.json lists (plain names only), or none."""
+def _record_files(record):
+    return [f["name"] for f in record.get("files", [])]
+
+
+def _listed_files(record_path, listed):
+    """Plain file names that an old record lists, or none."""
     try:
-        files = json.loads(record_path.read_text()).get("files", [])
-        return [f["name"] for f in files if pathlib.Path(f["name"]).name == f["name"]]
+        return [n for n in listed(json.loads(record_path.read_text())) if pathlib.Path(n).name == n]
     except (OSError, ValueError, AttributeError, KeyError, TypeError):
         return []
 

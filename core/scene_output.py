@@ -6,7 +6,6 @@ same files from the same masks.
 """
 import hashlib
 import json
-import os
 import pathlib
 import re
 import shutil
@@ -135,28 +134,10 @@ def build(plan, out_dir, values_of):
 
 
 def publish(staging, out_dir):
-    """A new out_dir appears by one rename; into an existing one every file is renamed
-    into place, scene.json last, and the files the old scene.json listed that the new
-    scene lacks are removed (nothing else is touched)."""
-    staging, out_dir = pathlib.Path(staging), pathlib.Path(out_dir).absolute()
-    try:
-        os.rename(staging, out_dir)
-        return
-    except OSError:
-        if not out_dir.is_dir():
-            raise
-    names = sorted(os.listdir(staging), key=lambda n: n == RECORD)
-    try:
-        old = json.loads((out_dir / RECORD).read_text())
-        listed = {f["name"] for t in old["textures"] for f in t["files"]}
-    except (OSError, ValueError, KeyError, TypeError):
-        listed = set()
-    for name in names:
-        os.replace(staging / name, out_dir / name)
-    for name in listed - set(names):
-        if pathlib.Path(name).name == name:
-            (out_dir / name).unlink(missing_ok=True)
-    shutil.rmtree(staging, ignore_errors=True)
+    """masks.publish with scene.json as the record: the textures an old scene.json
+    listed that the new scene lacks are removed, nothing else is touched."""
+    masks.publish(staging, out_dir, RECORD,
+                  lambda old: [f["name"] for t in old["textures"] for f in t["files"]])
 
 
 def member_values(folder, member):

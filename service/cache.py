@@ -151,13 +151,17 @@ class Cache:
         """Remove the entry folder; with staging, also what a killed worker left (only
         the job's owner may do that: a live worker's staging looks the same)."""
         for path in [self.entry(key), *(self.entries.glob(f".{key}.*") if staging else ())]:
-            target = self.trash / f"{path.name.lstrip('.')}.{uuid.uuid4().hex}"
-            try:
-                os.rename(path, target)
-            except FileNotFoundError:
-                continue
-            shutil.rmtree(target, ignore_errors=True)
+            self._remove(path)
         self._records.pop(key, None)
+
+    def _remove(self, path):
+        """Move a folder to the trash (one rename, so it vanishes whole), then delete it."""
+        target = self.trash / f"{path.name.lstrip('.')}.{uuid.uuid4().hex}"
+        try:
+            os.rename(path, target)
+        except FileNotFoundError:
+            return
+        shutil.rmtree(target, ignore_errors=True)
 
     def sweep(self, store, idle_since):
         """Remove staging folders that no live job owns (a worker killed while writing
@@ -172,12 +176,7 @@ class Cache:
             except FileNotFoundError:
                 continue
             if key not in live and old:
-                target = self.trash / f"{path.name.lstrip('.')}.{uuid.uuid4().hex}"
-                try:
-                    os.rename(path, target)
-                except FileNotFoundError:
-                    continue
-                shutil.rmtree(target, ignore_errors=True)
+                self._remove(path)
 
     def adopt_orphans(self, store):
         """Rows for published entries that have none (the queue file was lost), and
