@@ -1,9 +1,15 @@
 """Shared test helpers: the CLI as a subprocess, EXR images, and one test per OpenCL
 device (as pyopencl's own tests do), so that every device present is checked."""
 import os
+import pathlib
+import signal
+import socket
+import sqlite3
 import subprocess
 import sys
+import time
 
+import httpx
 import numpy as np
 import pytest
 
@@ -48,3 +54,76 @@ DEVICES = _device_ids()
 def device(request):
     """Each OpenCL device present, as a 'P:D' spec that --device accepts."""
     return request.param
+
+
+STBN = [str(pathlib.Path(sys.executable).with_name("stbn"))]   # the installed command
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Service:
+    """One `stbn serve` subprocess in its own process group (service and workers)."""
+
+    def __init__(self, cache, *flags, env=None, preexec_fn=None):
+        self.cache = pathlib.Path(cache)
+        self.port = _free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.log = open(self.cache.parent / f"serve-{self.port}.log", "w+")
+        self.proc = subprocess.Popen(
+            STBN + ["serve", "--port", str(self.port), "--cache", str(self.cache), *flags],
+            env={**os.environ, **(env or {})}, stdout=self.log, stderr=subprocess.STDOUT,
+            start_new_session=True, preexec_fn=preexec_fn)
+        self.http = httpx.Client(base_url=self.url, timeout=30)
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise AssertionError(f"stbn serve exited: {self.output()}")
+            try:
+                if self.http.get("/healthz").status_code == 200:
+                    return
+            except httpx.TransportError:
+                time.sleep(0.1)
+        raise AssertionError(f"stbn serve did not come up: {self.output()}")
+
+    def output(self):
+        self.log.seek(0)
+        return self.log.read()
+
+    def stop(self):
+        self.http.close()
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(20)
+            except subprocess.TimeoutExpired:
+                self.kill9()
+        self.log.close()
+
+    def kill9(self):
+        """A crash: SIGKILL to the service and its workers at once."""
+        os.killpg(self.proc.pid, signal.SIGKILL)
+        self.proc.wait(10)
+
+    def generations(self, key):
+        with sqlite3.connect(self.cache / "queue.sqlite3") as db:
+            return db.execute("SELECT COUNT(*) FROM generations WHERE key = ?", (key,)).fetchone()[0]
+
+    def wait(self, key, timeout=90, seen=None):
+        """Poll until ready; `seen` collects (status, progress) of every answer."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            r = self.http.get(f"/masks/{key}")
+            assert r.status_code == 200, r.text
+            body = r.json()
+            if seen is not None:
+                seen.append((body["status"], body["progress"]))
+            if body["status"] == "ready":
+                return body
+            assert body["status"] in ("queued", "running"), body
+            assert body["files"] == []          # nothing is listed before it is whole
+            time.sleep(0.1)
+        raise AssertionError(f"{key} not ready after {timeout} s")

@@ -97,48 +97,19 @@ def test_cli_generates_and_analyses_a_baseline(cli, tmp_path):
 
 def test_service_makes_a_baseline_and_refuses_a_filtered_one(tmp_path):
     """A real `stbn serve` on 127.0.0.1: the kinds need nothing in the service."""
-    import os
-    import pathlib
-    import signal
-    import socket
-    import subprocess
-    import sys
-    import time
-
-    import httpx
+    from conftest import Service
     from stbn.spec import spec_key
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    stbn = str(pathlib.Path(sys.executable).with_name("stbn"))
-    log = open(tmp_path / "serve.log", "w+")
-    proc = subprocess.Popen([stbn, "serve", "--port", str(port), "--cache", str(tmp_path / "cache")],
-                            stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    svc = Service(tmp_path / "cache")
     try:
-        http = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=30)
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                if http.get("/healthz").status_code == 200:
-                    break
-            except httpx.TransportError:
-                assert proc.poll() is None and time.monotonic() < deadline, log.read()
-                time.sleep(0.1)
         spec = {"kind": "bn2d", "size": [16, 16, 4], "format": "png8"}
-        r = http.post("/masks", json=spec)
+        r = svc.http.post("/masks", json=spec)
         assert r.status_code in (200, 202), r.text
-        key = spec_key(spec)
-        while (body := http.get(f"/masks/{key}").json())["status"] != "ready":
-            assert body["status"] in ("queued", "running") and time.monotonic() < deadline + 60, body
-            time.sleep(0.1)
+        body = svc.wait(spec_key(spec))
         assert len(body["files"]) == 5 and body["quality"]["histogram_deviation"] == 0
-        r = http.post("/masks", json={"kind": "white", "filter_z": "ema:0.1"})
+        r = svc.http.post("/masks", json={"kind": "white", "filter_z": "ema:0.1"})
         assert r.status_code == 422 and "filter_z: must be none for kind white" in r.text
-        http.close()
     finally:
-        os.killpg(proc.pid, signal.SIGTERM)
-        proc.wait(20)
-        log.close()
+        svc.stop()
 
 
 def test_work_estimate_counts_one_2d_run_per_bn2d_frame():

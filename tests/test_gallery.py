@@ -5,20 +5,14 @@ screenshot is kept in $STBN_TEST_ARTEFACTS (default test-artefacts/ in the check
 import os
 import pathlib
 import shutil
-import signal
-import socket
-import subprocess
-import sys
-import time
 
-import httpx
 import numpy as np
 import OpenImageIO as oiio
 import pytest
+from conftest import Service
 
 from stbn.spec import spec_key
 
-STBN = str(pathlib.Path(sys.executable).with_name("stbn"))
 ARTEFACTS = pathlib.Path(os.environ.get("STBN_TEST_ARTEFACTS",
                                         pathlib.Path(__file__).resolve().parents[1] / "test-artefacts"))
 SPECS = [{"kind": "scalar", "size": [16, 16, 4], "format": "png16"},
@@ -30,38 +24,19 @@ SCENE = {"tile": [8, 8], "pass": [{"name": "dither", "sampling": "scalar", "dept
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("gallery")
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    log = open(tmp / "serve.log", "w+")
-    proc = subprocess.Popen([STBN, "serve", "--port", str(port), "--cache", str(tmp / "cache")],
-                            stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
-    http = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=30)
+    svc = Service(tmp_path_factory.mktemp("gallery") / "cache")
+    http = svc.http
     try:
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                if http.get("/healthz").status_code == 200:
-                    break
-            except httpx.TransportError:
-                assert proc.poll() is None and time.monotonic() < deadline, log.read()
-                time.sleep(0.1)
         for spec in SPECS:
             assert http.post("/masks", json=spec).status_code in (200, 202)
         scene = http.post("/scenes", json=SCENE)
         assert scene.status_code in (200, 202), scene.text
         http.scene = scene.json()
         for key in [spec_key(s) for s in SPECS] + [m["key"] for m in http.scene["members"]]:
-            while (body := http.get(f"/masks/{key}").json())["status"] != "ready":
-                assert body["status"] in ("queued", "running") and time.monotonic() < deadline + 120, body
-                time.sleep(0.1)
+            svc.wait(key, timeout=180)
         yield http
     finally:
-        http.close()
-        os.killpg(proc.pid, signal.SIGTERM)
-        proc.wait(20)
-        log.close()
+        svc.stop()
 
 
 def test_index_and_mask_pages(server, tmp_path):

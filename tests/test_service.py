@@ -3,94 +3,19 @@ through the CLI. Masks are tiny so that generation takes a fraction of a second.
 import concurrent.futures
 import hashlib
 import json
-import os
 import pathlib
-import signal
-import socket
 import sqlite3
 import subprocess
 import sys
 import threading
 import time
 
-import httpx
 import pytest
-from conftest import run_cli, write_exr
+from conftest import STBN, Service, _free_port, run_cli, write_exr  # noqa: F401 (STBN, _free_port: imported from here by other service tests)
 
 from stbn.spec import SpecError, normalize, spec_key
 
-STBN = [str(pathlib.Path(sys.executable).with_name("stbn"))]   # the installed command
 TINY = {"kind": "scalar", "size": [16, 16, 4], "format": "npy"}
-
-
-def _free_port():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class Service:
-    """One `stbn serve` subprocess in its own process group (service and workers)."""
-
-    def __init__(self, cache, *flags, env=None, preexec_fn=None):
-        self.cache = pathlib.Path(cache)
-        self.port = _free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.log = open(self.cache.parent / f"serve-{self.port}.log", "w+")
-        self.proc = subprocess.Popen(
-            STBN + ["serve", "--port", str(self.port), "--cache", str(self.cache), *flags],
-            env={**os.environ, **(env or {})}, stdout=self.log, stderr=subprocess.STDOUT,
-            start_new_session=True, preexec_fn=preexec_fn)
-        self.http = httpx.Client(base_url=self.url, timeout=30)
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise AssertionError(f"stbn serve exited: {self.output()}")
-            try:
-                if self.http.get("/healthz").status_code == 200:
-                    return
-            except httpx.TransportError:
-                time.sleep(0.1)
-        raise AssertionError(f"stbn serve did not come up: {self.output()}")
-
-    def output(self):
-        self.log.seek(0)
-        return self.log.read()
-
-    def stop(self):
-        self.http.close()
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(20)
-            except subprocess.TimeoutExpired:
-                self.kill9()
-        self.log.close()
-
-    def kill9(self):
-        """A crash: SIGKILL to the service and its workers at once."""
-        os.killpg(self.proc.pid, signal.SIGKILL)
-        self.proc.wait(10)
-
-    def generations(self, key):
-        with sqlite3.connect(self.cache / "queue.sqlite3") as db:
-            return db.execute("SELECT COUNT(*) FROM generations WHERE key = ?", (key,)).fetchone()[0]
-
-    def wait(self, key, timeout=90, seen=None):
-        """Poll until ready; `seen` collects (status, progress) of every answer."""
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            r = self.http.get(f"/masks/{key}")
-            assert r.status_code == 200, r.text
-            body = r.json()
-            if seen is not None:
-                seen.append((body["status"], body["progress"]))
-            if body["status"] == "ready":
-                return body
-            assert body["status"] in ("queued", "running"), body
-            assert body["files"] == []          # nothing is listed before it is whole
-            time.sleep(0.1)
-        raise AssertionError(f"{key} not ready after {timeout} s")
 
 
 def cli(*args, env=None):
