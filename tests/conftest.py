@@ -65,7 +65,30 @@ def _free_port():
         return s.getsockname()[1]
 
 
-class Service:
+class Child:
+    """A command in its own process group (so kill9 takes it and its children whole),
+    its output in a log file."""
+
+    def output(self):
+        self.log.seek(0)
+        return self.log.read()
+
+    def stop(self):
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(20)
+            except subprocess.TimeoutExpired:
+                self.kill9()
+        self.log.close()
+
+    def kill9(self):
+        """A crash: SIGKILL to the process and its children at once."""
+        os.killpg(self.proc.pid, signal.SIGKILL)
+        self.proc.wait(10)
+
+
+class Service(Child):
     """One `stbn serve` subprocess in its own process group (service and workers)."""
 
     def __init__(self, cache, *flags, env=None, preexec_fn=None):
@@ -89,24 +112,9 @@ class Service:
                 time.sleep(0.1)
         raise AssertionError(f"stbn serve did not come up: {self.output()}")
 
-    def output(self):
-        self.log.seek(0)
-        return self.log.read()
-
     def stop(self):
         self.http.close()
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(20)
-            except subprocess.TimeoutExpired:
-                self.kill9()
-        self.log.close()
-
-    def kill9(self):
-        """A crash: SIGKILL to the service and its workers at once."""
-        os.killpg(self.proc.pid, signal.SIGKILL)
-        self.proc.wait(10)
+        super().stop()
 
     def generations(self, key):
         with sqlite3.connect(self.cache / "queue.sqlite3") as db:

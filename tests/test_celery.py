@@ -8,13 +8,13 @@ import os
 import pathlib
 import re
 import shutil
-import signal
 import subprocess
 import tarfile
 import time
 
 import pytest
 from conftest import run_cli
+from conftest import Child
 from test_service import STBN, TINY, Service, _free_port, check_files
 
 from stbn.spec import spec_key
@@ -61,7 +61,7 @@ class Redis:
             self.proc.wait(10)
 
 
-class Worker:
+class Worker(Child):
     """One `stbn worker` process (its own process group, so kill9 takes it whole)."""
 
     def __init__(self, redis, *flags, env=None):
@@ -75,22 +75,6 @@ class Worker:
             assert time.monotonic() < deadline, f"stbn worker did not come up: {self.output()}"
             time.sleep(0.1)
 
-    def output(self):
-        self.log.seek(0)
-        return self.log.read()
-
-    def kill9(self):
-        os.killpg(self.proc.pid, signal.SIGKILL)
-        self.proc.wait(10)
-
-    def stop(self):
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(20)
-            except subprocess.TimeoutExpired:
-                self.kill9()
-        self.log.close()
 
 
 @pytest.fixture
