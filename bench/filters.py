@@ -10,17 +10,13 @@ gauss:1.3435 under both filters. The error-against-time tables come from separat
 --report runs (their checkpoint times leave out the figures' own time). Writes the
 "filters" section of bench/RESULTS.md.
 """
-import json
 import os
-import subprocess
 import sys
-import tempfile
-import time
 
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from results import peak_rss_mib, table, write_section  # noqa: E402
+from results import generate, peak_rss_mib, table, write_section  # noqa: E402
 
 from stbn import analysis, filters  # noqa: E402
 
@@ -34,19 +30,7 @@ HEADERS = ["case", "wall s (whole command)", "CPU s", "steps", "swaps",
 
 def run(kind, size, *flags):
     """(wall s, cpu s, record, values) of one `stbn generate` process."""
-    with tempfile.TemporaryDirectory() as tmp:
-        out = os.path.join(tmp, "mask")
-        cmd = [sys.executable, "-m", "stbn.client.cli", "generate", kind, "--size", size,
-               "--format", "npy", "-o", out, "--quiet", *flags]
-        start = time.perf_counter()
-        proc = subprocess.Popen(cmd, stderr=subprocess.PIPE)
-        _, status, usage = os.wait4(proc.pid, 0)
-        wall = time.perf_counter() - start
-        if status != 0:
-            raise SystemExit(f"{kind} {size} {flags} failed: {proc.stderr.read().decode()}")
-        with open(os.path.join(out, "mask.json")) as f:
-            record = json.load(f)
-        values = np.load(os.path.join(out, "mask.npy"))
+    wall, usage, record, values = generate(kind, size, *flags)
     return wall, usage.ru_utime + usage.ru_stime, record, values
 
 

@@ -8,7 +8,6 @@ writing them (its writer sizes the output for W = 1 and reads past it), so it gi
 run time (until the crash, after generation) but no mask to score.
 Usage: python bench/fourd.py [--quick] [--sdk PATH]
 """
-import json
 import os
 import subprocess
 import sys
@@ -16,7 +15,7 @@ import tempfile
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from results import table, write_section  # noqa: E402
+from results import generate, table, write_section  # noqa: E402
 
 from stbn import analysis  # noqa: E402
 
@@ -29,14 +28,8 @@ def timed(cmd, cwd=None):
 
 
 def ours(size, *extra):
-    with tempfile.TemporaryDirectory() as tmp:
-        out = os.path.join(tmp, "mask")
-        wall, status, rss, err = timed([sys.executable, "-m", "stbn.client.cli", "generate", "scalar",
-                                        "--size", size, "--format", "npy", "-o", out, "-q", *extra])
-        if status != 0:
-            raise SystemExit(f"{size} {extra} failed: {err}")
-        with open(os.path.join(out, "mask.json")) as f:
-            return wall, rss, json.load(f)
+    wall, usage, record, _ = generate("scalar", size, *extra)
+    return wall, usage.ru_maxrss / 1024.0, record
 
 
 def sdk(binary, size, axes):

@@ -87,7 +87,7 @@ def main():
             "start + set-up + optimisation (the checkpoint figures' time left out). 128x128x64 vector cases stop at "
             f"--time-budget {args.time_budget:g} s. SDK times: its ScalarApp / VectorApp on this "
             "kind of machine (2 cores). "
-            + (f"Figure: [quality.png](quality.png). " if figure else "No figure (no matplotlib). ")
+            + ("Figure: [quality.png](quality.png). " if figure else "No figure (no matplotlib). ")
             + f"Peak RSS {peak_rss_mib():.0f} MiB. Machine shared with other jobs: times are noisy.")
     write_section("quality", "Error against run time (scalar and vector STBN)", body)
 

@@ -6,8 +6,11 @@ that, so benches can run separately.
 import os
 import pathlib
 import platform
+import json
 import resource
+import subprocess
 import sys
+import tempfile
 import time
 
 RESULTS = pathlib.Path(__file__).resolve().parent / "RESULTS.md"
@@ -18,6 +21,25 @@ def peak_rss_mib():
     own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
     return max(own, kids) / 1024.0
+
+
+def generate(kind, size, *flags):
+    """One `stbn generate KIND --size SIZE --format npy` process, as a user runs it:
+    (wall s, its resource usage, its mask.json, its mask.npy values)."""
+    import numpy as np
+    with tempfile.TemporaryDirectory() as tmp:
+        out = os.path.join(tmp, "mask")
+        cmd = [sys.executable, "-m", "stbn.client.cli", "generate", kind, "--size", size,
+               "--format", "npy", "-o", out, "--quiet", *flags]
+        start = time.perf_counter()
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        _, status, usage = os.wait4(proc.pid, 0)
+        wall = time.perf_counter() - start
+        if status != 0:
+            raise SystemExit(f"{kind} {size} {flags} failed: {proc.stderr.read().decode()}")
+        with open(os.path.join(out, "mask.json")) as f:
+            record = json.load(f)
+        return wall, usage, record, np.load(os.path.join(out, "mask.npy"))
 
 
 def table(headers, rows):

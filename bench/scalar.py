@@ -4,15 +4,11 @@ Each row is a fresh process (start-up, device set-up, generation, analysis and w
 included), timed from outside, with its own peak RSS. Quality figures come from the
 mask.json the run wrote. Usage: python bench/scalar.py [--quick]
 """
-import json
 import os
-import subprocess
 import sys
-import tempfile
-import time
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from results import table, write_section  # noqa: E402
+from results import generate, table, write_section  # noqa: E402
 
 from stbn import analysis  # noqa: E402
 
@@ -22,18 +18,7 @@ REFERENCE = {"64x64x32": (2.6, 0.00078, 0.0057, None),
 
 
 def run(size, *extra):
-    with tempfile.TemporaryDirectory() as tmp:
-        out = os.path.join(tmp, "mask")
-        cmd = [sys.executable, "-m", "stbn.client.cli", "generate", "scalar", "--size", size,
-               "--format", "npy", "-o", out, "--quiet", *extra]
-        start = time.perf_counter()
-        proc = subprocess.Popen(cmd, stderr=subprocess.PIPE)
-        _, status, usage = os.wait4(proc.pid, 0)
-        wall = time.perf_counter() - start
-        if status != 0:
-            raise SystemExit(f"{size} failed: {proc.stderr.read().decode()}")
-        with open(os.path.join(out, "mask.json")) as f:
-            record = json.load(f)
+    wall, usage, record, _ = generate("scalar", size, *extra)
     return wall, usage.ru_maxrss / 1024.0, record
 
 
