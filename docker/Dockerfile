@@ -6,7 +6,7 @@ RUN apt-get update && apt-get install -y --no-install-recommends ocl-icd-libopen
     && rm -rf /var/lib/apt/lists/*
 WORKDIR /src
 COPY pyproject.toml README.md LICENSE ./
-COPY core core
+COPY src src
 COPY kernels kernels
 COPY service service
 COPY client client

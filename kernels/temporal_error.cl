@@ -1,4 +1,4 @@
-// Temporal error of a mask under a spatial and a temporal filter (see core/analysis.py):
+// Temporal error of a mask under a spatial and a temporal filter (see src/stbn/analysis.py):
 // for every threshold s and frame, binarize, filter causally over frames, blur with
 // the spatial taps folded onto the (wrapped) axes and take the first two moments over
 // the pixels. Both filters are linear, so their order is free.

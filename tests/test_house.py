@@ -31,7 +31,7 @@ def _unread_names(path):
 
 
 def test_no_local_name_is_assigned_and_never_read():
-    files = [p for d in ("core", "kernels", "client") for p in sorted((ROOT / d).glob("*.py"))]
+    files = [p for d in ("src/stbn", "kernels", "client") for p in sorted((ROOT / d).glob("*.py"))]
     assert files
     assert [name for p in files for name in _unread_names(p)] == []
 
@@ -78,3 +78,48 @@ def test_kernels_refuse_to_build_without_the_hosts_constants(name):
     ctx, _ = devices.context_for(devices.find_device())
     with pytest.raises(cl.RuntimeError):
         devices.program(ctx, name, ())
+
+
+def _package_modules():
+    """Every module file of the package and the one name it is imported as."""
+    import os
+    base = ROOT / "src"
+    files = sorted(pathlib.Path(d, f) for d, _, names in os.walk(base, followlinks=True)
+                   for f in names if f.endswith(".py"))
+    return {".".join(p.relative_to(base).with_suffix("").parts).removesuffix(".__init__"): p
+            for p in files}
+
+
+def test_every_module_has_one_name_under_src():
+    import importlib.util
+    import stbn
+    modules = _package_modules()
+    # The three top-level folders are in the package, through src/stbn's links.
+    assert {"stbn.kernels.void_and_cluster", "stbn.service.api", "stbn.client.cli"} <= set(modules)
+    if pathlib.Path(stbn.__file__).resolve().is_relative_to(ROOT):    # an editable install
+        for name, path in modules.items():
+            assert pathlib.Path(importlib.util.find_spec(name).origin).resolve() == path.resolve()
+
+
+@pytest.mark.parametrize("folder", ["kernels", "service", "client"])
+def test_a_top_level_folder_cannot_be_imported_under_a_second_name(folder):
+    import subprocess
+    import sys
+    run = subprocess.run([sys.executable, "-c", f"import {folder}"], cwd=ROOT,
+                         capture_output=True, text=True)
+    assert run.returncode == 1 and f"import this folder as stbn.{folder}" in run.stderr
+
+
+@pytest.mark.slow
+def test_mypy_finds_every_module_of_the_package(tmp_path):
+    import subprocess
+    import sys
+    mypy = pytest.importorskip("mypy")
+    assert mypy
+    run = subprocess.run([sys.executable, "-m", "mypy", "--cache-dir", str(tmp_path),
+                          "--follow-imports=silent", "src/stbn"],
+                         cwd=ROOT, capture_output=True, text=True)
+    # Type errors are not this test's business; finding the modules is.
+    assert not [line for line in run.stdout.splitlines()
+                if "import-not-found" in line or "Cannot find" in line], run.stdout
+    assert f"{len(_package_modules())} source files" in run.stdout, run.stdout
