@@ -1,104 +1,17 @@
 """The `stbn` command: generate masks locally, analyse masks, list devices; the
-service commands (serve, request, status, fetch, cancel) live in remote.py.
+service commands (request, status, fetch, cancel) live in remote.py, serve in
+service/command.py; what they all share in common.py.
 
 Exit codes: 0 ok, 1 the work failed, 2 bad usage or input (one line on stderr).
 """
-import argparse
 import json
 import math
 import pathlib
 import sys
-import time
 
 from stbn import spec as specs
 from stbn.analysis import FILTER_XY, FILTER_Z
-
-
-class UsageError(Exception):
-    """Bad command line: printed as one line, exit code 2."""
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):
-        raise UsageError(message)
-
-
-def _lenient_number(text):
-    """Flags arrive as text; numbers become numbers, anything else stays text so that
-    the spec check reports it with the field name and the allowed range."""
-    for convert in (int, float):
-        try:
-            return convert(text)
-        except ValueError:
-            pass
-    return text
-
-
-def _flag(name):
-    return "--" + name.replace("_", "-")
-
-
-def add_spec_flags(parser, kind):
-    """One flag per spec field of `kind` (plus aliases such as --sigma)."""
-    fields = specs.fields_of(kind)
-    names = {f.name for f in fields}
-    for f in fields:
-        shown = "x".join(map(str, f.default)) if isinstance(f.default, list) else f.default
-        parser.add_argument(_flag(f.name), dest=f.name, default=None, metavar=f.metavar,
-                            help=f"{f.help} (default {shown})")
-    for alias, targets in specs.ALIASES.items():
-        if all(t in names for t in targets):
-            parser.add_argument(_flag(alias), dest=alias, default=None, metavar="S",
-                                help=f"sets {' and '.join(targets)}")
-
-
-def spec_from_args(kind, args):
-    """The raw spec dict from parsed flags (only those given)."""
-    raw = {"kind": kind}
-    names = [f.name for f in specs.fields_of(kind)] + list(specs.ALIASES)
-    for name in names:
-        value = getattr(args, name, None)
-        if value is not None:
-            raw[name] = value if name == "size" else _lenient_number(value)
-    return raw
-
-
-PROGRESS_SECONDS = 5.0      # between progress lines when stderr is not a terminal
-
-
-class ProgressBar:
-    """One tqdm bar on stderr per phase; where stderr is not a terminal (a log, a CI
-    job), a plain line every PROGRESS_SECONDS instead."""
-
-    def __init__(self, enabled=True):
-        self.enabled, self.bar, self.phase = enabled, None, None
-        self.last_line = time.monotonic()
-
-    def __call__(self, phase, done, total):
-        if not self.enabled:
-            return
-        if not sys.stderr.isatty():
-            now = time.monotonic()
-            if now - self.last_line >= PROGRESS_SECONDS:
-                self.last_line = now
-                share = f" ({100 * done / total:.0f}%)" if total else ""
-                print(f"stbn: {phase} {done}/{total}{share}", file=sys.stderr, flush=True)
-            return
-        from tqdm import tqdm
-        if phase != self.phase:
-            self.close()
-            self.phase = phase
-            self.bar = tqdm(total=total, desc=f"{phase:>10}", file=sys.stderr, unit="",
-                            unit_scale=True, mininterval=0.25, leave=False,
-                            disable=None)   # None: only on a terminal
-        self.bar.total = max(total, done)
-        self.bar.n = done
-        self.bar.refresh()
-
-    def close(self):
-        if self.bar is not None:
-            self.bar.close()
-            self.bar = None
+from stbn.client.common import Parser, ProgressBar, UsageError, add_spec_flags, check_output, spec_from_args
 
 
 def _figure(value):
@@ -146,13 +59,6 @@ def print_report(record, out=sys.stdout):
             figures = " ".join(_figure(c.get(k)) for k in names)
             print(f"  {c['seconds']:8.3f} {c['steps']:7d} {c['swaps']:8d} {c['energy']:9.6f} {figures}",
                   file=out)
-
-
-def check_output(path):
-    """-o must be a folder or not exist yet (checked before any work)."""
-    path = pathlib.Path(path)
-    if path.exists() and not path.is_dir():
-        raise UsageError(f"output: {path} exists and is not a folder")
 
 
 def _cmd_generate(args):
@@ -291,11 +197,11 @@ def _cmd_devices(args):
 
 
 def build_parser():
-    parser = _Parser(prog="stbn", description="Spatiotemporal blue-noise masks.")
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    parser = Parser(prog="stbn", description="Spatiotemporal blue-noise masks.")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=Parser)
 
     gen = sub.add_parser("generate", help="make a mask on this machine")
-    kinds = gen.add_subparsers(dest="kind", required=True, parser_class=_Parser)
+    kinds = gen.add_subparsers(dest="kind", required=True, parser_class=Parser)
     for kind in specs.KINDS:
         p = kinds.add_parser(kind, help=f"{kind} mask")
         add_spec_flags(p, kind)

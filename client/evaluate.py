@@ -79,7 +79,7 @@ def _table(curves, depth, out):
 
 
 def _cmd_evaluate(args):
-    from stbn.client.cli import UsageError, check_output
+    from stbn.client.common import UsageError, check_output
     from stbn.spec import check_size
     args.size = check_size(args.size)
     if not 1 <= args.frames <= 4096:
@@ -115,9 +115,9 @@ def _cmd_evaluate(args):
 
 
 def register(sub):
-    from stbn.client.cli import _Parser
+    from stbn.client.common import Parser
     p = sub.add_parser("evaluate", help="rendered error per frame: dithering or AO under TAA")
-    scenes = p.add_subparsers(dest="scene", required=True, parser_class=_Parser)
+    scenes = p.add_subparsers(dest="scene", required=True, parser_class=Parser)
     for scene, text in (("dither", "dither a photograph to 1 bit per channel"),
                         ("ao", "ray-marched ambient occlusion of a height field, 1 spp")):
         s = scenes.add_parser(scene, help=text)

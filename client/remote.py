@@ -13,7 +13,7 @@ import sys
 import time
 
 from stbn import spec as specs
-from stbn.client.cli import ProgressBar, UsageError, add_spec_flags, check_output, spec_from_args
+from stbn.client.common import ProgressBar, UsageError, add_spec_flags, check_output, spec_from_args
 
 DEFAULT_SERVER = "http://127.0.0.1:8000"
 

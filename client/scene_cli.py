@@ -14,7 +14,7 @@ import time
 
 from stbn import scene
 from stbn.spec import SpecError
-from stbn.client.cli import ProgressBar, check_output
+from stbn.client.common import ProgressBar, check_output
 
 
 def _fields_help():

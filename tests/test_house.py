@@ -123,3 +123,31 @@ def test_mypy_finds_every_module_of_the_package(tmp_path):
     assert not [line for line in run.stdout.splitlines()
                 if "import-not-found" in line or "Cannot find" in line], run.stdout
     assert f"{len(_package_modules())} source files" in run.stdout, run.stdout
+
+
+def _imports_of(path):
+    """Names of the stbn modules a file imports, at any depth (lazy imports too)."""
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("stbn"):
+            found |= {node.module} | {f"{node.module}.{a.name}" for a in node.names}
+        elif isinstance(node, ast.Import):
+            found |= {a.name for a in node.names if a.name.startswith("stbn")}
+    return found
+
+
+def test_the_command_modules_import_no_cycle():
+    """cli registers the other command modules; they share client/common.py instead of
+    importing cli back (a cycle breaks as soon as one of them is imported first)."""
+    modules = {n: p for n, p in _package_modules().items() if n.startswith("stbn.client.")}
+    graph = {n: _imports_of(p) & set(modules) - {n} for n, p in modules.items()}
+
+    def reach(start):
+        seen, todo = set(), [start]
+        while todo:
+            for m in graph[todo.pop()] - seen:
+                seen.add(m)
+                todo.append(m)
+        return seen
+
+    assert [n for n in graph if n in reach(n)] == []
