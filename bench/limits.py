@@ -12,7 +12,9 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 from results import peak_rss_mib, table, write_section  # noqa: E402
 
 from stbn.generate import generate  # noqa: E402
-from stbn.spec import MAX_SECONDS, estimated_seconds, normalize  # noqa: E402
+
+from stbn.kinds import MAX_SECONDS, estimated_seconds  # noqa: E402
+from stbn.spec import request  # noqa: E402
 
 CASES = [
     {"size": [128, 128, 64]},
@@ -29,10 +31,10 @@ CASES = [
 def main():
     rows = []
     for raw in CASES:
-        spec = normalize(dict(raw, format="npy"))
+        spec, key = request(dict(raw, format="npy"))
         estimate = estimated_seconds(spec)
         with tempfile.TemporaryDirectory() as tmp:
-            rec = generate(spec, pathlib.Path(tmp) / "m")
+            rec = generate(spec, key, pathlib.Path(tmp) / "m")
         wall = rec["timings"]["engine_wall"]
         steps = rec["engine"].get("steps", "")
         label = " ".join(f"{k} {'x'.join(map(str, v)) if isinstance(v, list) else v}"

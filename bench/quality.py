@@ -21,6 +21,8 @@ from results import peak_rss_mib, table, write_section  # noqa: E402
 
 from stbn.generate import generate  # noqa: E402
 
+from stbn.spec import request  # noqa: E402
+
 SIZES = [[32, 32, 16], [64, 64, 32], [128, 128, 64]]
 VECTORS = [("vec2 signed", {"kind": "vector", "dim": 2, "range": "signed"}),
            ("unitvec3", {"kind": "unitvec", "dim": 3})]
@@ -32,7 +34,7 @@ SDK = {("scalar", 64): (2.6, None), ("scalar", 128): (77.0, 5.07e-3),
 def run(spec, report=False):
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
-        rec = generate(dict(spec, format="npy"), pathlib.Path(tmp) / "m", report=report)
+        rec = generate(*request(dict(spec, format="npy")), pathlib.Path(tmp) / "m", report=report)
         rec["wall"] = time.perf_counter() - t0
     return rec
 

@@ -24,8 +24,8 @@ from results import peak_rss_mib, table, write_section  # noqa: E402
 
 from stbn import scene  # noqa: E402
 from stbn.generate import generate  # noqa: E402
+from stbn.spec import request  # noqa: E402
 from stbn.scene_output import build, member_values  # noqa: E402
-from stbn.spec import normalize  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 
@@ -43,7 +43,7 @@ def run_plan(plan, tmp):
     values, seconds, each = {}, 0.0, []
     for m in plan["members"]:
         t0 = time.perf_counter()
-        generate(m["spec"], tmp / m["key"])
+        generate(m["spec"], m["key"], tmp / m["key"])
         each.append((m, time.perf_counter() - t0))
         seconds += each[-1][1]
         print(f"  {m['spec']['kind']} {m['key'][:12]}: {each[-1][1]:.1f} s", flush=True)
@@ -64,10 +64,10 @@ def run_by_hand(plan, size, tmp, label):
             raw["seed"] = s["seed"]
             if size is not None:
                 raw["size"] = size
-            spec = normalize(raw)
+            spec, key = request(raw)
             folder = tmp / f"{label}-{p['name']}-{s['seed']}"
             t0 = time.perf_counter()
-            generate(spec, folder)
+            generate(spec, key, folder)
             seconds += time.perf_counter() - t0
             files += _folder_bytes(folder)
             nfiles += len(_files(folder))

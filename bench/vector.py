@@ -18,6 +18,8 @@ from results import peak_rss_mib, table, write_section  # noqa: E402
 
 from stbn.generate import generate  # noqa: E402
 
+from stbn.spec import request  # noqa: E402
+
 CASES = [  # (label, spec fields, targets: fast, lf_xy, lf_z or None)
     ("32x32x16 vector dim 2 signed", {"kind": "vector", "dim": 2, "range": "signed",
                                       "size": [32, 32, 16], "time_budget": 1.0}, (1.32e-2, 0.0043, 0.021)),
@@ -34,7 +36,7 @@ LARGE = [
 
 def run(spec):
     with tempfile.TemporaryDirectory() as tmp:
-        rec = generate(dict(spec, format="npy"), pathlib.Path(tmp) / "m")
+        rec = generate(*request(dict(spec, format="npy")), pathlib.Path(tmp) / "m")
     return rec
 
 

@@ -12,6 +12,7 @@ import sys
 from stbn import spec as specs
 from stbn.analysis import FILTER_XY, FILTER_Z
 from stbn.client.common import Parser, ProgressBar, UsageError, add_spec_flags, check_output, spec_from_args
+from stbn.kinds import KINDS
 
 
 def _figure(value):
@@ -64,11 +65,11 @@ def print_report(record, out=sys.stdout):
 def _cmd_generate(args):
     from stbn.generate import generate
     raw = spec_from_args(args.kind, args)
-    spec = specs.normalize(raw)              # fail before any work or file
+    spec, key = specs.request(raw)           # fail before any work or file
     check_output(args.output)
     bar = ProgressBar(enabled=not args.quiet)
     try:
-        record = generate(spec, args.output, device=args.device, progress=bar, report=args.report)
+        record = generate(spec, key, args.output, device=args.device, progress=bar, report=args.report)
     finally:
         bar.close()
     t = record["timings"]
@@ -106,9 +107,8 @@ def _cmd_analyze(args):
     meta = path / "mask.json" if path.is_dir() else path.parent / "mask.json"
     if meta.exists():                         # our own mask: show its run time too
         saved = json.loads(meta.read_text())
-        if (saved.get("spec") or {}).get("kind", "scalar") != "scalar":
-            from stbn.generate import decode_vector
-            mask = decode_vector(saved["spec"], mask)
+        if (saved.get("spec") or {}).get("kind") in KINDS:
+            mask = KINDS[saved["spec"]["kind"]].decode(saved["spec"], mask)
         record.update(spec=saved.get("spec"), key=saved.get("key"), timings=saved.get("timings"))
         engine = saved.get("engine") or {}
     size = (record.get("spec") or {}).get("size") or []
@@ -202,7 +202,7 @@ def build_parser():
 
     gen = sub.add_parser("generate", help="make a mask on this machine")
     kinds = gen.add_subparsers(dest="kind", required=True, parser_class=Parser)
-    for kind in specs.KINDS:
+    for kind in KINDS:
         p = kinds.add_parser(kind, help=f"{kind} mask")
         add_spec_flags(p, kind)
         p.add_argument("-o", "--output", required=True, help="output folder")

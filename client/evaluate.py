@@ -16,12 +16,12 @@ def _masks(specs, seed, device, note):
     generate() refuses (e.g. over the work bound at a large --size) is skipped with a note."""
     from stbn.generate import generate
     from stbn.masks import load_mask
-    from stbn.spec import SpecError
+    from stbn.spec import SpecError, request
     out = {}
     with tempfile.TemporaryDirectory(prefix="stbn-evaluate-") as tmp:
         for i, (name, spec) in enumerate(specs):
             try:
-                generate(dict(spec, seed=spec.get("seed", 0) + seed, format="npy"),
+                generate(*request(dict(spec, seed=spec.get("seed", 0) + seed, format="npy")),
                          pathlib.Path(tmp) / str(i), device=device)
             except SpecError as e:
                 note(f"skipped {name}: {e}")
@@ -80,7 +80,7 @@ def _table(curves, depth, out):
 
 def _cmd_evaluate(args):
     from stbn.client.common import UsageError, check_output
-    from stbn.spec import check_size
+    from stbn.fields import check_size
     args.size = check_size(args.size)
     if not 1 <= args.frames <= 4096:
         raise UsageError(f"--frames: must be an integer in [1, 4096], got {args.frames}")

@@ -13,6 +13,7 @@ import sys
 import time
 
 from stbn import spec as specs
+from stbn.kinds import KINDS
 from stbn.client.common import ProgressBar, UsageError, add_spec_flags, check_output, spec_from_args
 
 DEFAULT_SERVER = "http://127.0.0.1:8000"
@@ -201,7 +202,7 @@ def register(sub):
 
     req = sub.add_parser("request", help="get a mask from a service (made there once, then cached)")
     kinds = req.add_subparsers(dest="kind", required=True, parser_class=type(req))
-    for kind in specs.KINDS:
+    for kind in KINDS:
         p = kinds.add_parser(kind, help=f"{kind} mask")
         add_spec_flags(p, kind)
         _client_flags(p)

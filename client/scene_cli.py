@@ -59,7 +59,7 @@ def _cmd_build(args):
         def values_of(member):
             folder = pathlib.Path(tmp) / member["key"]
             try:
-                generate(member["spec"], folder, device=args.device, progress=bar)
+                generate(member["spec"], member["key"], folder, device=args.device, progress=bar)
             except SpecError as e:            # e.g. a filter the engines cannot adapt to yet
                 raise scene.SceneError(f"pass {member['readers'][0]}: {e.field}", str(e).split(": ", 1)[1]) from None
             return member_values(folder, member)

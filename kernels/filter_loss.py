@@ -24,7 +24,7 @@ import math
 import numpy as np
 
 from stbn import filters
-from stbn.kernels.taps import ENERGY_BUDGET, Taps
+from stbn.kernels.taps import ENERGY_BUDGET, Taps, cached
 from stbn.kernels.swap_optimizer_reference import (
     INDEX_BITS, PROPOSER_SHARE, VALUE_SCALE, Problem, table_layout)
 
@@ -49,6 +49,7 @@ def _axis(f, n, reach):
     return off, r[off]
 
 
+@cached
 def _weights(size, filter_xy, filter_z, combine):
     """float64 W as (dx, dy, dz, weight) with weight > 0, the voxel itself included.
 

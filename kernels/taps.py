@@ -13,6 +13,8 @@ With T = 1 (3-D masks) there is no W term and the taps are those of the 3-D ener
 Taps are integers so that energies can be added and removed exactly, in any order, on
 any device: the bytes of a mask cannot depend on floating-point rounding.
 """
+import functools
+import inspect
 from dataclasses import dataclass
 from decimal import ROUND_HALF_EVEN, Decimal, localcontext
 
@@ -50,6 +52,30 @@ class Taps:
         return len(self.weight)
 
 
+def cached(build):
+    """Taps are pure functions of a spec's numbers, asked for by the work estimate, the
+    engine and the figures of one request: build each set once. The arrays come back
+    read-only, since every caller shares them."""
+    @functools.lru_cache(maxsize=64)
+    def once(*args, **kwargs):
+        made = build(*args, **kwargs)
+        arrays = [v for v in (vars(made).values() if hasattr(made, "__dict__") else made)
+                  if isinstance(v, np.ndarray)]
+        for a in arrays:
+            a.flags.writeable = False
+        return made
+
+    signature = inspect.signature(build)
+
+    @functools.wraps(build)
+    def lookup(*args, **kwargs):
+        bound = signature.bind(*args, **kwargs)     # one key however the call is spelt
+        bound.apply_defaults()
+        return once(*(tuple(v) if isinstance(v, list) else v for v in bound.arguments.values()))
+    lookup.cache_info, lookup.cache_clear = once.cache_info, once.cache_clear
+    return lookup
+
+
 def folded_gaussian(sigma, length):
     """1-D Gaussian exp(-d^2 / 2 sigma^2) truncated below TAIL, summed modulo `length`,
     as Decimals correct to PRECISION digits: the taps must not depend on the
@@ -66,6 +92,7 @@ def folded_gaussian(sigma, length):
 AXES = ("2x1x1", "2x2")
 
 
+@cached
 def energy_taps(size, sigma_xy, sigma_z, sigma_w=None, axes=None):
     """Integer taps for a W x H x D (x T) torus. Raises ValueError if the kernel is too
     large. size has 3 entries, or 4 with axes in AXES (T = 1 gives the 3-D taps).

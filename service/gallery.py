@@ -126,16 +126,13 @@ def _ready(ctx, key):
 
 @functools.lru_cache(maxsize=128)
 def _images(cache, key, record_sha256):
-    from stbn.generate import decode_vector
     from stbn.masks import load_mask
-    from stbn.spec import VECTOR_KINDS
+    from stbn.kinds import KINDS
     record = cache.record(key, record_sha256)
     for f in record["files"]:                 # only checked bytes are shown
         cache.open_file(key, f["name"], f["sha256"]).close()
     mask = load_mask(cache.entry(key))
-    if record["spec"].get("kind") in VECTOR_KINDS:
-        mask = decode_vector(record["spec"], mask)
-    return images_of(mask)
+    return images_of(KINDS[record["spec"]["kind"]].decode(record["spec"], mask))
 
 
 @router.get("/static/docs/{name}")

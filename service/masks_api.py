@@ -14,6 +14,8 @@ from fastapi.responses import JSONResponse, Response
 
 import stbn
 from stbn import spec as specs
+from stbn.fields import FORMATS, LAYOUTS, MAX_AXIS
+from stbn.kinds import KINDS
 from stbn.service.cache import RECORD, Corrupt
 from stbn.service.deps import Context, context, json_body, require_token
 from stbn.service.store import STATUSES, QueueFull
@@ -23,7 +25,7 @@ router = APIRouter()
 
 def spec_schema():
     """JSON schema of a POST /masks body, built from the fields of every kind."""
-    kinds = list(specs.KINDS)
+    kinds = list(KINDS)
     props = {"kind": {"type": "string", "enum": kinds}}
     for kind in kinds:
         for f in specs.fields_of(kind):
@@ -35,10 +37,10 @@ def spec_schema():
     for alias in specs.ALIASES:
         props.setdefault(alias, {"type": "number"})
     # The common fields' ranges are public in stbn.spec; a kind's own checks are not.
-    props["size"] = {"type": "array", "items": {"type": "integer", "minimum": 1, "maximum": specs.MAX_AXIS},
+    props["size"] = {"type": "array", "items": {"type": "integer", "minimum": 1, "maximum": MAX_AXIS},
                      "minItems": 3, "maxItems": 4}
-    props["format"] = {"type": "string", "enum": list(specs.FORMATS)}
-    props["layout"] = {"type": "string", "enum": list(specs.LAYOUTS)}
+    props["format"] = {"type": "string", "enum": list(FORMATS)}
+    props["layout"] = {"type": "string", "enum": list(LAYOUTS)}
     props["seed"] = {"type": "integer", "minimum": 0, "maximum": 2**63 - 1}
     return {"type": "object", "properties": props, "additionalProperties": False,
             "example": {"kind": kinds[0], "size": [64, 64, 16], "sigma": 1.9, "seed": 0,

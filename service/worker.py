@@ -80,15 +80,19 @@ def run_job(store, cache, key, spec, owner, lease_s, stopping, parent_pid, max_b
     its own and calls upload(key, owner, folder); the service publishes it and marks
     it ready, or answers that the job is no longer ours (then it returns False)."""
     from stbn.generate import generate
+    from stbn.spec import normalize
     job = Job(store, key, owner, lease_s, stopping)
     beat = threading.Thread(target=job.heartbeat, args=(parent_pid,), daemon=True)
     beat.start()
     try:
+        # Once per job, in the process that reads the files: an env map's image must still
+        # be the one its key names (generate() refuses a spec whose key differs).
+        spec = normalize(spec)
         if upload is not None:
             with tempfile.TemporaryDirectory(prefix="stbn-job-") as tmp:
                 gen = store.log_generation(key, owner)
                 try:
-                    generate(spec, pathlib.Path(tmp) / key, progress=job)
+                    generate(spec, key, pathlib.Path(tmp) / key, progress=job)
                 except BaseException as e:
                     store.end_generation(gen, type(e).__name__)
                     raise
@@ -100,7 +104,7 @@ def run_job(store, cache, key, spec, owner, lease_s, stopping, parent_pid, max_b
             cache.discard(key, staging=True)   # what a killed worker left
             gen = store.log_generation(key, owner)
             try:
-                generate(spec, cache.entry(key), progress=job)
+                generate(spec, key, cache.entry(key), progress=job)
             except BaseException as e:
                 store.end_generation(gen, type(e).__name__)
                 raise

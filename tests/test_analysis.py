@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from stbn import analysis, filters
-from stbn.generate import slice_ranks
+from stbn.engines import slice_ranks
 from stbn.kernels.void_and_cluster import void_and_cluster_ranks
 
 

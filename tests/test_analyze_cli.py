@@ -83,8 +83,9 @@ def test_a_vector_mask_is_analysed_once_and_under_the_flags(tmp_path, capsys, mo
     be computed twice: on the raw pixels, then again on the decoded vectors)."""
     from stbn.client.cli import main
     from stbn.generate import generate
+    from stbn.spec import request
     out = tmp_path / "v"
-    generate({"kind": "unitvec", "dim": 3, "size": [8, 6, 3], "iterations": 10, "format": "png16"}, out)
+    generate(*request({"kind": "unitvec", "dim": 3, "size": [8, 6, 3], "iterations": 10, "format": "png16"}), out)
     calls = []
     real = analysis.quality
     monkeypatch.setattr(analysis, "quality", lambda m: calls.append(m.shape) or real(m))
@@ -101,5 +102,6 @@ def test_a_vector_mask_is_analysed_once_and_under_the_flags(tmp_path, capsys, mo
 def test_tall_narrow_masks_generate_with_their_figures(tmp_path, spec):
     """These crashed in the temporal error step (exit 139) after generation."""
     from stbn.generate import generate
-    record = generate({**spec, "format": "npy"}, tmp_path / "m")
+    from stbn.spec import request
+    record = generate(*request({**spec, "format": "npy"}), tmp_path / "m")
     assert record["quality"]["fast_error_last"] is not None

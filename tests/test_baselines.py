@@ -7,14 +7,15 @@ import numpy as np
 import pytest
 
 from stbn import analysis, baselines
-from stbn.generate import ENGINES, generate
-from stbn.spec import SpecError, normalize
+from stbn.generate import generate
+from stbn import kinds
+from stbn.spec import SpecError, normalize, request
 
 KINDS = ("white", "bn2d", "bn2d-golden")
 
 
 def values(kind, size, seed=0):
-    return ENGINES[kind](normalize({"kind": kind, "size": list(size), "seed": seed}))["values"]
+    return kinds.KINDS[kind].run(normalize({"kind": kind, "size": list(size), "seed": seed}))["values"]
 
 
 @pytest.mark.parametrize("kind", KINDS)
@@ -42,7 +43,7 @@ def test_bn2d_frames_are_independent_blue_noise_and_golden_frames_shift():
 @pytest.mark.parametrize("kind", KINDS)
 def test_bytes_are_deterministic_and_seeded(kind, tmp_path):
     def digest(name, seed):
-        rec = generate({"kind": kind, "size": [24, 16, 4], "seed": seed, "format": "png16"},
+        rec = generate(*request({"kind": kind, "size": [24, 16, 4], "seed": seed, "format": "png16"}),
                        tmp_path / name)
         return [f["sha256"] for f in rec["files"]], rec
     a, rec = digest("a", 3)
@@ -113,7 +114,7 @@ def test_service_makes_a_baseline_and_refuses_a_filtered_one(tmp_path):
 
 
 def test_work_estimate_counts_one_2d_run_per_bn2d_frame():
-    from stbn.spec import estimated_seconds
+    from stbn.kinds import estimated_seconds
     bn = estimated_seconds(normalize({"kind": "bn2d", "size": [256, 256, 32], "sigma_xy": 6}))
     gold = estimated_seconds(normalize({"kind": "bn2d-golden", "size": [256, 256, 32], "sigma_xy": 6}))
     assert bn == pytest.approx(32 * gold) and 0 < gold < 60

@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from stbn.generate import slice_ranks
+from stbn.engines import slice_ranks
 from stbn.kernels.void_and_cluster_reference import void_and_cluster_ranks
 
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from stbn import analysis, curves, distributions
-from stbn.generate import _curve_start
+from stbn.engines import _curve_start
 from stbn.kernels.swap_optimizer import SwapOptimizer
 from stbn.kernels.swap_optimizer_reference import Problem, position_taps, to_fixed
 from stbn.spec import SpecError, normalize

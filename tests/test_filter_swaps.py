@@ -229,14 +229,16 @@ def test_filter_vocabulary_is_the_analysis_one():
 def test_generated_scalar_mask_equals_the_numpy_pipeline(tmp_path):
     # generate(): void and cluster with the loss's energy, per-frame ranks, then the
     # swaps, all on the device; here the same from the NumPy references.
-    from stbn.generate import generate, slice_ranks
+    from stbn.engines import slice_ranks
+    from stbn.generate import generate
+    from stbn.spec import request
     from stbn.kernels.swap_optimizer import CHECK_EVERY, STOP_SHARE
     from stbn.kernels.filter_loss import scalar_problem
     from stbn.kernels.void_and_cluster_reference import void_and_cluster_ranks
     from stbn.spec import normalize
     spec = normalize({"size": [9, 7, 3], "filter_xy": "binomial:3", "filter_z": "ema:0.2",
                       "iterations": 70, "seed": 4, "format": "npy"})
-    generate(spec, tmp_path / "m")
+    generate(*request(spec), tmp_path / "m")
     got = np.load(tmp_path / "m" / "mask.npy")
     ranks = slice_ranks(void_and_cluster_ranks((9, 7, 3), seed=4, taps=energy_taps(
         (9, 7, 3), "binomial:3", "ema:0.2", "product")))

@@ -12,7 +12,7 @@ from stbn.kernels.taps import ENERGY_BUDGET, energy_taps
 from stbn.kernels.void_and_cluster import void_and_cluster_ranks
 from stbn.kernels.void_and_cluster_reference import void_and_cluster_ranks as reference_ranks
 from stbn.masks import load_mask
-from stbn.spec import SpecError, normalize, spec_key
+from stbn.spec import SpecError, normalize, request, spec_key
 from stbn.stratified import strata
 
 CASES = [
@@ -129,29 +129,29 @@ def test_cli_bad_combination_is_one_line_exit_2(tmp_path):
 @pytest.mark.parametrize("axes", ["2x1x1", "2x2"])
 def test_4d_files_frame_order_and_slice_permutations(tmp_path, axes):
     spec = {"size": [8, 6, 3, 2], "axes": axes, "format": "npy"}
-    record = generate(spec, tmp_path / "n")
+    record = generate(*request(spec), tmp_path / "n")
     v = np.load(tmp_path / "n" / "mask.npy")
     assert v.shape == (2, 3, 6, 8) and v.dtype == np.float32
     for frame in v.reshape(-1, 6, 8):                 # every XY slice exact
         assert is_permutation(np.round(frame * 48).astype(int))
     assert "(z, w) = (k % D, k // D)" in record["frame_order"]
     assert json.loads((tmp_path / "n" / "mask.json").read_text())["frame_order"] == record["frame_order"]
-    png = generate({**spec, "format": "png16"}, tmp_path / "p")
+    png = generate(*request({**spec, "format": "png16"}), tmp_path / "p")
     assert len(png["files"]) == 6
     frames = load_mask(tmp_path / "p")
     np.testing.assert_array_equal(frames.reshape(v.shape), np.floor(v.astype(np.float64) * 65536) / 65536)
     ranks, _ = void_and_cluster_ranks((8, 6, 3, 2), sigma_w=1.9, axes=axes)
-    vol = generate({**spec, "ranks": "volume"}, tmp_path / "v")
+    vol = generate(*request({**spec, "ranks": "volume"}), tmp_path / "v")
     np.testing.assert_array_equal(np.load(tmp_path / "v" / "mask.npy"), (ranks / 288.0).astype(np.float32))
     assert vol["quality"]["histogram_deviation"] is not None
 
 
 def test_4d_quality_beats_white_noise_on_each_axis(tmp_path):
-    record = generate({"size": [16, 16, 16, 16], "axes": "2x1x1", "format": "npy"}, tmp_path / "a")
+    record = generate(*request({"size": [16, 16, 16, 16], "axes": "2x1x1", "format": "npy"}), tmp_path / "a")
     q, white = record["quality"], analysis.quality_4d(analysis.white_noise((16, 16, 16, 16)))
     for name in ("lf_xy", "lf_z", "lf_w", "lf_zw"):
         assert q[name] < white[name] / 3, (name, q[name], white[name])
-    two = generate({"size": [16, 16, 16, 16], "axes": "2x2", "format": "npy"}, tmp_path / "b")["quality"]
+    two = generate(*request({"size": [16, 16, 16, 16], "axes": "2x2", "format": "npy"}), tmp_path / "b")["quality"]
     assert two["lf_zw"] < white["lf_zw"] / 3 and two["lf_xy"] < white["lf_xy"] / 3
     r = run_cli("analyze", tmp_path / "b", "--json")
     assert r.returncode == 0, r.stderr
@@ -187,13 +187,13 @@ def check_stratified(values):
 
 @pytest.mark.parametrize("size", [[1, 1, 1], [2, 2, 4], [7, 3, 1], [6, 5, 3], [1, 16, 8], [16, 16, 8]])
 def test_stratified_edges(tmp_path, size):
-    record = generate({"size": size, "time": "stratified", "format": "npy"}, tmp_path / "s")
+    record = generate(*request({"size": size, "time": "stratified", "format": "npy"}), tmp_path / "s")
     check_stratified(np.load(tmp_path / "s" / "mask.npy").astype(np.float64))
     assert record["spec"]["time"] == "stratified"
 
 
 def test_stratified_is_blue_and_beats_white(tmp_path):
-    values = generate({"size": [32, 32, 16], "time": "stratified", "format": "npy"}, tmp_path / "s")["engine"]
+    values = generate(*request({"size": [32, 32, 16], "time": "stratified", "format": "npy"}), tmp_path / "s")["engine"]
     v = np.load(tmp_path / "s" / "mask.npy").astype(np.float64)
     check_stratified(v)
     white = analysis.white_noise((32, 32, 16))
@@ -207,7 +207,7 @@ def test_stratified_is_blue_and_beats_white(tmp_path):
 @pytest.fixture(scope="module")
 def mask_dir(tmp_path_factory):
     folder = tmp_path_factory.mktemp("pts") / "m"
-    generate({"size": [32, 32, 16], "format": "npy"}, folder)
+    generate(*request({"size": [32, 32, 16], "format": "npy"}), folder)
     return folder
 
 
@@ -260,12 +260,12 @@ def test_nearest_distances_both_ways_agree():
 
 
 def test_points_of_4d_and_tiny_masks(tmp_path):
-    generate({"size": [6, 4, 3, 2], "axes": "2x2", "format": "png16"}, tmp_path / "f")
+    generate(*request({"size": [6, 4, 3, 2], "axes": "2x2", "format": "png16"}), tmp_path / "f")
     r = run_cli("points", tmp_path / "f", "--density", "0.5", "--format", "npy")
     assert r.returncode == 0, r.stderr
     rows = np.load(tmp_path / "f" / "points.npy")
     assert rows.shape == (6 * 12, 3) and set(rows[:, 0]) == set(range(6))
-    generate({"size": [1, 1, 1], "format": "npy"}, tmp_path / "one")
+    generate(*request({"size": [1, 1, 1], "format": "npy"}), tmp_path / "one")
     r = run_cli("points", tmp_path / "one", "--density", "1")
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "one" / "points.csv").read_text() == "frame,x,y\n0,0,0\n"
@@ -290,7 +290,7 @@ def test_points_bad_paths(tmp_path, mask_dir):
     assert r.returncode == 2 and r.stderr.strip() == f"stbn: error: path: {tmp_path / 'missing'} does not exist"
     r = run_cli("points", mask_dir, "--density", "0.1", "-o", tmp_path)
     assert r.returncode == 2 and "must be a file in an existing folder" in r.stderr
-    generate({"kind": "unitvec", "size": [4, 4, 2], "iterations": 10, "format": "npy"}, tmp_path / "vec")
+    generate(*request({"kind": "unitvec", "size": [4, 4, 2], "iterations": 10, "format": "npy"}), tmp_path / "vec")
     r = run_cli("points", tmp_path / "vec", "--density", "0.1")
     assert r.returncode == 2 and "points need a scalar mask, got kind unitvec" in r.stderr
 

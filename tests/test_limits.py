@@ -7,10 +7,11 @@ import numpy as np
 import pytest
 
 from stbn import analysis, masks
-from stbn.client import cli
+from stbn.client import cli, common
 from stbn.generate import generate
 from stbn.rng import uniform
-from stbn.spec import MAX_SECONDS, SpecError, estimated_seconds, normalize
+from stbn.kinds import MAX_SECONDS, estimated_seconds
+from stbn.spec import SpecError, normalize, request
 
 
 @pytest.mark.parametrize("raw,field,allowed", [
@@ -43,7 +44,7 @@ def test_boundary_sigmas_beat_white_noise(tmp_path, sigma, density):
     # Measured (64x64x16): sigma 0.7 lf_xy 0.0004 lf_z 0.013 (density 1e-6: 0.0012 /
     # 0.011), sigma 6 lf_xy 0.0107 lf_z 0.0028; white noise lf_xy 0.049 lf_z 0.130. At
     # sigma 0.5 and density 1e-6 lf_xy was 0.058, worse than white: 0.5 is refused.
-    rec = generate({"size": [64, 64, 16], "sigma": sigma, "density": density, "format": "npy"},
+    rec = generate(*request({"size": [64, 64, 16], "sigma": sigma, "density": density, "format": "npy"}),
                    tmp_path / "m")
     white = uniform(5, 77, 64 * 64 * 16).reshape(16, 64, 64)
     q = rec["quality"]
@@ -54,8 +55,8 @@ def test_boundary_sigmas_beat_white_noise(tmp_path, sigma, density):
 def test_boundary_sigma_i_beats_white_noise(tmp_path, sigma_i):
     # Measured (unitvec --dim 2, 32x32x16, curve start, 4000 steps): sigma_i 1.0 lf_xy
     # 0.0017 lf_z 0.0095, 8.4: 0.0131 / 0.0112; white 0.045 / 0.132 (0.05: 0.82 / 0.13).
-    rec = generate({"kind": "unitvec", "dim": 2, "size": [32, 32, 16], "sigma_i": sigma_i,
-                    "iterations": 200, "format": "npy"}, tmp_path / "m")
+    rec = generate(*request({"kind": "unitvec", "dim": 2, "size": [32, 32, 16], "sigma_i": sigma_i,
+                    "iterations": 200, "format": "npy"}), tmp_path / "m")
     q = rec["quality"]
     assert q["lf_xy"] < 0.045 / 2 and q["lf_z"] < 0.132 / 2, q
 
@@ -79,7 +80,7 @@ def test_specs_that_would_take_hours_are_refused():
 
 
 def test_progress_lines_when_stderr_is_not_a_terminal(tmp_path, capsys, monkeypatch):
-    monkeypatch.setattr(cli, "PROGRESS_SECONDS", 0.0)
+    monkeypatch.setattr(common, "PROGRESS_SECONDS", 0.0)
     assert cli.main(["generate", "scalar", "--size", "24x20x4", "-o", str(tmp_path / "o")]) == 0
     lines = capsys.readouterr().err.splitlines()
     assert any(re.fullmatch(r"stbn: voids \d+/\d+ \(\d+%\)", line) for line in lines), lines
@@ -97,15 +98,15 @@ def test_wrote_line_counts_the_analysis_too(tmp_path, capsys):
 
 def test_png8_levels_hold_floor_or_ceil_of_the_share(tmp_path):
     # 24x20 = 480 pixels over 256 levels: 1 or 2 pixels each (not "the same number").
-    generate({"size": [24, 20, 2], "format": "png8"}, tmp_path / "p")
+    generate(*request({"size": [24, 20, 2], "format": "png8"}), tmp_path / "p")
     for frame in masks.load_mask(tmp_path / "p"):
         counts = np.bincount(np.rint(frame.ravel() * 256).astype(int), minlength=256)
         assert set(counts) == {1, 2}
 
 
 def test_analyze_computes_the_figures_once(tmp_path, capsys, monkeypatch):
-    generate({"kind": "unitvec", "dim": 2, "size": [16, 16, 4], "iterations": 10,
-              "format": "png16"}, tmp_path / "v")
+    generate(*request({"kind": "unitvec", "dim": 2, "size": [16, 16, 4], "iterations": 10,
+              "format": "png16"}), tmp_path / "v")
     calls = []
     quality = analysis.quality
     monkeypatch.setattr(analysis, "quality", lambda m: calls.append(m.shape) or quality(m))

@@ -6,7 +6,9 @@ import OpenImageIO as oiio
 import pytest
 
 from stbn import masks
-from stbn.generate import generate, slice_ranks
+from stbn.engines import slice_ranks
+from stbn.generate import generate
+from stbn.spec import request
 
 
 @pytest.fixture(scope="module")
@@ -29,7 +31,7 @@ def _read_native(path, subimage=0):
                                         ("npy", "slices")])
 def test_formats_hold_the_quantised_values(tmp_path, small_spec, fmt, layout):
     out = tmp_path / "mask"
-    record = generate({**small_spec, "format": fmt, "layout": layout}, out)
+    record = generate(*request({**small_spec, "format": fmt, "layout": layout}), out)
     values = masks.load_mask(out)
     assert values.shape == (5, 8, 12)
     names = sorted(p.name for p in out.iterdir())
@@ -70,18 +72,18 @@ def test_slice_ranks_are_per_frame_permutations_in_volume_order():
 
 def test_publish_into_existing_folder_replaces_files(tmp_path, small_spec):
     out = tmp_path / "m"
-    generate({**small_spec, "format": "npy"}, out)
+    generate(*request({**small_spec, "format": "npy"}), out)
     first = (out / "mask.npy").read_bytes()
-    generate({**small_spec, "format": "npy", "seed": 5}, out)
+    generate(*request({**small_spec, "format": "npy", "seed": 5}), out)
     assert (out / "mask.npy").read_bytes() != first
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]   # no staging left
 
 
 def test_replacing_a_longer_mask_removes_its_extra_frames_only(tmp_path, small_spec):
     out = tmp_path / "m"
-    generate({**small_spec, "format": "png8"}, out)                   # 5 frames
+    generate(*request({**small_spec, "format": "png8"}), out)                   # 5 frames
     (out / "notes.txt").write_text("the artist's file")
-    generate({**small_spec, "size": [12, 8, 2], "format": "png8"}, out)
+    generate(*request({**small_spec, "size": [12, 8, 2], "format": "png8"}), out)
     assert sorted(p.name for p in out.iterdir()) == ["mask.json", "mask_0000.png",
                                                      "mask_0001.png", "notes.txt"]
     assert masks.load_mask(out).shape == (2, 8, 12)
@@ -92,7 +94,7 @@ def test_failed_write_leaves_nothing(tmp_path, small_spec, monkeypatch):
         raise OSError("disk full")
     monkeypatch.setattr(masks, "write_files", broken)
     with pytest.raises(OSError):
-        generate(small_spec, tmp_path / "never")
+        generate(*request(small_spec), tmp_path / "never")
     assert list(tmp_path.iterdir()) == []
 
 

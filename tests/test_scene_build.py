@@ -58,7 +58,7 @@ def made(tmp_path_factory):
     plan = scene.plan(scene.parse(MANIFEST))
     values = {}
     for m in plan["members"]:
-        generate(m["spec"], tmp / m["key"])
+        generate(m["spec"], m["key"], tmp / m["key"])
         values[m["key"]] = member_values(tmp / m["key"], m)
     return plan, values
 
@@ -296,7 +296,7 @@ def test_one_pixel_tiles(tmp_path, tile):
         {"name": "v", "sampling": "unitvec2", "depth": 2}]}))
     values = {}
     for m in plan["members"]:
-        generate(m["spec"], tmp_path / m["key"])
+        generate(m["spec"], m["key"], tmp_path / m["key"])
         values[m["key"]] = member_values(tmp_path / m["key"], m)
     record = build(plan, tmp_path / "out", lambda m: values[m["key"]])
     for p in record["passes"]:

@@ -63,7 +63,7 @@ def made(tmp_path_factory):
     plan = scene.plan(scene.parse(manifest()), scene.local_images(folder))
     values = {}
     for m in plan["members"]:
-        generate(m["spec"], folder / m["key"])
+        generate(m["spec"], m["key"], folder / m["key"])
         values[m["key"]] = member_values(folder / m["key"], m)
     return folder, plan, values
 

@@ -1,10 +1,11 @@
 """Mask specs: canonical form, cache key, and one-line errors naming the field."""
 import math
 
+import numpy as np
 import pytest
 from conftest import write_exr
 
-from stbn.spec import SpecError, normalize, spec_key
+from stbn.spec import SpecError, normalize, request, spec_key
 
 
 def test_defaults_are_filled_and_order_and_spelling_do_not_matter():
@@ -71,3 +72,36 @@ def test_envmap_key_follows_the_image_content(tmp_path):
     with pytest.raises(SpecError) as err:
         normalize(spec)                                  # pinned to the old content
     assert err.value.field == "image_sha256"
+
+
+def test_generate_takes_only_a_normalised_spec_and_its_key(tmp_path):
+    from stbn.generate import generate
+    spec, key = request({"size": [8, 8, 2]})
+    with pytest.raises(TypeError, match="normalize"):
+        generate({"size": [8, 8, 2]}, key, tmp_path / "raw")
+    with pytest.raises(ValueError, match="not the key"):
+        generate(spec, spec_key({"size": [8, 8, 2], "seed": 1}), tmp_path / "other")
+    assert not (tmp_path / "raw").exists() and not (tmp_path / "other").exists()
+    assert generate(spec, key, tmp_path / "m")["key"] == key
+
+
+def test_one_request_builds_its_taps_and_hashes_its_image_once(tmp_path, monkeypatch):
+    from stbn import distributions
+    from stbn.generate import generate
+    from stbn.kernels import filter_loss, taps
+    image = tmp_path / "sky.exr"
+    write_exr(image, np.linspace(0.1, 2.0, 16 * 8 * 3, dtype=np.float32).reshape(8, 16, 3))
+    hashed = []
+    digest = distributions.image_digest
+    monkeypatch.setattr(distributions, "image_digest", lambda path: hashed.append(path) or digest(path))
+    for i, raw in enumerate(({"size": [16, 16, 4], "filter_xy": "gauss:1.3435", "filter_z": "ema:0.1", "iterations": 5},
+                {"kind": "envmap", "image": str(image), "size": [8, 8, 2], "iterations": 5},
+                {"kind": "unitvec", "size": [8, 8, 2], "iterations": 5})):
+        taps.energy_taps.cache_clear()
+        filter_loss._weights.cache_clear()
+        hashed.clear()
+        generate(*request(raw), tmp_path / str(i))
+        # the estimate, the engine and the figures share one build of each tap set
+        assert taps.energy_taps.cache_info().misses <= 1, raw
+        assert filter_loss._weights.cache_info().misses <= 1, raw
+        assert len(hashed) == (1 if "image" in raw else 0), raw

@@ -5,7 +5,7 @@ from conftest import write_exr
 
 from stbn import masks
 from stbn.generate import generate
-from stbn.spec import SpecError, normalize
+from stbn.spec import SpecError, normalize, request
 
 
 def _stored(folder):
@@ -19,15 +19,15 @@ def _stored(folder):
 def test_unit_range_vectors_stay_below_one(tmp_path, fmt):
     # The draw's top stratum is [4095/4096, 1): float32 rounded one of them to 1.0
     # (seed 107), half rounds all of them to 1.0.
-    generate({"kind": "vector", "dim": 1, "size": [64, 64, 1], "seed": 107, "format": fmt,
-              "iterations": 0, "start": "random"}, tmp_path / "v")
+    generate(*request({"kind": "vector", "dim": 1, "size": [64, 64, 1], "seed": 107, "format": fmt,
+              "iterations": 0, "start": "random"}), tmp_path / "v")
     v = _stored(tmp_path / "v").reshape(4096, -1)[:, 0]      # R (A holds the pdf, 1)
     assert v.min() >= 0 and v.max() < 1, v.max()
 
 
 def test_scalar_half_values_stay_below_one(tmp_path):
     # 4095/4096 rounds to 1.0 in half precision.
-    generate({"size": [64, 64, 1], "format": "exr-half"}, tmp_path / "s")
+    generate(*request({"size": [64, 64, 1], "format": "exr-half"}), tmp_path / "s")
     v = _stored(tmp_path / "s")
     assert v.max() == 1 - 2 ** -11 and v.min() == 0
 
@@ -52,10 +52,10 @@ def test_half_alpha_is_clamped_not_infinite(tmp_path):
     lum = np.zeros((128, 256, 3))
     lum[0, 7] = 1.0
     image = write_exr(tmp_path / "spot.exr", lum)
-    rec = generate({"kind": "envmap", "image": str(image), "size": [4, 4, 1], "iterations": 0,
-                    "start": "random", "format": "exr-half"}, tmp_path / "e")
+    rec = generate(*request({"kind": "envmap", "image": str(image), "size": [4, 4, 1], "iterations": 0,
+                    "start": "random", "format": "exr-half"}), tmp_path / "e")
     frame = masks.load_mask(tmp_path / "e")
     alpha = frame[..., 3]
     assert np.isfinite(frame).all() and (alpha == masks.HALF_MAX).all()
-    generate({**rec["spec"], "format": "exr-float"}, tmp_path / "f")
+    generate(*request({**rec["spec"], "format": "exr-float"}), tmp_path / "f")
     assert (masks.load_mask(tmp_path / "f")[..., 3] > 1e5).all()    # float keeps the pdf

@@ -10,12 +10,12 @@ from stbn import distributions
 from stbn.client.cli import main
 from stbn.generate import generate
 from stbn.masks import load_mask
-from stbn.spec import normalize
+from stbn.spec import normalize, request
 
 
 def _make(tmp_path, name, **spec):
     spec.setdefault("iterations", 40)
-    record = generate(spec, tmp_path / name)
+    record = generate(*request(spec), tmp_path / name)
     return tmp_path / name, record
 
 

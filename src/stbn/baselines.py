@@ -59,16 +59,13 @@ def golden_ranks(size, sigma, density, seed, device=None, progress=None):
 
 
 def _result(spec, ranks, facts):
-    from stbn.generate import ENCODING
     w, h, _ = spec["size"]
-    values = ranks / float(w * h)
-    return {"channels": values[..., None], "values": values, "encoding": ENCODING,
-            "device": facts.pop("device", "host (NumPy)"), "timings": facts.pop("timings", {}),
-            **facts}
+    return {"values": ranks / float(w * h), "device": facts.pop("device", "host (NumPy)"),
+            "timings": facts.pop("timings", {}), **facts}
 
 
 def baseline_engine(spec, device=None, progress=None, **_):
-    """Engine of the baseline kinds (stbn.generate.ENGINES); no report figures: there
+    """Engine of the baseline kinds (stbn.kinds); no report figures: there
     is nothing optimised to report on."""
     import time
     t0 = time.perf_counter()
@@ -82,28 +79,3 @@ def baseline_engine(spec, device=None, progress=None, **_):
         ranks = make(size, spec["sigma_xy"], spec["density"], seed, device, progress)
     return _result(spec, ranks, {"device": dev, "baseline": kind,
                                  "timings": {"total": time.perf_counter() - t0}})
-
-
-def estimated_seconds(spec):
-    """Run time on the 2-core CI machine: bn2d runs the 2-D engine once per frame,
-    bn2d-golden once, white is a sort per frame."""
-    from stbn.spec import _scalar_seconds
-    w, h, d = spec["size"]
-    if spec["kind"] == "white":
-        return w * h * d / 1e7
-    one = _scalar_seconds((w, h, 1), (spec["sigma_xy"], spec["sigma_xy"]), "sigma_xy")
-    return one * (d if spec["kind"] == "bn2d" else 1)
-
-
-def baseline_check(spec):
-    """Baselines are not optimised, so there is no filter to adapt them to; and the
-    work bound of every kind (spec.MAX_SECONDS)."""
-    from stbn.spec import MAX_SECONDS, SpecError
-    for name in ("filter_xy", "filter_z"):
-        if spec[name] != "none":
-            raise SpecError(name, f"must be none for kind {spec['kind']} (a baseline is "
-                                  f"not optimised), got {spec[name]!r}")
-    seconds = estimated_seconds(spec)
-    if seconds > MAX_SECONDS:
-        raise SpecError("size", f"this spec would take about {seconds / 60:.0f} min on a 2-core "
-                                f"CPU (at most {MAX_SECONDS // 60} min): lower the size or sigma_xy")

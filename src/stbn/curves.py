@@ -89,14 +89,6 @@ def value_params(spec, values):
     return np.stack([t_z, _diamond_angle(values[:, 0], values[:, 1]) / 4.0], axis=1)
 
 
-def parameters(spec):
-    """k, the number of scalar masks the start needs."""
-    kind = spec["kind"]
-    if kind == "vector":
-        return spec["dim"]
-    return 1 if kind == "unitvec" and spec["dim"] < 3 else 2
-
-
 def curve_start(spec, samples, masks):
     """Start ids (D, n): the sample each pixel starts with. samples: (D, n, C) drawn
     values; masks: k arrays (D, H, W) of each frame's pixel ranks 0..n-1 from

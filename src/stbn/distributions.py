@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from stbn.rng import STREAMS, random_bits, uniform
-from stbn.spec import SpecError
+from stbn.fields import SpecError
 
 LUMINANCE = (0.3, 0.59, 0.11)
 
@@ -28,12 +28,6 @@ class Draw:
     values: np.ndarray      # (D, n, C) float64, n = H * W samples per frame
     pdf: np.ndarray         # (D, n) density of each sample (solid angle for directions)
     pdf_max: float          # the distribution's largest density (alpha = pdf / pdf_max)
-    signed: bool            # components in [-1, 1] (else [0, 1))
-
-
-def components(spec):
-    """Number of components C of a vector kind."""
-    return spec["dim"] if spec["kind"] in ("vector", "unitvec") else 3
 
 
 def _kronecker_alphas(k):
@@ -110,8 +104,7 @@ def draw(spec):
         pdfs.append(pdf)
     # Constant densities are their own maximum; cosine peaks at z = 1.
     pdf_max = env.pdf_max if env else 1.0 / np.pi if kind == "cosine" else float(pdfs[0][0])
-    signed = not (kind == "vector" and spec["range"] == "unit")
-    return Draw(np.stack(values), np.stack(pdfs), float(pdf_max), signed)
+    return Draw(np.stack(values), np.stack(pdfs), float(pdf_max))
 
 
 class EnvMap:

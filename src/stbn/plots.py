@@ -136,7 +136,7 @@ def baseline_curves(mask, filter_xy, filter_z, device=None):
     bn2d-golden for scalar masks; for vector masks white only, as the mask's own
     values in a random arrangement per frame (the same value set)."""
     from stbn import analysis, baselines
-    from stbn.generate import ENGINES
+    from stbn.kinds import KINDS
     from stbn.spec import normalize
     v = np.asarray(mask, dtype=np.float64)
     d, h, w = v.shape[:3]
@@ -144,7 +144,7 @@ def baseline_curves(mask, filter_xy, filter_z, device=None):
         out = {}
         for kind in ("white", "bn2d", "bn2d-golden"):
             spec = normalize({"kind": kind, "size": [w, h, d]})
-            values = ENGINES[kind](spec, device=device)["values"]
+            values = KINDS[kind].run(spec, device=device)["values"]
             out[kind] = analysis.temporal_error(values, filter_xy, filter_z)
         return out
     order = baselines.white_ranks((w, h, d), 0).reshape(d, h * w)

@@ -37,6 +37,7 @@ import sys
 
 from stbn import ENGINE_VERSION, filters
 from stbn import spec as specs
+from stbn.kinds import TIMES
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -219,7 +220,7 @@ def _pass(where, p, scene):
     out["range"] = _text(where, "range", p.get("range", "unit"), ("unit", "signed")) if vector else None
     if "time" in p and out["sampling"] != "scalar":
         raise SceneError(where + "time", f"applies only to scalar sampling, got {out['sampling']}")
-    out["time"] = _text(where, "time", p.get("time", "blue"), specs.TIMES)
+    out["time"] = _text(where, "time", p.get("time", "blue"), TIMES)
     out["image"] = _image_name(where, p, out["sampling"], scene["layout"])
     for name in ("filter_xy", "filter_z", "combine"):
         out[name] = _text(where, name, p.get(name, "none" if name != "combine" else "product"))

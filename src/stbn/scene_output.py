@@ -143,7 +143,7 @@ def publish(staging, out_dir):
 def member_values(folder, member):
     """Values (D, H, W, C) of a member mask generated (or downloaded) into folder, in
     the order of member["components"]: its components, then its pdf if it keeps one."""
-    from stbn.generate import decode_pdf, decode_vector
+    from stbn.kinds import KINDS
     spec = member["spec"]
     if spec["format"] != "npy" and spec["format"] not in masks.EXTENSIONS:
         raise ValueError(f"plan: refusing mask format {spec['format']!r}")
@@ -151,5 +151,6 @@ def member_values(folder, member):
         v = np.load(pathlib.Path(folder) / "mask.npy").astype(np.float64)
         return v[..., None] if v.ndim == 3 else v
     mask = masks.load_channels(pathlib.Path(folder) / f"mask.{masks.EXTENSIONS[spec['format']]}")
-    v = decode_vector(spec, mask)
-    return np.concatenate([v, decode_pdf(spec, mask)[..., None]], axis=-1) if "pdf" in member["components"] else v
+    kind = KINDS[spec["kind"]]
+    v = kind.decode(spec, mask)
+    return np.concatenate([v, kind.decode_pdf(spec, mask)[..., None]], axis=-1) if "pdf" in member["components"] else v
