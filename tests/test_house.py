@@ -136,10 +136,11 @@ def _imports_of(path):
     return found
 
 
-def test_the_command_modules_import_no_cycle():
-    """cli registers the other command modules; they share client/common.py instead of
-    importing cli back (a cycle breaks as soon as one of them is imported first)."""
-    modules = {n: p for n, p in _package_modules().items() if n.startswith("stbn.client.")}
+def test_no_module_imports_its_importer():
+    """No import cycle, lazy imports included: e.g. cli registers the other command
+    modules, which share client/common.py instead of importing cli back; the kinds
+    registry names its engines by module path and imports them only to run them."""
+    modules = _package_modules()
     graph = {n: _imports_of(p) & set(modules) - {n} for n, p in modules.items()}
 
     def reach(start):
