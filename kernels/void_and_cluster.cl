@@ -22,8 +22,11 @@
 //   [5+L..5+2L) offset of each level in the tree buffer   [5+2L] tap count
 //   [6+2L..10+2L) reach of the taps along x, y, z, w (points at least this far from
 //            every edge need no wrap-around; the size itself where the kernel wraps)
+//   [10+2L] R, the number of runs
 //   [PLAN_HEADER..] dx[n], dy[n], dz[n], dt[n], weight[n]   (offsets in [0, size))
-//   then delta[n]: the linear-index step of each tap for such interior points
+//   then delta[n]: the linear-index step of each tap for such interior points,
+//   sdx[n]: dx as a signed offset, and run_start[R + 1]: the taps are sorted into R
+//   runs, taps with one (dy, dz, dt) and consecutive sdx, which reach one row of voxels
 // Voxel (x, y, z, w) has the linear index ((w * D + z) * H + y) * W + x.
 //
 // The host defines at build time: GROUP (the work-group size, a power of two; with
@@ -54,12 +57,15 @@
 #define P_OFFSET(l) (plan[5 + MAX_LEVELS + (l)])
 #define P_TAPS (plan[5 + 2 * MAX_LEVELS])
 #define P_REACH (plan + 6 + 2 * MAX_LEVELS)
+#define P_RUNS (plan[10 + 2 * MAX_LEVELS])
 #define P_DX (plan + PLAN_HEADER)
 #define P_DY (plan + PLAN_HEADER + P_TAPS)
 #define P_DZ (plan + PLAN_HEADER + 2 * P_TAPS)
 #define P_DT (plan + PLAN_HEADER + 3 * P_TAPS)
 #define P_WEIGHT (plan + PLAN_HEADER + 4 * P_TAPS)
 #define P_DELTA (plan + PLAN_HEADER + 5 * P_TAPS)
+#define P_SDX (plan + PLAN_HEADER + 6 * P_TAPS)
+#define P_RUN_START (plan + PLAN_HEADER + 7 * P_TAPS)
 #define P_INTERIOR(x, y, z, t) ((x) >= P_REACH[0] && (x) < P_W - P_REACH[0] && \
                                 (y) >= P_REACH[1] && (y) < P_H - P_REACH[1] && \
                                 (z) >= P_REACH[2] && (z) < P_D - P_REACH[2] && \
@@ -68,6 +74,8 @@
 // Buffers never alias (restrict): the plan's fields and pointers stay in registers
 // instead of being reloaded after every store to scores or trees.
 typedef __global const int *restrict plan_t;
+
+#define MIN(a, b) ((a) < (b) ? (a) : (b))   // min() on ulong is a call on PoCL
 
 inline ulong pack(uint score, uint index) { return ((ulong)score << 32) | index; }
 inline uint one_score(uchar bit, int e) { return bit ? BIAS - (uint)e : OUT; }
@@ -83,7 +91,7 @@ ulong group_min(ulong v, __local ulong *scratch)
     scratch[lid] = v;
     BARRIER(CLK_LOCAL_MEM_FENCE);
     for (int k = GROUP >> 1; k > 0; k >>= 1) {
-        if (lid < k) scratch[lid] = min(scratch[lid], scratch[lid + k]);
+        if (lid < k) scratch[lid] = MIN(scratch[lid], scratch[lid + k]);
         BARRIER(CLK_LOCAL_MEM_FENCE);
     }
     ulong r = scratch[0];
@@ -98,15 +106,15 @@ ulong children_min(__global const uint *restrict scores,
                    __local ulong *scratch)
 {
     int first = node << FAN_BITS;
-    int last = min(first + FAN, P_COUNT(level - 1));
+    int last = MIN(first + FAN, P_COUNT(level - 1));
     ulong m = NONE;
     if (level == 1) {
         for (int j = first + (int)get_local_id(0); j < last; j += GROUP)
-            m = min(m, pack(scores[j], j));
+            m = MIN(m, pack(scores[j], j));
     } else {
         __global const ulong *src = tree + P_OFFSET(level - 1);
         for (int j = first + (int)get_local_id(0); j < last; j += GROUP)
-            m = min(m, src[j]);
+            m = MIN(m, src[j]);
     }
     return group_min(m, scratch);
 }
@@ -134,36 +142,49 @@ uint pop_min(__global const uint *restrict scores, __global ulong *restrict tree
     return (uint)top;
 }
 
-// Voxel that tap k of a point at (x, y, z, t) reaches (sign -1: walk it backwards).
-inline int tap_voxel(plan_t plan, int k, int x, int y, int z, int t, int sign)
-{
-    int w = P_W, h = P_H, d = P_D, n = P_T;
-    x += sign * P_DX[k]; y += sign * P_DY[k]; z += sign * P_DZ[k]; t += sign * P_DT[k];
-    x += x >= w ? -w : (x < 0 ? w : 0);
-    y += y >= h ? -h : (y < 0 ? h : 0);
-    z += z >= d ? -d : (z < 0 ? d : 0);
-    t += t >= n ? -n : (t < 0 ? n : 0);
-    return ((t * d + z) * h + y) * w + x;
-}
-
 #define COORDS(p) int x = (p) % P_W, y = ((p) / P_W) % P_H, z = ((p) / (P_W * P_H)) % P_D, \
                   t = (p) / (P_W * P_H * P_D); \
                   int interior = P_INTERIOR(x, y, z, t)
-// Voxel that tap k of point p reaches: one add away from the edges, else wrapped.
-#define TAP(k, sign) (interior ? (int)(p) + (sign) * P_DELTA[k] : tap_voxel(plan, k, x, y, z, t, sign))
+#define WRAP(v, n) ((v) >= (n) ? (v) - (n) : ((v) < 0 ? (v) + (n) : (v)))
 
-// Energy that the ones of `bits` put on every voxel (one work-item per voxel): tap k
-// carries energy from p to p + offset, so q hears from q - offset.
-__kernel void pattern_energy(plan_t plan, __global const uchar *restrict bits,
+// Run the body (...) with k = every tap of the runs first_run, first_run + run_step, ... and
+// q = the voxel that tap k carries p's energy to (sign 1), or from (sign -1). A run
+// is one row of voxels: away from the edges (or where its row does not wrap) the
+// inner loop is a plain walk over consecutive addresses.
+#define FOR_TAPS(p, sign, first_run, run_step, ...) do { \
+    COORDS(p); \
+    for (int r_ = (first_run); r_ < P_RUNS; r_ += (run_step)) { \
+        int k0_ = P_RUN_START[r_], len_ = P_RUN_START[r_ + 1] - k0_, row_, x0_; \
+        if (interior) { \
+            row_ = 0; x0_ = (int)(p) + (sign) * P_DELTA[k0_]; \
+        } else { \
+            int y_ = y + (sign) * P_DY[k0_], z_ = z + (sign) * P_DZ[k0_], \
+                t_ = t + (sign) * P_DT[k0_]; \
+            row_ = ((WRAP(t_, P_T) * P_D + WRAP(z_, P_D)) * P_H + WRAP(y_, P_H)) * P_W; \
+            x0_ = x + (sign) * P_SDX[k0_]; \
+        } \
+        int x1_ = x0_ + (sign) * (len_ - 1); \
+        if (interior || (MIN(x0_, x1_) >= 0 && (x0_ < x1_ ? x1_ : x0_) < P_W)) { \
+            for (int i_ = 0; i_ < len_; i_++) { \
+                int k = k0_ + i_; uint q = row_ + x0_ + (sign) * i_; __VA_ARGS__; \
+            } \
+        } else { \
+            for (int i_ = 0; i_ < len_; i_++) { \
+                int k = k0_ + i_, x_ = x0_ + (sign) * i_; uint q = row_ + WRAP(x_, P_W); __VA_ARGS__; \
+            } \
+        } \
+    } \
+} while (0)
+
+// Energy that the ones of the start pattern put on every voxel (energy zeroed first;
+// one work-item per one). Integer atomic adds: the sums do not depend on their order.
+__kernel void pattern_energy(plan_t plan, __global const int *restrict ones, int m,
                              __global int *restrict energy)
 {
-    int p = get_global_id(0);
-    if (p >= P_COUNT(0)) return;
-    COORDS(p);
-    int e = 0;
-    for (int k = 0; k < P_TAPS; k++)
-        if (bits[TAP(k, -1)]) e += P_WEIGHT[k];
-    energy[p] = e;
+    int i = get_global_id(0);
+    if (i >= m) return;
+    uint p = ones[i];
+    FOR_TAPS(p, 1, 0, 1, atomic_add(energy + q, P_WEIGHT[k]));
 }
 
 __kernel void make_scores(__global const uchar *restrict bits,
@@ -183,10 +204,10 @@ __kernel void build_level(plan_t plan, __global const uint *restrict scores,
 {
     int node = get_global_id(0);
     if (node >= P_COUNT(level)) return;
-    int first = node << FAN_BITS, last = min(first + FAN, P_COUNT(level - 1));
+    int first = node << FAN_BITS, last = MIN(first + FAN, P_COUNT(level - 1));
     ulong m = NONE;
     for (int j = first; j < last; j++)
-        m = min(m, level == 1 ? pack(scores[j], j) : tree[P_OFFSET(level - 1) + j]);
+        m = MIN(m, level == 1 ? pack(scores[j], j) : tree[P_OFFSET(level - 1) + j]);
     tree[P_OFFSET(level) + node] = m;
 }
 
@@ -210,15 +231,13 @@ void toggle(plan_t plan, uint p, __global uchar *restrict bits,
     uchar bit = !bits[p];
     int sign = bit ? 1 : -1;
     bits[p] = bit;
-    COORDS(p);
-    for (int k = 0; k < P_TAPS; k++) {
-        uint q = TAP(k, 1);
+    FOR_TAPS(p, 1, 0, 1, {
         int e = energy[q] + sign * P_WEIGHT[k];
         energy[q] = e;
         uint s1 = one_score(bits[q], e), s0 = zero_score(bits[q], e);
         ones[q] = s1;  lower_path(tree_ones, plan, q, pack(s1, q));
         zeros[q] = s0; lower_path(tree_zeros, plan, q, pack(s0, q));
-    }
+    });
 }
 
 // Phase 0: move the tightest cluster to the largest void, up to `iterations` times or
@@ -259,14 +278,8 @@ __kernel void rank_steps(plan_t plan, __global uint *restrict scores,
         uint p = pop_min(scores, tree, plan, scratch);
         if (lid == 0) { ranks[p] = rank0 + s * rank_step; scores[p] = OUT; }
         BARRIER(CLK_GLOBAL_MEM_FENCE);
-        COORDS(p);
-        for (int k0 = 0; k0 < P_TAPS; k0 += GROUP) {
-            int k = k0 + lid;
-            if (k < P_TAPS) {
-                int q = TAP(k, 1);
-                scores[q] += P_WEIGHT[k];     // OUT scores grow too, see OUT
-            }
-        }
+        // The items share the runs; OUT scores grow too, see OUT.
+        FOR_TAPS(p, 1, lid, GROUP, scores[q] += P_WEIGHT[k]);
         BARRIER(CLK_GLOBAL_MEM_FENCE);
     }
 }

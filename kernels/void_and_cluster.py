@@ -24,6 +24,9 @@ assert (1 << 31) < OUT and OUT + ENERGY_BUDGET + MAX_TAPS < (1 << 32)
 def make_plan(size, taps):
     """int32 array the kernels read as `plan`: sizes, tree layout, then the taps.
 
+    The taps are reordered into runs: taps with the same (dy, dz, dt) and consecutive
+    signed dx, which reach one contiguous row of voxels. Energies are integer sums, so
+    the order of the taps changes no value.
     Returns (plan, tree levels, tree nodes, header length).
     """
     w, h, d = size[:3]
@@ -38,13 +41,20 @@ def make_plan(size, taps):
         offsets[level] = offsets[level - 1] + counts[level - 1]
     tree_nodes = max(1, sum(counts[1:]))
     counts += [0] * (MAX_LEVELS - len(counts))
-    header = [w, h, d, t, levels] + counts + offsets + [taps.count] + [
-        _reach(taps.dx, w), _reach(taps.dy, h), _reach(taps.dz, d), _reach(taps.dt, t)]
     signed = lambda o, n: np.where(o > n // 2, o - n, o)  # noqa: E731
-    delta = signed(taps.dx, w) + w * (signed(taps.dy, h) + h * (
-        signed(taps.dz, d) + d * signed(taps.dt, t)))
-    plan = np.concatenate([header, taps.dx, taps.dy, taps.dz, taps.dt, taps.weight,
-                           delta]).astype(np.int32)
+    sx, sy, sz, st = signed(taps.dx, w), signed(taps.dy, h), signed(taps.dz, d), signed(taps.dt, t)
+    order = np.lexsort((sx, sy, sz, st))
+    sx, sy, sz, st = sx[order], sy[order], sz[order], st[order]
+    dx, dy, dz, dt, weight = (a[order] for a in (taps.dx, taps.dy, taps.dz, taps.dt, taps.weight))
+    # A run starts where the row changes or dx skips a voxel.
+    starts = np.flatnonzero(np.r_[True, (np.diff(sx) != 1) | (np.diff(sy) != 0)
+                                  | (np.diff(sz) != 0) | (np.diff(st) != 0)])
+    runs = np.r_[starts, taps.count]
+    header = [w, h, d, t, levels] + counts + offsets + [taps.count] + [
+        _reach(taps.dx, w), _reach(taps.dy, h), _reach(taps.dz, d), _reach(taps.dt, t),
+        len(runs) - 1]
+    delta = sx + w * (sy + h * (sz + d * st))
+    plan = np.concatenate([header, dx, dy, dz, dt, weight, delta, sx, runs]).astype(np.int32)
     return plan, levels, tree_nodes, len(header)
 
 
@@ -100,22 +110,27 @@ def void_and_cluster_ranks(size, sigma_xy=1.9, sigma_z=1.9, density=0.1, seed=0,
     plan_b = buf(plan)
     bits_b = cl.Buffer(ctx, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=bits)
     energy_b = cl.Buffer(ctx, mf.READ_WRITE, 4 * n)
+    cl.enqueue_fill_buffer(queue, energy_b, np.int32(0), 0, 4 * n)
     ones_b, zeros_b = (cl.Buffer(ctx, mf.READ_WRITE, 4 * n) for _ in range(2))
     tree_ones_b, tree_zeros_b = (cl.Buffer(ctx, mf.READ_WRITE, 8 * tree_nodes) for _ in range(2))
     # One rank buffer per queue: commands on two queues never write the same buffer.
-    ranks_ones_b, ranks_zeros_b = (cl.Buffer(ctx, mf.READ_WRITE, 4 * n) for _ in range(2))
+    # The energies are not needed after phase 0: their buffer takes the cluster ranks.
+    ranks_ones_b, ranks_zeros_b = energy_b, cl.Buffer(ctx, mf.READ_WRITE, 4 * n)
     state = np.zeros(2, dtype=np.int32)
     state_b = cl.Buffer(ctx, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=state)
     scratch = cl.LocalMemory(8 * lsize)
 
     # Set-up: energies, scores and exact trees, one work-item per voxel or node.
-    k_energy(queue, (n,), None, plan_b, bits_b, energy_b)
+    ones_list_b = buf(ones.astype(np.int32))
+    k_energy(queue, (m,), None, plan_b, ones_list_b, np.int32(m), energy_b)
     k_scores(queue, (n,), None, bits_b, energy_b, ones_b, zeros_b, np.int32(n))
     for level in range(1, levels + 1):
         count = int(plan[5 + level])
         for scores_b, tree_b in ((ones_b, tree_ones_b), (zeros_b, tree_zeros_b)):
             k_level(queue, (count,), None, plan_b, scores_b, tree_b, np.int32(level))
     queue.finish()
+    ones_list_b.release()
+    del ones, bits
     timings = {"setup": time.perf_counter() - t_start}
 
     # Phase 0: reorganise the start pattern (the host only polls the done flag).
@@ -161,11 +176,16 @@ def void_and_cluster_ranks(size, sigma_xy=1.9, sigma_z=1.9, density=0.1, seed=0,
     progress("clusters", m, m)
     timings["voids"] = time.perf_counter() - t0
 
-    start_pattern, ranks, ranks_zeros = (np.empty(n, dtype=t) for t in (np.uint8, np.int32, np.int32))
-    for host, device_buffer in ((start_pattern, bits_b), (ranks, ranks_ones_b),
-                                (ranks_zeros, ranks_zeros_b)):
-        cl.enqueue_copy(queue, host, device_buffer)
-    ranks[start_pattern == 0] = ranks_zeros[start_pattern == 0]
+    for b in (ones_b, zeros_b, tree_ones_b, tree_zeros_b):
+        b.release()                 # peak memory: gone before the ranks come back
+    ranks, start_pattern = np.empty(n, dtype=np.int32), np.empty(n, dtype=np.uint8)
+    cl.enqueue_copy(queue, ranks, ranks_zeros_b)
+    cl.enqueue_copy(queue, start_pattern, bits_b)
+    ranks_zeros_b.release()
+    ranks_ones, _ = cl.enqueue_map_buffer(queue, ranks_ones_b, cl.map_flags.READ, 0, (n,), np.int32)
+    np.copyto(ranks, ranks_ones, where=start_pattern.view(bool))
+    del ranks_ones
+    ranks_ones_b.release()
     timings["total"] = time.perf_counter() - t_start
     facts = {"device": describe(dev), "work_group_size": lsize, "taps": taps.count,
              "reorganise_moves": moves, "initial_ones": m, "timings": timings}

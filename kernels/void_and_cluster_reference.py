@@ -4,15 +4,42 @@ Same taps, same integer energies, same lowest-index tie-break, so for the same r
 it returns the same ranks as kernels/void_and_cluster.cl, only slower (every search
 scans the whole volume). Meant for small sizes and for reading.
 """
+import math
+
 import numpy as np
 
 from stbn.kernels.taps import energy_taps
-from stbn.rng import STREAMS, random_subset
+from stbn.rng import COUNTER_STEP, STREAMS, random_subset, splitmix64, stream_key
+
+
+PATTERN_CHUNK = 1 << 22     # hashes drawn at a time for large volumes
 
 
 def initial_pattern(n, density, seed):
-    """Indices of the round(density * n) ones (at least one) of the start pattern."""
-    return random_subset(seed, STREAMS["pattern"], n, max(1, int(density * n + 0.5)))
+    """Indices of the round(density * n) ones (at least one) of the start pattern: the
+    set random_subset picks (the m smallest hashes). For a large volume, found a chunk
+    at a time with no n-sized hash arrays (~30 bytes a voxel): the hashes are uniform,
+    so those below a bound a few standard deviations above the m-th smallest's
+    expected value hold the m smallest; a bound that catches too few is raised."""
+    m = max(1, int(density * n + 0.5))
+    if n <= PATTERN_CHUNK or m >= n:
+        return random_subset(seed, STREAMS["pattern"], n, m)
+    key = np.uint64(stream_key(seed, STREAMS["pattern"]))
+    margin = 8 * math.isqrt(m) + 64
+    while True:
+        bound = np.uint64(min((1 << 64) - 1, ((m + margin) << 64) // n))
+        hashes, items = [], []
+        for start in range(0, n, PATTERN_CHUNK):
+            chunk = np.arange(start, min(n, start + PATTERN_CHUNK), dtype=np.uint64)
+            with np.errstate(over="ignore"):
+                h = splitmix64(chunk * np.uint64(COUNTER_STEP) + key)
+            below = h < bound
+            hashes.append(h[below])
+            items.append(chunk[below].astype(np.int64))
+        hashes, items = np.concatenate(hashes), np.concatenate(items)
+        if len(hashes) >= m:
+            return np.sort(items[np.argpartition(hashes, m - 1)[:m]])
+        margin *= 4
 
 
 def reorganisation_limit(n):

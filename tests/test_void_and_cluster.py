@@ -20,6 +20,7 @@ CASES = [
     ((16, 16, 4), 0.2, 0.2, 0.1, 0),    # tiny sigma: all energies tie
     ((16, 16, 4), 40.0, 40.0, 0.1, 0),  # huge sigma: kernel folded many times
     ((11, 16, 8), 1.9, 1.9, 0.5, 2),
+    ((40, 24, 16), 1.9, 1.9, 0.1, 5),   # rows inside, rows cut by one edge, wrapped rows
 ]
 
 
@@ -52,6 +53,16 @@ def test_seed_changes_mask_and_same_seed_repeats():
     c, _ = void_and_cluster_ranks((24, 24, 4), seed=2)
     np.testing.assert_array_equal(a, b)
     assert not np.array_equal(a, c)
+
+
+@pytest.mark.parametrize("n,density,seed", [(1000003, 0.1, 0), (3 << 19, 0.5, 3), (1 << 20, 1e-6, 1),
+                                             ((1 << 20) + 5, 0.999, 2)])
+def test_chunked_start_pattern_is_the_random_subset(n, density, seed, monkeypatch):
+    from stbn.kernels import void_and_cluster_reference as reference
+    from stbn.rng import STREAMS, random_subset
+    monkeypatch.setattr(reference, "PATTERN_CHUNK", 1 << 17)
+    want = random_subset(seed, STREAMS["pattern"], n, max(1, int(density * n + 0.5)))
+    np.testing.assert_array_equal(reference.initial_pattern(n, density, seed), want)
 
 
 def test_prime_size_is_a_permutation():
