@@ -2,13 +2,21 @@
 
 Each row is a fresh process (start-up, device set-up, generation, analysis and writing
 included), timed from outside, with its own peak RSS. Quality figures come from the
-mask.json the run wrote. Usage: python bench/scalar.py [--quick]
+mask.json the run wrote; "engine us/voxel" shows how the engine's cost grows with size.
+A second table runs the engine alone on one and on two PoCL threads, alternating, and
+compares the wall time of its rank phases and the sha256 of the ranks.
+Usage: python bench/scalar.py [--quick]
 """
+import json
 import os
+import statistics
+import subprocess
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from results import generate, table, write_section  # noqa: E402
+
+import numpy as np  # noqa: E402
 
 from stbn import analysis  # noqa: E402
 
@@ -22,9 +30,36 @@ def run(size, *extra):
     return wall, usage.ru_maxrss / 1024.0, record
 
 
+# One engine run in a fresh process: its timings and the sha256 of its ranks.
+ENGINE = """import hashlib, json, sys
+from stbn.kernels.void_and_cluster import void_and_cluster_ranks
+ranks, facts = void_and_cluster_ranks(tuple(int(v) for v in sys.argv[1].split("x")))
+print(json.dumps({"timings": facts["timings"], "sha256": hashlib.sha256(ranks.tobytes()).hexdigest()}))
+"""
+
+
+def threads(size, repeats):
+    """Rows comparing the rank phases (clusters beside voids) on 1 and 2 PoCL threads."""
+    runs = {1: [], 2: []}
+    for _ in range(repeats):
+        for count in runs:
+            env = {**os.environ, "POCL_MAX_PTHREAD_COUNT": str(count)}
+            out = subprocess.run([sys.executable, "-c", ENGINE, size], env=env, check=True,
+                                 capture_output=True, text=True).stdout
+            runs[count].append(json.loads(out))
+    rows = []
+    for count, got in runs.items():
+        ranks = statistics.median(r["timings"]["voids"] for r in got)
+        rows.append([size, str(count), f"{ranks:.2f}",
+                     f"{statistics.median(r['timings']['total'] for r in got):.2f}",
+                     f"{statistics.median(runs[1][i]['timings']['voids'] / r['timings']['voids'] for i, r in enumerate(got)):.2f}x",
+                     got[0]["sha256"][:16], str(len({r["sha256"] for r in runs[1] + runs[2]}) == 1)])
+    return rows
+
+
 def main():
     sizes = ["32x32x16", "64x64x32"] if "--quick" in sys.argv else \
-        ["32x32x16", "64x64x32", "128x128x64", "256x256x64"]
+        ["32x32x16", "64x64x32", "128x128x64", "256x256x64", "512x512x128"]
     rows = []
     for size in sizes:
         variants = [("slice", ())] + ([("volume", ("--ranks", "volume"))] if size == "128x128x64" else [])
@@ -32,23 +67,31 @@ def main():
             wall, rss, rec = run(size, *extra)
             q, t = rec["quality"], rec["timings"]
             ref = REFERENCE.get(size)
+            voxels = np.prod([int(v) for v in size.split("x")])
             rows.append([f"{size} {ranks} ranks", f"{wall:.2f}", f"{t['total']:.2f}",
+                         f"{1e6 * t['total'] / voxels:.2f}",
                          f"{ref[0] / wall:.0f}x" if ref and ranks == "slice" else "",
                          f"{rss:.0f}", f"{q['lf_xy']:.5f}", f"{q['lf_z']:.4f}",
                          f"{q['fast_error_last']:.3e}", f"{q['histogram_deviation']:.3f}"])
             print(" | ".join(rows[-1]), flush=True)
         if size in REFERENCE:
             r = REFERENCE[size]
-            rows.append([f"{size} NVIDIA SDK ScalarApp (measured on the CI machine)", f"{r[0]}", "", "", "",
+            rows.append([f"{size} NVIDIA SDK ScalarApp (measured on the CI machine)", f"{r[0]}", "", "", "", "",
                          f"{r[1]:.5f}", f"{r[2]:.4f}", f"{r[3]:.3e}" if r[3] else "", "0.14 @128"])
-    w, h, d = (int(v) for v in sizes[-1].split("x"))
+    white_size = sizes[min(3, len(sizes) - 1)]          # 256x256x64 at most
+    w, h, d = (int(v) for v in white_size.split("x"))
     white = analysis.white_noise((w, h, d))
-    rows.append([f"{sizes[-1]} white noise", "", "", "", "", f"{analysis.lf_xy(white):.5f}",
+    rows.append([f"{white_size} white noise", "", "", "", "", "", f"{analysis.lf_xy(white):.5f}",
                  f"{analysis.lf_z(white):.4f}", f"{analysis.fast_temporal_error(white)[-1]:.3e}",
                  f"{analysis.histogram_deviation(white):.3f}"])
-    body = table(["case", "wall s (whole command)", "engine s", "vs reference",
+    body = table(["case", "wall s (whole command)", "engine s", "engine us/voxel", "vs reference",
                   "peak RSS MiB", "lf_xy", "lf_z", "FAST err @ last frame", "hist. dev. (64 bins)"],
                  rows)
+    size = "64x64x32" if "--quick" in sys.argv else "128x128x64"
+    body += "\n\nEngine alone, rank phases (phase 1 on a second queue beside phases 2-3), " \
+            "medians of 3 alternating runs:\n\n" + table(
+                ["size", "PoCL threads", "rank phases wall s", "engine wall s",
+                 "1 thread / this", "sha256", "same bytes"], threads(size, 3))
     write_section("scalar", "Scalar STBN (`stbn generate scalar`, defaults, npy)", body)
 
 

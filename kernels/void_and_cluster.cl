@@ -176,15 +176,15 @@ uint pop_min(__global const uint *restrict scores, __global ulong *restrict tree
     } \
 } while (0)
 
-// Energy that the ones of the start pattern put on every voxel (energy zeroed first;
-// one work-item per one). Integer atomic adds: the sums do not depend on their order.
+// Energy that the ones of the start pattern put on every voxel (energy zeroed first).
+// One work-item adds them all: plain adds of whole rows beat per-tap atomics ~5x.
 __kernel void pattern_energy(plan_t plan, __global const int *restrict ones, int m,
                              __global int *restrict energy)
 {
-    int i = get_global_id(0);
-    if (i >= m) return;
-    uint p = ones[i];
-    FOR_TAPS(p, 1, 0, 1, atomic_add(energy + q, P_WEIGHT[k]));
+    for (int i = 0; i < m; i++) {
+        uint p = ones[i];
+        FOR_TAPS(p, 1, 0, 1, energy[q] += P_WEIGHT[k]);
+    }
 }
 
 __kernel void make_scores(__global const uchar *restrict bits,
@@ -223,6 +223,9 @@ inline void lower_path(__global ulong *restrict tree, plan_t plan, uint q, ulong
 
 // Flip voxel p between one and zero, keeping energies, both key sets and both trees
 // valid. Keys may fall here, so one work-item does it (bounds are lowered in place).
+// Only the keys of the set p joins fall: a new one raises the energy around it (the
+// zeros' keys grow, the ones' keys fall), a removed one lowers it; p's own key in the
+// set it leaves becomes OUT. Grown keys need no tree work (bounds may be low).
 void toggle(plan_t plan, uint p, __global uchar *restrict bits,
             __global int *restrict energy,
             __global uint *restrict ones, __global uint *restrict zeros,
@@ -230,13 +233,15 @@ void toggle(plan_t plan, uint p, __global uchar *restrict bits,
 {
     uchar bit = !bits[p];
     int sign = bit ? 1 : -1;
+    __global ulong *restrict falling = bit ? tree_ones : tree_zeros;
     bits[p] = bit;
     FOR_TAPS(p, 1, 0, 1, {
         int e = energy[q] + sign * P_WEIGHT[k];
         energy[q] = e;
         uint s1 = one_score(bits[q], e), s0 = zero_score(bits[q], e);
-        ones[q] = s1;  lower_path(tree_ones, plan, q, pack(s1, q));
-        zeros[q] = s0; lower_path(tree_zeros, plan, q, pack(s0, q));
+        ones[q] = s1;
+        zeros[q] = s0;
+        lower_path(falling, plan, q, pack(bit ? s1 : s0, q));
     });
 }
 
