@@ -25,29 +25,56 @@ def _low_share(power, low_mask):
     return power[..., low_mask].sum(axis=-1) / np.where(total > 0, total, 1.0)
 
 
+# Spectra go in chunks of about this much float64 input (slices for lf_xy, rows for
+# lf_z), so memory stays in bands; every slice and pixel sees the same operations as
+# in one pass over the volume, so the figures do not depend on it.
+CHUNK_BYTES = 4 << 20
+
+
+def _chunks(n, item_bytes):
+    step = max(1, CHUNK_BYTES // max(1, item_bytes))
+    return [slice(i, min(n, i + step)) for i in range(0, n, step)]
+
+
 def lf_xy(mask):
     """Per slice (and component) share of non-DC power below LOW cycles/px, averaged."""
-    v = _as_components(mask)                                # (D, H, W, C)
+    v = _components_view(mask)                              # (D, H, W, C)
     d, h, w, c = v.shape
-    spec = np.fft.fft2(v - v.mean(axis=(1, 2), keepdims=True), axes=(1, 2))
-    power = (np.abs(spec) ** 2).transpose(0, 3, 1, 2).reshape(d, c, h * w)
     fy, fx = np.meshgrid(np.fft.fftfreq(h), np.fft.fftfreq(w), indexing="ij")
     radius = np.hypot(fy, fx).ravel()
-    power[..., 0] = 0.0
-    return float(_low_share(power, (radius < LOW) & (radius > 0)).mean())
+    low = (radius < LOW) & (radius > 0)
+    shares = np.empty((d, c))
+    for part in _chunks(d, 8 * h * w * c):
+        p = np.asarray(v[part], dtype=np.float64)
+        spec = np.fft.fft2(p - p.mean(axis=(1, 2), keepdims=True), axes=(1, 2))
+        power = (np.abs(spec) ** 2).transpose(0, 3, 1, 2).reshape(len(p), c, h * w)
+        power[..., 0] = 0.0
+        shares[part] = _low_share(power, low)
+    return float(shares.mean())
 
 
 def lf_z(mask):
     """Per pixel (and component) share of non-DC power along Z below LOW, averaged."""
-    v = _as_components(mask)
-    d = v.shape[0]
+    v = _components_view(mask)
+    d, h, w, c = v.shape
     if d < 2:
         return float("nan")
-    spec = np.fft.fft(v - v.mean(axis=0, keepdims=True), axis=0)
-    power = np.moveaxis(np.abs(spec) ** 2, 0, -1)           # (H, W, C, D)
     f = np.abs(np.fft.fftfreq(d))
-    power[..., 0] = 0.0
-    return float(_low_share(power, (f < LOW) & (f > 0)).mean())
+    low = (f < LOW) & (f > 0)
+    shares = np.empty((h, w, c))
+    for rows in _chunks(h, 8 * d * w * c):
+        p = np.asarray(v[:, rows], dtype=np.float64)
+        spec = np.fft.fft(p - p.mean(axis=0, keepdims=True), axis=0)
+        power = np.moveaxis(np.abs(spec) ** 2, 0, -1)           # (rows, W, C, D)
+        power[..., 0] = 0.0
+        shares[rows] = _low_share(power, low)
+    return float(shares.mean())
+
+
+def _components_view(mask):
+    """(D, H, W, C) view of a scalar or vector mask, in its own dtype (no copy)."""
+    m = np.asarray(mask)
+    return m[..., None] if m.ndim == 3 else m
 
 
 def _as_components(mask):
@@ -106,7 +133,9 @@ def temporal_error(mask, filter_xy=FILTER_XY, filter_z=FILTER_Z,
     would take more than its WORK_LIMIT."""
     from stbn.kernels.temporal_error import temporal_error_curve
     fxy, fz = as_filters(filter_xy, filter_z)
-    v = _as_components(mask)
+    v = _components_view(mask)       # scalars: the kernels take float64 rows band by band
+    if v.shape[-1] > 1:              # vectors: their half-spaces come from float64 values
+        v = _as_components(mask)
     return temporal_error_curve(v, _half_spaces(v, thresholds, seed), fxy, fz)
 
 
@@ -131,12 +160,12 @@ def filtered_error(mask, filter_xy=FILTER_XY, filter_z=FILTER_Z):
 
 def histogram_deviation(mask, bins=64):
     """Largest relative deviation of a frame's histogram from flat (scalar masks)."""
-    v = np.asarray(mask, dtype=np.float64)
+    v = np.asarray(mask)
     if v.ndim != 3:
         return float("nan")
     h, w = v.shape[1:]
-    counts = np.stack([np.bincount(np.clip((f * bins).astype(int), 0, bins - 1).ravel(),
-                                   minlength=bins) for f in v])
+    counts = np.stack([np.bincount(np.clip((np.asarray(f, np.float64) * bins).astype(int), 0,
+                                           bins - 1).ravel(), minlength=bins) for f in v])
     expected = h * w / bins
     return float(np.abs(counts - expected).max() / expected)
 

@@ -3,7 +3,8 @@
 // the spatial taps folded onto the (wrapped) axes and take the first two moments over
 // the pixels. Both filters are linear, so their order is free.
 //
-// Temporal filters come in two forms, chosen by `mode`:
+// Temporal filters come in two forms, chosen by `mode` (the scalar kernel derives it
+// from `ema` and the frame):
 //   mode 0: a finite causal window: time_w[k] weighs frame z - k, k < time_taps (the
 //           host renormalises the weights of the frames that exist); no state.
 //   mode 1, 2: the EMA, with one tap of weight 1 and a state image per threshold
@@ -13,16 +14,18 @@
 //
 // Scalar masks take a shortcut: thresholds are nested (a pixel stays on once its
 // threshold passes its value), so a pixel's filtered values for all T thresholds are a
-// running sum over a histogram of its neighbours' first thresholds.
+// running sum over a histogram of its neighbours' first thresholds (first_on, then
+// scalar_filter: cost per pixel and frame = taps + T, not taps * T).
 //
 // Images are float; moments are summed in double so that a variance of ~1e-5 survives
 // next to values of ~0.5.
 #pragma OPENCL EXTENSION cl_khr_fp64 : enable
 
 // Vector path, on a band image of `n` pixels: rows y_first, y_first + 1, ... (wrapped)
-// of w-pixel frame rows, h of them in a frame. out[s][i] <- temporal filter of
+// of w-pixel rows, h of them in a frame of `values`. out[s][i] <- temporal filter of
 // (dot(value, normal[s]) < offset[s]) at frame z for band pixel i.
-// values (D, h * w, channels), normals (D, T, channels), offsets (D, T): every frame.
+// values (D, h * w, channels), normals (D, T, channels), offsets (D, T): every frame
+// (the host passes the band's rows of every frame, y_first 0).
 __kernel void binarize_filter(__global const float *values, int n, int w, int h, int y_first,
                               int channels, __global const float *normals,
                               __global const float *offsets, int z,
@@ -45,53 +48,116 @@ __kernel void binarize_filter(__global const float *values, int n, int w, int h,
     out[o] = mode == 2 ? out[o] + alpha * (acc - out[o]) : acc;
 }
 
-// Scalar path, one item per image row y of the band y0 .. y0 + rows - 1: for each
-// pixel, the spatial and temporal filter of the binarized frames for every threshold
-// (EMA: folded into the band's state), and the row's moments of the filtered images
-// (moments[(s * rows + r) * 2 + {0, 1}], r = y - y0). first_on holds `slots` whole
-// frames, frame f in slot f % slots; first_on[x] is the first threshold at which pixel
-// x is on (THRESHOLDS: never). The private arrays take ~5 KB per item: the host keeps
-// work groups small (PoCL places a group's items on one thread's stack).
-__kernel void scalar_filter(__global const int *first_on, int slots, int z, int w, int h,
-                            int y0, int rows,
+// Scalar path, step 1: out[i] = the first threshold at which value i is on, i.e. the
+// number of thresholds of its frame at or below it (NaN: never, as numpy sorts it).
+// values (frames, rows, w); out (frames, rows, pw): rows wrapped on beyond w, one
+// item a row (many small work groups cost PoCL ~1 us each); thresholds (frames,
+// THRESHOLDS) sorted.
+__kernel void first_on(__global const double *values, int w, int pw, int rows,
+                       __global const double *thresholds, __global ushort *out)
+{
+    int y = get_global_id(0), z = get_global_id(1);
+    if (y >= rows) return;
+    __global const double *t = thresholds + (size_t)z * THRESHOLDS;
+    __global const double *in = values + ((size_t)z * rows + y) * w;
+    __global ushort *o = out + ((size_t)z * rows + y) * pw;
+    for (int x = 0, xi = 0; x < pw; x++, xi = xi + 1 == w ? 0 : xi + 1) {
+        double v = in[xi];
+        // The analysis's thresholds (s + u_s) / T put the count at floor(v T) or one
+        // more; where that guess fails its check (other thresholds, NaN), a binary search.
+        double g = floor(v * THRESHOLDS);
+        int c = g >= 0.0 ? (g < THRESHOLDS ? (int)g : THRESHOLDS - 1) : 0;
+        c += t[c] <= v;
+        if (!((c == 0 || t[c - 1] <= v) && (c == THRESHOLDS || t[c] > v))) {
+            c = 0;            // the count of thresholds <= v, one bit at a time
+            for (int step = 1 << (31 - clz(THRESHOLDS)); step; step >>= 1)
+                c += c + step <= THRESHOLDS && t[c + step - 1] <= v ? step : 0;
+        }
+        o[x] = isnan(v) ? THRESHOLDS : c;
+    }
+}
+
+// Scalar path, one item per band row r: for each pixel of the row and each frame z,
+// the spatial and temporal filter of the binarized frames for every threshold, and
+// the moments of the filtered images over the row: m1/m2[(r * frames + z) * TP + s].
+// first_on holds every frame of the band's src_rows source rows as the first
+// threshold at which a pixel is on (THRESHOLDS: never): pixel (yy, xx) of frame f is
+// first_on[(f * src_rows + yy) * pw + xx], rows wrapped on past w so that the row taps
+// of 8 lanes read on without a wrap. Band row r with column tap j reads source
+// row r + shift + col_off[j] (mod src_rows: the whole frame with shift y0 and folded
+// offsets, or a band and its halo with signed offsets, which never wraps). Frame z's
+// temporal taps are time_w[z * max_taps + k], k < time_taps[z]; ema != 0: the EMA
+// instead (one tap of weight 1 and its state).
+//
+// Pixels go in blocks of 8, one per lane, through all frames: the block's EMA state
+// stays in private memory, and lane-wise the histogram, the running sum over
+// thresholds and the EMA are the same float operations as one pixel at a time. The
+// moments of 8 thresholds are added pixel after pixel in x order, so the doubles are
+// summed in the same order too: the figures keep every bit whatever the band. Lanes
+// beyond the row's end stay 0 and add exact zeros. Private arrays take ~17 KB at 256
+// thresholds: the host runs one item per work group.
+#define TP (((THRESHOLDS) + 7) / 8 * 8)
+__kernel void scalar_filter(__global const ushort *first_on, int frames, int w, int pw, int src_rows,
+                            int shift, int rows,
                             __global const int *row_off, __global const float *row_w,
                             int row_taps, __global const int *col_off,
                             __global const float *col_w, int col_taps,
-                            __global const float *time_w, int time_taps,
-                            __global float *ema, float alpha, int mode,
-                            __global double *moments)
+                            __global const float *time_w, __global const int *time_taps,
+                            int max_taps, float alpha, int ema,
+                            __global double *m1, __global double *m2)
 {
-    int r = get_global_id(0), y = y0 + r;
+    int r = get_global_id(0);
     if (r >= rows) return;
-    float hist[THRESHOLDS + 1];
-    double m1[THRESHOLDS], m2[THRESHOLDS];
-    for (int s = 0; s < THRESHOLDS; s++) m1[s] = m2[s] = 0.0;
-    for (int x = 0; x < w; x++) {
-        for (int s = 0; s <= THRESHOLDS; s++) hist[s] = 0.0f;
-        for (int k = 0; k < time_taps; k++) {
-            __global const int *frame = first_on + (size_t)((z - k) % slots) * w * h;
-            for (int j = 0; j < col_taps; j++) {
-                int yy = y + col_off[j]; yy -= yy >= h ? h : 0;
-                float cw = time_w[k] * col_w[j];
-                for (int i = 0; i < row_taps; i++) {
-                    int xx = x + row_off[i]; xx -= xx >= w ? w : 0;
-                    hist[frame[yy * w + xx]] += cw * row_w[i];
+    float hist[(TP + 1) * 8];
+    float8 state[TP];
+    __global double *a1 = m1 + (size_t)r * frames * TP, *a2 = m2 + (size_t)r * frames * TP;
+    for (size_t i = 0; i < (size_t)frames * TP; i++) a1[i] = a2[i] = 0.0;
+    for (int b = 0; b * 8 < w; b++) {
+        for (int z = 0; z < frames; z++) {
+            for (int s = 0; s <= TP; s++) vstore8((float8)(0.0f), s, hist);
+            for (int k = 0; k < time_taps[z]; k++) {
+                __global const ushort *frame = first_on + (size_t)(z - k) * src_rows * pw + b * 8;
+                for (int j = 0; j < col_taps; j++) {
+                    int yy = r + shift + col_off[j]; yy -= yy >= src_rows ? src_rows : 0;
+                    float cw = time_w[z * max_taps + k] * col_w[j];
+                    __global const ushort *row = frame + (size_t)yy * pw;
+                    if (b * 8 + 8 <= w) {
+                        for (int i = 0; i < row_taps; i++) {
+                            int8 bin = convert_int8(vload8(0, row + row_off[i])) * 8;
+                            float add = row_w[i];
+#define LANE(c, l) hist[bin.c + l] += cw * add;
+                            LANE(s0, 0) LANE(s1, 1) LANE(s2, 2) LANE(s3, 3)
+                            LANE(s4, 4) LANE(s5, 5) LANE(s6, 6) LANE(s7, 7)
+#undef LANE
+                        }
+                    } else {
+                        for (int i = 0; i < row_taps; i++)
+                            for (int lane = 0; b * 8 + lane < w; lane++)
+                                hist[row[row_off[i] + lane] * 8 + lane] += cw * row_w[i];
+                    }
                 }
             }
+            int mode = ema ? (z ? 2 : 1) : 0;
+            float8 f = (float8)(0.0f);
+            __global double *z1 = a1 + (size_t)z * TP, *z2 = a2 + (size_t)z * TP;
+            for (int s0 = 0; s0 < TP; s0 += 8) {
+                float8 v[8];
+                for (int q = 0; q < 8; q++) {
+                    f += vload8(s0 + q, hist);
+                    v[q] = mode == 2 ? state[s0 + q] + alpha * (f - state[s0 + q]) : f;
+                    state[s0 + q] = v[q];
+                }
+                // p: thresholds s0 .. s0 + 7 of pixel b * 8 + lane c
+                double8 c1 = vload8(0, z1 + s0), c2 = vload8(0, z2 + s0);
+#define PIXEL(c) { double8 p = convert_double8((float8)(v[0].c, v[1].c, v[2].c, v[3].c, \
+                                                          v[4].c, v[5].c, v[6].c, v[7].c)); \
+                   c1 += p; c2 += p * p; }
+                PIXEL(s0) PIXEL(s1) PIXEL(s2) PIXEL(s3) PIXEL(s4) PIXEL(s5) PIXEL(s6) PIXEL(s7)
+#undef PIXEL
+                vstore8(c1, 0, z1 + s0);
+                vstore8(c2, 0, z2 + s0);
+            }
         }
-        __global float *e = ema + ((size_t)r * w + x) * THRESHOLDS;   // pixel-major
-        float f = 0.0f;
-        for (int s = 0; s < THRESHOLDS; s++) {
-            f += hist[s];
-            float v = mode == 2 ? e[s] + alpha * (f - e[s]) : f;
-            if (mode) e[s] = v;
-            m1[s] += v;
-            m2[s] += (double)v * v;
-        }
-    }
-    for (int s = 0; s < THRESHOLDS; s++) {
-        moments[((size_t)s * rows + r) * 2] = m1[s];
-        moments[((size_t)s * rows + r) * 2 + 1] = m2[s];
     }
 }
 

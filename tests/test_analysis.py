@@ -120,14 +120,36 @@ def test_bands_give_the_same_curve_and_too_wide_frames_no_figure(monkeypatch):
     pairs = [("gauss:1.3435", "ema:0.1"), ("box:3", "box:3"), ("gauss:2", "none"), ("none", "ema:0.5")]
     whole = [analysis.temporal_error(m, *pair) for m in (mask, vectors) for pair in pairs]
     row = 4 * 256 * 20                        # one row of every threshold's image
-    for budget in (row * 40, row * 36, row * 34):   # vector bands of 1 to 20 rows + halo
+    # scalar bands of 1, 2 and 6 rows (a row of 5 frames takes ~43 KB), with a halo
+    # or the whole frame wrapped: every bit the same, rows add in image order
+    for scalar in (1, 100_000, 300_000):
+        monkeypatch.setattr(temporal_error, "BAND_BYTES", scalar)
+        for pair, curve in zip(pairs, whole):
+            np.testing.assert_array_equal(analysis.temporal_error(mask, *pair), curve)
+    for budget in (row * 59, row * 41, row * 35):   # vector bands of 29 (whole), 4 and 1 rows
         monkeypatch.setattr(temporal_error, "STATE_BUDGET", budget)
-        got = [analysis.temporal_error(m, *pair) for m in (mask, vectors) for pair in pairs]
-        for a, b in zip(got, whole):
-            np.testing.assert_allclose(a, b, rtol=1e-12)
+        for pair, curve in zip(pairs, whole[len(pairs):]):
+            np.testing.assert_array_equal(analysis.temporal_error(vectors, *pair), curve)
     monkeypatch.setattr(temporal_error, "STATE_BUDGET", row * 2)
     q = analysis.quality(vectors)             # not even one row with its halo fits
     assert q["fast_error_last"] is None and q["fast_error"] == [] and q["lf_xy"] is not None
+
+
+def test_values_at_and_beyond_the_thresholds():
+    """The kernel's first threshold per value is numpy's searchsorted 'right' (the
+    definition's value < threshold), also for values on a threshold, outside [0, 1),
+    infinite or NaN (never on)."""
+    d, h, w = 3, 6, 9
+    mask = analysis.white_noise((w, h, d), seed=4)
+    half_spaces = analysis._half_spaces(mask[..., None], analysis.FAST_THRESHOLDS, analysis.ANALYSIS_SEED)
+    mask[0, 0, :4] = half_spaces(0)[1][[0, 7, 100, 255]]          # exactly on thresholds
+    mask[1, 2, :6] = [-0.5, 1.0, 7.0, np.inf, -np.inf, 0.0]
+    mask[2, 3, 1] = np.nan
+    mask[2, 4, :3] = np.nextafter(half_spaces(2)[1][[3, 4, 5]], -1)  # just below
+    for pair in (("gauss:1.3435", "ema:0.1"), ("box:3", "box:3")):
+        got = analysis.temporal_error(mask, *pair)
+        np.testing.assert_allclose(got, _direct_error(np.nan_to_num(mask, nan=np.inf), *pair),
+                                   rtol=2e-4, atol=1e-7)
 
 
 # Previous implementation (commit 1e334a7, gauss 1.3435 + EMA 0.1 hard-wired) on PoCL's
@@ -235,14 +257,17 @@ def test_filtered_bands_give_the_same_curve(monkeypatch):
     mask = analysis.white_noise((20, 13, 5), seed=2)
     pairs = [("box:3", "gauss:1"), ("binomial:3", "none"), ("gauss:1.3435", "ema:0.1")]
     whole = [analysis.temporal_error(mask, *pair) for pair in pairs]
-    # 3 rows a band for windows (moments only), 1 row for the EMA (its state)
-    monkeypatch.setattr(temporal_error, "STATE_BUDGET", 16 * 256 * 3)
+    monkeypatch.setattr(temporal_error, "BAND_BYTES", 3 * 43_000)    # 3 rows a band
     for curve, pair in zip(whole, pairs):
-        np.testing.assert_allclose(analysis.temporal_error(mask, *pair), curve, rtol=1e-12)
+        np.testing.assert_array_equal(analysis.temporal_error(mask, *pair), curve)
     long = analysis.white_noise((20, 13, 16), seed=2)
-    with pytest.raises(temporal_error.TooLarge):     # gauss:3 keeps 16 frames of 20x13
+    # a row of 16 frames and its halo need ~0.4 MB (the frames' values and their
+    # moments per threshold), of 5 frames ~0.13 MB: beyond the budget, no figure
+    monkeypatch.setattr(temporal_error, "STATE_BUDGET", 256 << 10)
+    with pytest.raises(temporal_error.TooLarge):
         analysis.temporal_error(long, "box:3", "gauss:3")
     assert analysis.filtered_error(long, "box:3", "gauss:3")["error"] == []
+    assert analysis.filtered_error(mask, "box:3", "gauss:3")["error"] != []
 
 
 @pytest.mark.parametrize("size", [(1, 4096, 1), (2, 4096, 1), (1, 2049, 1), (64, 2049, 1),
