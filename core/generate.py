@@ -54,7 +54,8 @@ def scalar_engine(spec, device=None, progress=None, report=False):
                                     lambda ids: ids.reshape(ranks.shape) / float(count), report)
         ranks = ranks.reshape(spec["size"][::-1])
         facts["void_and_cluster"] = start_facts
-    values = masks.below_one(ranks / float(count), spec["format"])    # exr-half would round to 1.0
+    values = ranks / float(count)
+    values = masks.below_one(values, spec["format"], out=values)   # exr-half would round to 1.0
     if values.ndim == 4:
         facts["frame_order"] = FRAME_ORDER
     return {"channels": values.reshape(-1, h, w)[..., None], "values": values,

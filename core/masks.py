@@ -15,7 +15,6 @@ import shutil
 import tempfile
 
 import numpy as np
-import OpenImageIO as oiio
 
 EXTENSIONS = {"png8": "png", "png16": "png", "exr-half": "exr", "exr-float": "exr",
               "tiff16": "tif"}
@@ -28,10 +27,11 @@ HALF_MAX = 65504.0          # largest finite half: larger values would be stored
 BELOW_ONE = {"exr-half": 1.0 - 2.0 ** -11, "exr-float": 1.0 - 2.0 ** -24, "npy": 1.0 - 2.0 ** -24}
 
 
-def below_one(values, fmt):
-    """Values in [0, 1) as the file will store them: still below 1 after rounding."""
+def below_one(values, fmt, out=None):
+    """Values in [0, 1) as the file will store them: still below 1 after rounding
+    (into `out` if given: values itself saves a copy of the volume)."""
     top = BELOW_ONE.get(fmt)
-    return values if top is None else np.minimum(values, top)
+    return values if top is None else np.minimum(values, top, out=out)
 
 
 def quantize(values, bits):
@@ -58,6 +58,7 @@ def frame_names(depth, fmt):
 
 def _write_image(path, frames, fmt, attributes):
     """frames: list of (H, W, C) arrays; more than one becomes subimages."""
+    import OpenImageIO as oiio      # ~35 ms: not for npy masks
     h, w, c = frames[0].shape
     spec = oiio.ImageSpec(w, h, c, PIXEL_TYPES[fmt])
     spec.channelnames = ("Y",) if c == 1 else ("R", "G", "B", "A")[:c]
@@ -89,7 +90,7 @@ def write_files(folder, channels, fmt, layout, npy_values):
     """
     folder = pathlib.Path(folder)
     if fmt == "npy":
-        np.save(folder / "mask.npy", np.asarray(npy_values, dtype=np.float32))
+        save_npy(folder / "mask.npy", npy_values)
         return ["mask.npy"]
     channels = np.asarray(channels)
     # OpenImageIO stamps EXR and TIFF files with the current time unless told a date:
@@ -103,6 +104,18 @@ def write_files(folder, channels, fmt, layout, npy_values):
     for name, frame in zip(names, channels):
         _write_image(folder / name, [frame], fmt, attrs)
     return names
+
+
+def save_npy(path, values):
+    """np.save(path, values as float32), the same bytes, converted a slice of the first
+    axis at a time instead of as a float32 copy of the whole volume."""
+    values = np.asarray(values)
+    header = {"descr": np.lib.format.dtype_to_descr(np.dtype(np.float32)),
+              "fortran_order": False, "shape": values.shape}
+    with open(path, "wb") as f:
+        np.lib.format.write_array_header_1_0(f, header)
+        for part in values if values.ndim > 1 else [values]:
+            np.ascontiguousarray(part, dtype=np.float32).tofile(f)
 
 
 def write_json(path, record):
@@ -159,6 +172,7 @@ def _frame_number(path):
 
 
 def _read_image(path):
+    import OpenImageIO as oiio
     """All subimages of an image file as float arrays (H, W, C), ints scaled by 2^-bits."""
     config = oiio.ImageSpec()
     config.attribute("oiio:UnassociatedAlpha", 1)    # channels as stored, never premultiplied

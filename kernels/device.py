@@ -63,7 +63,12 @@ def program(ctx, name, defines=()):
     bit-exact on every device."""
     source = (KERNEL_DIR / f"{name}.cl").read_text()
     options = ["-cl-std=CL1.2"] + [f"-D{k}={v}" for k, v in defines]
-    return cl.Program(ctx, source).build(options=options)
+    try:    # pyopencl's binary cache: ~10 ms a program, PoCL's own from source ~65 ms
+        from pyopencl.cache import create_built_program_from_source_cached
+        return create_built_program_from_source_cached(ctx, source, " ".join(options).encode(),
+                                                       ctx.devices)[0]
+    except Exception:     # its failures (e.g. no writable cache) raise odd errors: build
+        return cl.Program(ctx, source).build(options=options)
 
 
 @functools.lru_cache(maxsize=None)
