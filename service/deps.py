@@ -1,5 +1,6 @@
 """What the routers share: the service's parts (one Context per app, reached through a
-dependency) and the checks that routes declare as FastAPI dependencies.
+dependency) and the checks that routes declare as FastAPI dependencies. The checks are
+async functions that do no I/O, so they cost no thread hop on every request.
 
 Errors are raised as HTTPException(status, "field: message"), which FastAPI answers as
 JSON {"detail": "field: message"}: one style for every route.
@@ -12,9 +13,11 @@ import time
 from dataclasses import dataclass, field
 
 from fastapi import Depends, HTTPException, Request
+from starlette.concurrency import run_in_threadpool
 from starlette.requests import ClientDisconnect
 
 from stbn.service.cache import KEY_RE
+from stbn.service.hits import Hits, Stamps
 
 log = logging.getLogger("stbn.service")
 
@@ -27,6 +30,12 @@ class Context:
     cache: object
     runner: object
     touched: dict = field(default_factory=dict)   # key -> when its use was last stored
+    hits: Hits = field(default_factory=Hits)      # answers of ready masks, parsed bodies
+    stamps: Stamps = None                         # rows' stamps, read in rounds (service.hits)
+
+    def __post_init__(self):
+        read = getattr(self.store, "astamps", None)     # Redis: on the event loop
+        self.stamps = Stamps(read or (lambda keys: run_in_threadpool(self.store.stamps, keys)))
 
     def lookup(self, key):
         """The row of key; 404 if there is none."""
@@ -49,11 +58,12 @@ class Context:
         """A ready entry is corrupt: make it again. The entry goes first, so that no
         worker can adopt it as a finished one; then the row is queued again."""
         self.cache.discard(key)
+        self.hits.forget(key)
         self.store.requeue(key, f"regenerating: {why}")
         self.runner.submit(key)
 
 
-def context(request: Request) -> Context:
+async def context(request: Request) -> Context:
     return request.app.state.stbn
 
 
@@ -78,14 +88,14 @@ def host_allowed(host_header, bound):
         return False
 
 
-def check_host(request: Request, ctx: Context = Depends(context)):
+async def check_host(request: Request, ctx: Context = Depends(context)):
     """Every route: without tokens, only Host names that DNS rebinding cannot forge."""
     if not ctx.cfg.tokens and not host_allowed(request.headers.get("host"), ctx.cfg.host):
         raise HTTPException(403, "host: this server answers only to its own address "
                             "(IP, localhost or --host) unless it has tokens")
 
 
-def require_token(request: Request, ctx: Context = Depends(context)):
+async def require_token(request: Request, ctx: Context = Depends(context)):
     """Routes that write: a bearer token from the server's list, if it has one."""
     if not ctx.cfg.tokens:
         return

@@ -1,21 +1,24 @@
 """Routes of masks: ask for one, its status, cancel or evict it, the list, and health.
 
 Everything about specs comes from stbn.spec, so new kinds need nothing here; spec
-errors carry the CLI's exact line. Handlers are plain functions: FastAPI runs them in
-its thread pool, so SQLite and sha256 work never blocks the event loop.
+errors carry the CLI's exact line. SQLite, file and sha256 work runs in the thread pool
+(plain functions), never on the event loop: the async handlers of POST and GET only
+serve a kept answer of a ready mask (service.hits) after a non-blocking check of its
+row, and hand everything else to a thread.
 """
-import functools
 import json
 import math
 from typing import Literal
 
 from fastapi import APIRouter, Depends, HTTPException, Query
 from fastapi.responses import JSONResponse, Response
+from starlette.concurrency import run_in_threadpool
 
 import stbn
 from stbn import spec as specs
 from stbn.service.cache import RECORD, Corrupt
 from stbn.service.deps import Context, context, json_body, require_token
+from stbn.service.hits import stamp
 from stbn.service.store import STATUSES, QueueFull
 
 router = APIRouter()
@@ -60,11 +63,12 @@ def check_limits(spec, cfg):
 def _parse(body, cfg):
     """(spec, key) of a request body. The JSON is parsed first and its kind decides:
     specs that read an image are made anew each time (the key holds the image's hash),
-    and only from the server's image folder; the rest are cached by their bytes."""
+    and only from the server's image folder."""
     raw = _json(body)
     if isinstance(raw, dict) and raw.get("kind") in IMAGE_KINDS:
         return parse_image_spec(raw, cfg)
-    return _parse_cached(body)
+    spec = specs.normalize(raw)
+    return spec, specs.spec_key(spec)
 
 
 IMAGE_KINDS = ("envmap",)       # kinds whose spec names a file that the server reads
@@ -90,15 +94,6 @@ def _json(body):
         return json.loads(body)
     except (ValueError, RecursionError):
         raise specs.SpecError("body", "must be a JSON object (the mask spec)") from None
-
-
-@functools.lru_cache(maxsize=4096)
-def _parse_cached(body):
-    raw = _json(body)
-    if isinstance(raw, dict) and raw.get("kind") in IMAGE_KINDS:
-        raise AssertionError("image specs are never parsed from the cache")
-    spec = specs.normalize(raw)
-    return spec, specs.spec_key(spec)
 
 
 def resource(ctx, row):
@@ -128,12 +123,25 @@ def resource(ctx, row):
 
 
 def answer(ctx, row, accepted=200):
-    """The resource; while active with Retry-After (and `accepted` as the status)."""
+    """The resource; while active with Retry-After (and `accepted` as the status).
+    A ready answer built from this row is kept for the next hits (service.hits)."""
     body = resource(ctx, row)
     if body["status"] in ("queued", "running"):
         return JSONResponse(body, status_code=accepted,
                             headers={"Location": body["url"], "Retry-After": "1"})
-    return JSONResponse(body)
+    response = JSONResponse(body)
+    if body["status"] == row["status"] == "ready" and body["files"]:    # its record was read
+        ctx.hits.keep(row["key"], stamp(row), response.body)
+    return response
+
+
+async def kept_answer(ctx, key):
+    """The kept answer of a ready mask if its row has not changed since, else None."""
+    kept = ctx.hits.answer(key)
+    if kept is None:
+        return None
+    now = await ctx.stamps.get(key)
+    return Response(kept[1], media_type="application/json") if now == kept[0] else None
 
 
 def headers_only(response):
@@ -150,16 +158,28 @@ LINKS = {"links": {name: {"operationId": op, "parameters": {"key": "$response.bo
              responses={200: LINKS, 202: {"description": "Queued or running", **LINKS}},
              openapi_extra={"requestBody": {"required": True, "content": {
                  "application/json": {"schema": spec_schema()}}}})
-def post_mask(body: bytes = Depends(json_body), ctx: Context = Depends(context)):
+async def post_mask(body: bytes = Depends(json_body), ctx: Context = Depends(context)):
+    parsed = ctx.hits.parsed(body)
+    if parsed is not None and (hit := await kept_answer(ctx, parsed[1])) is not None:
+        return hit
+    return await run_in_threadpool(_post, ctx, body, parsed)
+
+
+def _post(ctx, body, parsed):
     cfg, store = ctx.cfg, ctx.store
-    try:
-        spec, key = _parse(body, cfg)
-    except specs.SpecError as e:
-        raise HTTPException(422, str(e)) from None
-    try:
-        check_limits(spec, cfg)
-    except specs.SpecError as e:
-        raise HTTPException(413, str(e)) from None
+    if parsed is None:
+        try:
+            spec, key = _parse(body, cfg)
+        except specs.SpecError as e:
+            raise HTTPException(422, str(e)) from None
+        try:
+            check_limits(spec, cfg)
+        except specs.SpecError as e:
+            raise HTTPException(413, str(e)) from None
+        if spec["kind"] not in IMAGE_KINDS:     # the same bytes give the same spec
+            ctx.hits.keep_parsed(body, (spec, key))
+    else:
+        spec, key = parsed
     row = store.get(key)
     if row is None or row["status"] in ("failed", "cancelled"):
         try:
@@ -173,19 +193,21 @@ def post_mask(body: bytes = Depends(json_body), ctx: Context = Depends(context))
 
 @router.get("/masks/{key}", summary="Status, progress, files and figures of a mask",
             operation_id="get_mask")
-def get_mask(key: str, ctx: Context = Depends(context)):
-    return answer(ctx, ctx.lookup(key))
+async def get_mask(key: str, ctx: Context = Depends(context)):
+    hit = await kept_answer(ctx, key)
+    return hit or await run_in_threadpool(lambda: answer(ctx, ctx.lookup(key)))
 
 
 @router.head("/masks/{key}", include_in_schema=False)
-def head_mask(key: str, ctx: Context = Depends(context)):
-    return headers_only(get_mask(key, ctx))
+async def head_mask(key: str, ctx: Context = Depends(context)):
+    return headers_only(await get_mask(key, ctx))
 
 
 @router.delete("/masks/{key}", summary="Cancel a job, or evict a mask from the cache",
                operation_id="delete_mask", dependencies=[Depends(require_token)])
 def delete_mask(key: str, ctx: Context = Depends(context)):
     row = ctx.lookup(key)
+    ctx.hits.forget(key)
     if row["status"] in ("queued", "running"):
         ctx.store.cancel(key)
         return answer(ctx, ctx.store.get(key) or row)

@@ -171,6 +171,7 @@ class RedisStore:
         self.r = redis.Redis.from_url(url, decode_responses=True, health_check_interval=30,
                                       socket_timeout=30, socket_connect_timeout=5)
         self._scripts = {name: self.r.register_script(_LIB + body) for name, body in _SCRIPTS.items()}
+        self._aio = None        # (event loop, redis.asyncio client) of astamps
         # Errors that mean "Redis is away for now" (the API answers 503): its own, and
         # Celery's (kombu) when a task cannot be sent.
         from kombu.exceptions import OperationalError
@@ -187,6 +188,25 @@ class RedisStore:
 
     def get(self, key):
         return _row(self.r.hgetall(f"{self.prefix}mask:{key}"))
+
+    async def astamps(self, keys):
+        """store.Store.stamps without blocking, for the event loop (service.hits)."""
+        pipe = self._async().pipeline(transaction=False)
+        for k in keys:
+            pipe.hmget(f"{self.prefix}mask:{k}", "status", "record_sha256", "updated")
+        return [None if status is None else (status, sha, float(updated))
+                for status, sha, updated in await pipe.execute()]
+
+    def _async(self):
+        # redis.asyncio connections belong to the event loop that made them.
+        import asyncio
+        import redis.asyncio
+        loop = asyncio.get_running_loop()
+        if self._aio is None or self._aio[0] is not loop:
+            self._aio = (loop, redis.asyncio.Redis.from_url(
+                self.url, decode_responses=True, health_check_interval=30,
+                socket_timeout=30, socket_connect_timeout=5))
+        return self._aio[1]
 
     def _rows(self, keys):
         pipe = self.r.pipeline(transaction=False)

@@ -81,6 +81,13 @@ class Store:
         row = self._db().execute("SELECT * FROM masks WHERE key = ?", (key,)).fetchone()
         return dict(row) if row else None
 
+    def stamps(self, keys):
+        """[(status, record_sha256, updated) or None] of keys: service.hits checks them."""
+        marks = ",".join("?" * len(keys))
+        found = {r[0]: tuple(r[1:]) for r in self._db().execute(
+            f"SELECT key, status, record_sha256, updated FROM masks WHERE key IN ({marks})", keys)}
+        return [found.get(k) for k in keys]
+
     def list(self, offset, limit, status=None):
         where, args = ("WHERE status = ?", [status]) if status else ("", [])
         db = self._db()

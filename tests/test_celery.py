@@ -244,6 +244,24 @@ def test_a_remote_worker_uploads_and_every_replica_sees_progress_cancel_and_evic
     assert not (farm.cache / "entries" / small).exists()
 
 
+def test_an_answer_kept_by_one_replica_is_not_served_after_an_evict_on_the_other(farm):
+    a, b = farm.api(), farm.api()
+    farm.worker()
+    spec = {**TINY, "seed": 42}
+    key = a.http.post("/masks", json=spec).json()["key"]
+    a.wait(key, timeout=60)
+    kept = [b.http.post("/masks", json=spec) for _ in range(3)]      # b keeps the answer
+    assert {r.status_code for r in kept} == {200} and kept[0].content == kept[2].content
+    assert a.http.delete(f"/masks/{key}").status_code == 204
+    again = b.http.post("/masks", json=spec)
+    assert again.status_code == 202 and again.json()["files"] == []  # a new job, not the evicted record
+    body = b.wait(key, timeout=60)
+    assert body["created"] > kept[0].json()["created"]
+    check_files(b, b.http.get(f"/masks/{key}").json())               # b keeps this one now
+    assert a.http.delete(f"/masks/{key}").status_code == 204
+    assert b.http.get(f"/masks/{key}").status_code == 404
+
+
 def _tar(files):
     buf = io.BytesIO()
     with tarfile.open(fileobj=buf, mode="w:") as tar:

@@ -18,6 +18,7 @@ import time
 import httpx
 import pytest
 
+from stbn.service.hits import CHECK_S
 from stbn.spec import spec_key
 from test_service import STBN, TINY, Service, _free_port, check_files, cli, svc  # noqa: F401 (svc: the shared fixture)
 from conftest import write_exr
@@ -378,6 +379,7 @@ def test_a_bit_flip_in_mask_json_is_never_adopted(svc):
     at = text.index(b'"seed": 3') + len(b'"seed": ')
     path.write_bytes(text[:at] + bytes([text[at] ^ 1]) + text[at + 1:])     # '3' -> '2'
     assert b'"seed": 2' in path.read_bytes()
+    time.sleep(CHECK_S)         # until then hits get the answer checked before the flip
     assert svc.http.get(f"/masks/{key}").json()["status"] in ("queued", "running")    # detected
     body = svc.wait(key)
     record = svc.http.get(body["files"][-1]["url"]).json()

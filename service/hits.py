@@ -1,0 +1,116 @@
+"""Cache hits without the full path: finished answers of ready masks, kept in this
+API process, and the keys of request bodies already parsed.
+
+A ready mask is immutable, so its JSON answer changes only when its row in the job
+store does (deleted, evicted, queued again for regeneration: each a new status or
+`updated`). Every replica sees those changes in the shared store, so a kept answer is
+served only after the store still gives the row's stamp (status, record sha256,
+updated) it was made from. Evicting or cancelling on any replica therefore takes effect
+on every other one at its next request.
+
+Stamps are read in rounds (Stamps): the requests that arrive while one round is out
+wait for the next, which reads all their keys at once - one Redis pipeline on the event
+loop with `--broker`, one SQLite query in a thread without. A request is answered only
+from a round that began after it arrived, so it never sees a row older than itself,
+and a burst of hits costs one store round trip instead of one each.
+
+What the stamp cannot show is a file changed on disk behind the store's back: the
+full path (which stats the files and hashes any that changed) runs again for a mask
+at least every CHECK_S seconds, and file downloads check their bytes every time.
+"""
+import asyncio
+import threading
+import time
+
+CHECK_S = 1.0               # the full path runs at least this often per mask
+MAX_BYTES = 32 << 20        # kept answers, in all
+MAX_BODIES = 4096           # parsed request bodies kept
+
+
+def stamp(row):
+    """What a ready answer depends on that can change while a key keeps its spec."""
+    return row["status"], row["record_sha256"], row["updated"]
+
+
+class Hits:
+    """key -> (stamp, answer bytes, when checked); bounded, oldest out first. Lookups
+    come from the event loop, stores from threads: writers take the lock."""
+
+    def __init__(self, max_bytes=MAX_BYTES):
+        self.max_bytes = max_bytes
+        self.size = 0
+        self._answers = {}
+        self._bodies = {}      # request body bytes -> (spec, key)
+        self._lock = threading.Lock()
+
+    def answer(self, key):
+        """(stamp, bytes) of a kept answer checked within CHECK_S, else None."""
+        kept = self._answers.get(key)
+        if kept is None or time.monotonic() - kept[2] > CHECK_S:
+            return None
+        return kept[0], kept[1]
+
+    def keep(self, key, row_stamp, body):
+        with self._lock:
+            self._drop(key)
+            if len(body) > self.max_bytes:
+                return
+            self._answers[key] = (row_stamp, body, time.monotonic())
+            self.size += len(body)
+            while self.size > self.max_bytes:
+                self._drop(next(iter(self._answers)))
+
+    def forget(self, key):
+        with self._lock:
+            self._drop(key)
+
+    def _drop(self, key):
+        kept = self._answers.pop(key, None)
+        if kept is not None:
+            self.size -= len(kept[1])
+
+    def parsed(self, body):
+        """(spec, key) of a request body parsed before, else None."""
+        return self._bodies.get(body)
+
+    def keep_parsed(self, body, parsed):
+        with self._lock:
+            self._bodies[body] = parsed
+            while len(self._bodies) > MAX_BODIES:
+                del self._bodies[next(iter(self._bodies))]
+
+
+class Stamps:
+    """Stamps of keys, read in rounds by `read(keys) -> [stamp or None]` (async)."""
+
+    def __init__(self, read):
+        self.read = read
+        self._waiting = {}        # key -> future of its stamp, for the next round
+        self._reading = False
+
+    async def get(self, key):
+        future = self._waiting.get(key)
+        if future is None:
+            future = self._waiting[key] = asyncio.get_running_loop().create_future()
+            if not self._reading:
+                self._reading = True
+                asyncio.ensure_future(self._rounds())
+        return await asyncio.shield(future)     # one waiter cancelled leaves the rest
+
+    async def _rounds(self):
+        try:
+            while self._waiting:
+                batch, self._waiting = self._waiting, {}
+                try:
+                    stamps = await self.read(list(batch))
+                except Exception as e:          # each waiter raises it (503 if Redis is away)
+                    for future in batch.values():
+                        if not future.done():
+                            future.set_exception(e)
+                            future.exception()  # retrieved here too: no warning if all left
+                    continue
+                for future, s in zip(batch.values(), stamps):
+                    if not future.done():
+                        future.set_result(s)
+        finally:
+            self._reading = False
