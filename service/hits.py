@@ -8,11 +8,11 @@ served only after the store still gives the row's stamp (status, record sha256,
 updated) it was made from. Evicting or cancelling on any replica therefore takes effect
 on every other one at its next request.
 
-Stamps are read in rounds (Stamps): the requests that arrive while one round is out
-wait for the next, which reads all their keys at once - one Redis pipeline on the event
-loop with `--broker`, one SQLite query in a thread without. A request is answered only
-from a round that began after it arrived, so it never sees a row older than itself,
-and a burst of hits costs one store round trip instead of one each.
+Stamps are read in rounds (Stamps): the requests that arrive in one turn of the event
+loop share one read of all their keys - one Redis pipeline on the event loop with
+`--broker`, one SQLite query in a thread without. A request is answered only from a
+round that began after it arrived, so it never sees a row older than itself, and a
+burst of hits costs one store round trip instead of one each.
 
 What the stamp cannot show is a file changed on disk behind the store's back: the
 full path (which stats the files and hashes any that changed) runs again for a mask
@@ -81,36 +81,36 @@ class Hits:
 
 
 class Stamps:
-    """Stamps of keys, read in rounds by `read(keys) -> [stamp or None]` (async)."""
+    """Stamps of keys, read in rounds by `read(keys) -> [stamp or None]` (async). A round
+    leaves at the next turn of the event loop with every key asked for until then;
+    rounds do not wait for each other, so a hit waits one store round trip."""
 
     def __init__(self, read):
         self.read = read
         self._waiting = {}        # key -> future of its stamp, for the next round
-        self._reading = False
 
     async def get(self, key):
         future = self._waiting.get(key)
         if future is None:
-            future = self._waiting[key] = asyncio.get_running_loop().create_future()
-            if not self._reading:
-                self._reading = True
-                asyncio.ensure_future(self._rounds())
+            loop = asyncio.get_running_loop()
+            future = self._waiting[key] = loop.create_future()
+            if len(self._waiting) == 1:
+                loop.call_soon(self._send)
         return await asyncio.shield(future)     # one waiter cancelled leaves the rest
 
-    async def _rounds(self):
+    def _send(self):
+        batch, self._waiting = self._waiting, {}
+        asyncio.ensure_future(self._round(batch))
+
+    async def _round(self, batch):
         try:
-            while self._waiting:
-                batch, self._waiting = self._waiting, {}
-                try:
-                    stamps = await self.read(list(batch))
-                except Exception as e:          # each waiter raises it (503 if Redis is away)
-                    for future in batch.values():
-                        if not future.done():
-                            future.set_exception(e)
-                            future.exception()  # retrieved here too: no warning if all left
-                    continue
-                for future, s in zip(batch.values(), stamps):
-                    if not future.done():
-                        future.set_result(s)
-        finally:
-            self._reading = False
+            stamps = await self.read(list(batch))
+        except Exception as e:                  # each waiter raises it (503 if Redis is away)
+            for future in batch.values():
+                if not future.done():
+                    future.set_exception(e)
+                    future.exception()          # retrieved here too: no warning if all left
+            return
+        for future, s in zip(batch.values(), stamps):
+            if not future.done():
+                future.set_result(s)

@@ -7,7 +7,7 @@ import time
 from conftest import Service
 from test_service import TINY, check_files
 
-from stbn.service.hits import CHECK_S, Hits, Stamps, stamp
+from stbn.service.hits import CHECK_S, Hits, Stamps
 from stbn.service.store import Store
 from stbn.spec import normalize, spec_key
 
