@@ -12,7 +12,7 @@ import sqlite3
 import time
 from dataclasses import dataclass, field
 
-from fastapi import Depends, HTTPException, Request
+from fastapi import HTTPException, Request
 from starlette.concurrency import run_in_threadpool
 from starlette.requests import ClientDisconnect
 
@@ -88,15 +88,20 @@ def host_allowed(host_header, bound):
         return False
 
 
-async def check_host(request: Request, ctx: Context = Depends(context)):
+# The checks below read the Context from the request rather than through
+# Depends(context): each sub-dependency costs FastAPI's solver time on every request.
+
+async def check_host(request: Request):
     """Every route: without tokens, only Host names that DNS rebinding cannot forge."""
+    ctx = request.app.state.stbn
     if not ctx.cfg.tokens and not host_allowed(request.headers.get("host"), ctx.cfg.host):
         raise HTTPException(403, "host: this server answers only to its own address "
                             "(IP, localhost or --host) unless it has tokens")
 
 
-async def require_token(request: Request, ctx: Context = Depends(context)):
+async def require_token(request: Request):
     """Routes that write: a bearer token from the server's list, if it has one."""
+    ctx = request.app.state.stbn
     if not ctx.cfg.tokens:
         return
     scheme, _, token = request.headers.get("authorization", "").partition(" ")
@@ -107,9 +112,10 @@ async def require_token(request: Request, ctx: Context = Depends(context)):
         raise HTTPException(403, "authorization: token not accepted")
 
 
-async def json_body(request: Request, ctx: Context = Depends(context)) -> bytes:
+async def json_body(request: Request) -> bytes:
     """The body of a JSON request, at most cfg.max_body bytes. application/json only:
     a cross-site form or text/plain POST needs no preflight, so it is refused."""
+    ctx = request.app.state.stbn
     media = request.headers.get("content-type", "").partition(";")[0].strip().lower()
     if media != "application/json":
         raise HTTPException(415, "content-type: must be application/json")
