@@ -1,5 +1,6 @@
 """What the routers share: the service's parts (one Context per app, reached through a
-dependency) and the checks that routes declare as FastAPI dependencies.
+dependency) and the checks that routes declare as FastAPI dependencies. The checks are
+async functions that do no I/O, so they cost no thread hop on every request.
 
 Errors are raised as HTTPException(status, "field: message"), which FastAPI answers as
 JSON {"detail": "field: message"}: one style for every route.
@@ -11,10 +12,12 @@ import sqlite3
 import time
 from dataclasses import dataclass, field
 
-from fastapi import Depends, HTTPException, Request
+from fastapi import HTTPException, Request
+from starlette.concurrency import run_in_threadpool
 from starlette.requests import ClientDisconnect
 
 from stbn.service.cache import KEY_RE
+from stbn.service.hits import Hits, Stamps
 
 log = logging.getLogger("stbn.service")
 
@@ -27,6 +30,12 @@ class Context:
     cache: object
     runner: object
     touched: dict = field(default_factory=dict)   # key -> when its use was last stored
+    hits: Hits = field(default_factory=Hits)      # answers of ready masks, parsed bodies
+    stamps: Stamps = None                         # rows' stamps, read in rounds (service.hits)
+
+    def __post_init__(self):
+        read = getattr(self.store, "astamps", None)     # Redis: on the event loop
+        self.stamps = Stamps(read or (lambda keys: run_in_threadpool(self.store.stamps, keys)))
 
     def lookup(self, key):
         """The row of key; 404 if there is none."""
@@ -49,11 +58,12 @@ class Context:
         """A ready entry is corrupt: make it again. The entry goes first, so that no
         worker can adopt it as a finished one; then the row is queued again."""
         self.cache.discard(key)
+        self.hits.forget(key)
         self.store.requeue(key, f"regenerating: {why}")
         self.runner.submit(key)
 
 
-def context(request: Request) -> Context:
+async def context(request: Request) -> Context:
     return request.app.state.stbn
 
 
@@ -78,15 +88,20 @@ def host_allowed(host_header, bound):
         return False
 
 
-def check_host(request: Request, ctx: Context = Depends(context)):
+# The checks below read the Context from the request rather than through
+# Depends(context): each sub-dependency costs FastAPI's solver time on every request.
+
+async def check_host(request: Request):
     """Every route: without tokens, only Host names that DNS rebinding cannot forge."""
+    ctx = request.app.state.stbn
     if not ctx.cfg.tokens and not host_allowed(request.headers.get("host"), ctx.cfg.host):
         raise HTTPException(403, "host: this server answers only to its own address "
                             "(IP, localhost or --host) unless it has tokens")
 
 
-def require_token(request: Request, ctx: Context = Depends(context)):
+async def require_token(request: Request):
     """Routes that write: a bearer token from the server's list, if it has one."""
+    ctx = request.app.state.stbn
     if not ctx.cfg.tokens:
         return
     scheme, _, token = request.headers.get("authorization", "").partition(" ")
@@ -97,9 +112,10 @@ def require_token(request: Request, ctx: Context = Depends(context)):
         raise HTTPException(403, "authorization: token not accepted")
 
 
-async def json_body(request: Request, ctx: Context = Depends(context)) -> bytes:
+async def json_body(request: Request) -> bytes:
     """The body of a JSON request, at most cfg.max_body bytes. application/json only:
     a cross-site form or text/plain POST needs no preflight, so it is refused."""
+    ctx = request.app.state.stbn
     media = request.headers.get("content-type", "").partition(";")[0].strip().lower()
     if media != "application/json":
         raise HTTPException(415, "content-type: must be application/json")
