@@ -22,6 +22,7 @@ MASK_STREAMS = {
     "mask_seeds": (4 << 40, 1),            # seeds of the curve start's extra scalar masks
     "white_order": (5 << 40, MAX_COUNT),   # + frame: order of the baseline white's ranks
     "bn2d_seeds": (6 << 40, 1),            # seeds of the baseline bn2d's per-frame masks
+    "strata_ties": (7 << 40, 1),           # stratified: the tie order of the voxels
 }
 ANALYSIS_STREAMS = {
     "thresholds": (0, MAX_COUNT),          # + frame: threshold offsets of the temporal error

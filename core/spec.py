@@ -192,6 +192,10 @@ def _scalar_check(spec):
                                      f"got {spec['ranks']!r}")
         if (spec["filter_xy"], spec["filter_z"]) != ("none", "none"):
             raise SpecError("time", "stratified does not combine with filter_xy / filter_z")
+        seconds = estimated_seconds(spec)          # a NumPy engine: far slower per voxel
+        if seconds > MAX_SECONDS:
+            raise SpecError("size", f"stratified at {shown} would take about {seconds / 60:.0f} min "
+                                    f"on a 2-core CPU (at most {MAX_SECONDS // 60} min): lower the size")
     if spec["filter_xy"] == spec["filter_z"] == "none":
         for name in ("iterations", "time_budget"):     # void and cluster has no schedule
             if spec[name]:
@@ -313,6 +317,9 @@ def estimated_seconds(spec):
         return min(swaps, spec["time_budget"] + step * CHECK_EVERY) if spec["time_budget"] else swaps
 
     if spec["kind"] == "scalar":
+        if spec.get("time") == "stratified":
+            from stbn.stratified import estimated_seconds as stratified_seconds
+            return stratified_seconds(spec["size"])
         if not loss:
             return _scalar_seconds(spec["size"], (spec["sigma_xy"], spec["sigma_z"]), "sigma_xy",
                                    spec.get("sigma_w"), spec.get("axes"))

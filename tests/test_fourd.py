@@ -13,6 +13,7 @@ from stbn.kernels.void_and_cluster import void_and_cluster_ranks
 from stbn.kernels.void_and_cluster_reference import void_and_cluster_ranks as reference_ranks
 from stbn.masks import load_mask
 from stbn.spec import SpecError, normalize, spec_key
+from stbn import stratified
 from stbn.stratified import strata
 
 CASES = [
@@ -192,14 +193,35 @@ def test_stratified_edges(tmp_path, size):
     assert record["spec"]["time"] == "stratified"
 
 
-def test_stratified_is_blue_and_beats_white(tmp_path):
-    values = generate({"size": [32, 32, 16], "time": "stratified", "format": "npy"}, tmp_path / "s")["engine"]
+def test_stratified_is_as_blue_as_plain_stbn(tmp_path):
+    """Issue 11's target: lf_xy within 1.5x of plain STBN of the same size and seed."""
+    record = generate({"size": [32, 32, 16], "time": "stratified", "format": "npy"}, tmp_path / "s")
     v = np.load(tmp_path / "s" / "mask.npy").astype(np.float64)
     check_stratified(v)
+    plain = generate({"size": [32, 32, 16], "format": "npy"}, tmp_path / "p")["quality"]
+    assert analysis.lf_xy(v) < 1.5 * plain["lf_xy"]
     white = analysis.white_noise((32, 32, 16))
-    assert analysis.lf_xy(v) < analysis.lf_xy(white) / 10
-    assert analysis.lf_z(v) < analysis.lf_z(white) / 2
-    assert "construction" in values
+    assert analysis.lf_z(v) < analysis.lf_z(white) / 10
+    assert "construction" in record["engine"] and record["device"] == "NumPy (host)"
+
+
+STRATIFIED_CASES = [((1, 1, 1), 1.9, 1.9, 0), ((2, 2, 4), 1.9, 1.9, 0), ((7, 3, 1), 1.9, 1.9, 1),
+                    ((6, 5, 3), 1.9, 1.9, 2), ((1, 16, 8), 1.9, 1.9, 3), ((3, 1, 3), 0.7, 6.0, 4),
+                    ((12, 10, 6), 6.0, 0.7, 5), ((16, 16, 16), 1.9, 1.9, 6)]
+
+
+def test_stratified_engine_matches_its_reference():
+    """The block-minimum search picks the same voxels as a full scan, also through the
+    augmenting paths (some of these cases need them)."""
+    paths = 0
+    for size, sxy, sz, seed in STRATIFIED_CASES:
+        got, facts = stratified.stratified_ranks({"size": list(size), "sigma_xy": sxy, "sigma_z": sz,
+                                                  "seed": seed})
+        want = stratified.reference_ranks(size, sxy, sz, seed)
+        assert got.dtype == np.int32 and np.array_equal(got, want), size
+        check_stratified(got / float(size[0] * size[1]))
+        paths += facts["augmenting_paths"]
+    assert paths > 0
 
 
 # -- points -------------------------------------------------------------------------------
