@@ -19,7 +19,11 @@ and scene.json atomically. The rules (all documented in MANIFEST_HELP and the RE
 - bits: the smallest format keeping the bits the pass consumes: unorm 8 or 16 bits,
   float R16F (11 bits) or R32F (24 bits); a scalar frame of N pixels has only N values,
   so it never needs more than ceil(log2 N) bits.
-- spp > 1: sample s uses its own mask (seed + s), independent of the others.
+- spp > 1: sample s uses its own mask (seed + s), independent of the others; or, with
+  spp_axis = "w" (scalar), all samples are one 4-D mask W x H x depth x spp whose 4th
+  axis is the sample (energy grouping `axes`, 2x1x1 or 2x2): blue across samples as
+  well. Its texture holds depth x spp layers, sample-major: sample s, frame f is layer
+  s * depth + (f mod depth) (scene.json gives each sample its first_layer).
 - identical masks (same spec) are stored once; each further pass that reads one gets a
   different spatial offset (R2 sequence) so its noise is not the same as the first's.
 - masks of the same tile, depth and storage share textures: a 3-channel mask takes a
@@ -88,7 +92,8 @@ TOP_FIELDS = [
 PASS_FIELDS = [
     ("name", None, "required: the pass's name, 1-48 of A-Z a-z 0-9 _ -, unique"),
     ("sampling", None, "required: " + ", ".join(SAMPLINGS)),
-    ("spp", 1, f"samples per pixel per frame, in [1, {MAX_SPP}]; each has its own mask"),
+    ("spp", 1, f"samples per pixel per frame, in [1, {MAX_SPP}]; each has its own mask "
+               "(or see spp_axis)"),
     ("bits", 8, "bits of each value the pass consumes, in [1, 16] (unorm) or [1, 24] (float)"),
     ("encoding", "unorm", "unorm (8/16-bit integers) or float (R16F/R32F; 1-channel "
                           "samplings, ktx2 and dds only)"),
@@ -101,6 +106,13 @@ PASS_FIELDS = [
     ("depth", None, "frames for this pass instead of the filter_z rule, in [1, max_depth]"),
     ("time", "blue", "scalar only: blue, or stratified (each pixel's frames fall one in each "
                      "of depth strata of [0, 1); depth must divide W*H)"),
+    ("spp_axis", "none", "none: each sample its own mask; w (scalar, spp > 1, no filters): "
+                         "the samples are the 4th axis W of one 4-D mask W x H x depth x spp, "
+                         "layer = sample * depth + frame"),
+    ("axes", "2x1x1", "with spp_axis = \"w\": the 4-D energy, 2x1x1 (XY, frames, samples each "
+                      "their own Gaussian) or 2x2 (XY and the frames x samples plane)"),
+    ("sigma_w", None, "with spp_axis = \"w\": the energy's sigma across samples, in [0.7, 6] "
+                      "(default: sigma_z, 1.9)"),
     ("image", None, "envmap only, and required there: the lat-long EXR/HDR env map to "
                     "importance-sample; `stbn scene build`/`plan`: a path relative to the "
                     "manifest's folder; the service: a name in its --image-dir. Its pdf is "
@@ -220,6 +232,7 @@ def _pass(where, p, scene):
     if "time" in p and out["sampling"] != "scalar":
         raise SceneError(where + "time", f"applies only to scalar sampling, got {out['sampling']}")
     out["time"] = _text(where, "time", p.get("time", "blue"), specs.TIMES)
+    _fourth_axis(where, p, out)
     out["image"] = _image_name(where, p, out["sampling"], scene["layout"])
     for name in ("filter_xy", "filter_z", "combine"):
         out[name] = _text(where, name, p.get(name, "none" if name != "combine" else "product"))
@@ -234,6 +247,33 @@ def _pass(where, p, scene):
             raise SceneError(where + "encoding", f"float needs layout ktx2 or dds (PNG holds "
                                                  f"8/16-bit integers), got layout {scene['layout']}")
     return out
+
+
+def _fourth_axis(where, p, out):
+    """spp_axis, axes, sigma_w: a 4-D member, or an error naming what rules it out."""
+    from stbn.kernels.taps import AXES
+    out["spp_axis"] = _text(where, "spp_axis", p.get("spp_axis", "none"), ("none", "w"))
+    four = out["spp_axis"] == "w"
+    for name in ("axes", "sigma_w"):
+        if name in p and not four:
+            raise SceneError(where + name, 'applies only with spp_axis = "w" (a 4-D mask)')
+    out["axes"] = _text(where, "axes", p.get("axes", "2x1x1"), AXES) if four else None
+    out["sigma_w"] = p.get("sigma_w") if four else None    # checked by the member spec
+    if not four:
+        return
+    if out["sampling"] != "scalar":
+        raise SceneError(where + "spp_axis", f"a 4-D mask (samples along W) is scalar only, "
+                                             f"got {out['sampling']}")
+    if out["spp"] == 1:
+        raise SceneError(where + "spp_axis", 'w makes sample s the W index s: needs spp > 1, got spp 1')
+    if out["time"] == "stratified":
+        raise SceneError(where + "time", 'stratified masks are 3-D; spp_axis = "w" makes a 4-D '
+                                         'one (use one of the two)')
+    for name in ("filter_xy", "filter_z"):
+        if p.get(name, "none") != "none":
+            raise SceneError(where + name, 'filter-adapted masks are 3-D; with spp_axis = "w" '
+                                           '(a 4-D mask) set filter_xy and filter_z to none and '
+                                           'the frames with depth')
 
 
 def _image_name(where, p, sampling, layout):
@@ -309,6 +349,10 @@ def _member_spec(where, p, size, depth, seed, image_spec):
     raw = {**SAMPLINGS[p["sampling"]][0], "size": [size[0], size[1], depth], "seed": seed,
            "format": "npy", "filter_xy": p["filter_xy"], "filter_z": p["filter_z"],
            "combine": p["combine"]}
+    if p["spp_axis"] == "w":
+        raw.update(size=raw["size"] + [p["spp"]], axes=p["axes"])
+        if p["sigma_w"] is not None:
+            raw["sigma_w"] = p["sigma_w"]
     if p["range"] is not None:
         raw["range"] = p["range"]
     if p["time"] != "blue":
@@ -346,8 +390,11 @@ def plan(scene, image_spec=None):
         storage, bits, bits_why = _storage(p, (w, h))
         names = SAMPLINGS[p["sampling"]][1]
         signed = SAMPLINGS[p["sampling"]][2] if p["range"] is None else p["range"] == "signed"
+        four = p["spp_axis"] == "w"
+        layers = depth * p["spp"] if four else depth
         entry = {"name": p["name"], "sampling": p["sampling"], "spp": p["spp"], "size": [w, h],
-                 "depth": depth, "bits": bits, "storage": storage, "samples": [],
+                 "depth": depth, "layers": layers, "spp_axis": p["spp_axis"],
+                 "bits": bits, "storage": storage, "samples": [],
                  "why": {"size": f"{w}x{h}: " + ("the pass's tile" if p["tile"] is not scene["tile"]
                                                  else "the scene's tile"),
                          "depth": depth_why, "bits": bits_why,
@@ -358,10 +405,14 @@ def plan(scene, image_spec=None):
                                         if p["image"] is not None else "")},
                  "components": _components(p["sampling"], names), "signed": signed,
                  "range": p["range"], **({"image": p["image"]} if p["image"] is not None else {})}
-        for s in range(p["spp"]):
+        if four:
+            entry["why"]["samples"] = (f"{p['spp']} samples: the W axis of one 4-D mask "
+                                       f"{w}x{h}x{depth}x{p['spp']} (axes {p['axes']}), "
+                                       f"{layers} layers, sample s from layer s * {depth}")
+        for s in range(1 if four else p["spp"]):
             spec = _member_spec(where, p, (w, h), depth, scene["seed"] + s, image_spec)
             key = specs.spec_key(spec)
-            label = p["name"] if p["spp"] == 1 else f"{p['name']}_s{s}"
+            label = p["name"] if p["spp"] == 1 or four else f"{p['name']}_s{s}"
             pdf = ["pdf"] if p["image"] is not None else []
             mask = masks.setdefault(key, {"key": key, "spec": spec, "sampling": p["sampling"],
                                           "components": list(names) + pdf, "signed": signed,
@@ -372,11 +423,12 @@ def plan(scene, image_spec=None):
             slot_id = (key, p["encoding"])
             slot = slots.setdefault(slot_id, {"id": slot_id, "key": key, "label": label,
                                               "storage": storage, "components": names,
-                                              "size": [w, h], "depth": depth})
+                                              "size": [w, h], "depth": layers})
             if RANK[storage] > RANK[slot["storage"]]:
                 slot["storage"] = storage
-            entry["samples"].append({"key": key, "seed": scene["seed"] + s, "offset": offset,
-                                     "slot": slot_id})
+            entry["samples"] += [{"key": key, "seed": scene["seed"] + s, "offset": offset,
+                                  "slot": slot_id, "first_layer": i * depth}
+                                 for i in (range(p["spp"]) if four else [0])]
             if pdf:
                 slots.setdefault((key, "pdf"), {"id": (key, "pdf"), "key": key, "label": label,
                                                 "storage": "float", "components": ("pdf",),
@@ -386,7 +438,10 @@ def plan(scene, image_spec=None):
                 notes.append(f"pass {label} reads the mask of {mask['readers'][0]} (same spec) "
                              f"at offset ({offset[0]}, {offset[1]}) instead of storing a copy"
                              + (" (a 1x1 tile has no other offset: the same values)" if w == h == 1 else ""))
-        if p["spp"] > 1:
+        if four:
+            notes.append(f"pass {p['name']}: its {p['spp']} samples are the W axis of one 4-D mask "
+                         f"(axes {p['axes']}, seed {scene['seed']}): blue across samples too")
+        elif p["spp"] > 1:
             notes.append(f"pass {p['name']}: its {p['spp']} samples use {p['spp']} independent masks "
                          f"(seeds {scene['seed']}..{scene['seed'] + p['spp'] - 1}), not copies")
         if _adapted_vector(p):

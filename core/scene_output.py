@@ -19,12 +19,18 @@ SAFE_NAME = re.compile(r"tex[0-9]+_[A-Za-z0-9_+-]{1,240}")
 KEY = re.compile(r"[0-9a-f]{64}")
 
 
-def index_rule(layout, size, depth):
+def index_rule(layout, size, depth, four=False):
+    """How an engine finds a texel; four: samples along W of a 4-D mask, where sample
+    s starts at its first_layer (s * depth)."""
     w, h = size
+    layer = f"first_layer + frame mod {depth}" if four else f"frame mod {depth}"
     if layout == "stack-png":
-        return (f"texel(x, y, frame) = image[row = (frame mod {depth}) * {h} + (y + offset.y) mod {h}]"
-                f"[column = (x + offset.x) mod {w}]")
+        return (f"texel(x, y, frame{', sample' if four else ''}) = image[row = ({layer}) * {h} + "
+                f"(y + offset.y) mod {h}][column = (x + offset.x) mod {w}]")
     where = "layer" if layout in ("ktx2", "dds") else "file _NNNN"
+    if four:
+        return (f"texel(pixel, frame, sample) = mask[(pixel + offset) mod ({w}, {h})][{layer}] "
+                f"({where} = {layer}; first_layer = sample * {depth})")
     return (f"texel(pixel, frame) = mask[(pixel + offset) mod ({w}, {h})][frame mod {depth}] "
             f"({where} = frame mod {depth})")
 
@@ -57,9 +63,12 @@ def describe(plan):
         out.append(f"  {p['name']} ({p['sampling']}, spp {p['spp']}): "
                    + "; ".join(f"{s['texture']}.{s['channels']}"
                                + (f" + pdf {s['pdf']['texture']}.{s['pdf']['channels']}" if "pdf" in s else "")
-                               + f" offset ({s['offset'][0]}, {s['offset'][1]})" for s in p["samples"]))
-        for k in ("size", "depth", "channels", "bits"):
-            out.append(f"      {k:<8} {p['why'][k]}")
+                               + f" offset ({s['offset'][0]}, {s['offset'][1]})"
+                               + (f" layers {s['first_layer']}..{s['first_layer'] + p['depth'] - 1}"
+                                  if p.get("spp_axis") == "w" else "") for s in p["samples"]))
+        for k in ("size", "depth", "samples", "channels", "bits"):
+            if k in p["why"]:
+                out.append(f"      {k:<8} {p['why'][k]}")
     out.append("left out / shared:")
     out += [f"  - {n}" for n in plan["notes"]] or ["  - nothing"]
     return out
@@ -76,13 +85,16 @@ def record(plan, written):
     files = {name: [p.name for p in paths] for name, paths in written.items()}
     passes = []
     for p in plan["passes"]:
+        four = p.get("spp_axis") == "w"
         passes.append({
             "name": p["name"], "sampling": p["sampling"], "spp": p["spp"], "size": p["size"],
-            "layers": p["depth"], "bits": p["bits"], "components": p["components"],
-            "index": index_rule(plan["layout"], p["size"], p["depth"]),
+            "frames": p["depth"], "layers": p.get("layers", p["depth"]),
+            "spp_axis": p.get("spp_axis", "none"), "bits": p["bits"], "components": p["components"],
+            "index": index_rule(plan["layout"], p["size"], p["depth"], four),
             "samples": [{"sample": i, "texture": s["texture"], "files": files[s["texture"]],
                          "format": s["format"], "channels": s["channels"], "encoding": s["encoding"],
-                         "offset": s["offset"], "mask_key": s["key"],
+                         "offset": s["offset"], "first_layer": s.get("first_layer", 0),
+                         "mask_key": s["key"],
                          **({"pdf": {**s["pdf"], "files": files[s["pdf"]["texture"]]}} if "pdf" in s else {})}
                         for i, s in enumerate(p["samples"])]})
     texs = [{"name": t["name"], "format": t["format"], "size": t["size"], "layers": t["layers"],
@@ -149,6 +161,8 @@ def member_values(folder, member):
         raise ValueError(f"plan: refusing mask format {spec['format']!r}")
     if spec["format"] == "npy":
         v = np.load(pathlib.Path(folder) / "mask.npy").astype(np.float64)
+        if len(spec["size"]) == 4:          # scalar (T, D, H, W): layer t * D + z
+            return v.reshape((-1,) + v.shape[2:])[..., None]
         return v[..., None] if v.ndim == 3 else v
     mask = masks.load_channels(pathlib.Path(folder) / f"mask.{masks.EXTENSIONS[spec['format']]}")
     v = decode_vector(spec, mask)

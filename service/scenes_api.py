@@ -13,6 +13,7 @@ from fastapi.responses import JSONResponse
 
 from stbn import scene
 from stbn import spec as specs
+from stbn.kernels.taps import AXES
 from stbn.service.deps import Context, context, json_body, require_token
 from stbn.service.masks_api import parse_image_spec, check_limits
 from stbn.service.store import QueueFull
@@ -37,6 +38,10 @@ def manifest_schema():
                   "filter_xy": text, "filter_z": text, "combine": text, "tile": tile,
                   "depth": {"type": "integer", "minimum": 1, "maximum": scene.MAX_DEPTH},
                   "time": {"type": "string", "enum": list(specs.TIMES)},
+                  "spp_axis": {"type": "string", "enum": ["none", "w"]},
+                  "axes": {"type": "string", "enum": list(AXES)},
+                  "sigma_w": {"type": "number", "minimum": specs.SIGMA_RANGE[0],
+                              "maximum": specs.SIGMA_RANGE[1]},
                   "image": {"type": "string", "minLength": 1, "maxLength": scene.MAX_IMAGE_NAME}}}
     for name, _, meaning in scene.PASS_FIELDS:
         passes["properties"][name]["description"] = meaning

@@ -159,3 +159,30 @@ def test_a_filtered_scene_builds_through_the_service(svc, tmp_path):
             "--timeout", "60")
     assert r.returncode == 0, r.stderr
     assert json.loads((tmp_path / "out" / "scene.json").read_text())["passes"][0]["layers"] == 8
+
+
+def test_4d_and_stratified_passes_through_the_service(svc, tmp_path):
+    """spp_axis = "w" (one 4-D member) and time = "stratified" reach the service's
+    schema and engines; `scene request` writes the bytes of a local build."""
+    path = tmp_path / "scene.toml"
+    path.write_text('tile = [8, 8]\n'
+                    '[[pass]]\nname = "grain"\nsampling = "scalar"\nspp = 2\nspp_axis = "w"\n'
+                    'axes = "2x2"\nsigma_w = 1.5\ndepth = 4\n'
+                    '[[pass]]\nname = "dither"\nsampling = "scalar"\ntime = "stratified"\ndepth = 4\n')
+    raw = scene.load(path)
+    r = svc.http.post("/scenes", json=raw)
+    assert r.status_code in (200, 202), r.text
+    sizes = [m["spec"]["size"] for m in r.json()["plan"]["members"]]
+    assert sizes == [[8, 8, 4, 2], [8, 8, 4]]
+    bad = svc.http.post("/scenes", json={"pass": [{"name": "g", "sampling": "scalar", "spp_axis": "w"}]})
+    assert bad.status_code == 422 and "spp_axis: w makes sample s the W index s" in bad.text
+    r = cli("scene", "request", str(path), "-o", str(tmp_path / "remote"), "--server", svc.url, "-q")
+    assert r.returncode == 0, r.stderr
+    r = cli("scene", "build", str(path), "-o", str(tmp_path / "local"), "-q")
+    assert r.returncode == 0, r.stderr
+    local = sorted(p.name for p in (tmp_path / "local").iterdir())
+    assert local == sorted(p.name for p in (tmp_path / "remote").iterdir())
+    for name in local:
+        assert (tmp_path / "local" / name).read_bytes() == (tmp_path / "remote" / name).read_bytes(), name
+    grain = json.loads((tmp_path / "local" / "scene.json").read_text())["passes"][0]
+    assert grain["layers"] == 8 and [s["first_layer"] for s in grain["samples"]] == [0, 4]
