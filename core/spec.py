@@ -192,7 +192,7 @@ def _scalar_check(spec):
                                      f"got {spec['ranks']!r}")
         if (spec["filter_xy"], spec["filter_z"]) != ("none", "none"):
             raise SpecError("time", "stratified does not combine with filter_xy / filter_z")
-        seconds = estimated_seconds(spec)          # a NumPy engine: far slower per voxel
+        seconds = estimated_seconds(spec)          # a serial engine: slower per voxel
         if seconds > MAX_SECONDS:
             raise SpecError("size", f"stratified at {shown} would take about {seconds / 60:.0f} min "
                                     f"on a 2-core CPU (at most {MAX_SECONDS // 60} min): lower the size")
@@ -319,7 +319,7 @@ def estimated_seconds(spec):
     if spec["kind"] == "scalar":
         if spec.get("time") == "stratified":
             from stbn.stratified import estimated_seconds as stratified_seconds
-            return stratified_seconds(spec["size"])
+            return stratified_seconds(spec)
         if not loss:
             return _scalar_seconds(spec["size"], (spec["sigma_xy"], spec["sigma_z"]), "sigma_xy",
                                    spec.get("sigma_w"), spec.get("axes"))

@@ -22,14 +22,16 @@ empty start).
 Near the end of a phase a pixel may find every frame it is still off in already full.
 A phase is a b-matching (pixels need 1, frames take q, edges where the pixel is off)
 of a graph that is regular once each frame is split into q seats, so a complete one
-always exists and any partial one extends by an augmenting path: `_augment` finds the
-shortest (breadth first over frames) and shifts one phase-k voxel along each of its
-frames. Integer energies, a seeded order and a fixed search order make the bytes a pure
-function of the spec (NumPy only: no device, no thread count).
+always exists and any partial one extends by an augmenting path: `_State.augment` finds
+the shortest (breadth first over frames) and shifts one phase-k voxel along each of its
+frames.
 
-`stratified_ranks` keeps the minimum of each block of BLOCK voxels, so a step scans the
-blocks it changed and the block minima; `reference_ranks` is the same rule with a full
-scan per step (the specification; the tests compare the two at small sizes).
+`reference_ranks` is the specification in NumPy (a full scan per step, for small sizes);
+`stratified_ranks` runs the same rule on an OpenCL device (kernels/stratified.cl: one
+work-item, since every step depends on the last, with row and frame minima so a step
+reads only what it changed) and the rare augmenting paths on the host. Integer
+energies, a seeded tie order and a fixed search order make the bytes a pure function
+of the spec: the same on every device and thread count (tests compare the two).
 """
 import time
 
@@ -38,12 +40,17 @@ import numpy as np
 from stbn.kernels.taps import energy_taps
 from stbn.rng import STREAMS, random_bits
 
-BLOCK = 256
-SECONDS_PER_VOXEL = 1e-4      # 2-core CI machine, 128x128x32 (bench/fourd.py); the work bound
+STEPS_PER_LAUNCH = 1 << 14
+# A step reads each tap, the pixel's column, a frame's rows and a few rows of W voxels:
+# 128x128x32 ran at about 8e-9 s per such read on the 2-core CI machine (bench/fourd.py).
+SECONDS_PER_READ = 1e-8
 
 
-def estimated_seconds(size):
-    return float(np.prod(size)) * SECONDS_PER_VOXEL
+def estimated_seconds(spec):
+    """Run time of a stratified spec on the 2-core CI machine: the work bound of spec.py."""
+    w, h, d = spec["size"]
+    taps = stratified_taps((w, h, d), spec["sigma_xy"], spec["sigma_z"]).count
+    return w * h * d * (taps + 2 * d + h + 4 * w) * SECONDS_PER_READ
 
 
 def stratified_taps(size, sigma_xy, sigma_z):
@@ -70,6 +77,7 @@ class _State:
         self.on = np.zeros(self.n, dtype=bool)
         self.ranks = np.full(self.n, -1, dtype=np.int64)
         self.repairs = 0
+        self.log = None          # a list: toggles are recorded (v, +1 / -1) for a device
 
     def start_phase(self):
         self.used = np.zeros(self.npix, dtype=bool)
@@ -85,6 +93,8 @@ class _State:
     def toggle(self, v, sign):
         self.energy[self.hit(v)] += sign * self.weight
         self.on[v] = sign > 0
+        if self.log is not None:
+            self.log.append((v, sign))
 
     def allowed(self):
         """Whether each voxel may be turned on now."""
@@ -147,6 +157,7 @@ class _State:
             carried = out
         self.lists[end].append(carried)  # ...and the last one the frame with room
         self.toggle(end * npix + carried, 1)
+        self.end = end
         self.used[p] = True
         self.repairs += 1
 
@@ -169,56 +180,90 @@ def reference_ranks(size, sigma_xy=1.9, sigma_z=1.9, seed=0):
 
 
 def stratified_ranks(spec, device=None, progress=None):
-    """Slice ranks (D, H, W) int32 of a stratified spec, and the run facts. device is
-    not used: the engine is NumPy (its bytes cannot depend on one)."""
+    """Slice ranks (D, H, W) int32 of a stratified spec, and the run facts: the rule of
+    reference_ranks on an OpenCL device (kernels/stratified.cl), the augmenting paths
+    on the host."""
+    import pyopencl as cl
+    from stbn.kernels.device import context_for, describe, find_device, kernels
     t0 = time.perf_counter()
     progress = progress or (lambda phase, done, total: None)
-    size = tuple(spec["size"])
-    s = _State(size, spec["sigma_xy"], spec["sigma_z"], spec["seed"])
-    big = np.iinfo(np.int64).max
-    blocks = -(-s.n // BLOCK)
-    key = np.full(blocks * BLOCK, big, dtype=np.int64)
-    view = key.reshape(blocks, BLOCK)
-    column = np.arange(s.d, dtype=np.int64) * s.npix
-    weight_n = s.weight * s.n
+    dev = find_device(device)
+    ctx, queue = context_for(dev)
+    k = kernels(ctx, "stratified")
+    s = _State(tuple(spec["size"]), spec["sigma_xy"], spec["sigma_z"], spec["seed"])
+    t = s.taps
+    geo = np.array([s.w, s.h, s.d, s.q, t.count], dtype=np.int32)
+    mf = cl.mem_flags
 
-    def refresh():
-        key[:s.n] = np.where(s.allowed(), s.energy * s.n + s.tie, big)
-        return view.min(axis=1)
+    def buf(a):
+        return cl.Buffer(ctx, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(a))
 
-    for k in range(s.d):
-        s.start_phase()
-        low = refresh()
-        placed = 0
-        while placed < s.npix:
-            b = int(np.argmin(low))
-            if low[b] == big:
-                s.augment()
-                placed += 1
-                low = refresh()
-                continue
-            v = b * BLOCK + int(np.argmin(view[b]))
-            z, p = divmod(v, s.npix)
-            hit = s.hit(v)
-            s.place(v)
-            placed += 1
-            kh = key[hit]
-            live = kh != big
-            key[hit[live]] = kh[live] + weight_n[live]
-            key[p + column] = big                       # p is placed for this phase
-            touched = [hit // BLOCK, (p + column) // BLOCK]
-            if len(s.lists[z]) == s.q:                  # frame z is full for this phase
-                key[z * s.npix:(z + 1) * s.npix] = big
-                touched.append(np.arange(z * s.npix // BLOCK, ((z + 1) * s.npix - 1) // BLOCK + 1))
-            touched = np.unique(np.concatenate(touched))
-            low[touched] = view[touched].min(axis=1)
-        s.end_phase(k)
-        progress("strata", k + 1, s.d)
-    facts = {"device": "NumPy (host)", "taps": s.taps.count, "augmenting_paths": s.repairs,
+    consts = [buf(a.astype(np.int32)) for a in (geo, t.dx, t.dy, t.dz, t.weight)]
+    energy = np.zeros(s.n, dtype=np.int32)
+    on = np.zeros(s.n, dtype=np.uint8)
+    ranks = np.full(s.n, -1, dtype=np.int32)
+    energy_b, tie_b, on_b, ranks_b = buf(energy), buf(s.tie.astype(np.uint32)), buf(on), buf(ranks)
+    used_b = cl.Buffer(ctx, mf.READ_WRITE, s.npix)
+    count_b = cl.Buffer(ctx, mf.READ_WRITE, 4 * s.d)
+    order_b = cl.Buffer(ctx, mf.READ_WRITE, 4 * s.d * s.q)
+    flag_b = buf(np.zeros(s.d * s.h + s.d, dtype=np.uint8))
+    todo_b = cl.Buffer(ctx, mf.READ_WRITE, 4 * 2 * (t.count + s.d))
+    framemin_b = cl.Buffer(ctx, mf.READ_WRITE, 8 * s.d)
+    bufs = {"energy": energy_b, "on": on_b, "used": used_b, "order": order_b, "count": count_b}
+    rowmin_b = cl.Buffer(ctx, mf.READ_WRITE, 8 * s.d * s.h)
+    state = np.zeros(2, dtype=np.int32)
+    state_b = buf(state)
+    def rebuild():
+        k["rebuild"](queue, (s.d * s.h,), None, consts[0], energy_b, tie_b, on_b, used_b,
+                     count_b, rowmin_b)
+        k["frames"](queue, (s.d,), None, consts[0], rowmin_b, framemin_b)
+
+    for phase in range(s.d):
+        cl.enqueue_copy(queue, used_b, np.zeros(s.npix, dtype=np.uint8))
+        cl.enqueue_copy(queue, count_b, np.zeros(s.d, dtype=np.int32))
+        cl.enqueue_copy(queue, state_b, np.zeros(2, dtype=np.int32))
+        rebuild()
+        while True:
+            k["steps"](queue, (1,), (1,), *consts, energy_b, tie_b, on_b, used_b, count_b, ranks_b,
+                       order_b, rowmin_b, framemin_b, flag_b, todo_b, state_b, np.int32(phase),
+                       np.int32(STEPS_PER_LAUNCH))
+            cl.enqueue_copy(queue, state, state_b)
+            if state[0] == s.npix:
+                break
+            if state[1]:
+                _augment_on_host(s, queue, phase, bufs, lambda ops_b, m, p, end: k["patch"](
+                    queue, (1,), (1,), *consts, energy_b, on_b, used_b, count_b, ranks_b, order_b,
+                    ops_b, np.int32(m), np.int32(phase), np.int32(p), np.int32(end)))
+                cl.enqueue_copy(queue, state_b, np.array([state[0] + 1, 0], dtype=np.int32))
+                rebuild()
+        progress("strata", phase + 1, s.d)
+    cl.enqueue_copy(queue, ranks, ranks_b)
+    facts = {"device": describe(dev), "taps": t.count, "augmenting_paths": s.repairs,
              "timings": {"total": time.perf_counter() - t0},
              "construction": "stratum by stratum void filling: each pixel once per stratum, "
                              "each frame H*W/D per stratum (stbn.stratified)"}
-    return s.ranks.reshape(s.d, s.h, s.w).astype(np.int32), facts
+    return ranks.reshape(s.d, s.h, s.w), facts
+
+
+def _augment_on_host(s, queue, phase, bufs, patch):
+    """_State.augment on the device's state: it reads energies, on bits and the phase's
+    lists (order, count); `patch` replays its toggles there."""
+    import pyopencl as cl
+    energy, on = np.empty(s.n, dtype=np.int32), np.empty(s.n, dtype=np.uint8)
+    used, order = np.empty(s.npix, dtype=np.uint8), np.empty(s.d * s.q, dtype=np.int32)
+    count = np.empty(s.d, dtype=np.int32)
+    for host, name in ((energy, "energy"), (on, "on"), (used, "used"), (order, "order"), (count, "count")):
+        cl.enqueue_copy(queue, host, bufs[name])
+    s.energy, s.on, s.used = energy.astype(np.int64), on.view(bool), used.view(bool)
+    s.lists = [order[z * s.q:z * s.q + c].tolist() for z, c in enumerate(count)]
+    p = int(np.flatnonzero(~s.used)[0])
+    s.log = []
+    s.augment()
+    ops = np.array([(v, sign, s.lists[v // s.npix].index(v % s.npix) if sign > 0 else 0)
+                    for v, sign in s.log], dtype=np.int32)
+    patch(cl.Buffer(queue.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR, hostbuf=ops),
+          len(ops), p, s.end)
+    s.log = None
 
 
 def strata(values):

@@ -202,7 +202,7 @@ def test_stratified_is_as_blue_as_plain_stbn(tmp_path):
     assert analysis.lf_xy(v) < 1.5 * plain["lf_xy"]
     white = analysis.white_noise((32, 32, 16))
     assert analysis.lf_z(v) < analysis.lf_z(white) / 10
-    assert "construction" in record["engine"] and record["device"] == "NumPy (host)"
+    assert "construction" in record["engine"] and "augmenting_paths" in record["engine"]
 
 
 STRATIFIED_CASES = [((1, 1, 1), 1.9, 1.9, 0), ((2, 2, 4), 1.9, 1.9, 0), ((7, 3, 1), 1.9, 1.9, 1),
@@ -210,13 +210,13 @@ STRATIFIED_CASES = [((1, 1, 1), 1.9, 1.9, 0), ((2, 2, 4), 1.9, 1.9, 0), ((7, 3, 
                     ((12, 10, 6), 6.0, 0.7, 5), ((16, 16, 16), 1.9, 1.9, 6)]
 
 
-def test_stratified_engine_matches_its_reference():
-    """The block-minimum search picks the same voxels as a full scan, also through the
-    augmenting paths (some of these cases need them)."""
+def test_stratified_engine_matches_its_reference(device):
+    """The OpenCL engine (row and frame minima) picks the same voxels as the NumPy full
+    scan, also through the augmenting paths (some of these cases need them)."""
     paths = 0
     for size, sxy, sz, seed in STRATIFIED_CASES:
         got, facts = stratified.stratified_ranks({"size": list(size), "sigma_xy": sxy, "sigma_z": sz,
-                                                  "seed": seed})
+                                                  "seed": seed}, device=device)
         want = stratified.reference_ranks(size, sxy, sz, seed)
         assert got.dtype == np.int32 and np.array_equal(got, want), size
         check_stratified(got / float(size[0] * size[1]))
