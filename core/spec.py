@@ -192,6 +192,9 @@ def _scalar_check(spec):
                                      f"got {spec['ranks']!r}")
         if (spec["filter_xy"], spec["filter_z"]) != ("none", "none"):
             raise SpecError("time", "stratified does not combine with filter_xy / filter_z")
+        if spec["density"] != 0.1:                 # void filling from an empty start
+            raise SpecError("density", f"stratified masks have no initial pattern: must be 0.1 "
+                                       f"(the default), got {spec['density']}")
         seconds = estimated_seconds(spec)          # a serial engine: slower per voxel
         if seconds > MAX_SECONDS:
             raise SpecError("size", f"stratified at {shown} would take about {seconds / 60:.0f} min "

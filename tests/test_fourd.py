@@ -108,6 +108,11 @@ def test_spec_4d_defaults_and_3d_keys_unchanged():
      "time: stratified needs D to divide W*H (D strata of equal size per frame), got 5*5 = 25 and D = 3"),
     ({"time": "stratified", "ranks": "volume"}, "ranks: stratified masks are ranked per frame: must be slice, got 'volume'"),
     ({"time": "later"}, "time: must be one of blue, stratified, got 'later'"),
+    ({"time": "stratified", "density": 0.2},
+     "density: stratified masks have no initial pattern: must be 0.1 (the default), got 0.2"),
+    ({"size": "4096x4096x2", "time": "stratified"},
+     "size: stratified at 4096x4096x2 would take about 115 min on a 2-core CPU (at most 20 min): "
+     "lower the size"),
     ({"size": "8x8x4x2x2"}, "size: must be WxHxD or WxHxDxT with integers, got '8x8x4x2x2'"),
     ({"size": [4096, 4096, 2, 2]}, "size: W*H*D*T must be at most 33554432, got 67108864"),
     ({"kind": "vector", "size": "8x8x4x2"}, "size: 4-D sizes (WxHxDxT) are for scalar masks, got kind vector"),
