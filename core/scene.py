@@ -258,7 +258,9 @@ def _fourth_axis(where, p, out):
         if name in p and not four:
             raise SceneError(where + name, 'applies only with spp_axis = "w" (a 4-D mask)')
     out["axes"] = _text(where, "axes", p.get("axes", "2x1x1"), AXES) if four else None
-    out["sigma_w"] = p.get("sigma_w") if four else None    # checked by the member spec
+    if "sigma_w" in p and p["sigma_w"] is None:            # JSON null is not "the default"
+        raise SceneError(where + "sigma_w", "must be a number, got None")
+    out["sigma_w"] = p.get("sigma_w") if four else None    # its range: the member spec's
     if not four:
         return
     if out["sampling"] != "scalar":

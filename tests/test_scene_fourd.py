@@ -149,6 +149,10 @@ BAD = [
      "pass p: sigma_w: must be in [0.7, 6], got 9"),
     ({"sampling": "scalar", "spp": 2, "spp_axis": "w", "sigma_w": "wide"},
      "pass p: sigma_w: must be a number, got 'wide'"),
+    ({"sampling": "scalar", "spp": 2, "spp_axis": "w", "sigma_w": None},
+     "pass p: sigma_w: must be a number, got None"),
+    ({"sampling": "scalar", "spp": 2, "spp_axis": "w", "sigma_w": True},
+     "pass p: sigma_w: must be a number, got True"),
     ({"sampling": "scalar", "time": "stratified", "depth": 3, "tile": [5, 5]},
      "pass p: time: stratified needs D to divide W*H (D strata of equal size per frame), "
      "got 5*5 = 25 and D = 3"),
