@@ -12,6 +12,7 @@ from stbn.kernels.taps import ENERGY_BUDGET, energy_taps
 from stbn.kernels.void_and_cluster import void_and_cluster_ranks
 from stbn.kernels.void_and_cluster_reference import void_and_cluster_ranks as reference_ranks
 from stbn.masks import load_mask
+from stbn import stratified
 from stbn.spec import SpecError, normalize, request, spec_key
 from stbn.stratified import strata
 
@@ -107,6 +108,11 @@ def test_spec_4d_defaults_and_3d_keys_unchanged():
      "time: stratified needs D to divide W*H (D strata of equal size per frame), got 5*5 = 25 and D = 3"),
     ({"time": "stratified", "ranks": "volume"}, "ranks: stratified masks are ranked per frame: must be slice, got 'volume'"),
     ({"time": "later"}, "time: must be one of blue, stratified, got 'later'"),
+    ({"time": "stratified", "density": 0.2},
+     "density: stratified masks have no initial pattern: must be 0.1 (the default), got 0.2"),
+    ({"size": "4096x4096x2", "time": "stratified"},
+     "size: stratified at 4096x4096x2 would take about 115 min on a 2-core CPU (at most 20 min): "
+     "lower the size"),
     ({"size": "8x8x4x2x2"}, "size: must be WxHxD or WxHxDxT with integers, got '8x8x4x2x2'"),
     ({"size": [4096, 4096, 2, 2]}, "size: W*H*D*T must be at most 33554432, got 67108864"),
     ({"kind": "vector", "size": "8x8x4x2"}, "size: 4-D sizes (WxHxDxT) are for scalar masks, got kind vector"),
@@ -192,14 +198,35 @@ def test_stratified_edges(tmp_path, size):
     assert record["spec"]["time"] == "stratified"
 
 
-def test_stratified_is_blue_and_beats_white(tmp_path):
-    values = generate(*request({"size": [32, 32, 16], "time": "stratified", "format": "npy"}), tmp_path / "s")["engine"]
+def test_stratified_is_as_blue_as_plain_stbn(tmp_path):
+    """Issue 11's target: lf_xy within 1.5x of plain STBN of the same size and seed."""
+    record = generate(*request({"size": [32, 32, 16], "time": "stratified", "format": "npy"}), tmp_path / "s")
     v = np.load(tmp_path / "s" / "mask.npy").astype(np.float64)
     check_stratified(v)
+    plain = generate(*request({"size": [32, 32, 16], "format": "npy"}), tmp_path / "p")["quality"]
+    assert analysis.lf_xy(v) < 1.5 * plain["lf_xy"]
     white = analysis.white_noise((32, 32, 16))
-    assert analysis.lf_xy(v) < analysis.lf_xy(white) / 10
-    assert analysis.lf_z(v) < analysis.lf_z(white) / 2
-    assert "construction" in values
+    assert analysis.lf_z(v) < analysis.lf_z(white) / 10
+    assert "construction" in record["engine"] and "augmenting_paths" in record["engine"]
+
+
+STRATIFIED_CASES = [((1, 1, 1), 1.9, 1.9, 0), ((2, 2, 4), 1.9, 1.9, 0), ((7, 3, 1), 1.9, 1.9, 1),
+                    ((6, 5, 3), 1.9, 1.9, 2), ((1, 16, 8), 1.9, 1.9, 3), ((3, 1, 3), 0.7, 6.0, 4),
+                    ((12, 10, 6), 6.0, 0.7, 5), ((16, 16, 16), 1.9, 1.9, 6)]
+
+
+def test_stratified_engine_matches_its_reference(device):
+    """The OpenCL engine (row and frame minima) picks the same voxels as the NumPy full
+    scan, also through the augmenting paths (some of these cases need them)."""
+    paths = 0
+    for size, sxy, sz, seed in STRATIFIED_CASES:
+        got, facts = stratified.stratified_ranks({"size": list(size), "sigma_xy": sxy, "sigma_z": sz,
+                                                  "seed": seed}, device=device)
+        want = stratified.reference_ranks(size, sxy, sz, seed)
+        assert got.dtype == np.int32 and np.array_equal(got, want), size
+        check_stratified(got / float(size[0] * size[1]))
+        paths += facts["augmenting_paths"]
+    assert paths > 0
 
 
 # -- points -------------------------------------------------------------------------------
