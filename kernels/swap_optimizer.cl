@@ -15,13 +15,17 @@
 // claim), INDEX_BITS (candidate bits of a key), GOLDEN (the counter step of stbn.rng),
 // STRATA (1: proposer g lies in voxels [g n / m, (g + 1) n / m) instead of anywhere),
 // LINEAR_TOP (optional, see TERM), CHECK (accept checks the claims of the first CHECK
-// taps of each pixel; all taps when not defined).
+// taps of each pixel; all taps when not defined), VAL (the values' storage type: short
+// where they fit, which halves the memory traffic of the taps; int when not defined).
 // `geom`: [0..2] W, H, D, [3] tap count, then dx[T], dy[T], dz[T], weight[T].
 #if !defined(C) || !defined(NONE) || !defined(INDEX_BITS) || !defined(GOLDEN)
 #error "swap_optimizer.cl is built by swap_optimizer.py, which defines its constants"
 #endif
 #ifndef CHECK
 #define CHECK G_TAPS
+#endif
+#ifndef VAL
+#define VAL int
 #endif
 
 #define G_W (geom[0])
@@ -58,7 +62,7 @@ inline int tap_from(geom_t geom, int k, int x, int y, int z)
 
 // Table index of the distance between two fixed-point values (see table_layout in the
 // reference): |dv| summed for L1 or one component, else |dv|^2 >> SHIFT.
-inline uint distance_index(const int *a, __global const int *b)
+inline uint distance_index(const int *a, __global const VAL *b)
 {
     uint s = 0;
     for (int c = 0; c < C; c++) {
@@ -84,14 +88,14 @@ inline uint distance_index(const int *a, __global const int *b)
 #define TERM(a, vr) ((int)table[distance_index(a, vr)])
 #endif
 
-inline void load(int *v, __global const int *vals, int p)
+inline void load(int *v, __global const VAL *vals, int p)
 {
     for (int c = 0; c < C; c++) v[c] = vals[p * C + c];
 }
 
 // Energy change at a's neighbours when a's value becomes b's (the pair a-b itself
 // is unchanged by the swap and skipped).
-long side_delta(geom_t geom, __global const int *vals, __global const ushort *table, int a, int b)
+long side_delta(geom_t geom, __global const VAL *vals, __global const ushort *table, int a, int b)
 {
     int va[C], vb[C];
     load(va, vals, a);
@@ -101,14 +105,14 @@ long side_delta(geom_t geom, __global const int *vals, __global const ushort *ta
     for (int k = 0; k < G_TAPS; k++) {
         int r = tap_from(geom, k, x, y, z);
         if (r == b) continue;
-        __global const int *vr = vals + r * C;
+        __global const VAL *vr = vals + r * C;
         sum += (long)G_WEIGHT[k] * (TERM(vb, vr) - TERM(va, vr));
     }
     return sum;
 }
 
 // Per voxel: sum over its taps of weight * table[distance] (the energy seen from it).
-__kernel void local_energy(geom_t geom, __global const int *vals, __global const ushort *table,
+__kernel void local_energy(geom_t geom, __global const VAL *vals, __global const ushort *table,
                            __global long *energy)
 {
     int p = get_global_id(0);
@@ -130,7 +134,7 @@ inline uint improvement_key(long gain, uint g)
     return ((uint)(127 - bucket) << INDEX_BITS) | g;
 }
 
-__kernel void propose(geom_t geom, __global const int *vals, __global const ushort *table,
+__kernel void propose(geom_t geom, __global const VAL *vals, __global const ushort *table,
                       __global int *cand_p, __global int *cand_q, __global uint *cand_key,
                       __global uint *claim, ulong key, int m)
 {
@@ -163,7 +167,7 @@ __kernel void propose(geom_t geom, __global const int *vals, __global const usho
     // p's side for all partners at once: its neighbours' old terms are shared.
     for (int t = 0; t < G_TAPS; t++) {
         int r = tap_from(geom, t, x, y, z);
-        __global const int *vr = vals + r * C;
+        __global const VAL *vr = vals + r * C;
         int old = TERM(vp, vr);
         for (int k = 0; k < K; k++)
             if (r != q[k]) delta[k] += (long)G_WEIGHT[t] * (TERM(vq[k], vr) - old);
@@ -187,7 +191,7 @@ __kernel void claim(__global const int *cand_p, __global const int *cand_q,
 }
 
 // stats[0] counts accepted swaps.
-__kernel void accept(geom_t geom, __global int *vals, __global int *ids,
+__kernel void accept(geom_t geom, __global VAL *vals, __global int *ids,
                      __global const int *cand_p, __global const int *cand_q,
                      __global const uint *cand_key, __global const uint *claim,
                      __global uint *stats, int m)
@@ -205,7 +209,7 @@ __kernel void accept(geom_t geom, __global int *vals, __global int *ids,
         if (claim[tap_from(geom, k, xp, yp, zp)] < key || claim[tap_from(geom, k, xq, yq, zp)] < key)
             return;
     for (int c = 0; c < C; c++) {
-        int t = vals[p * C + c]; vals[p * C + c] = vals[q * C + c]; vals[q * C + c] = t;
+        VAL t = vals[p * C + c]; vals[p * C + c] = vals[q * C + c]; vals[q * C + c] = t;
     }
     int t = ids[p]; ids[p] = ids[q]; ids[q] = t;
     atomic_inc(stats);

@@ -42,6 +42,10 @@ class SwapOptimizer:
             defines += (("CHECK", problem.check),)
         if problem.linear_top is not None:
             defines += (("LINEAR_TOP", problem.linear_top),)
+        fixed = np.asarray(fixed)
+        fits = fixed.size == 0 or (fixed.min() >= -2**15 and fixed.max() < 2**15)
+        self.val_dtype = np.int16 if fits else np.int32
+        defines += (("VAL", "short" if fits else "int"),)
         k = kernels(self.ctx, "swap_optimizer", defines)
         self.k_energy, self.k_propose = k["local_energy"], k["propose"]
         self.k_claim, self.k_accept = k["claim"], k["accept"]
@@ -54,7 +58,7 @@ class SwapOptimizer:
         const = lambda a: cl.Buffer(self.ctx, mf.READ_ONLY | mf.COPY_HOST_PTR,  # noqa: E731
                                     hostbuf=np.ascontiguousarray(a))
         self.geom_b, self.table_b = const(geom), const(p.table)
-        self.vals_b = cl.Buffer(self.ctx, rw, hostbuf=np.ascontiguousarray(fixed, dtype=np.int32))
+        self.vals_b = cl.Buffer(self.ctx, rw, hostbuf=np.ascontiguousarray(fixed, dtype=self.val_dtype))
         self.ids_b = cl.Buffer(self.ctx, rw, hostbuf=np.ascontiguousarray(ids, dtype=np.int32))
         self.cand_p_b = cl.Buffer(self.ctx, mf.READ_WRITE, 4 * m)
         self.cand_q_b = cl.Buffer(self.ctx, mf.READ_WRITE, 4 * m)
@@ -96,11 +100,11 @@ class SwapOptimizer:
         return exact_sum(local) // 2
 
     def state(self):
-        fixed = np.empty((self.problem.n, self.problem.components), dtype=np.int32)
+        fixed = np.empty((self.problem.n, self.problem.components), dtype=self.val_dtype)
         ids = np.empty(self.problem.n, dtype=np.int32)
         cl.enqueue_copy(self.queue, fixed, self.vals_b)
         cl.enqueue_copy(self.queue, ids, self.ids_b)
-        return fixed, ids
+        return fixed.astype(np.int32), ids
 
 
 def optimise(problem, fixed, ids, seed, iterations, time_budget=0.0, device=None,

@@ -10,7 +10,9 @@ squared distance, shifted, for L2: no square roots). Every
 energy and every energy change is an exact int64, so the accepted swaps are the
 same on every device and thread count; exp() is never evaluated on the device.
 
-One step: M proposers p (drawn with replacement) each try K partners q in their own
+One step: M proposers p, proposer g drawn in its own stratum of voxels [g N / M,
+(g + 1) N / M) (neighbouring work items then share the cache: 1.5x faster on PoCL than
+anywhere in the volume, and as good per step), each try K partners q in their own
 frame (within PARTNER_RADIUS, toroidal) and keep the best. Improving candidates get a
 key (size of the gain in half-octaves, then candidate index) and claim their two
 pixels with the smallest key. A candidate is applied when no pixel in its footprint
@@ -117,7 +119,7 @@ class Problem:
         self.check = None          # accept checks the claims at all taps
         self.partners = PARTNERS
         self.linear_top = None     # table[i] = linear_top - i: the kernel skips lookups
-        self.strata = False        # True: proposer g in voxels [g n / M, (g + 1) n / M)
+        self.strata = True         # proposer g in voxels [g n / M, (g + 1) n / M), else anywhere
         assert self.proposers < (1 << INDEX_BITS)
 
     def neighbours(self, p, taps=None):
