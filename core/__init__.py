@@ -10,4 +10,5 @@ __version__ = "0.1.0"
 # Bumped whenever an engine's output bytes change for the same request: it is part of
 # every cache key, so old cached masks are never served for a new engine.
 ENGINE_VERSION = "vc-3"   # vc-2: [0, 1) values stay below 1 in float files, half clamps at
-# 65504, EXR/TIFF files carry a fixed DateTime; vc-3: vector swaps draw proposers per stratum
+# 65504, EXR/TIFF files carry a fixed DateTime; vc-3: vector swaps draw proposers per stratum,
+# partners within 16 px and drop taps below 2% of the largest

@@ -12,7 +12,7 @@ import pyopencl as cl
 
 from stbn.kernels.device import context_for, describe, find_device, kernels
 from stbn.kernels.swap_optimizer_reference import (
-    CHECK_EVERY, INDEX_BITS, NONE, PARTNER_RADIUS, exact_sum, step_key)
+    CHECK_EVERY, INDEX_BITS, NONE, exact_sum, step_key)
 from stbn.rng import COUNTER_STEP
 
 STOP_SHARE = 1e-4         # stop when a window accepts at most this share of voxels
@@ -34,7 +34,7 @@ class SwapOptimizer:
         self.problem = problem
         self.dev = find_device(device)
         self.ctx, self.queue = context_for(self.dev)
-        defines = (("C", problem.components), ("K", problem.partners), ("R", PARTNER_RADIUS),
+        defines = (("C", problem.components), ("K", problem.partners), ("R", problem.radius),
                    ("L1", int(problem.metric == "l1")), ("SHIFT", problem.shift),
                    ("NONE", f"{NONE:#x}U"), ("INDEX_BITS", INDEX_BITS),
                    ("GOLDEN", f"{COUNTER_STEP:#x}UL"), ("STRATA", int(problem.strata)))
@@ -126,12 +126,12 @@ def optimise(problem, fixed, ids, seed, iterations, time_budget=0.0, device=None
     setup = time.perf_counter() - t_setup
     marks = _checkpoint_steps(iterations)
     stop_at = max(1, int(STOP_SHARE * problem.n))
-    checkpoints, elapsed, done, swaps, window_start = [], 0.0, 0, 0, 0
+    checkpoints, elapsed, cpu, done, swaps, window_start = [], 0.0, 0.0, 0, 0, 0
     reason = "iterations"
 
-    def record():
-        entry = {"seconds": round(elapsed, 4), "steps": done, "swaps": swaps,
-                 "energy": problem.normalised(opt.energy())}
+    def record():     # cpu_seconds: this process's CPU time over all threads (noisy hosts)
+        entry = {"seconds": round(elapsed, 4), "cpu_seconds": round(cpu, 4), "steps": done,
+                 "swaps": swaps, "energy": problem.normalised(opt.energy())}
         if figures is not None:
             entry.update(figures(opt.state()[1]))
         checkpoints.append(entry)
@@ -146,13 +146,14 @@ def optimise(problem, fixed, ids, seed, iterations, time_budget=0.0, device=None
             if batch <= 0:
                 reason = "time_budget"
                 break
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         for i in range(done, done + batch):
             opt.step(seed, i)
         done += batch
         swaps = opt.swaps()          # blocks until the batch is done
         per_step = (time.perf_counter() - t0) / batch
         elapsed += per_step * batch
+        cpu += time.process_time() - c0
         progress("optimise", done, iterations)
         if done in marks:
             record()

@@ -13,7 +13,7 @@ same on every device and thread count; exp() is never evaluated on the device.
 One step: M proposers p, proposer g drawn in its own stratum of voxels [g N / M,
 (g + 1) N / M) (neighbouring work items then share the cache: 1.5x faster on PoCL than
 anywhere in the volume, and as good per step), each try K partners q in their own
-frame (within PARTNER_RADIUS, toroidal) and keep the best. Improving candidates get a
+frame (within +-radius pixels in x and y, toroidal) and keep the best. Improving candidates get a
 key (size of the gain in half-octaves, then candidate index) and claim their two
 pixels with the smallest key. A candidate is applied when no pixel in its footprint
 ({p, q} plus all taps around them) is claimed by a smaller key: accepted swaps are
@@ -32,20 +32,30 @@ from stbn.rng import STREAMS, random_bits, stream_key
 VALUE_SCALE = 1 << 12        # fixed point of the components (values in [-1, 1])
 VALUE_ONE = 1 << 15          # the value term's table at distance 0
 PARTNERS = 4                 # K: partners tried per proposer
-PARTNER_RADIUS = 3           # partners lie within +-R pixels in x and y
+PARTNER_RADIUS = 3           # partners lie within +-R pixels in x and y (Problem.radius)
+# The STBN energy's partners come from farther: 64x64x64 unitvec3 after 1024 steps has
+# FAST error 1.251e-2 at R 3, 1.225e-2 at 5, 1.210e-2 at 8, 1.202e-2 at 16 and 1.201e-2
+# at 31 (lf_z 0.025 for all), for 1.2x the cost of a step at R 3.
+ENERGY_RADIUS = 16
 PROPOSER_SHARE = 1.0 / 64    # M = ceil(share * voxels) proposers per step
 NONE = 0xFFFFFFFF            # "no claim" / "not improving"
 INDEX_BITS = 25              # candidate index bits of a key (M <= 2^25)
 CHECK_EVERY = 32             # steps between the host's reads of the swap counter
+# Taps below this share of the largest are left out: at sigma_i 1.9 that is 26 of 76
+# taps (a third of a step's cost) holding 1.6% of the weight, and 64x64x64 unitvec3
+# reaches the same figures in as many steps (1024 steps: FAST error 1.251e-2 vs 1.254e-2,
+# lf_z 0.0252 vs 0.0253).
+TAIL = 0.02
 
 
 def position_taps(size, sigma_i, temporal_weight=1.0):
     """Integer taps exp(-d^2 / sigma_i^2) of the slice and column, without the voxel
-    itself (a pixel's pair with itself never changes). Column taps are multiplied by
-    temporal_weight (1: the talk's energy), all rescaled if one would pass int32."""
+    itself (a pixel's pair with itself never changes) and without those below TAIL of
+    the largest. Column taps are multiplied by temporal_weight (1: the talk's energy),
+    all rescaled if one would pass int32."""
     s = sigma_i / math.sqrt(2.0)          # taps.py uses exp(-d^2 / 2 s^2)
     t = energy_taps(size, s, s)
-    keep = (t.dx != 0) | (t.dy != 0) | (t.dz != 0)
+    keep = ((t.dx != 0) | (t.dy != 0) | (t.dz != 0)) & (t.weight >= TAIL * t.weight.max(initial=0))
     weight = t.weight[keep].astype(np.int64)
     if temporal_weight != 1.0:
         w = np.where(t.dz[keep] != 0, weight * float(temporal_weight), weight.astype(np.float64))
@@ -105,6 +115,8 @@ def distance_index(a, b, metric, shift=0):
 class Problem:
     """Geometry, taps and table of one optimisation."""
 
+    radius = PARTNER_RADIUS    # R of the partners (subclasses may keep this default)
+
     def __init__(self, size, components, sigma_i=1.9, sigma_s=1.0, exponent=None,
                  metric="l2", temporal_weight=1.0):
         self.size = tuple(size)
@@ -120,6 +132,7 @@ class Problem:
         self.partners = PARTNERS
         self.linear_top = None     # table[i] = linear_top - i: the kernel skips lookups
         self.strata = True         # proposer g in voxels [g n / M, (g + 1) n / M), else anywhere
+        self.radius = ENERGY_RADIUS
         assert self.proposers < (1 << INDEX_BITS)
 
     def neighbours(self, p, taps=None):
@@ -159,10 +172,11 @@ class Problem:
             g = np.arange(self.proposers, dtype=np.uint64)
             p = (g * np.uint64(self.n) + p) // np.uint64(self.proposers)
         p = p.astype(np.int64)
-        span = np.uint64(2 * PARTNER_RADIUS + 1)
+        r = self.radius
+        span = np.uint64(2 * r + 1)
         wk = words[:, 1:]
-        ox = (((wk & np.uint64(0xFFFF)) * span) >> np.uint64(16)).astype(np.int64) - PARTNER_RADIUS
-        oy = ((((wk >> np.uint64(16)) & np.uint64(0xFFFF)) * span) >> np.uint64(16)).astype(np.int64) - PARTNER_RADIUS
+        ox = (((wk & np.uint64(0xFFFF)) * span) >> np.uint64(16)).astype(np.int64) - r
+        oy = ((((wk >> np.uint64(16)) & np.uint64(0xFFFF)) * span) >> np.uint64(16)).astype(np.int64) - r
         x, y, z = p % w, (p // w) % h, p // (w * h)
         q = (z[:, None] * h + (y[:, None] + oy) % h) * w + (x[:, None] + ox) % w
         return p, q
