@@ -12,7 +12,7 @@ import pyopencl as cl
 
 from stbn.kernels.device import context_for, describe, find_device, kernels
 from stbn.kernels.swap_optimizer_reference import (
-    CHECK_EVERY, INDEX_BITS, NONE, PARTNER_RADIUS, exact_sum, step_key)
+    CHECK_EVERY, INDEX_BITS, NONE, exact_sum, step_key)
 from stbn.rng import COUNTER_STEP
 
 STOP_SHARE = 1e-4         # stop when a window accepts at most this share of voxels
@@ -34,7 +34,7 @@ class SwapOptimizer:
         self.problem = problem
         self.dev = find_device(device)
         self.ctx, self.queue = context_for(self.dev)
-        defines = (("C", problem.components), ("K", problem.partners), ("R", PARTNER_RADIUS),
+        defines = (("C", problem.components), ("K", problem.partners), ("R", problem.radius),
                    ("L1", int(problem.metric == "l1")), ("SHIFT", problem.shift),
                    ("NONE", f"{NONE:#x}U"), ("INDEX_BITS", INDEX_BITS),
                    ("GOLDEN", f"{COUNTER_STEP:#x}UL"), ("STRATA", int(problem.strata)))
@@ -42,6 +42,10 @@ class SwapOptimizer:
             defines += (("CHECK", problem.check),)
         if problem.linear_top is not None:
             defines += (("LINEAR_TOP", problem.linear_top),)
+        fixed = np.asarray(fixed)
+        fits = fixed.size == 0 or (fixed.min() >= -2**15 and fixed.max() < 2**15)
+        self.val_dtype = np.int16 if fits else np.int32
+        defines += (("VAL", "short" if fits else "int"),)
         k = kernels(self.ctx, "swap_optimizer", defines)
         self.k_energy, self.k_propose = k["local_energy"], k["propose"]
         self.k_claim, self.k_accept = k["claim"], k["accept"]
@@ -54,7 +58,7 @@ class SwapOptimizer:
         const = lambda a: cl.Buffer(self.ctx, mf.READ_ONLY | mf.COPY_HOST_PTR,  # noqa: E731
                                     hostbuf=np.ascontiguousarray(a))
         self.geom_b, self.table_b = const(geom), const(p.table)
-        self.vals_b = cl.Buffer(self.ctx, rw, hostbuf=np.ascontiguousarray(fixed, dtype=np.int32))
+        self.vals_b = cl.Buffer(self.ctx, rw, hostbuf=np.ascontiguousarray(fixed, dtype=self.val_dtype))
         self.ids_b = cl.Buffer(self.ctx, rw, hostbuf=np.ascontiguousarray(ids, dtype=np.int32))
         self.cand_p_b = cl.Buffer(self.ctx, mf.READ_WRITE, 4 * m)
         self.cand_q_b = cl.Buffer(self.ctx, mf.READ_WRITE, 4 * m)
@@ -96,11 +100,11 @@ class SwapOptimizer:
         return exact_sum(local) // 2
 
     def state(self):
-        fixed = np.empty((self.problem.n, self.problem.components), dtype=np.int32)
+        fixed = np.empty((self.problem.n, self.problem.components), dtype=self.val_dtype)
         ids = np.empty(self.problem.n, dtype=np.int32)
         cl.enqueue_copy(self.queue, fixed, self.vals_b)
         cl.enqueue_copy(self.queue, ids, self.ids_b)
-        return fixed, ids
+        return fixed.astype(np.int32), ids
 
 
 def optimise(problem, fixed, ids, seed, iterations, time_budget=0.0, device=None,
@@ -122,12 +126,12 @@ def optimise(problem, fixed, ids, seed, iterations, time_budget=0.0, device=None
     setup = time.perf_counter() - t_setup
     marks = _checkpoint_steps(iterations)
     stop_at = max(1, int(STOP_SHARE * problem.n))
-    checkpoints, elapsed, done, swaps, window_start = [], 0.0, 0, 0, 0
+    checkpoints, elapsed, cpu, done, swaps, window_start = [], 0.0, 0.0, 0, 0, 0
     reason = "iterations"
 
-    def record():
-        entry = {"seconds": round(elapsed, 4), "steps": done, "swaps": swaps,
-                 "energy": problem.normalised(opt.energy())}
+    def record():     # cpu_seconds: this process's CPU time over all threads (noisy hosts)
+        entry = {"seconds": round(elapsed, 4), "cpu_seconds": round(cpu, 4), "steps": done,
+                 "swaps": swaps, "energy": problem.normalised(opt.energy())}
         if figures is not None:
             entry.update(figures(opt.state()[1]))
         checkpoints.append(entry)
@@ -142,13 +146,14 @@ def optimise(problem, fixed, ids, seed, iterations, time_budget=0.0, device=None
             if batch <= 0:
                 reason = "time_budget"
                 break
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         for i in range(done, done + batch):
             opt.step(seed, i)
         done += batch
         swaps = opt.swaps()          # blocks until the batch is done
         per_step = (time.perf_counter() - t0) / batch
         elapsed += per_step * batch
+        cpu += time.process_time() - c0
         progress("optimise", done, iterations)
         if done in marks:
             record()
