@@ -56,13 +56,17 @@ def _as_components(mask):
 
 
 def _half_spaces(v, thresholds, seed):
-    """half_spaces(z) for temporal_error_curve, drawn anew per frame.
+    """half_spaces(z) for temporal_error_curve.
 
-    Scalars: value < (s + u) / T. Vectors: a random half-space per threshold, through
-    the origin for unit vectors (dot(v, n) < 0), else dot(v - centre, n) < r (2u - 1)
-    with the centre and radius r of the sphere around the values' bounding box (the
-    same offset range for every direction, as in the FAST paper's script: this gives
-    its white-noise figures).
+    Scalars: value < (s + u_z) / T, u_z drawn per frame: every frame is thresholded at
+    the same T levels (up to 1/T), so the curve follows one integrand over time, as
+    TAA accumulates a still pixel's. Vectors: the analogue of a level is a half-space,
+    so the same T random half-spaces serve every frame: through the origin for unit
+    vectors (dot(v, n) < 0), else dot(v - centre, n) < r (2u - 1) with the centre and
+    radius r of the sphere around the values' bounding box (the same offset range for
+    every direction, as in the FAST paper's script). Fresh half-spaces per frame
+    (ENGINE_VERSION vc-2 and before) made pairs of texels in different frames count
+    for nothing on average, unlike the scalar figure.
     """
     c = v.shape[-1]
     if c == 1:
@@ -71,13 +75,10 @@ def _half_spaces(v, thresholds, seed):
     unit = np.allclose(np.linalg.norm(v, axis=-1), 1.0, atol=1e-3)
     lo, hi = v.reshape(-1, c).min(axis=0), v.reshape(-1, c).max(axis=0)
     centre, radius = (lo + hi) / 2, np.linalg.norm(hi - lo) / 2
-
-    def half_spaces(z):
-        n = _random_directions(seed, z, thresholds, c)
-        if unit:
-            return n, np.zeros(thresholds)
-        return n, n @ centre + radius * (2 * uniform(seed, STREAMS["thresholds"] + z, thresholds) - 1)
-    return half_spaces
+    n = _random_directions(seed, 0, thresholds, c)
+    offsets = (np.zeros(thresholds) if unit else
+               n @ centre + radius * (2 * uniform(seed, STREAMS["thresholds"], thresholds) - 1))
+    return lambda z: (n, offsets)
 
 
 def _random_directions(seed, stream, n, c):

@@ -138,8 +138,9 @@ BEFORE = {(24, 20, 6): [0.08336560957753915, 0.07506447839238779, 0.069213233815
           (13, 1, 4): [0.10922673607112449, 0.10061840763733655, 0.08999353816475975,
                        0.084249510784266]}
 # Vector half-space directions moved to their own rng stream (stbn.rng.STREAMS) after
-# 1e334a7, so the vector curve is pinned from that change on.
-BEFORE_VECTORS = [0.07158126184830928, 0.06467665486043878, 0.058525285546471933]
+# 1e334a7, and frame 0's half-spaces serve every frame since ENGINE_VERSION vc-3 (frame
+# 0's figure is unchanged), so the vector curve is pinned from that change on.
+BEFORE_VECTORS = [0.07158126184830928, 0.0647386770887733, 0.05978176453213336]
 
 
 def test_defaults_give_the_numbers_of_before():
@@ -191,6 +192,24 @@ def test_every_temporal_filter_matches_the_definition(filter_z):
             np.testing.assert_allclose(analysis.temporal_error(mask, filter_xy, filter_z),
                                        _direct_error(mask, filter_xy, filter_z),
                                        rtol=2e-4, atol=1e-7, err_msg=f"{size} {filter_xy} {filter_z}")
+
+
+def test_vector_half_spaces_are_the_same_in_every_frame():
+    # The vector analogue of the scalar figure's fixed threshold levels: one set of
+    # half-spaces followed over time, so a still integrand's texels add up under TAA.
+    rng = np.random.default_rng(6)
+    unit = rng.normal(size=(1, 9, 11, 3))
+    unit /= np.linalg.norm(unit, axis=-1, keepdims=True)
+    box = rng.uniform(-1, 1, size=(1, 9, 11, 2))
+    for frame in (unit, box):
+        half_spaces = analysis._half_spaces(np.repeat(frame, 5, axis=0), 256, analysis.ANALYSIS_SEED)
+        for z in range(1, 5):
+            for a, b in zip(half_spaces(0), half_spaces(z)):
+                np.testing.assert_array_equal(a, b)
+        # a mask that repeats one frame: the EMA of equal frames is that frame, so the
+        # error does not fall over time (it did with half-spaces drawn anew per frame)
+        curve = analysis.temporal_error(np.repeat(frame, 6, axis=0))
+        np.testing.assert_allclose(curve, curve[0], rtol=1e-5)
 
 
 def test_vector_masks_under_other_filters_match_the_definition():
