@@ -5,10 +5,11 @@ today's masks of the same kind and white noise, scored under the filters (issue 
 
 Every generated row is a fresh CLI process timed from outside: wall time of the whole
 command and its CPU time (user + system, all threads: the machine is shared, so CPU
-time is the steadier figure). The adaptation rows score masks adapted to box:3 and to
-gauss:1.3435 under both filters. The error-against-time tables come from separate
---report runs (their checkpoint times leave out the figures' own time). Writes the
-"filters" section of bench/RESULTS.md.
+time is the steadier figure). Adapted vector rows run a fixed number of swap steps, so
+their bytes (and errors) are the same on every machine. The adaptation rows score masks
+adapted to box:3 and to gauss:1.3435 under both filters. The error-against-time tables
+come from separate --report runs (their checkpoint times leave out the figures' own
+time). Writes the "filters" section of bench/RESULTS.md.
 """
 import os
 import sys
@@ -22,10 +23,10 @@ from stbn import analysis, filters  # noqa: E402
 
 GAUSS, EMA = "gauss:1.3435", "ema:0.1"
 SCALAR_BUDGET = 30          # seconds of start + swaps for the anytime rows (whole command < 60 s)
-VECTOR_BUDGET = 20
+VECTOR_STEPS = 512          # swap steps of the adapted vector rows (fixed: same bytes everywhere)
 HEADERS = ["case", "wall s (whole command)", "CPU s", "steps", "swaps",
            f"error @last ({GAUSS} + {EMA})", "steady state", "lf_xy", "lf_z",
-           "hist. dev. (scalar) / static half-spaces (vectors)", "targets"]
+           "hist. dev. (scalar) / fresh half-spaces per frame (vectors, vc-2)", "targets"]
 
 
 def run(kind, size, *flags):
@@ -49,17 +50,16 @@ def steady(values, fxy=GAUSS, fz=EMA):
     return float(analysis.temporal_error(np.concatenate([values, values]), fxy, fz)[-1])
 
 
-def static(values, fxy=GAUSS, fz=EMA):
-    """Vectors: the last frame's error with the same 256 random half-spaces (through the
-    origin) in every frame, as a renderer with a static integrand sees; `stbn analyze`
-    draws them anew per frame, so pairs in different frames average out there."""
+def fresh(values, fxy=GAUSS, fz=EMA):
+    """Unit vectors: the last frame's error with 256 random half-spaces through the
+    origin drawn anew in every frame, `stbn analyze`'s figure before ENGINE_VERSION vc-3
+    (pairs of texels in different frames average out there), for comparison with older
+    results; `stbn analyze` now uses the same half-spaces in every frame."""
     from stbn.kernels.temporal_error import temporal_error_curve
-    from stbn.rng import uniform
-    g = uniform(11, 3, 256 * values.shape[-1] * 2).reshape(256, values.shape[-1], 2)
-    n = np.sqrt(-2 * np.log(1 - g[..., 0])) * np.cos(2 * np.pi * g[..., 1])
-    n /= np.linalg.norm(n, axis=1, keepdims=True)
-    curve = temporal_error_curve(values, lambda z: (n, np.zeros(256)),
-                                 filters.parse_xy(fxy), filters.parse_z(fz))
+    c = values.shape[-1]
+    drawn = lambda z: (analysis._random_directions(analysis.ANALYSIS_SEED, z, 256, c),  # noqa: E731
+                       np.zeros(256))
+    curve = temporal_error_curve(values, drawn, filters.parse_xy(fxy), filters.parse_z(fz))
     return float(curve[-1])
 
 
@@ -68,7 +68,7 @@ def row(label, values, wall="", cpu="", rec=None, targets=""):
     return [label, wall if wall == "" else f"{wall:.1f}", cpu if cpu == "" else f"{cpu:.1f}",
             e.get("steps", ""), e.get("swaps", ""), f"{error(values):.3e}", f"{steady(values):.3e}",
             f"{analysis.lf_xy(values):.4f}", f"{analysis.lf_z(values):.4f}",
-            f"{analysis.histogram_deviation(values):.3f}" if values.ndim == 3 else f"{static(values):.3e}",
+            f"{analysis.histogram_deviation(values):.3f}" if values.ndim == 3 else f"{fresh(values):.3e}",
             targets]
 
 
@@ -95,13 +95,12 @@ def vector_rows(kind, extra):
     wall, cpu, rec, today = run(kind, size, *extra)
     base = error(today)
     rows = [row(f"{kind} {size} today (no filters)", today, wall, cpu, rec)]
-    for combine in ("product", "separate:1.0"):
-        wall, cpu, rec, v = run(kind, size, *extra, *filters_flags(GAUSS, EMA, combine),
-                                "--time-budget", str(VECTOR_BUDGET))
-        ratio = error(v) / base
-        rows.append(row(f"{kind} {size} adapted, {combine}", v, wall, cpu, rec,
-                        f"ratio {ratio:.3f} <= 0.85: {'yes' if ratio <= 0.85 else 'no'}"))
-    return rows
+    wall, cpu, rec, v = run(kind, size, *extra, *filters_flags(GAUSS, EMA),
+                            "--iterations", str(VECTOR_STEPS))
+    ratio = error(v) / base
+    rows.append(row(f"{kind} {size} adapted, product, {VECTOR_STEPS} steps", v, wall, cpu, rec,
+                    f"ratio {ratio:.3f} <= 0.85: {'yes' if ratio <= 0.85 else 'no'}"))
+    return rows, base
 
 
 def adaptation(size, fz):
@@ -120,13 +119,14 @@ def adaptation(size, fz):
     return rows
 
 
-def curve(kind, size, extra, budget):
-    """Error against run time: the checkpoints of a --report run."""
-    _, _, rec, _ = run(kind, size, *extra, *filters_flags(GAUSS, EMA), "--iterations", "100000",
-                       "--time-budget", str(budget), "--report")
+def curve(kind, size, extra, schedule, base):
+    """Error against run time: the checkpoints of a --report run; base: today's error
+    (the ratio column), or None."""
+    _, _, rec, _ = run(kind, size, *extra, *filters_flags(GAUSS, EMA), *schedule, "--report")
     start = rec["timings"].get("start", 0.0)
     return [[f"{kind} {size}", f"{start + c['seconds']:.1f}", c["steps"], c["swaps"],
-             f"{c['error_last']:.3e}", f"{c['lf_xy']:.4f}"] for c in rec["engine"]["checkpoints"]]
+             f"{c['error_last']:.3e}", "" if base is None else f"{c['error_last'] / base:.3f}",
+             f"{c['lf_xy']:.4f}"] for c in rec["engine"]["checkpoints"]]
 
 
 def show(rows):
@@ -139,31 +139,39 @@ def main():
     quick = "--quick" in sys.argv
     big = "64x64x32" if quick else "128x128x64"
     rows = show(scalar_rows(big))
-    for kind, extra in (("unitvec", ["--dim", "3"]), ("cosine", [])):
-        rows += show(vector_rows(kind, extra))
+    vectors = (("unitvec", ["--dim", "3"]), ("cosine", []))
+    bases = {}
+    for kind, extra in vectors:
+        vector_rows_, bases[kind] = vector_rows(kind, extra)
+        rows += show(vector_rows_)
     adapt = show(adaptation("64x64x1", "none") + adaptation("64x64x32", EMA))
-    curves = show(curve("scalar", big, [], SCALAR_BUDGET))
-    for kind, extra in (("unitvec", ["--dim", "3"]), ("cosine", [])):
-        curves += show(curve(kind, "64x64x32", extra, VECTOR_BUDGET))
+    curves = show(curve("scalar", big, [], ["--iterations", "100000", "--time-budget",
+                                            str(SCALAR_BUDGET)], None))
+    for kind, extra in vectors:
+        curves += show(curve(kind, "64x64x32", extra, ["--iterations", str(VECTOR_STEPS)],
+                             bases[kind]))
     body = "\n\n".join([
         table(HEADERS, rows),
         "Adaptation: error at the last frame of scalar masks adapted to each spatial filter "
         "(default schedule), scored under each (lower is better):",
         table(["case", "adapted to", "scored under box:3", f"scored under {GAUSS}"], adapt),
         "Error against run time (seconds since the engine started, the start included; "
-        f"checkpoints of --report runs with --time-budget), {GAUSS} + {EMA}:",
-        table(["case", "s", "steps", "swaps", "error @last", "lf_xy"], curves),
+        "checkpoints of --report runs: scalar with --time-budget, vectors with "
+        f"--iterations {VECTOR_STEPS}; / today: against the today row of the same kind), "
+        f"{GAUSS} + {EMA}:",
+        table(["case", "s", "steps", "swaps", "error @last", "/ today", "lf_xy"], curves),
         "today = `stbn generate KIND` without filters (scalar: void and cluster with the "
         "STBN Gaussians; vectors: curve start + 4000 swap steps). adapted = the same "
         "command with `--filter-xy gauss:1.3435 --filter-z ema:0.1` (scalar: void and "
         "cluster with the loss's energy, no swaps by default; vectors: curve start, then "
-        f"the loss's swaps for {VECTOR_BUDGET} s). error @last: `stbn analyze` under that "
-        "filter pair (FAST's script; FAST published 3.80e-3 for its product filter at "
-        "128x128x64, STBN 5.08e-3). steady state: the last frame with the mask played "
-        "twice. Vector figures use random half-spaces drawn anew per frame, so only each "
-        "frame's spatial term counts there (the separate:1.0 rows); the static half-spaces "
-        "column scores vectors with the same half-spaces in every frame. Machine shared with "
-        "other jobs: wall times are noisy; CPU s is user + system over both cores. "
+        f"{VECTOR_STEPS} steps of the product loss's swaps). error @last: `stbn analyze` "
+        "under that filter pair (FAST's script; FAST published 3.80e-3 for its product "
+        "filter at 128x128x64, STBN 5.08e-3); vectors are binarised with the same 256 "
+        "random half-spaces in every frame (ENGINE_VERSION vc-3), the last column with "
+        "half-spaces drawn anew per frame as before vc-3 (there only each frame's spatial "
+        "term counts). steady state: the last frame with the mask played twice. Machine "
+        "shared with other jobs: wall times are noisy; CPU s is user + system over both "
+        "cores. "
         f"Bench peak RSS {peak_rss_mib():.0f} MiB."])
     write_section("filters", "Filter-adapted masks (`--filter-xy/--filter-z`)", body)
 

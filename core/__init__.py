@@ -10,5 +10,6 @@ __version__ = "0.1.0"
 # Bumped whenever an engine's output bytes change for the same request: it is part of
 # every cache key, so old cached masks are never served for a new engine.
 ENGINE_VERSION = "vc-3"   # vc-3: vector temporal error with the same half-spaces in every
-# frame (mask.json figures). vc-2: [0, 1) values stay below 1 in float files, half clamps at
-# 65504, EXR/TIFF files carry a fixed DateTime
+# frame (mask.json figures); filter-adapted swaps search partners within 10 px.
+# vc-2: [0, 1) values stay below 1 in float files, half clamps at 65504, EXR/TIFF files
+# carry a fixed DateTime

@@ -33,7 +33,11 @@ REACH_Z = 8              # (5, 16: 3993 taps) gained 3% error at 4x the start's 
 CHECK_TAPS = 64          # accepted swaps leave no claimed pixel on their largest taps
 WEIGHT_ONE = 1 << 20     # the largest tap
 TABLE_TOP = (1 << 16) - 1
-PARTNERS = 4             # partners tried per proposer
+PARTNERS = 4             # partners tried per proposer, within +-RADIUS pixels in x and
+RADIUS = 10              # y: under EMA the error is mostly the low frequencies of each
+# pixel's running mean, and far partners move values across them (cosine 64x64x32, 512
+# steps: radius 3 / 6 / 10 / 20 left 0.81 / 0.78 / 0.76 / 0.76 of today's error at the
+# same cost; 8 partners 0.75 at 1.6x; REACH_Z 15 0.77 at 1.8x; unitvec: a 3x slice worse)
 
 
 def _axis(f, n, reach):
@@ -148,7 +152,7 @@ class FilterProblem(Problem):
         self.table, self.shift = table, shift
         self.proposers = max(1, math.ceil(PROPOSER_SHARE * self.n))
         self.check = min(check, len(self.weight))
-        self.partners = PARTNERS
+        self.partners, self.radius = PARTNERS, RADIUS
         top = int(table[0]) if len(table) else 0
         linear = components == 1 and np.array_equal(table, top - np.arange(len(table)))
         self.linear_top = top if linear else None

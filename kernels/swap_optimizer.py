@@ -12,7 +12,7 @@ import pyopencl as cl
 
 from stbn.kernels.device import context_for, describe, find_device, kernels
 from stbn.kernels.swap_optimizer_reference import (
-    CHECK_EVERY, INDEX_BITS, NONE, PARTNER_RADIUS, exact_sum, step_key)
+    CHECK_EVERY, INDEX_BITS, NONE, exact_sum, step_key)
 from stbn.rng import COUNTER_STEP
 
 STOP_SHARE = 1e-4         # stop when a window accepts at most this share of voxels
@@ -34,7 +34,7 @@ class SwapOptimizer:
         self.problem = problem
         self.dev = find_device(device)
         self.ctx, self.queue = context_for(self.dev)
-        defines = (("C", problem.components), ("K", problem.partners), ("R", PARTNER_RADIUS),
+        defines = (("C", problem.components), ("K", problem.partners), ("R", problem.radius),
                    ("L1", int(problem.metric == "l1")), ("SHIFT", problem.shift),
                    ("NONE", f"{NONE:#x}U"), ("INDEX_BITS", INDEX_BITS),
                    ("GOLDEN", f"{COUNTER_STEP:#x}UL"), ("STRATA", int(problem.strata)))

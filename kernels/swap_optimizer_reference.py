@@ -17,8 +17,9 @@ pixels with the smallest key. A candidate is applied when no pixel in its footpr
 ({p, q} plus all taps around them) is claimed by a smaller key: accepted swaps are
 then pairwise independent, so their gains add up exactly. A problem may check only
 its first `check` taps (filter_loss.py: wide losses, whose far taps are weak) and try
-`partners` partners instead of PARTNERS; the result is as deterministic, but accepted
-swaps may then interact through the unchecked taps.
+`partners` partners within `radius` instead of PARTNERS within PARTNER_RADIUS; the
+result is as deterministic, but accepted swaps may then interact through the unchecked
+taps.
 """
 import math
 
@@ -116,6 +117,7 @@ class Problem:
         self.proposers = max(1, math.ceil(PROPOSER_SHARE * self.n))
         self.check = None          # accept checks the claims at all taps
         self.partners = PARTNERS
+        self.radius = PARTNER_RADIUS
         self.linear_top = None     # table[i] = linear_top - i: the kernel skips lookups
         self.strata = False        # True: proposer g in voxels [g n / M, (g + 1) n / M)
         assert self.proposers < (1 << INDEX_BITS)
@@ -157,10 +159,10 @@ class Problem:
             g = np.arange(self.proposers, dtype=np.uint64)
             p = (g * np.uint64(self.n) + p) // np.uint64(self.proposers)
         p = p.astype(np.int64)
-        span = np.uint64(2 * PARTNER_RADIUS + 1)
+        span = np.uint64(2 * self.radius + 1)
         wk = words[:, 1:]
-        ox = (((wk & np.uint64(0xFFFF)) * span) >> np.uint64(16)).astype(np.int64) - PARTNER_RADIUS
-        oy = ((((wk >> np.uint64(16)) & np.uint64(0xFFFF)) * span) >> np.uint64(16)).astype(np.int64) - PARTNER_RADIUS
+        ox = (((wk & np.uint64(0xFFFF)) * span) >> np.uint64(16)).astype(np.int64) - self.radius
+        oy = ((((wk >> np.uint64(16)) & np.uint64(0xFFFF)) * span) >> np.uint64(16)).astype(np.int64) - self.radius
         x, y, z = p % w, (p // w) % h, p // (w * h)
         q = (z[:, None] * h + (y[:, None] + oy) % h) * w + (x[:, None] + ox) % w
         return p, q
