@@ -99,7 +99,8 @@ def as_filters(filter_xy=FILTER_XY, filter_z=FILTER_Z):
 def temporal_error(mask, filter_xy=FILTER_XY, filter_z=FILTER_Z,
                    thresholds=FAST_THRESHOLDS, seed=ANALYSIS_SEED):
     """The temporal error curve under a filter pair: per frame, the RMS over thresholds
-    of the pixel standard deviation of the binarized frames after the spatial filter
+    of the pixel standard deviation of the binarized frames (the same levels or, for
+    vectors, half-spaces in every frame: _half_spaces) after the spatial filter
     (wrapped around the frame) and the causal temporal filter over frames
     (stbn.filters; windows renormalised over the frames that exist at the start, see
     kernels/temporal_error.time_weights). Computed by kernels/temporal_error.cl;

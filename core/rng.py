@@ -25,7 +25,8 @@ MASK_STREAMS = {
 }
 ANALYSIS_STREAMS = {
     "thresholds": (0, MAX_COUNT),          # + frame: threshold offsets of the temporal error
-    "directions": (1 << 40, MAX_COUNT),    # + frame: normals of the vector half-spaces
+    "directions": (1 << 40, MAX_COUNT),    # normals of the vector half-spaces (+ 0: one
+                                           # set for every frame; + frame before vc-3)
     "ao_rotation": (2 << 40, 1),           # evaluate: per-pixel rotation of the AO reference rays
     "white_points": (3 << 40, MAX_COUNT),  # + frame: white point sets beside `stbn points`
 }

@@ -62,8 +62,8 @@ PDF = {"unitvec2": "1 / (2 pi) per radian", "unitvec3": "1 / (4 pi) per steradia
        "hemisphere": "1 / (2 pi) per steradian", "cosine": "z / pi per steradian"}
 MAX_TILE = 4096
 # Swap steps of a filter-adapted vector member instead of the kind's 4000: at a 64x64x32
-# tile 4000 steps of the filter loss take about 4 min a mask on 2 cores (bench/scene.py),
-# and bench/filters.py measured the adaptation's gain (static half-spaces) after 96-182.
+# tile 4000 steps of the filter loss take about 4 min a mask on 2 cores (bench/scene.py);
+# bench/filters.py: 256 steps leave 0.75x (unitvec3) / 0.80x (cosine) of today's error.
 FILTERED_VECTOR_STEPS = 256
 MAX_PASSES = 64
 MAX_SPP = 16
