@@ -12,4 +12,6 @@ __version__ = "0.1.0"
 ENGINE_VERSION = "vc-3"   # vc-2: [0, 1) values stay below 1 in float files, half clamps at
 # 65504, EXR/TIFF files carry a fixed DateTime; vc-3: stratified masks by stratum-wise void
 # filling (stbn.stratified), vector swaps draw proposers per stratum, partners within 16 px
-# and drop taps below 2% of the largest
+# and drop taps below 2% of the largest, the vector temporal error keeps the same
+# half-spaces in every frame (mask.json figures), filter-adapted swaps search partners
+# within 10 px
