@@ -1,9 +1,17 @@
-"""Analysis benchmark: the temporal error curve at 128x128x64 under several filter pairs.
+"""Analysis benchmark, two tables.
 
-Each row is a fresh process that loads a mask and computes analysis.temporal_error
-once after a warm-up on a tiny mask (so the kernel build is not counted), with its own
-peak RSS and CPU time (all PoCL threads: steadier than wall time on a shared machine). Masks: our scalar STBN (`stbn generate scalar`), white noise, and white unit
-vectors (the vector path). Usage: python bench/analysis.py [--quick]
+1. Cost against size: the figures `stbn generate` reports (analysis.quality: lf_xy,
+   lf_z, histogram deviation and FAST's temporal error) of white noise from 64x64x64
+   to 512x512x128, with the time per voxel and the memory above the loaded mask: both
+   should stay flat (work in bands of rows, linear in voxels).
+2. The temporal error curve at 128x128x64 under several filter pairs.
+
+Each row is a fresh process that loads a mask and runs once after a warm-up on a
+tiny mask (so kernel builds are not counted), with its own peak RSS and CPU time (all
+PoCL threads: steadier than wall time on a shared machine). Masks: our scalar STBN
+(`stbn generate scalar`), white noise, and white unit vectors (the vector path).
+Usage: python bench/analysis.py [--quick] [--sizes | --pairs] [--before PYTHON]
+(--before: also table 1 by another interpreter, e.g. a venv of an older commit).
 """
 import json
 import os
@@ -33,8 +41,69 @@ def one(path, filter_xy, filter_z):
                       "last": float(curve[-1])}))
 
 
-def run(path, filter_xy, filter_z):
-    proc = subprocess.Popen([sys.executable, __file__, "--one", path, filter_xy, filter_z],
+def one_quality(path):
+    """Child process: time analysis.quality once, print JSON with the resident memory it
+    added at its peak (sampled every 2 ms: ru_maxrss would keep earlier peaks)."""
+    import threading
+    import numpy as np
+    from stbn import analysis
+    mask = np.load(path)
+    analysis.quality(mask[:2, :4, :4])                                     # build kernels
+    page, peak, done = os.sysconf("SC_PAGE_SIZE") / 2 ** 20, [0.0], threading.Event()
+
+    def resident():
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * page
+
+    def sample():
+        while not done.wait(0.002):
+            peak[0] = max(peak[0], resident())
+    before = resident()
+    sampler = threading.Thread(target=sample)
+    sampler.start()
+    start, cpu = time.perf_counter(), time.process_time()
+    q = analysis.quality(mask)
+    seconds, cpu = time.perf_counter() - start, time.process_time() - cpu
+    done.set()
+    sampler.join()
+    print(json.dumps({"seconds": seconds, "cpu": cpu, "added": max(peak[0], resident()) - before,
+                      "mask": mask.nbytes / 2 ** 20,
+                      **{k: q[k] for k in ("lf_xy", "lf_z", "fast_error_last", "histogram_deviation")}}))
+
+
+SIZES = [(64, 64, 64), (128, 128, 64), (256, 256, 64), (512, 512, 64), (512, 512, 128)]
+
+
+def sizes(quick, before=None):
+    """Table 1: analysis.quality of white noise against size; with `before` (the
+    python of a venv that holds an older stbn), its rows beside ours, run alternately."""
+    import numpy as np
+    from stbn import analysis
+    rows = []
+    codes = [("this commit", sys.executable)] + ([("before", before)] if before else [])
+    with tempfile.TemporaryDirectory() as tmp:
+        for size in SIZES[:2] if quick else SIZES:
+            path = os.path.join(tmp, "white.npy")
+            np.save(path, analysis.white_noise(size))
+            voxels = int(np.prod(size))
+            for code, python in codes:
+                result, rss = run(path, mode="--one-quality", python=python)
+                rows.append(["x".join(map(str, size)), code, f"{voxels / 1e6:.2f}",
+                             f"{result['seconds']:.2f}", f"{result['cpu']:.2f}",
+                             f"{result['cpu'] / voxels * 1e9:.0f}", f"{result['mask']:.0f}",
+                             f"{result['added']:.0f}", f"{rss:.0f}", repr(result["lf_xy"]),
+                             repr(result["lf_z"]), repr(result["fast_error_last"])])
+                print(" | ".join(rows[-1]), flush=True)
+    body = table(["white noise", "code", "Mvoxels", "analysis s", "CPU s (all threads)",
+                  "CPU ns / voxel", "mask MiB (float64)", "analysis peak MiB (above its start)",
+                  "process peak RSS MiB", "lf_xy",
+                  "lf_z", "FAST error @ last"], rows)
+    write_section("analysis-size", "Analysis cost against size (`analysis.quality`, white noise)", body)
+
+
+def run(path, filter_xy=None, filter_z=None, mode="--one", python=sys.executable):
+    args = [path] if filter_xy is None else [path, filter_xy, filter_z]
+    proc = subprocess.Popen([python, __file__, mode, *args],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     _, status, usage = os.wait4(proc.pid, 0)
     if status != 0:
@@ -42,10 +111,11 @@ def run(path, filter_xy, filter_z):
     return json.loads(proc.stdout.read()), usage.ru_maxrss / 1024.0
 
 
-def main():
+def pairs(quick):
+    """Table 2: the temporal error under filter pairs at 128x128x64."""
     import numpy as np
     from stbn import analysis
-    size = (64, 64, 32) if "--quick" in sys.argv else (128, 128, 64)
+    size = (64, 64, 32) if quick else (128, 128, 64)
     w, h, d = size
     text = "x".join(map(str, size))
     rows = []
@@ -72,5 +142,11 @@ def main():
 if __name__ == "__main__":
     if sys.argv[1:2] == ["--one"]:
         one(*sys.argv[2:5])
+    elif sys.argv[1:2] == ["--one-quality"]:
+        one_quality(sys.argv[2])
     else:
-        main()
+        quick = "--quick" in sys.argv
+        if "--pairs" not in sys.argv:
+            sizes(quick, sys.argv[sys.argv.index("--before") + 1] if "--before" in sys.argv else None)
+        if "--sizes" not in sys.argv:
+            pairs(quick)

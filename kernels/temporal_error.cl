@@ -97,8 +97,8 @@ __kernel void first_on(__global const double *values, int w, int pw, int rows,
 // beyond the row's end stay 0 and add exact zeros. Private arrays take ~17 KB at 256
 // thresholds: the host runs one item per work group.
 #define TP (((THRESHOLDS) + 7) / 8 * 8)
-__kernel void scalar_filter(__global const ushort *first_on, int frames, int w, int pw, int src_rows,
-                            int shift, int rows,
+__kernel void scalar_filter(__global const ushort *first_on, int frames, int w, int pw,
+                            int src_rows, int shift, int rows,
                             __global const int *row_off, __global const float *row_w,
                             int row_taps, __global const int *col_off,
                             __global const float *col_w, int col_taps,

@@ -136,6 +136,10 @@ def _scalar_sums(ctx, queue, k, values, spaces, row_taps, col_taps, taps, alpha,
             sums[..., 1] += m2.reshape(-1)[r * d * tp:(r + 1) * d * tp].reshape(d, tp)[:, :t]
 
 
+def _up(n, group):
+    return -(-n // group) * group
+
+
 def _vector_sums(ctx, queue, k, values, spaces, row_taps, col_taps, taps, alpha, sums):
     """sums[z, s] = (sum f, sum f^2) over the pixels of frame z for any half-spaces.
 
@@ -175,13 +179,15 @@ def _vector_sums(ctx, queue, k, values, spaces, row_taps, col_taps, taps, alpha,
         src = np.arange(y0 - halo, y0 - halo + src_rows) % h
         cl.enqueue_copy(queue, band_values, np.ascontiguousarray(values[:, src], dtype=np.float32))
         for z in range(d):    # the band's values as frames of src_rows rows
-            k["binarize_filter"](queue, (src_rows * w, t), None, band_values,
+            # explicit work groups: PoCL's own choice made ~1 us groups by the thousand
+            k["binarize_filter"](queue, (_up(src_rows * w, 64), t), (64, 1), band_values,
                                  np.int32(src_rows * w), np.int32(w), np.int32(src_rows),
                                  np.int32(0), np.int32(c), all_normals, all_offsets,
                                  np.int32(z), *times[z][:2], filtered, alpha, times[z][2])
-            k["blur_rows"](queue, (w, src_rows * t), None, filtered, rows_done, np.int32(w),
-                           *rows)
-            k["column_moments"](queue, (t, n_rows), None, rows_done, np.int32(w), np.int32(h),
+            k["blur_rows"](queue, (_up(w, 64), src_rows * t), (64, 1), filtered, rows_done,
+                           np.int32(w), *rows)
+            k["column_moments"](queue, (_up(t, 16), n_rows), (16, 1), rows_done, np.int32(w),
+                                np.int32(h),
                                 np.int32(src_rows), np.int32(n_rows), np.int32(halo), *cols,
                                 moments_b)
             cl.enqueue_copy(queue, moments, moments_b)
