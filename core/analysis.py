@@ -32,20 +32,26 @@ CHUNK_BYTES = 4 << 20
 
 
 def _chunks(n, item_bytes):
-    step = max(1, CHUNK_BYTES // max(1, item_bytes))
-    return [slice(i, min(n, i + step)) for i in range(0, n, step)]
+    """Slices of 0..n of about CHUNK_BYTES, at least 2 items each where n > 1: numpy
+    sums an axis next to one of length 1 in another order (the low bins, pairwise
+    instead of one by one), and a figure would change in its last bit."""
+    step = max(2, CHUNK_BYTES // max(1, item_bytes))
+    starts = list(range(0, n, step))
+    if len(starts) > 1 and n - starts[-1] < 2:
+        starts.pop()
+    return [slice(a, b) for a, b in zip(starts, starts[1:] + [n])]
 
 
 def lf_xy(mask):
     """Per slice (and component) share of non-DC power below LOW cycles/px, averaged."""
-    v = _components_view(mask)                              # (D, H, W, C)
-    d, h, w, c = v.shape
+    m = np.asarray(mask)
+    d, h, w, c = _components_view(m).shape
     fy, fx = np.meshgrid(np.fft.fftfreq(h), np.fft.fftfreq(w), indexing="ij")
     radius = np.hypot(fy, fx).ravel()
     low = (radius < LOW) & (radius > 0)
     shares = np.empty((d, c))
     for part in _chunks(d, 8 * h * w * c):
-        p = np.asarray(v[part], dtype=np.float64)
+        p = _as_components(m[part])                         # as one pass would see it
         spec = np.fft.fft2(p - p.mean(axis=(1, 2), keepdims=True), axes=(1, 2))
         power = (np.abs(spec) ** 2).transpose(0, 3, 1, 2).reshape(len(p), c, h * w)
         power[..., 0] = 0.0
@@ -55,15 +61,15 @@ def lf_xy(mask):
 
 def lf_z(mask):
     """Per pixel (and component) share of non-DC power along Z below LOW, averaged."""
-    v = _components_view(mask)
-    d, h, w, c = v.shape
+    m = np.asarray(mask)
+    d, h, w, c = _components_view(m).shape
     if d < 2:
         return float("nan")
     f = np.abs(np.fft.fftfreq(d))
     low = (f < LOW) & (f > 0)
     shares = np.empty((h, w, c))
     for rows in _chunks(h, 8 * d * w * c):
-        p = np.asarray(v[:, rows], dtype=np.float64)
+        p = _as_components(m[:, rows])
         spec = np.fft.fft(p - p.mean(axis=0, keepdims=True), axis=0)
         power = np.moveaxis(np.abs(spec) ** 2, 0, -1)           # (rows, W, C, D)
         power[..., 0] = 0.0

@@ -135,6 +135,21 @@ def test_bands_give_the_same_curve_and_too_wide_frames_no_figure(monkeypatch):
     assert q["fast_error_last"] is None and q["fast_error"] == [] and q["lf_xy"] is not None
 
 
+def test_spectra_in_chunks_keep_every_bit(monkeypatch):
+    """lf_xy / lf_z go in chunks of slices / rows: any chunk gives the one-pass bits,
+    and a float32 mask the bits of its float64 copy (converted chunk by chunk)."""
+    scalar = analysis.white_noise((24, 20, 13), seed=6)
+    vectors = np.random.default_rng(3).uniform(-1, 1, size=(9, 10, 12, 3))
+    single = scalar.astype(np.float32)
+    figures = lambda: [f(m) for m in (scalar, vectors, single) for f in (analysis.lf_xy, analysis.lf_z)]  # noqa: E731
+    monkeypatch.setattr(analysis, "CHUNK_BYTES", 1 << 40)
+    whole = figures()
+    assert whole[4:] == [analysis.lf_xy(single.astype(np.float64)), analysis.lf_z(single.astype(np.float64))]
+    for chunk in (1, 3000, 20_000, 40_000):       # 2 slices / rows a chunk and more, 13 = 4 + 4 + 5
+        monkeypatch.setattr(analysis, "CHUNK_BYTES", chunk)
+        assert figures() == whole
+
+
 def test_values_at_and_beyond_the_thresholds():
     """The kernel's first threshold per value is numpy's searchsorted 'right' (the
     definition's value < threshold), also for values on a threshold, outside [0, 1),
