@@ -29,6 +29,13 @@ PAIRS = [("gauss:1.3435", "ema:0.1"), ("box:3", "ema:0.1"), ("binomial:5", "box:
 VECTOR_PAIRS = [("gauss:1.3435", "ema:0.1"), ("box:3", "box:5")]
 
 
+def high_water_mib():
+    """This process's peak resident memory since its exec (VmHWM): ru_maxrss would
+    also count the forked parent's pages before the exec."""
+    with open("/proc/self/status") as f:
+        return next(int(line.split()[1]) for line in f if line.startswith("VmHWM")) / 1024.0
+
+
 def one(path, filter_xy, filter_z):
     """Child process: time one curve, print JSON."""
     import numpy as np
@@ -38,7 +45,7 @@ def one(path, filter_xy, filter_z):
     start, cpu = time.perf_counter(), time.process_time()
     curve = analysis.temporal_error(mask, filter_xy, filter_z)
     print(json.dumps({"seconds": time.perf_counter() - start, "cpu": time.process_time() - cpu,
-                      "last": float(curve[-1])}))
+                      "last": float(curve[-1]), "hwm": high_water_mib()}))
 
 
 def one_quality(path):
@@ -67,11 +74,20 @@ def one_quality(path):
     done.set()
     sampler.join()
     print(json.dumps({"seconds": seconds, "cpu": cpu, "added": max(peak[0], resident()) - before,
-                      "mask": mask.nbytes / 2 ** 20,
+                      "mask": mask.nbytes / 2 ** 20, "hwm": high_water_mib(),
                       **{k: q[k] for k in ("lf_xy", "lf_z", "fast_error_last", "histogram_deviation")}}))
 
 
 SIZES = [(64, 64, 64), (128, 128, 64), (256, 256, 64), (512, 512, 64), (512, 512, 128)]
+
+
+def _label(python):
+    """'stbn REV' of the checkout another interpreter imports stbn from."""
+    where = subprocess.run([python, "-c", "import os, stbn; print(os.path.dirname(stbn.__file__))"],
+                           capture_output=True, text=True, check=True).stdout.strip()
+    rev = subprocess.run(["git", "-C", where, "rev-parse", "--short", "HEAD"],
+                         capture_output=True, text=True).stdout.strip()
+    return f"stbn {rev or where}"
 
 
 def sizes(quick, before=None):
@@ -80,35 +96,41 @@ def sizes(quick, before=None):
     import numpy as np
     from stbn import analysis
     rows = []
-    codes = [("this commit", sys.executable)] + ([("before", before)] if before else [])
+    codes = [("this commit", sys.executable)] + ([(_label(before), before)] if before else [])
     with tempfile.TemporaryDirectory() as tmp:
         for size in SIZES[:2] if quick else SIZES:
             path = os.path.join(tmp, "white.npy")
             np.save(path, analysis.white_noise(size))
             voxels = int(np.prod(size))
             for code, python in codes:
-                result, rss = run(path, mode="--one-quality", python=python)
+                result = run(path, mode="--one-quality", python=python)
                 rows.append(["x".join(map(str, size)), code, f"{voxels / 1e6:.2f}",
                              f"{result['seconds']:.2f}", f"{result['cpu']:.2f}",
                              f"{result['cpu'] / voxels * 1e9:.0f}", f"{result['mask']:.0f}",
-                             f"{result['added']:.0f}", f"{rss:.0f}", repr(result["lf_xy"]),
+                             f"{result['added']:.0f}", f"{result['hwm']:.0f}", repr(result["lf_xy"]),
                              repr(result["lf_z"]), repr(result["fast_error_last"])])
                 print(" | ".join(rows[-1]), flush=True)
     body = table(["white noise", "code", "Mvoxels", "analysis s", "CPU s (all threads)",
                   "CPU ns / voxel", "mask MiB (float64)", "analysis peak MiB (above its start)",
                   "process peak RSS MiB", "lf_xy",
                   "lf_z", "FAST error @ last"], rows)
-    write_section("analysis-size", "Analysis cost against size (`analysis.quality`, white noise)", body)
+    note = ("The figures `stbn generate` writes into mask.json (lf_xy, lf_z, histogram "
+            "deviation, FAST's temporal error), once per process after a warm-up. CPU ns per "
+            "voxel flat: cost linear in voxels; analysis peak (resident memory the analysis adds, "
+            "sampled) flat: it works in bands of rows and chunks of slices. Figures printed in "
+            "full: rows of one size must agree to the last digit.")
+    write_section("analysis-size", "Analysis cost against size (`analysis.quality`, white noise)",
+                  note + "\n\n" + body)
 
 
 def run(path, filter_xy=None, filter_z=None, mode="--one", python=sys.executable):
     args = [path] if filter_xy is None else [path, filter_xy, filter_z]
     proc = subprocess.Popen([python, __file__, mode, *args],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    _, status, usage = os.wait4(proc.pid, 0)
+    _, status, _ = os.wait4(proc.pid, 0)
     if status != 0:
         raise SystemExit(f"{path} {filter_xy} {filter_z} failed: {proc.stderr.read().decode()}")
-    return json.loads(proc.stdout.read()), usage.ru_maxrss / 1024.0
+    return json.loads(proc.stdout.read())
 
 
 def pairs(quick):
@@ -130,9 +152,9 @@ def pairs(quick):
         np.save(masks["white unit vec3"], u / np.linalg.norm(u, axis=-1, keepdims=True))
         for name, pairs in (("scalar STBN", PAIRS), ("white", PAIRS), ("white unit vec3", VECTOR_PAIRS)):
             for filter_xy, filter_z in pairs:
-                result, rss = run(masks[name], filter_xy, filter_z)
+                result = run(masks[name], filter_xy, filter_z)
                 rows.append([f"{text} {name}", filter_xy, filter_z, f"{result['seconds']:.2f}", f"{result['cpu']:.2f}",
-                             f"{rss:.0f}", f"{result['last']:.3e}"])
+                             f"{result['hwm']:.0f}", f"{result['last']:.3e}"])
                 print(" | ".join(rows[-1]), flush=True)
     body = table(["mask", "filter_xy", "filter_z", "analysis s", "CPU s (all threads)", "peak RSS MiB",
                   "error @ last frame"], rows)
