@@ -165,6 +165,9 @@ def test_values_at_and_beyond_the_thresholds():
         got = analysis.temporal_error(mask, *pair)
         np.testing.assert_allclose(got, _direct_error(np.nan_to_num(mask, nan=np.inf), *pair),
                                    rtol=2e-4, atol=1e-7)
+    for t in (1, 13, 100):          # threshold counts that are not a multiple of 8 lanes
+        np.testing.assert_allclose(analysis.temporal_error(mask, thresholds=t),
+                                   _direct_error(mask, thresholds=t), rtol=2e-4, atol=1e-7)
 
 
 # Previous implementation (commit 1e334a7, gauss 1.3435 + EMA 0.1 hard-wired) on PoCL's
