@@ -23,10 +23,16 @@
 //   [6+2L..10+2L) reach of the taps along x, y, z, w (points at least this far from
 //            every edge need no wrap-around; the size itself where the kernel wraps)
 //   [10+2L] R, the number of runs
+//   [11+2L] where the two parts' tree layouts start in the plan (0: no parts)
+//   [12+2L] S, the first voxel of part 1 (parts: [0, S) and [S, N), see rank_batches)
+//   [13+2L..16+2L) the slab axis's stride, length, first slab of part 1, and tap reach
+//   [17+2L..21+2L) the sides of the `near` table along x, y, z, w
 //   [PLAN_HEADER..] dx[n], dy[n], dz[n], dt[n], weight[n]   (offsets in [0, size))
 //   then delta[n]: the linear-index step of each tap for such interior points,
 //   sdx[n]: dx as a signed offset, and run_start[R + 1]: the taps are sorted into R
 //   runs, taps with one (dy, dz, dt) and consecutive sdx, which reach one row of voxels
+// A tree layout (the whole volume's at plan[4], a part's further on) is
+//   [0] levels, [1..1+L) nodes per level, [1+L..1+2L) offset of each level.
 // Voxel (x, y, z, w) has the linear index ((w * D + z) * H + y) * W + x.
 //
 // The host defines at build time: GROUP (the work-group size, a power of two; with
@@ -52,12 +58,19 @@
 #define P_H (plan[1])
 #define P_D (plan[2])
 #define P_T (plan[3])
-#define P_LEVELS (plan[4])
+#define P_WHOLE (plan + 4)
 #define P_COUNT(l) (plan[5 + (l)])
-#define P_OFFSET(l) (plan[5 + MAX_LEVELS + (l)])
+#define L_LEVELS(lay) ((lay)[0])
+#define L_COUNT(lay, l) ((lay)[1 + (l)])
+#define L_OFFSET(lay, l) ((lay)[1 + MAX_LEVELS + (l)])
+#define LAYOUT_INTS (1 + 2 * MAX_LEVELS)
 #define P_TAPS (plan[5 + 2 * MAX_LEVELS])
 #define P_REACH (plan + 6 + 2 * MAX_LEVELS)
 #define P_RUNS (plan[10 + 2 * MAX_LEVELS])
+#define P_PARTS (plan + plan[11 + 2 * MAX_LEVELS])
+#define P_SPLIT ((uint)plan[12 + 2 * MAX_LEVELS])
+#define P_SLAB (plan + 13 + 2 * MAX_LEVELS)
+#define P_NEAR (plan + 17 + 2 * MAX_LEVELS)
 #define P_DX (plan + PLAN_HEADER)
 #define P_DY (plan + PLAN_HEADER + P_TAPS)
 #define P_DZ (plan + PLAN_HEADER + 2 * P_TAPS)
@@ -74,6 +87,7 @@
 // Buffers never alias (restrict): the plan's fields and pointers stay in registers
 // instead of being reloaded after every store to scores or trees.
 typedef __global const int *restrict plan_t;
+typedef __global const int *restrict layout_t;
 
 #define MIN(a, b) ((a) < (b) ? (a) : (b))   // min() on ulong is a call on PoCL
 
@@ -101,18 +115,19 @@ ulong group_min(ulong v, __local ulong *scratch)
 }
 
 // Minimum over the children of `node` at `level` (>= 1), shared by the work-group.
+// The tree of layout `lay` covers the voxels base, base + 1, ...
 ulong children_min(__global const uint *restrict scores,
-                   __global const ulong *restrict tree, plan_t plan, int level, int node,
-                   __local ulong *scratch)
+                   __global const ulong *restrict tree, layout_t lay, uint base, int level,
+                   int node, __local ulong *scratch)
 {
     int first = node << FAN_BITS;
-    int last = MIN(first + FAN, P_COUNT(level - 1));
+    int last = MIN(first + FAN, L_COUNT(lay, level - 1));
     ulong m = NONE;
     if (level == 1) {
         for (int j = first + (int)get_local_id(0); j < last; j += GROUP)
-            m = MIN(m, pack(scores[j], j));
+            m = MIN(m, pack(scores[base + j], base + j));
     } else {
-        __global const ulong *src = tree + P_OFFSET(level - 1);
+        __global const ulong *src = tree + L_OFFSET(lay, level - 1);
         for (int j = first + (int)get_local_id(0); j < last; j += GROUP)
             m = MIN(m, src[j]);
     }
@@ -122,21 +137,21 @@ ulong children_min(__global const uint *restrict scores,
 // Index of the voxel with the smallest key; the caller guarantees one is not NONE. The loop's exit
 // test sits at a uniform point so that every item meets every barrier.
 uint pop_min(__global const uint *restrict scores, __global ulong *restrict tree,
-             plan_t plan, __local ulong *scratch)
+             layout_t lay, uint base, __local ulong *scratch)
 {
-    int levels = P_LEVELS;
+    int levels = L_LEVELS(lay);
     // The top level (the scores themselves when levels == 0) is scanned whole.
-    ulong top = children_min(scores, tree, plan, levels + 1, 0, scratch);
+    ulong top = children_min(scores, tree, lay, base, levels + 1, 0, scratch);
     int stale = pack(scores[(uint)top], (uint)top) != top;
     while (stale) {
-        uint i = (uint)top;
+        uint i = (uint)top - base;
         for (int level = 1; level <= levels; level++) {
             int node = i >> (FAN_BITS * level);
-            ulong m = children_min(scores, tree, plan, level, node, scratch);
-            if (get_local_id(0) == 0) tree[P_OFFSET(level) + node] = m;
+            ulong m = children_min(scores, tree, lay, base, level, node, scratch);
+            if (get_local_id(0) == 0) tree[L_OFFSET(lay, level) + node] = m;
             BARRIER(CLK_GLOBAL_MEM_FENCE);
         }
-        top = children_min(scores, tree, plan, levels + 1, 0, scratch);
+        top = children_min(scores, tree, lay, base, levels + 1, 0, scratch);
         stale = pack(scores[(uint)top], (uint)top) != top;
     }
     return (uint)top;
@@ -148,10 +163,11 @@ uint pop_min(__global const uint *restrict scores, __global ulong *restrict tree
 #define WRAP(v, n) ((v) >= (n) ? (v) - (n) : ((v) < 0 ? (v) + (n) : (v)))
 
 // Run the body (...) with k = every tap of the runs first_run, first_run + run_step, ... and
-// q = the voxel that tap k carries p's energy to (sign 1), or from (sign -1). A run
-// is one row of voxels: away from the edges (or where its row does not wrap) the
-// inner loop is a plain walk over consecutive addresses.
-#define FOR_TAPS(p, sign, first_run, run_step, ...) do { \
+// q = the voxel that tap k carries p's energy to (sign 1), or from (sign -1), for the
+// runs whose row lies in the voxels [lo, hi) (row-aligned bounds). A run is one row of
+// voxels: away from the edges (or where its row does not wrap) the inner loop is a
+// plain walk over consecutive addresses.
+#define FOR_TAPS(p, sign, first_run, run_step, lo, hi, ...) do { \
     COORDS(p); \
     for (int r_ = (first_run); r_ < P_RUNS; r_ += (run_step)) { \
         int k0_ = P_RUN_START[r_], len_ = P_RUN_START[r_ + 1] - k0_, row_, x0_; \
@@ -164,6 +180,8 @@ uint pop_min(__global const uint *restrict scores, __global ulong *restrict tree
             x0_ = x + (sign) * P_SDX[k0_]; \
         } \
         int x1_ = x0_ + (sign) * (len_ - 1); \
+        uint row_of_ = interior ? (uint)x0_ : (uint)row_; \
+        if (row_of_ < (uint)(lo) || row_of_ >= (uint)(hi)) continue; \
         if (interior || (MIN(x0_, x1_) >= 0 && (x0_ < x1_ ? x1_ : x0_) < P_W)) { \
             for (int i_ = 0; i_ < len_; i_++) { \
                 int k = k0_ + i_; uint q = row_ + x0_ + (sign) * i_; __VA_ARGS__; \
@@ -183,7 +201,7 @@ __kernel void pattern_energy(plan_t plan, __global const int *restrict ones, int
 {
     for (int i = 0; i < m; i++) {
         uint p = ones[i];
-        FOR_TAPS(p, 1, 0, 1, energy[q] += P_WEIGHT[k]);
+        FOR_TAPS(p, 1, 0, 1, 0, P_COUNT(0), energy[q] += P_WEIGHT[k]);
     }
 }
 
@@ -198,24 +216,26 @@ __kernel void make_scores(__global const uchar *restrict bits,
     zeros[q] = zero_score(bits[q], energy[q]);
 }
 
-// Exact tree level `level` (one work-item per node).
+// Exact tree level `level` of the layout at plan[layout], over the voxels from base
+// (one work-item per node).
 __kernel void build_level(plan_t plan, __global const uint *restrict scores,
-                          __global ulong *restrict tree, int level)
+                          __global ulong *restrict tree, int layout, uint base, int level)
 {
+    layout_t lay = plan + layout;
     int node = get_global_id(0);
-    if (node >= P_COUNT(level)) return;
-    int first = node << FAN_BITS, last = MIN(first + FAN, P_COUNT(level - 1));
+    if (node >= L_COUNT(lay, level)) return;
+    int first = node << FAN_BITS, last = MIN(first + FAN, L_COUNT(lay, level - 1));
     ulong m = NONE;
     for (int j = first; j < last; j++)
-        m = MIN(m, level == 1 ? pack(scores[j], j) : tree[P_OFFSET(level - 1) + j]);
-    tree[P_OFFSET(level) + node] = m;
+        m = MIN(m, level == 1 ? pack(scores[base + j], base + j) : tree[L_OFFSET(lay, level - 1) + j]);
+    tree[L_OFFSET(lay, level) + node] = m;
 }
 
 // Lower the bounds on the path of voxel q to cover its new key k.
-inline void lower_path(__global ulong *restrict tree, plan_t plan, uint q, ulong k)
+inline void lower_path(__global ulong *restrict tree, layout_t lay, uint base, uint q, ulong k)
 {
-    for (int level = 1; level <= P_LEVELS; level++) {
-        __global ulong *node = tree + P_OFFSET(level) + (q >> (FAN_BITS * level));
+    for (int level = 1; level <= L_LEVELS(lay); level++) {
+        __global ulong *node = tree + L_OFFSET(lay, level) + ((q - base) >> (FAN_BITS * level));
         if (k >= *node) break;
         *node = k;
     }
@@ -235,13 +255,13 @@ void toggle(plan_t plan, uint p, __global uchar *restrict bits,
     int sign = bit ? 1 : -1;
     __global ulong *restrict falling = bit ? tree_ones : tree_zeros;
     bits[p] = bit;
-    FOR_TAPS(p, 1, 0, 1, {
+    FOR_TAPS(p, 1, 0, 1, 0, P_COUNT(0), {
         int e = energy[q] + sign * P_WEIGHT[k];
         energy[q] = e;
         uint s1 = one_score(bits[q], e), s0 = zero_score(bits[q], e);
         ones[q] = s1;
         zeros[q] = s0;
-        lower_path(falling, plan, q, pack(bit ? s1 : s0, q));
+        lower_path(falling, P_WHOLE, 0, q, pack(bit ? s1 : s0, q));
     });
 }
 
@@ -256,10 +276,10 @@ __kernel void reorganise(plan_t plan, __global uchar *restrict bits,
     int lead = get_local_id(0) == 0;
     int converged = state[0];
     for (int it = 0; it < iterations && !converged; it++) {
-        uint c = pop_min(ones, tree_ones, plan, scratch);
+        uint c = pop_min(ones, tree_ones, P_WHOLE, 0, scratch);
         if (lead) toggle(plan, c, bits, energy, ones, zeros, tree_ones, tree_zeros);
         BARRIER(CLK_GLOBAL_MEM_FENCE);
-        uint v = pop_min(zeros, tree_zeros, plan, scratch);
+        uint v = pop_min(zeros, tree_zeros, P_WHOLE, 0, scratch);
         if (lead) {
             toggle(plan, v, bits, energy, ones, zeros, tree_ones, tree_zeros);
             state[0] = v == c;
@@ -280,11 +300,156 @@ __kernel void rank_steps(plan_t plan, __global uint *restrict scores,
 {
     int lid = get_local_id(0);
     for (int s = 0; s < steps; s++) {
-        uint p = pop_min(scores, tree, plan, scratch);
+        uint p = pop_min(scores, tree, P_WHOLE, 0, scratch);
         if (lid == 0) { ranks[p] = rank0 + s * rank_step; scores[p] = OUT; }
         BARRIER(CLK_GLOBAL_MEM_FENCE);
         // The items share the runs; OUT scores grow too, see OUT.
-        FOR_TAPS(p, 1, lid, GROUP, scores[q] += P_WEIGHT[k]);
+        FOR_TAPS(p, 1, lid, GROUP, 0, P_COUNT(0), scores[q] += P_WEIGHT[k]);
         BARRIER(CLK_GLOBAL_MEM_FENCE);
+    }
+}
+
+// ---- The rank phases on two cores, step for step the same as rank_steps ----
+//
+// The voxels are split into two parts along the slowest axis, [0, S) and [S, N); each
+// part has its own tree, and one work-group (one core on a CPU) owns it: it alone
+// reads and writes the part's keys, tree and ranks. A round:
+//  1. each part holds its HOLD smallest keys (taken out of its tree: score OUT) and
+//     notes `bound`, the smallest key left in its tree;
+//  2. the parts swap their lists (spinning on the other's round counter);
+//  3. both run the serial steps among the held candidates: the smallest candidate is
+//     the volume's smallest while it is below both bounds, since every voxel not held
+//     has a key of at least its part's bound, and keys only grow. Its rank is the next;
+//     its taps raise the candidates it reaches (the `near` table: tap weight by offset).
+//     Both parts compute the same picks from the same lists;
+//  4. each part adds the picks' taps to its own voxels and keeps its unpicked
+//     candidates, with their raised keys, for the next round.
+// Work-groups of one launch must run at once (the host launches this on CPUs with at
+// least two compute units, one such kernel at a time).
+
+// Index of offset d (-n < d < n) along a `near` axis of length n, or -1 beyond the
+// taps' reach r (r = n: the taps wrap the axis, every offset is in).
+inline int near_index(int d, int n, int r)
+{
+    int o = d < 0 ? d + n : d;
+    if (r == n) return o;
+    int sd = o > n / 2 ? o - n : o;
+    return (sd < -r || sd > r) ? -1 : sd + r;
+}
+
+typedef struct { int x, y, z, t; } coords_t;
+
+inline coords_t coords_of(plan_t plan, uint p)
+{
+    coords_t c = {p % P_W, (p / P_W) % P_H, (p / (P_W * P_H)) % P_D, p / (P_W * P_H * P_D)};
+    return c;
+}
+
+// Weight of the tap that carries energy from a to b (0 if none).
+inline int near_weight(plan_t plan, __global const int *restrict near, coords_t a, coords_t b)
+{
+    int it = near_index(b.t - a.t, P_T, P_REACH[3]);
+    int iz = near_index(b.z - a.z, P_D, P_REACH[2]);
+    int iy = near_index(b.y - a.y, P_H, P_REACH[1]);
+    int ix = near_index(b.x - a.x, P_W, P_REACH[0]);
+    if ((it | iz | iy | ix) < 0) return 0;
+    return near[((it * P_NEAR[2] + iz) * P_NEAR[1] + iy) * P_NEAR[0] + ix];
+}
+
+// Whether the taps of p, in the other part, can reach part g: p's slab lies within the
+// taps' reach of a boundary between the parts (or the taps wrap the slab axis).
+inline int reaches_part(plan_t plan, uint p, int g)
+{
+    int stride = P_SLAB[0], n = P_SLAB[1], first1 = P_SLAB[2], r = P_SLAB[3];
+    int s = (p / stride) % n;
+    if (2 * r + 1 >= n) return 1;
+    return g ? (s + r >= first1 || s - r < 0) : (s - r < first1 || s + r >= n);
+}
+
+#define LIST (2 + HOLD)     // a published list: bound, count, then the held keys
+
+__kernel void rank_batches(plan_t plan, __global uint *restrict scores,
+                           __global ulong *restrict trees, __global int *restrict ranks,
+                           __global const int *restrict near,
+                           __global volatile ulong *lists, __global volatile uint *rounds,
+                           int rank0, int rank_step, int steps)
+{
+    int g = get_group_id(0);
+    layout_t lay = P_PARTS + g * LAYOUT_INTS;
+    uint lo = g ? P_SPLIT : 0, hi = g ? (uint)P_COUNT(0) : P_SPLIT;
+    ulong held[HOLD];
+    int nheld = 0, done = 0;
+    uint round = atomic_or(&rounds[g], 0);     // both parts ended the last launch here
+    while (done < steps) {
+        round++;
+        // 1. Hold the part's HOLD smallest keys.
+        uint c = pop_min(scores, trees, lay, lo, 0);
+        ulong bound = pack(scores[c], c);
+        while (bound < ((ulong)OUT << 32)) {
+            if (nheld == HOLD) {
+                int worst = 0;
+                for (int i = 1; i < HOLD; i++) worst = held[i] > held[worst] ? i : worst;
+                if (held[worst] < bound) break;
+                uint v = (uint)held[worst];           // back into the tree
+                scores[v] = (uint)(held[worst] >> 32);
+                lower_path(trees, lay, lo, v, held[worst]);
+                held[worst] = held[--nheld];
+            }
+            held[nheld++] = bound;
+            scores[c] = OUT;
+            c = pop_min(scores, trees, lay, lo, 0);
+            bound = pack(scores[c], c);
+        }
+        // 2. Publish this round's list, then wait for the other part's.
+        __global volatile ulong *list = lists + (round & 1) * 2 * LIST;
+        list[g * LIST] = bound;
+        list[g * LIST + 1] = nheld;
+        for (int i = 0; i < nheld; i++) list[g * LIST + 2 + i] = held[i];
+        mem_fence(CLK_GLOBAL_MEM_FENCE);
+        atomic_xchg(&rounds[g], round);
+        while (atomic_or(&rounds[1 - g], 0) < round)
+            ;
+        // 3. The serial steps among both parts' candidates (part 0's first).
+        ulong key[2 * HOLD];
+        coords_t at[2 * HOLD];
+        int count = 0, mine = 0;
+        for (int h = 0; h < 2; h++) {
+            if (h == g) mine = count;
+            for (int i = 0; i < (int)list[h * LIST + 1]; i++) {
+                key[count] = list[h * LIST + 2 + i];
+                at[count] = coords_of(plan, (uint)key[count]);
+                count++;
+            }
+        }
+        ulong limit = MIN(list[0], list[LIST]);
+        uint picks[2 * HOLD];
+        int npicks = 0;
+        while (done + npicks < steps) {
+            int j = 0;
+            for (int i = 1; i < count; i++) j = key[i] < key[j] ? i : j;
+            if (count == 0 || key[j] >= limit) break;
+            picks[npicks++] = (uint)key[j];
+            key[j] = NONE;
+            for (int i = 0; i < count; i++)
+                if (key[i] != NONE) key[i] += (ulong)near_weight(plan, near, at[j], at[i]) << 32;
+        }
+        // 4. Ranks and taps of the picks on this part's voxels; keep the unpicked.
+        for (int i = 0; i < npicks; i++) {
+            uint p = picks[i];
+            int own = p >= lo && p < hi;
+            if (own) ranks[p] = rank0 + (done + i) * rank_step;
+            if (own || reaches_part(plan, p, g))
+                FOR_TAPS(p, 1, 0, 1, lo, hi, scores[q] += P_WEIGHT[k]);
+        }
+        done += npicks;
+        int kept = 0;
+        for (int i = mine; i < mine + nheld; i++)
+            if (key[i] != NONE) held[kept++] = key[i];
+        nheld = kept;
+    }
+    for (int i = 0; i < nheld; i++) {              // the next launch starts from the trees
+        uint v = (uint)held[i];
+        scores[v] = (uint)(held[i] >> 32);
+        lower_path(trees, lay, lo, v, held[i]);
     }
 }

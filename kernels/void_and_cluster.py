@@ -3,6 +3,7 @@
 The NumPy reference, void_and_cluster_reference.py, is the specification: for the same
 request this returns the same ranks on every OpenCL device and thread count.
 """
+import threading
 import time
 
 import numpy as np
@@ -15,32 +16,73 @@ from stbn.kernels.void_and_cluster_reference import initial_pattern, reorganisat
 FAN_BITS = 5          # children per tree node: 2^FAN_BITS (32: 14% faster than 16 on a CPU)
 MAX_LEVELS = 8        # tree levels the plan has room for (32^8 nodes: any allowed size)
 STEPS_PER_LAUNCH = 16384
+HOLD = 8              # candidates each part holds per round of rank_batches
+NEAR_LIMIT = 1 << 22  # largest tap-weight-by-offset table rank_batches may use
+# rank_batches spins on the other work-group: two such kernels at once in one process
+# could each hold a core waiting for a group that never starts.
+_PARALLEL = threading.Lock()
 # Scores of voxels out of the search (see OUT in the kernel): above every real score,
 # and never wrapped by the taps they still receive.
 OUT = 0xB0000000
 assert (1 << 31) < OUT and OUT + ENERGY_BUDGET + MAX_TAPS < (1 << 32)
 
 
-def make_plan(size, taps):
-    """int32 array the kernels read as `plan`: sizes, tree layout, then the taps.
-
-    The taps are reordered into runs: taps with the same (dy, dz, dt) and consecutive
-    signed dx, which reach one contiguous row of voxels. Energies are integer sums, so
-    the order of the taps changes no value.
-    Returns (plan, tree levels, tree nodes, header length).
-    """
-    w, h, d = size[:3]
-    t = size[3] if len(size) > 3 else 1
-    counts = [w * h * d * t]
+def _layout(count, first_node=0):
+    """Tree layout over `count` voxels (see the kernel): ints and the tree's nodes."""
+    counts = [count]
     while counts[-1] > (1 << FAN_BITS):
         counts.append(-(-counts[-1] // (1 << FAN_BITS)))
     levels = len(counts) - 1
     assert levels < MAX_LEVELS
-    offsets = [0] * MAX_LEVELS
-    for level in range(2, levels + 1):
-        offsets[level] = offsets[level - 1] + counts[level - 1]
-    tree_nodes = max(1, sum(counts[1:]))
-    counts += [0] * (MAX_LEVELS - len(counts))
+    offsets = [0] + [first_node + sum(counts[1:level]) for level in range(1, MAX_LEVELS)]
+    return [levels] + counts + [0] * (MAX_LEVELS - len(counts)) + offsets, max(1, sum(counts[1:]))
+
+
+def _slab(size, taps):
+    """The axis the two parts split: the slowest one longer than 1, as (stride, length,
+    first slab of part 1, reach of the taps along it); None if every axis is 1 long."""
+    w, h, d, t = (tuple(size) + (1,))[:4]
+    for stride, length, offsets in ((w * h * d, t, taps.dt), (w * h, d, taps.dz), (w, h, taps.dy)):
+        if length > 1:
+            return stride, length, length // 2, _reach(offsets, length)
+    return None
+
+
+def near_sides(size, taps):
+    """Sides along x, y, z, w of the box of offsets the taps reach: 2 reach + 1, or the
+    axis length where the taps wrap it."""
+    lengths = (tuple(size) + (1,))[:4]
+    return [n if r == n else 2 * r + 1 for n, r in
+            ((n, _reach(o, n)) for o, n in zip((taps.dx, taps.dy, taps.dz, taps.dt), lengths))]
+
+
+def near_table(size, taps):
+    """Tap weight by offset over that box (int32, x fastest; 0 where no tap)."""
+    lengths = (tuple(size) + (1,))[:4]
+    index = []
+    for o, n in zip((taps.dx, taps.dy, taps.dz, taps.dt), lengths):
+        r = _reach(o, n)
+        index.append(o if r == n else np.where(o > n // 2, o - n, o) + r)
+    table = np.zeros(near_sides(size, taps)[::-1], dtype=np.int32)
+    table[index[3], index[2], index[1], index[0]] = taps.weight
+    return table.ravel()
+
+
+def make_plan(size, taps):
+    """int32 array the kernels read as `plan`: sizes, tree layouts, then the taps.
+
+    The taps are reordered into runs: taps with the same (dy, dz, dt) and consecutive
+    signed dx, which reach one contiguous row of voxels. Energies are integer sums, so
+    the order of the taps changes no value. The two parts of rank_batches split the
+    volume at a slab of the slowest axis (parts None where there is no such axis).
+    Returns (plan, tree nodes, header length, part tree nodes or None).
+    """
+    w, h, d = size[:3]
+    t = size[3] if len(size) > 3 else 1
+    n = w * h * d * t
+    whole, tree_nodes = _layout(n)
+    slab = _slab(size, taps)
+    split = slab[0] * slab[2] if slab else 0
     signed = lambda o, n: np.where(o > n // 2, o - n, o)  # noqa: E731
     sx, sy, sz, st = signed(taps.dx, w), signed(taps.dy, h), signed(taps.dz, d), signed(taps.dt, t)
     order = np.lexsort((sx, sy, sz, st))
@@ -50,12 +92,18 @@ def make_plan(size, taps):
     starts = np.flatnonzero(np.r_[True, (np.diff(sx) != 1) | (np.diff(sy) != 0)
                                   | (np.diff(sz) != 0) | (np.diff(st) != 0)])
     runs = np.r_[starts, taps.count]
-    header = [w, h, d, t, levels] + counts + offsets + [taps.count] + [
+    sides = near_sides(size, taps)
+    header_length = 4 + len(whole) + 1 + 4 + 1 + 2 + 4 + 4
+    body = [dx, dy, dz, dt, weight, sx + w * (sy + h * (sz + d * st)), sx, runs]
+    parts_at = header_length + sum(len(b) for b in body)
+    part0, nodes0 = _layout(split)
+    part1, nodes1 = _layout(n - split, nodes0)
+    header = [w, h, d, t] + whole + [taps.count] + [
         _reach(taps.dx, w), _reach(taps.dy, h), _reach(taps.dz, d), _reach(taps.dt, t),
-        len(runs) - 1]
-    delta = sx + w * (sy + h * (sz + d * st))
-    plan = np.concatenate([header, dx, dy, dz, dt, weight, delta, sx, runs]).astype(np.int32)
-    return plan, levels, tree_nodes, len(header)
+        len(runs) - 1, parts_at if slab else 0, split] + list(slab or (1, 1, 0, 0)) + sides
+    assert len(header) == header_length
+    plan = np.concatenate([header] + body + [part0, part1]).astype(np.int32)
+    return plan, tree_nodes, header_length, (nodes0 + nodes1 if slab else None)
 
 
 def _reach(offsets, n):
@@ -77,12 +125,17 @@ def _group_size(dev):
 
 def void_and_cluster_ranks(size, sigma_xy=1.9, sigma_z=1.9, density=0.1, seed=0,
                            device=None, progress=None, group_size=None, taps=None,
-                           sigma_w=None, axes=None):
+                           sigma_w=None, axes=None, parallel=False):
     """Volume ranks 0..N-1 (int32, shape (D, H, W), or (T, D, H, W) for a 4-D size)
     and a dict of run facts. sigma_w and axes: the 4th axis's energy (taps.py).
 
     progress(phase, done, total) is called between kernel launches. taps: another
     energy (a taps.Taps within ENERGY_BUDGET) instead of the STBN Gaussians.
+    parallel: rank on two cores with rank_batches where it can run (a CPU with two
+    compute units). The ranks are the same either way. Off by default: its two
+    work-groups meet every ~13 steps, and where the cores are shared with other jobs
+    each meeting waits for a scheduler time slice (12-25x slower than one core on a
+    loaded 2-core machine); on idle cores it is unmeasured.
     """
     t_start = time.perf_counter()
     dev = find_device(device)
@@ -90,13 +143,17 @@ def void_and_cluster_ranks(size, sigma_xy=1.9, sigma_z=1.9, density=0.1, seed=0,
     lsize = group_size or _group_size(dev)
     n = int(np.prod(size))
     taps = energy_taps(size, sigma_xy, sigma_z, sigma_w, axes) if taps is None else taps
-    plan, levels, tree_nodes, header = make_plan(size, taps)
+    plan, tree_nodes, header, part_nodes = make_plan(size, taps)
+    levels = int(plan[4])
+    can = (lsize == 1 and dev.type & cl.device_type.CPU and dev.max_compute_units >= 2
+           and part_nodes is not None and int(np.prod(near_sides(size, taps))) <= NEAR_LIMIT)
+    parallel = bool(can and parallel)
     # The kernels read the plan's layout from these defines: nothing to keep in sync.
     k = kernels(ctx, "void_and_cluster",
                 (("GROUP", lsize), ("FAN_BITS", FAN_BITS), ("OUT", f"{OUT:#x}U"),
-                 ("MAX_LEVELS", MAX_LEVELS), ("PLAN_HEADER", header)))
+                 ("MAX_LEVELS", MAX_LEVELS), ("PLAN_HEADER", header), ("HOLD", HOLD)))
     k_energy, k_scores, k_level = k["pattern_energy"], k["make_scores"], k["build_level"]
-    k_reorg, k_rank = k["reorganise"], k["rank_steps"]
+    k_reorg = k["reorganise"]
     progress = progress or (lambda phase, done, total: None)
 
     ones = initial_pattern(n, density, seed)
@@ -127,7 +184,8 @@ def void_and_cluster_ranks(size, sigma_xy=1.9, sigma_z=1.9, density=0.1, seed=0,
     for level in range(1, levels + 1):
         count = int(plan[5 + level])
         for scores_b, tree_b in ((ones_b, tree_ones_b), (zeros_b, tree_zeros_b)):
-            k_level(queue, (count,), None, plan_b, scores_b, tree_b, np.int32(level))
+            k_level(queue, (count,), None, plan_b, scores_b, tree_b, np.int32(4),
+                    np.uint32(0), np.int32(level))
     queue.finish()
     ones_list_b.release()
     del ones, bits
@@ -149,8 +207,39 @@ def void_and_cluster_ranks(size, sigma_xy=1.9, sigma_z=1.9, density=0.1, seed=0,
     timings["reorganise"] = time.perf_counter() - t0
 
     # Phase 1 strips clusters (ranks m-1 .. 0); phases 2-3 fill voids (ranks m .. N-1).
-    # They share no written buffer, so phase 1 runs on a second queue beside the voids:
-    # on a CPU, on the second core.
+    t0 = time.perf_counter()
+    if parallel:
+        with _PARALLEL:
+            tree_ones_b, tree_zeros_b = _rank_in_parts(
+                ctx, queue, k, plan, plan_b, size, taps, part_nodes, n, m, progress, timings,
+                ones_b, zeros_b, ranks_ones_b, ranks_zeros_b, tree_ones_b, tree_zeros_b)
+    else:
+        _rank_on_one(ctx, queue, k["rank_steps"], lsize, plan_b, scratch, n, m, progress,
+                     timings, ones_b, zeros_b, ranks_ones_b, ranks_zeros_b, tree_ones_b,
+                     tree_zeros_b)
+    timings["voids"] = time.perf_counter() - t0
+
+    for b in (ones_b, zeros_b, tree_ones_b, tree_zeros_b):
+        b.release()                 # peak memory: gone before the ranks come back
+    ranks, start_pattern = np.empty(n, dtype=np.int32), np.empty(n, dtype=np.uint8)
+    cl.enqueue_copy(queue, ranks, ranks_zeros_b)
+    cl.enqueue_copy(queue, start_pattern, bits_b)
+    ranks_zeros_b.release()
+    ranks_ones, _ = cl.enqueue_map_buffer(queue, ranks_ones_b, cl.map_flags.READ, 0, (n,), np.int32)
+    np.copyto(ranks, ranks_ones, where=start_pattern.view(bool))
+    del ranks_ones
+    ranks_ones_b.release()
+    timings["total"] = time.perf_counter() - t_start
+    facts = {"device": describe(dev), "work_group_size": lsize, "taps": taps.count,
+             "parallel": parallel,
+             "reorganise_moves": moves, "initial_ones": m, "timings": timings}
+    return ranks.reshape(tuple(size[::-1])), facts
+
+
+def _rank_on_one(ctx, queue, k_rank, lsize, plan_b, scratch, n, m, progress, timings,
+                 ones_b, zeros_b, ranks_ones_b, ranks_zeros_b, tree_ones_b, tree_zeros_b):
+    """The rank phases with rank_steps. Phase 1 shares no written buffer with phases
+    2-3, so it runs on a second queue beside them: on a CPU, on the second core."""
     def launch(q, scores_b, tree_b, ranks_b, rank0, step, steps):
         return k_rank(q, (lsize,), (lsize,), plan_b, scores_b, tree_b, ranks_b,
                       np.int32(rank0), np.int32(step), np.int32(steps), scratch)
@@ -174,19 +263,38 @@ def void_and_cluster_ranks(size, sigma_xy=1.9, sigma_z=1.9, density=0.1, seed=0,
     side.finish()
     timings.setdefault("clusters", time.perf_counter() - t0)
     progress("clusters", m, m)
-    timings["voids"] = time.perf_counter() - t0
 
-    for b in (ones_b, zeros_b, tree_ones_b, tree_zeros_b):
-        b.release()                 # peak memory: gone before the ranks come back
-    ranks, start_pattern = np.empty(n, dtype=np.int32), np.empty(n, dtype=np.uint8)
-    cl.enqueue_copy(queue, ranks, ranks_zeros_b)
-    cl.enqueue_copy(queue, start_pattern, bits_b)
-    ranks_zeros_b.release()
-    ranks_ones, _ = cl.enqueue_map_buffer(queue, ranks_ones_b, cl.map_flags.READ, 0, (n,), np.int32)
-    np.copyto(ranks, ranks_ones, where=start_pattern.view(bool))
-    del ranks_ones
-    ranks_ones_b.release()
-    timings["total"] = time.perf_counter() - t_start
-    facts = {"device": describe(dev), "work_group_size": lsize, "taps": taps.count,
-             "reorganise_moves": moves, "initial_ones": m, "timings": timings}
-    return ranks.reshape(tuple(size[::-1])), facts
+
+def _rank_in_parts(ctx, queue, k, plan, plan_b, size, taps, part_nodes, n, m, progress,
+                   timings, ones_b, zeros_b, ranks_ones_b, ranks_zeros_b,
+                   tree_ones_b, tree_zeros_b):
+    """The rank phases with rank_batches, one phase after the other, each on two
+    work-groups (two cores). Returns the part trees, which replace the whole ones."""
+    mf = cl.mem_flags
+    near_b = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=near_table(size, taps))
+    lists_b = cl.Buffer(ctx, mf.READ_WRITE, 2 * 2 * (2 + HOLD) * 8)
+    rounds_b = cl.Buffer(ctx, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=np.zeros(2, np.uint32))
+    tree_ones_b.release()
+    tree_zeros_b.release()
+    parts_at, split = int(plan[11 + 2 * MAX_LEVELS]), int(plan[12 + 2 * MAX_LEVELS])
+    trees = []
+    for scores_b in (ones_b, zeros_b):
+        tree_b = cl.Buffer(ctx, mf.READ_WRITE, 8 * part_nodes)
+        for part, base in enumerate((0, split)):
+            layout = parts_at + part * (1 + 2 * MAX_LEVELS)
+            for level in range(1, int(plan[layout]) + 1):
+                k["build_level"](queue, (int(plan[layout + 1 + level]),), None, plan_b, scores_b,
+                                 tree_b, np.int32(layout), np.uint32(base), np.int32(level))
+        trees.append(tree_b)
+    t0 = time.perf_counter()
+    for phase, scores_b, tree_b, ranks_b, total, rank0, step in (
+            ("clusters", ones_b, trees[0], ranks_ones_b, m, m - 1, -1),
+            ("voids", zeros_b, trees[1], ranks_zeros_b, n - m, m, 1)):
+        for done in range(0, total, STEPS_PER_LAUNCH):
+            steps = min(STEPS_PER_LAUNCH, total - done)
+            k["rank_batches"](queue, (2,), (1,), plan_b, scores_b, tree_b, ranks_b, near_b,
+                              lists_b, rounds_b, np.int32(rank0 + step * done), np.int32(step),
+                              np.int32(steps)).wait()
+            progress(phase, done + steps, total)
+        timings.setdefault("clusters", time.perf_counter() - t0)
+    return trees

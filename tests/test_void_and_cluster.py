@@ -1,5 +1,6 @@
 """The OpenCL void-and-cluster engine against its NumPy reference, and edge cases."""
 import numpy as np
+import pyopencl as cl
 import pytest
 
 from stbn.kernels.taps import ENERGY_BUDGET, energy_taps
@@ -53,6 +54,31 @@ def test_seed_changes_mask_and_same_seed_repeats():
     c, _ = void_and_cluster_ranks((24, 24, 4), seed=2)
     np.testing.assert_array_equal(a, b)
     assert not np.array_equal(a, c)
+
+
+TWO_CORE_CASES = [
+    # size, ranks kwargs: wrapped axes, D = 1, 1-pixel rows, tiny and huge sigma, 4-D, filter taps
+    ((13, 7, 3), {}), ((16, 16, 1), {}), ((1, 17, 1), {}), ((17, 1, 5), {"seed": 3}),
+    ((16, 16, 4), {"sigma_xy": 0.2, "sigma_z": 0.2}), ((16, 16, 4), {"sigma_xy": 40.0, "sigma_z": 40.0}),
+    ((40, 24, 16), {"seed": 5, "density": 0.25}),
+    ((8, 6, 3, 2), {"sigma_w": 1.9, "axes": "2x2"}), ((12, 10, 4, 5), {"sigma_w": 1.2, "axes": "2x1x1"}),
+    ((13, 11, 4), {"seed": 3, "filter": ("binomial:5", "ema:0.3", "separate:0.6")}),
+    ((5, 6, 7), {"seed": 3, "filter": ("gauss:64", "box:255", "product")}),
+]
+
+
+@pytest.mark.parametrize("size,kwargs", TWO_CORE_CASES)
+def test_two_core_ranks_match_reference(size, kwargs, device):
+    from stbn.kernels.device import find_device
+    from stbn.kernels.filter_loss import energy_taps as filter_taps
+    kwargs = dict(kwargs)
+    if "filter" in kwargs:
+        kwargs["taps"] = filter_taps(size, *kwargs.pop("filter"))
+    got, facts = void_and_cluster_ranks(size, device=device, parallel=True, **kwargs)
+    np.testing.assert_array_equal(got, reference_ranks(size, **kwargs))
+    dev = find_device(device)
+    if dev.type & cl.device_type.CPU and dev.max_compute_units >= 2:
+        assert facts["parallel"]
 
 
 @pytest.mark.parametrize("n,density,seed", [(1000003, 0.1, 0), (3 << 19, 0.5, 3), (1 << 20, 1e-6, 1),
