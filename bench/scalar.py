@@ -5,7 +5,7 @@ included), timed from outside, with its own peak RSS. Quality figures come from 
 mask.json the run wrote; "engine us/voxel" shows how the engine's cost grows with size.
 A second table runs the engine alone on one and on two PoCL threads, alternating, and
 compares the wall time of its rank phases and the sha256 of the ranks.
-Usage: python bench/scalar.py [--quick]
+Usage: python bench/scalar.py [--quick | --no-512]
 """
 import json
 import os
@@ -33,33 +33,40 @@ def run(size, *extra):
 # One engine run in a fresh process: its timings and the sha256 of its ranks.
 ENGINE = """import hashlib, json, sys
 from stbn.kernels.void_and_cluster import void_and_cluster_ranks
-ranks, facts = void_and_cluster_ranks(tuple(int(v) for v in sys.argv[1].split("x")))
-print(json.dumps({"timings": facts["timings"], "sha256": hashlib.sha256(ranks.tobytes()).hexdigest()}))
+ranks, facts = void_and_cluster_ranks(tuple(int(v) for v in sys.argv[1].split("x")),
+                                      parallel=sys.argv[2] == "parts")
+print(json.dumps({"timings": facts["timings"], "parallel": facts["parallel"],
+                  "sha256": hashlib.sha256(ranks.tobytes()).hexdigest()}))
 """
+MODES = [("one queue per phase", 1), ("one queue per phase", 2), ("parts", 2)]
 
 
 def threads(size, repeats):
-    """Rows comparing the rank phases (clusters beside voids) on 1 and 2 PoCL threads."""
-    runs = {1: [], 2: []}
+    """Rows comparing the rank phases on 1 and 2 PoCL threads: phase 1 on a second
+    queue beside phases 2-3 (the default), or both split in two parts (rank_batches)."""
+    runs = {mode: [] for mode in MODES}
     for _ in range(repeats):
-        for count in runs:
-            env = {**os.environ, "POCL_MAX_PTHREAD_COUNT": str(count)}
-            out = subprocess.run([sys.executable, "-c", ENGINE, size], env=env, check=True,
-                                 capture_output=True, text=True).stdout
-            runs[count].append(json.loads(out))
+        for mode in MODES:
+            env = {**os.environ, "POCL_MAX_PTHREAD_COUNT": str(mode[1])}
+            out = subprocess.run([sys.executable, "-c", ENGINE, size, mode[0]], env=env,
+                                 check=True, capture_output=True, text=True).stdout
+            runs[mode].append(json.loads(out))
+    hashes = {r["sha256"] for got in runs.values() for r in got}
+    one = runs[MODES[0]]
     rows = []
-    for count, got in runs.items():
-        ranks = statistics.median(r["timings"]["voids"] for r in got)
-        rows.append([size, str(count), f"{ranks:.2f}",
+    for mode, got in runs.items():
+        rows.append([size, mode[0] + (" (rank_batches)" if got[0]["parallel"] else ""), str(mode[1]),
+                     f"{statistics.median(r['timings']['voids'] for r in got):.2f}",
                      f"{statistics.median(r['timings']['total'] for r in got):.2f}",
-                     f"{statistics.median(runs[1][i]['timings']['voids'] / r['timings']['voids'] for i, r in enumerate(got)):.2f}x",
-                     got[0]["sha256"][:16], str(len({r["sha256"] for r in runs[1] + runs[2]}) == 1)])
+                     f"{statistics.median(o['timings']['voids'] / r['timings']['voids'] for o, r in zip(one, got)):.2f}x",
+                     got[0]["sha256"][:16], str(len(hashes) == 1)])
     return rows
 
 
 def main():
     sizes = ["32x32x16", "64x64x32"] if "--quick" in sys.argv else \
-        ["32x32x16", "64x64x32", "128x128x64", "256x256x64", "512x512x128"]
+        ["32x32x16", "64x64x32", "128x128x64", "256x256x64"] + \
+        ([] if "--no-512" in sys.argv else ["512x512x128"])
     rows = []
     for size in sizes:
         variants = [("slice", ())] + ([("volume", ("--ranks", "volume"))] if size == "128x128x64" else [])
@@ -88,10 +95,10 @@ def main():
                   "peak RSS MiB", "lf_xy", "lf_z", "FAST err @ last frame", "hist. dev. (64 bins)"],
                  rows)
     size = "64x64x32" if "--quick" in sys.argv else "128x128x64"
-    body += "\n\nEngine alone, rank phases (phase 1 on a second queue beside phases 2-3), " \
-            "medians of 3 alternating runs:\n\n" + table(
-                ["size", "PoCL threads", "rank phases wall s", "engine wall s",
-                 "1 thread / this", "sha256", "same bytes"], threads(size, 3))
+    body += "\n\nEngine alone, rank phases on 1 and 2 PoCL threads (medians of 2 alternating " \
+            "runs; \"vs first\": the first row's rank phases time over this row's, run by run):" \
+            "\n\n" + table(["size", "rank phases", "PoCL threads", "rank phases wall s",
+                            "engine wall s", "vs first", "sha256", "same bytes"], threads(size, 2))
     write_section("scalar", "Scalar STBN (`stbn generate scalar`, defaults, npy)", body)
 
 
