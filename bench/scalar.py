@@ -2,7 +2,9 @@
 
 Each row is a fresh process (start-up, device set-up, generation, analysis and writing
 included), timed from outside, with its own peak RSS. Quality figures come from the
-mask.json the run wrote; "engine us/voxel" shows how the engine's cost grows with size.
+mask.json the run wrote. CPU s is the process's user + system time (steadier than wall
+time on a shared machine); "steps us/voxel" (phase 0 and the rank phases, wall) shows
+how the engine's cost grows with size.
 A second table runs the engine alone on one and on two PoCL threads, alternating, and
 compares the wall time of its rank phases and the sha256 of the ranks.
 Usage: python bench/scalar.py [--quick | --no-512]
@@ -27,7 +29,7 @@ REFERENCE = {"64x64x32": (2.6, 0.00078, 0.0057, None),
 
 def run(size, *extra):
     wall, usage, record, _ = generate("scalar", size, *extra)
-    return wall, usage.ru_maxrss / 1024.0, record
+    return wall, usage.ru_utime + usage.ru_stime, usage.ru_maxrss / 1024.0, record
 
 
 # One engine run in a fresh process: its timings and the sha256 of its ranks.
@@ -71,27 +73,27 @@ def main():
     for size in sizes:
         variants = [("slice", ())] + ([("volume", ("--ranks", "volume"))] if size == "128x128x64" else [])
         for ranks, extra in variants:
-            wall, rss, rec = run(size, *extra)
+            wall, cpu, rss, rec = run(size, *extra)
             q, t = rec["quality"], rec["timings"]
             ref = REFERENCE.get(size)
             voxels = np.prod([int(v) for v in size.split("x")])
-            rows.append([f"{size} {ranks} ranks", f"{wall:.2f}", f"{t['total']:.2f}",
-                         f"{1e6 * t['total'] / voxels:.2f}",
+            rows.append([f"{size} {ranks} ranks", f"{wall:.2f}", f"{cpu:.2f}", f"{t['total']:.2f}",
+                         f"{1e6 * (t['reorganise'] + t['voids']) / voxels:.2f}",
                          f"{ref[0] / wall:.0f}x" if ref and ranks == "slice" else "",
                          f"{rss:.0f}", f"{q['lf_xy']:.5f}", f"{q['lf_z']:.4f}",
                          f"{q['fast_error_last']:.3e}", f"{q['histogram_deviation']:.3f}"])
             print(" | ".join(rows[-1]), flush=True)
         if size in REFERENCE:
             r = REFERENCE[size]
-            rows.append([f"{size} NVIDIA SDK ScalarApp (measured on the CI machine)", f"{r[0]}", "", "", "", "",
+            rows.append([f"{size} NVIDIA SDK ScalarApp (measured on the CI machine)", f"{r[0]}", "", "", "", "", "",
                          f"{r[1]:.5f}", f"{r[2]:.4f}", f"{r[3]:.3e}" if r[3] else "", "0.14 @128"])
     white_size = sizes[min(3, len(sizes) - 1)]          # 256x256x64 at most
     w, h, d = (int(v) for v in white_size.split("x"))
     white = analysis.white_noise((w, h, d))
-    rows.append([f"{white_size} white noise", "", "", "", "", "", f"{analysis.lf_xy(white):.5f}",
+    rows.append([f"{white_size} white noise", "", "", "", "", "", "", f"{analysis.lf_xy(white):.5f}",
                  f"{analysis.lf_z(white):.4f}", f"{analysis.fast_temporal_error(white)[-1]:.3e}",
                  f"{analysis.histogram_deviation(white):.3f}"])
-    body = table(["case", "wall s (whole command)", "engine s", "engine us/voxel", "vs reference",
+    body = table(["case", "wall s (whole command)", "CPU s", "engine s", "steps us/voxel", "vs reference",
                   "peak RSS MiB", "lf_xy", "lf_z", "FAST err @ last frame", "hist. dev. (64 bins)"],
                  rows)
     size = "64x64x32" if "--quick" in sys.argv else "128x128x64"
@@ -99,6 +101,8 @@ def main():
             "runs; \"vs first\": the first row's rank phases time over this row's, run by run):" \
             "\n\n" + table(["size", "rank phases", "PoCL threads", "rank phases wall s",
                             "engine wall s", "vs first", "sha256", "same bytes"], threads(size, 2))
+    body += (f"\n\nLoad average at the end: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores "
+             "(other jobs share the machine: compare rows of one run, and CPU beside wall).")
     write_section("scalar", "Scalar STBN (`stbn generate scalar`, defaults, npy)", body)
 
 
