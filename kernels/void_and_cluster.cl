@@ -30,15 +30,16 @@
 //   [PLAN_HEADER..] dx[n], dy[n], dz[n], dt[n], weight[n]   (offsets in [0, size))
 //   then delta[n]: the linear-index step of each tap for such interior points,
 //   sdx[n]: dx as a signed offset, and run_start[R + 1]: the taps are sorted into R
-//   runs, taps with one (dy, dz, dt) and consecutive sdx, which reach one row of voxels
+//   runs, taps with one (dy, dz, dt) and consecutive sdx, which reach one row of voxels;
+//   then the two parts' tree layouts
 // A tree layout (the whole volume's at plan[4], a part's further on) is
 //   [0] levels, [1..1+L) nodes per level, [1+L..1+2L) offset of each level.
 // Voxel (x, y, z, w) has the linear index ((w * D + z) * H + y) * W + x.
 //
 // The host defines at build time: GROUP (the work-group size, a power of two; with
 // GROUP 1, as on CPUs, the barriers vanish and each step is plain serial code),
-// FAN_BITS, OUT, MAX_LEVELS and PLAN_HEADER.
-#if !defined(GROUP) || !defined(FAN_BITS) || !defined(OUT) || !defined(MAX_LEVELS) || !defined(PLAN_HEADER)
+// FAN_BITS, OUT, MAX_LEVELS, PLAN_HEADER and HOLD (see rank_batches).
+#if !defined(GROUP) || !defined(FAN_BITS) || !defined(OUT) || !defined(MAX_LEVELS) || !defined(PLAN_HEADER) || !defined(HOLD)
 #error "void_and_cluster.cl is built by void_and_cluster.py, which defines its layout"
 #endif
 #if GROUP == 1
