@@ -174,6 +174,35 @@ def batch(http, seeds):
 BATCH = {"kind": "scalar", "size": [64, 64, 32], "format": "png16"}
 
 
+class Pinger:
+    """PING round trips to Redis every 20 ms from a thread while a turn runs: what a hit's
+    stamp read waits for at least, on a machine whose cores are shared."""
+
+    def __init__(self, url):
+        import redis
+        import threading
+        self.r, self.rtts, self.stop = redis.Redis.from_url(url), [], threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self):
+        while not self.stop.wait(0.02):
+            t = time.perf_counter()
+            self.r.ping()
+            self.rtts.append((time.perf_counter() - t) * 1e3)
+
+    def __enter__(self):
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.stop.set()
+        self.thread.join()
+        self.rtts.sort()
+
+    def text(self):
+        return f"{statistics.median(self.rtts):.2f} / {self.rtts[int(0.99 * (len(self.rtts) - 1))]:.1f}"
+
+
 def celery_main(args):
     stbn = str(pathlib.Path(sys.executable).with_name("stbn"))
     redis_server = shutil.which("redis-server")
@@ -223,15 +252,19 @@ def celery_main(args):
             hit = http.post("/masks", content=body, headers={"Content-Type": "application/json"})
             hits = {"Redis": [], "SQLite": []}
             for turn in range(args.turns):
-                for state, p, pid in (("Redis", port, api.pid), ("SQLite", lport, local_proc.pid)):
-                    hits[state].append(load(p, "POST", "/masks", args.clients, args.seconds, body, server_pid=pid))
+                with Pinger(broker) as ping:
+                    hits["Redis"].append(load(port, "POST", "/masks", args.clients, args.seconds, body,
+                                              server_pid=api.pid))
+                hits["Redis"][-1]["ping"] = ping.text()
+                hits["SQLite"].append(load(lport, "POST", "/masks", args.clients, args.seconds, body,
+                                           server_pid=local_proc.pid))
             load_avg = os.getloadavg()[0]
         finally:
             for p in reversed(procs):
                 os.killpg(p.pid, signal.SIGTERM)
                 p.wait(30)
     rows = [hit_row(f"POST /masks hit, {state} state, turn {i + 1}", hits[state][i])
-            for i in range(args.turns) for state in hits]
+            + [hits[state][i].get("ping", "-")] for i in range(args.turns) for state in hits]
     median = {state: {k: statistics.median(m[k] for m in runs) for k in ("rps", "p99", "server_us")}
               for state, runs in hits.items()}
     r = median["Redis"]
@@ -244,7 +277,7 @@ def celery_main(args):
               f"{len(hit.json()['files'])} files), "
               f"{args.clients} keep-alive clients, {args.seconds:g} s per turn, load from "
               f"{hits['Redis'][0]['tool']}; one API process each, Redis and SQLite state in turns:\n\n"
-            + table(HIT_COLUMNS, rows)
+            + table(HIT_COLUMNS + ["Redis PING p50 / p99 ms meanwhile"], rows)
             + f"\n\nMedians: Redis {r['rps']:.0f} req/s, p99 {r['p99']:.1f} ms, "
               f"{r['server_us']:.0f} us server CPU per hit (= {1e6 / r['server_us']:.0f} hits/s per core); "
               f"SQLite {median['SQLite']['rps']:.0f} req/s, p99 {median['SQLite']['p99']:.1f} ms, "

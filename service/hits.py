@@ -14,9 +14,9 @@ loop share one read of all their keys - one Redis pipeline on the event loop wit
 round that began after it arrived, so it never sees a row older than itself, and a
 burst of hits costs one store round trip instead of one each.
 
-What the stamp cannot show is a file changed on disk behind the store's back: the
-full path (which stats the files and hashes any that changed) runs again for a mask
-at least every CHECK_S seconds, and file downloads check their bytes every time.
+What the stamp cannot show is a file changed on disk behind the store's back: one
+request per mask and CHECK_S seconds takes the full path again (which stats the files
+and hashes any that changed), and file downloads check their bytes every time.
 """
 import asyncio
 import threading
@@ -44,9 +44,17 @@ class Hits:
         self._lock = threading.Lock()
 
     def answer(self, key):
-        """(stamp, bytes) of a kept answer checked within CHECK_S, else None."""
+        """(stamp, bytes) of a kept answer, or None: none kept, or its CHECK_S are over.
+        Only the first caller after that gets None (and takes the full path, which keeps
+        the answer anew); the clock restarts for the rest, so they do not all pile into
+        the thread pool at once."""
         kept = self._answers.get(key)
-        if kept is None or time.monotonic() - kept[2] > CHECK_S:
+        if kept is None:
+            return None
+        if time.monotonic() - kept[2] > CHECK_S:
+            with self._lock:
+                if self._answers.get(key) is kept:
+                    self._answers[key] = (kept[0], kept[1], time.monotonic())
             return None
         return kept[0], kept[1]
 

@@ -190,12 +190,21 @@ class RedisStore:
         return _row(self.r.hgetall(f"{self.prefix}mask:{key}"))
 
     async def astamps(self, keys):
-        """store.Store.stamps without blocking, for the event loop (service.hits)."""
-        pipe = self._async().pipeline(transaction=False)
-        for k in keys:
-            pipe.hmget(f"{self.prefix}mask:{k}", "status", "record_sha256", "updated")
-        return [None if status is None else (status, sha, float(updated))
-                for status, sha, updated in await pipe.execute()]
+        """store.Store.stamps without blocking, for the event loop (service.hits): the
+        HMGETs of a round sent together on a connection of its own, taken from a free
+        list (redis-py's pipeline and pool cost a hit-sized round more than twice as
+        much CPU). A connection that failed mid-round is closed, never reused."""
+        client, idle = self._async()
+        conn = idle.pop() if idle else client.connection_pool.make_connection()
+        try:
+            await conn.send_packed_command(conn.pack_commands(
+                [("HMGET", f"{self.prefix}mask:{k}", "status", "record_sha256", "updated") for k in keys]))
+            replies = [await conn.read_response() for _ in keys]
+        except BaseException:
+            await conn.disconnect()
+            raise
+        idle.append(conn)
+        return [None if status is None else (status, sha, float(updated)) for status, sha, updated in replies]
 
     def _async(self):
         # redis.asyncio connections belong to the event loop that made them.
@@ -205,8 +214,8 @@ class RedisStore:
         if self._aio is None or self._aio[0] is not loop:
             self._aio = (loop, redis.asyncio.Redis.from_url(
                 self.url, decode_responses=True, health_check_interval=30,
-                socket_timeout=30, socket_connect_timeout=5))
-        return self._aio[1]
+                socket_timeout=30, socket_connect_timeout=5), [])
+        return self._aio[1:]
 
     def _rows(self, keys):
         pipe = self.r.pipeline(transaction=False)

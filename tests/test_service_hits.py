@@ -122,3 +122,11 @@ def test_a_file_changed_behind_the_stores_back_is_noticed_on_the_next_check(tmp_
         check_files(s, s.wait(key))
     finally:
         s.stop()
+
+
+def test_after_check_s_one_caller_takes_the_full_path_and_the_rest_keep_the_answer():
+    hits = Hits()
+    hits.keep("a", ("ready", "x", 1.0), b"answer")
+    time.sleep(CHECK_S + 0.05)
+    assert hits.answer("a") is None                          # this one checks the files again
+    assert hits.answer("a") == (("ready", "x", 1.0), b"answer")   # the others meanwhile
