@@ -250,21 +250,28 @@ def celery_main(args):
             wait_up(local)
             batch(local, [0])
             hit = http.post("/masks", content=body, headers={"Content-Type": "application/json"})
-            hits = {"Redis": [], "SQLite": []}
+            servers = {"Redis": (port, api.pid), "SQLite": (lport, local_proc.pid)}
+            if args.against:      # another build's API on the same Redis and cache folder
+                oport = free_port()
+                other = start(args.against, "serve", "--port", str(oport), "--cache", f"{tmp}/cache",
+                              "--broker", broker)
+                wait_up(httpx.Client(base_url=f"http://127.0.0.1:{oport}", timeout=60))
+                servers["Redis, --against"] = (oport, other.pid)
+            hits = {state: [] for state in servers}
             for turn in range(args.turns):
-                with Pinger(broker) as ping:
-                    hits["Redis"].append(load(port, "POST", "/masks", args.clients, args.seconds, body,
-                                              server_pid=api.pid))
-                hits["Redis"][-1]["ping"] = ping.text()
-                hits["SQLite"].append(load(lport, "POST", "/masks", args.clients, args.seconds, body,
-                                           server_pid=local_proc.pid))
+                for state, (p, pid) in servers.items():
+                    with Pinger(broker) as ping:
+                        hits[state].append(load(p, "POST", "/masks", args.clients, args.seconds, body,
+                                                server_pid=pid))
+                    hits[state][-1]["ping"] = ping.text() if "Redis" in state else "-"
             load_avg = os.getloadavg()[0]
         finally:
             for p in reversed(procs):
                 os.killpg(p.pid, signal.SIGTERM)
                 p.wait(30)
-    rows = [hit_row(f"POST /masks hit, {state} state, turn {i + 1}", hits[state][i])
-            + [hits[state][i].get("ping", "-")] for i in range(args.turns) for state in hits]
+    label = {"Redis": "Redis state", "SQLite": "SQLite state", "Redis, --against": f"Redis state, {args.against_name}"}
+    rows = [hit_row(f"POST /masks hit, {label[state]}, turn {i + 1}", hits[state][i])
+            + [hits[state][i]["ping"]] for i in range(args.turns) for state in hits]
     median = {state: {k: statistics.median(m[k] for m in runs) for k in ("rps", "p99", "server_us")}
               for state, runs in hits.items()}
     r = median["Redis"]
@@ -276,13 +283,19 @@ def celery_main(args):
             + f"\n\nCache-hit POST /masks ({hit.status_code}: a {len(hit.content)} B answer that lists "
               f"{len(hit.json()['files'])} files), "
               f"{args.clients} keep-alive clients, {args.seconds:g} s per turn, load from "
-              f"{hits['Redis'][0]['tool']}; one API process each, Redis and SQLite state in turns:\n\n"
+              f"{hits['Redis'][0]['tool']}; one API process each, taken in turns:\n\n"
             + table(HIT_COLUMNS + ["Redis PING p50 / p99 ms meanwhile"], rows)
             + f"\n\nMedians: Redis {r['rps']:.0f} req/s, p99 {r['p99']:.1f} ms, "
               f"{r['server_us']:.0f} us server CPU per hit (= {1e6 / r['server_us']:.0f} hits/s per core); "
               f"SQLite {median['SQLite']['rps']:.0f} req/s, p99 {median['SQLite']['p99']:.1f} ms, "
               f"{median['SQLite']['server_us']:.0f} us. Redis / SQLite req/s: "
-              f"{r['rps'] / median['SQLite']['rps']:.2f}. Target (>= 2000 req/s and p99 < 30 ms with Redis "
+              f"{r['rps'] / median['SQLite']['rps']:.2f}."
+            + (f" Against `{args.against_name}` (Redis state, same Redis and cache): "
+               f"{median['Redis, --against']['rps']:.0f} req/s, {median['Redis, --against']['server_us']:.0f} us "
+               f"per hit; this build / that one: {r['rps'] / median['Redis, --against']['rps']:.2f}x req/s, "
+               f"{median['Redis, --against']['server_us'] / r['server_us']:.2f}x less CPU per hit."
+               if args.against else "")
+            + f" Target (>= 2000 req/s and p99 < 30 ms with Redis "
               f"state): {'met' if met else 'not met'} in this run; load average {load_avg:.1f} on "
               f"{os.cpu_count()} cores (other developers' jobs share them)."
             + f"\n\nbench peak RSS {peak_rss_mib():.0f} MiB")
@@ -295,6 +308,8 @@ def main():
     ap.add_argument("--clients", type=int, default=32)
     ap.add_argument("--turns", type=int, default=3, help="--celery: hit runs per state, in turns")
     ap.add_argument("--celery", action="store_true", help="the Celery/Redis section instead")
+    ap.add_argument("--against", help="--celery: the `stbn` executable of another build, also timed")
+    ap.add_argument("--against-name", default="the other build", help="what to call it in RESULTS.md")
     args = ap.parse_args()
     if args.celery:
         return celery_main(args)
