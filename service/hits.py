@@ -9,7 +9,7 @@ updated) it was made from. Evicting or cancelling on any replica therefore takes
 on every other one at its next request.
 
 Stamps are read in rounds (Stamps): the requests that arrive in one turn of the event
-loop share one read of all their keys - one Redis pipeline on the event loop with
+loop share one read of all their keys - one batch of HMGETs on the event loop with
 `--broker`, one SQLite query in a thread without. A request is answered only from a
 round that began after it arrived, so it never sees a row older than itself, and a
 burst of hits costs one store round trip instead of one each.
@@ -22,9 +22,10 @@ import asyncio
 import threading
 import time
 
-CHECK_S = 1.0               # the full path runs at least this often per mask
+CHECK_S = 1.0               # one hit per mask takes the full path this often
 MAX_BYTES = 32 << 20        # kept answers, in all
-MAX_BODIES = 4096           # parsed request bodies kept
+MAX_BODIES = 4096           # parsed request bodies kept, each at most MAX_BODY bytes
+MAX_BODY = 1024             # (a spec is about 100 B; padded ones are parsed each time)
 
 
 def stamp(row):
@@ -82,6 +83,8 @@ class Hits:
         return self._bodies.get(body)
 
     def keep_parsed(self, body, parsed):
+        if len(body) > MAX_BODY:
+            return
         with self._lock:
             self._bodies[body] = parsed
             while len(self._bodies) > MAX_BODIES:

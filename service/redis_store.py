@@ -171,7 +171,7 @@ class RedisStore:
         self.r = redis.Redis.from_url(url, decode_responses=True, health_check_interval=30,
                                       socket_timeout=30, socket_connect_timeout=5)
         self._scripts = {name: self.r.register_script(_LIB + body) for name, body in _SCRIPTS.items()}
-        self._aio = None        # (event loop, redis.asyncio client) of astamps
+        self._aio = None        # (event loop, redis.asyncio client, idle connections) of astamps
         # Errors that mean "Redis is away for now" (the API answers 503): its own, and
         # Celery's (kombu) when a task cannot be sent.
         from kombu.exceptions import OperationalError

@@ -130,3 +130,10 @@ def test_after_check_s_one_caller_takes_the_full_path_and_the_rest_keep_the_answ
     time.sleep(CHECK_S + 0.05)
     assert hits.answer("a") is None                          # this one checks the files again
     assert hits.answer("a") == (("ready", "x", 1.0), b"answer")   # the others meanwhile
+
+
+def test_only_small_bodies_are_kept_parsed():
+    hits = Hits()
+    hits.keep_parsed(b"{}", ({}, "k"))
+    hits.keep_parsed(b"{" + b" " * 2000 + b"}", ({}, "k"))     # padding: parsed each time
+    assert hits.parsed(b"{}") == ({}, "k") and len(hits._bodies) == 1
