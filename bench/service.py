@@ -3,8 +3,9 @@
 Cache hits: requests/s and p50/p99 latency with 32 concurrent keep-alive clients, and
 the CPU each request costs the server and the load generator. The load comes from
 `wrk` (one thread, C) where it is installed (apt-get install wrk), else from a bare
-asyncio HTTP/1.1 client in this process, which costs several times more CPU: the
-clients share the machine's cores with the server. Jobs: time from POST to ready for
+asyncio HTTP/1.1 client in this process (measured here: 30-38 us of CPU per request
+against wrk's 18-22, both under a tenth of the server's): the clients share the
+machine's cores with the server. Jobs: time from POST to ready for
 64x64x16 scalar masks.
 
 With --celery (needs redis-server and stbn[celery]): `stbn serve --broker` with its
