@@ -9,22 +9,23 @@ updated) it was made from. Evicting or cancelling on any replica therefore takes
 on every other one at its next request.
 
 Stamps are read in rounds (Stamps): the requests that arrive in one turn of the event
-loop share one read of all their keys - one Redis pipeline on the event loop with
+loop share one read of all their keys - one batch of HMGETs on the event loop with
 `--broker`, one SQLite query in a thread without. A request is answered only from a
 round that began after it arrived, so it never sees a row older than itself, and a
 burst of hits costs one store round trip instead of one each.
 
-What the stamp cannot show is a file changed on disk behind the store's back: the
-full path (which stats the files and hashes any that changed) runs again for a mask
-at least every CHECK_S seconds, and file downloads check their bytes every time.
+What the stamp cannot show is a file changed on disk behind the store's back: one
+request per mask and CHECK_S seconds takes the full path again (which stats the files
+and hashes any that changed), and file downloads check their bytes every time.
 """
 import asyncio
 import threading
 import time
 
-CHECK_S = 1.0               # the full path runs at least this often per mask
+CHECK_S = 1.0               # one hit per mask takes the full path this often
 MAX_BYTES = 32 << 20        # kept answers, in all
-MAX_BODIES = 4096           # parsed request bodies kept
+MAX_BODIES = 4096           # parsed request bodies kept, each at most MAX_BODY bytes
+MAX_BODY = 1024             # (a spec is about 100 B; padded ones are parsed each time)
 
 
 def stamp(row):
@@ -44,9 +45,17 @@ class Hits:
         self._lock = threading.Lock()
 
     def answer(self, key):
-        """(stamp, bytes) of a kept answer checked within CHECK_S, else None."""
+        """(stamp, bytes) of a kept answer, or None: none kept, or its CHECK_S are over.
+        Only the first caller after that gets None (and takes the full path, which keeps
+        the answer anew); the clock restarts for the rest, so they do not all pile into
+        the thread pool at once."""
         kept = self._answers.get(key)
-        if kept is None or time.monotonic() - kept[2] > CHECK_S:
+        if kept is None:
+            return None
+        if time.monotonic() - kept[2] > CHECK_S:
+            with self._lock:
+                if self._answers.get(key) is kept:
+                    self._answers[key] = (kept[0], kept[1], time.monotonic())
             return None
         return kept[0], kept[1]
 
@@ -74,6 +83,8 @@ class Hits:
         return self._bodies.get(body)
 
     def keep_parsed(self, body, parsed):
+        if len(body) > MAX_BODY:
+            return
         with self._lock:
             self._bodies[body] = parsed
             while len(self._bodies) > MAX_BODIES:
