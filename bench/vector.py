@@ -5,8 +5,10 @@ the curve-inversion start alone.
     python bench/vector.py [--skip-large]
 
 The 32x32x16 cases run with a 1 s optimisation budget (the issue's targets); the
-larger ones run their default schedule to convergence. Writes the "vector" section
-of bench/RESULTS.md.
+larger ones run their default schedule. The 128x128x64 cases also record the quality
+figures at the optimiser's checkpoints: an error-against-time table (issue 12: lf_z
+<= 0.015 and FAST error <= 1.1e-2 within 60 s of engine time). Writes the "vector"
+section of bench/RESULTS.md.
 """
 import argparse
 import pathlib
@@ -30,23 +32,48 @@ LARGE = [
     ("128x128x64 unitvec3", {"kind": "unitvec", "dim": 3, "size": [128, 128, 64]}, None),
     ("128x128x64 cosine", {"kind": "cosine", "size": [128, 128, 64]}, None),
 ]
+CONVERGED = {"fast_error_last": 1.1e-2, "lf_z": 0.015}   # issue 12, within ENGINE_SECONDS
+ENGINE_SECONDS = 60.0
 
 
-def run(spec):
+def run(spec, report=False):
     with tempfile.TemporaryDirectory() as tmp:
-        rec = generate(dict(spec, format="npy"), pathlib.Path(tmp) / "m")
+        rec = generate(dict(spec, format="npy"), pathlib.Path(tmp) / "m", report=report)
     return rec
+
+
+def convergence_rows(label, rec):
+    """One row per checkpoint: engine seconds so far (draw + start + set-up + swaps;
+    the checkpoints' own figures not counted), the swaps' CPU seconds, the figures."""
+    t = rec["timings"]
+    before = t.get("draw", 0.0) + t.get("start", 0.0) + t.get("setup", 0.0)
+    rows, reached = [], None
+    for c in rec["engine"]["checkpoints"]:
+        seconds = before + c["seconds"]
+        met = all(c[k] <= v for k, v in CONVERGED.items())
+        if met and reached is None:
+            reached = seconds
+        rows.append([label, c["steps"], f"{seconds:.1f}", f"{c['cpu_seconds']:.1f}", f"{c['energy']:.5f}",
+                     f"{c['fast_error_last']:.3e}", f"{c['lf_xy']:.4f}", f"{c['lf_z']:.4f}",
+                     "yes" if met and seconds <= ENGINE_SECONDS else ("yes, late" if met else "no")])
+    return rows, reached
 
 
 def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--skip-large", action="store_true", help="leave out the 128x128x64 cases")
     args = parser.parse_args()
-    rows = []
-    for label, spec, target in CASES + ([] if args.skip_large else LARGE):
+    rows, curve, reached = [], [], []
+    large = [] if args.skip_large else LARGE
+    for label, spec, target in CASES + large:
         for suffix, extra in ((" white", {"iterations": 0, "start": "random"}),
                               (" curve start", {"iterations": 0}), ("", {})):
-            rec = run(dict(spec, **extra))
+            report = not extra and label in {c[0] for c in large}
+            rec = run(dict(spec, **extra), report)
+            if report:
+                more, when = convergence_rows(label, rec)
+                curve += more
+                reached.append(f"{label}: {'not within the run' if when is None else f'{when:.1f} s'}")
             e, q, t = rec["engine"], rec["quality"], rec["timings"]
             met = ""
             if target and not extra:
@@ -62,12 +89,21 @@ def main():
     body = (table(headers, rows) + "\n\n"
             "White rows: the stratified per-frame draw in a random arrangement (start random, "
             "0 steps); curve start rows: the curve-inversion start alone (0 steps). "
-            "Defaults otherwise (temporal_weight 2). "
+            "Defaults otherwise (temporal_weight 3). "
             "Targets (NVIDIA SDK VectorApp, measured on the CI machine): vec2 signed 1.32e-2 / 0.0043 / 0.021 "
             "after 8.7 s; unitvec3 1.92e-2 / 0.0039 / 0.019 after 4.8 s. The 32x32x16 cases use "
             "--time-budget 1, which covers the start (scalar masks + sorting) and the swaps; "
             "the step count reached is in the steps column. "
             f"Peak RSS {peak_rss_mib():.0f} MiB. Machine shared with other jobs: times are noisy.")
+    if curve:
+        body += ("\n\nError against time, 128x128x64 (default spec; figures at the optimiser's "
+                 "checkpoints). engine s: draw + curve start + set-up + swaps so far, wall; swaps CPU s: "
+                 "the swaps' CPU time over both threads (wall is about half of it on an idle 2-core "
+                 "machine). Targets (issue 12): FAST err <= 1.1e-2 and lf_z <= 0.015 within "
+                 f"{ENGINE_SECONDS:.0f} s.\n\n"
+                 + table(["case", "steps", "engine s", "swaps CPU s", "energy", "FAST err @last", "lf_xy",
+                          "lf_z", "targets met"], curve)
+                 + "\n\nFirst checkpoint meeting both targets: " + "; ".join(reached) + ".")
     write_section("vector", "Vector STBN (swap optimiser)", body)
 
 

@@ -235,7 +235,7 @@ SWAP = [
           "{auto,E}"),
     Field("distance", "l2", lambda v: _choice("distance", v, ("l2", "l1")), "value distance",
           "{l2,l1}"),
-    Field("temporal_weight", 2.0, lambda v: _number("temporal_weight", v, 0, 16, lo_open=False),
+    Field("temporal_weight", 3.0, lambda v: _number("temporal_weight", v, 0, 16, lo_open=False),
           "weight of the same-column (temporal) pairs; 1 is the talk's energy", "W"),
     Field("start", "curve", lambda v: _choice("start", v, ("curve", "random")),
           "curve: a scalar STBN mask's ranks mapped along a curve through value space; "
