@@ -42,9 +42,9 @@ NONE = 0xFFFFFFFF            # "no claim" / "not improving"
 INDEX_BITS = 25              # candidate index bits of a key (M <= 2^25)
 CHECK_EVERY = 32             # steps between the host's reads of the swap counter
 # Taps below this share of the largest are left out: at sigma_i 1.9 that is 26 of 76
-# taps (a third of a step's cost) holding 1.6% of the weight, and 64x64x64 unitvec3
-# reaches the same figures in as many steps (1024 steps: FAST error 1.251e-2 vs 1.254e-2,
-# lf_z 0.0252 vs 0.0253).
+# taps (a third of a step's cost) holding 1.6% of the weight. A like cut to 52 taps
+# reached the same figures in as many steps (64x64x64 unitvec3, 1024 steps: FAST error
+# 1.251e-2 against 1.254e-2, lf_z 0.0252 against 0.0253).
 TAIL = 0.02
 
 

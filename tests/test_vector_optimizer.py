@@ -105,3 +105,40 @@ def test_same_bytes_for_one_and_two_threads(tmp_path, flags):
     assert rec["engine"]["swaps"] > 0 and rec["engine"]["steps"] > 0
     digest = hashlib.sha256((one / files[0]).read_bytes()).hexdigest()
     assert digest in {f["sha256"] for f in rec["files"]}
+
+
+def test_taps_drop_the_tail_symmetrically():
+    from stbn.kernels.swap_optimizer_reference import TAIL, position_taps
+    from stbn.kernels.taps import energy_taps
+    size = (32, 32, 16)
+    dx, dy, dz, w = position_taps(size, 1.9)
+    full = energy_taps(size, 1.9 / 2 ** 0.5, 1.9 / 2 ** 0.5)
+    assert w.min() >= TAIL * full.weight.max() and 40 <= len(w) < len(full.weight) - 1
+    assert w.astype(np.int64).sum() > 0.98 * (full.weight.astype(np.int64).sum() - full.weight.max())
+    taps = sorted(zip(dx.tolist(), dy.tolist(), dz.tolist(), w.tolist()))
+    mirror = sorted(zip((-dx % 32).tolist(), (-dy % 32).tolist(), (-dz % 16).tolist(), w.tolist()))
+    assert taps == mirror           # every pair is seen from both ends with one weight
+
+
+def test_proposers_lie_in_their_strata_and_partners_within_the_radius():
+    from stbn.kernels.filter_loss import FilterProblem
+    problem = Problem((40, 36, 4), 2)
+    assert problem.strata and problem.radius == 16 and FilterProblem.radius == 3
+    p, q = problem.candidates(2, 0)
+    g = np.arange(problem.proposers)
+    assert ((p >= g * problem.n // problem.proposers) & (p * problem.proposers < (g + 1) * problem.n)).all()
+    w, h = 40, 36
+    ox = (q % w - (p % w)[:, None] + w // 2) % w - w // 2
+    oy = (q // w % h - (p // w % h)[:, None] + h // 2) % h - h // 2
+    assert (np.abs(ox) <= 16).all() and (np.abs(oy) <= 16).all() and np.abs(ox).max() > 8
+    assert (q // (w * h) == (p // (w * h))[:, None]).all()         # same frame
+
+
+def test_values_are_stored_as_int16_where_they_fit(device):
+    problem = Problem((6, 5, 3), 3)
+    fixed, ids = _start((6, 5, 3), 3)
+    assert SwapOptimizer(problem, fixed, ids, device).val_dtype == np.int16
+    wide = Problem((6, 5, 3), 1, metric="l1")
+    big = (np.arange(90, dtype=np.int32) * 401).reshape(90, 1)        # past int16
+    opt = SwapOptimizer(wide, big, np.arange(90, dtype=np.int32), device)
+    assert opt.val_dtype == np.int32 and (opt.state()[0] == big).all()
