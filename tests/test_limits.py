@@ -65,8 +65,8 @@ def test_specs_that_would_take_hours_are_refused():
     with pytest.raises(SpecError) as e:
         normalize(huge)
     assert e.value.field == "iterations" and re.search(r"about \d+ min on a 2-core CPU \(at most 20 min\)", str(e.value))
-    with pytest.raises(SpecError):                 # one window of steps alone is hours
-        normalize({**huge, "time_budget": 60})
+    with pytest.raises(SpecError):                 # a budget does not bound the window of
+        normalize({**huge, "time_budget": 600})    # steps after it (about 15 min here)
     long = {"kind": "unitvec", "size": [1024, 1024, 16], "iterations": 10**6}
     with pytest.raises(SpecError):
         normalize(long)
