@@ -99,7 +99,8 @@ def main():
         body += ("\n\nError against time, 128x128x64 (default spec; figures at the optimiser's "
                  "checkpoints). engine s: draw + curve start + set-up + swaps so far, wall; swaps CPU s: "
                  "the swaps' CPU time over all threads (on a busy machine wall time grows, CPU time much "
-                 "less). Targets (issue 12): FAST err <= 1.1e-2 and lf_z <= 0.015 within "
+                 "less). The main table's engine wall s of these two rows includes the checkpoints' "
+                 "figures. Targets (issue 12): FAST err <= 1.1e-2 and lf_z <= 0.015 within "
                  f"{ENGINE_SECONDS:.0f} s.\n\n"
                  + table(["case", "steps", "engine s", "swaps CPU s", "energy", "FAST err @last", "lf_xy",
                           "lf_z", "targets met"], curve)
