@@ -135,3 +135,28 @@ class Service(Child):
             assert body["files"] == []          # nothing is listed before it is whole
             time.sleep(0.1)
         raise AssertionError(f"{key} not ready after {timeout} s")
+
+
+def generate_members(plan, folder):
+    """Generate every member of a scene plan under folder/KEY, independently of any
+    build; returns key -> the member's values as a build reads them."""
+    from stbn.generate import generate
+    from stbn.scene_output import member_values
+    values = {}
+    for m in plan["members"]:
+        generate(m["spec"], m["key"], folder / m["key"])
+        values[m["key"]] = member_values(folder / m["key"], m)
+    return values
+
+
+def request_and_build_agree(cli, manifest, out, url):
+    """`stbn scene request` through the service at url and a local `stbn scene build`
+    of the same manifest write the same files, byte for byte (under out/remote, out/local)."""
+    for command, folder in (("request", "remote"), ("build", "local")):
+        extra = ["--server", url] if command == "request" else []
+        r = cli("scene", command, str(manifest), "-o", str(out / folder), "-q", *extra)
+        assert r.returncode == 0, r.stderr
+    local = sorted(p.name for p in (out / "local").iterdir())
+    assert local == sorted(p.name for p in (out / "remote").iterdir())
+    for name in local:
+        assert (out / "local" / name).read_bytes() == (out / "remote" / name).read_bytes(), name

@@ -9,9 +9,10 @@ import OpenImageIO as oiio
 import pyktx2.parser as ktx
 import pytest
 
+from conftest import generate_members
+
 from stbn import scene, textures
-from stbn.generate import generate
-from stbn.scene_output import build, member_values
+from stbn.scene_output import build
 
 # tile 20x16 = 320 values per frame, so bits 16 needs (and gets) 16-bit storage.
 MANIFEST = {"tile": [20, 16], "seed": 0, "pass": [
@@ -56,11 +57,7 @@ def made(tmp_path_factory):
     """The plan and its members generated independently of any build."""
     tmp = tmp_path_factory.mktemp("members")
     plan = scene.plan(scene.parse(MANIFEST))
-    values = {}
-    for m in plan["members"]:
-        generate(m["spec"], m["key"], tmp / m["key"])
-        values[m["key"]] = member_values(tmp / m["key"], m)
-    return plan, values
+    return plan, generate_members(plan, tmp)
 
 
 def expected(plan, values, sample, pass_):
@@ -294,10 +291,7 @@ def test_one_pixel_tiles(tmp_path, tile):
     plan = scene.plan(scene.parse({"tile": tile, "pass": [
         {"name": "d", "sampling": "scalar", "depth": 3}, {"name": "e", "sampling": "scalar", "depth": 3},
         {"name": "v", "sampling": "unitvec2", "depth": 2}]}))
-    values = {}
-    for m in plan["members"]:
-        generate(m["spec"], m["key"], tmp_path / m["key"])
-        values[m["key"]] = member_values(tmp_path / m["key"], m)
+    values = generate_members(plan, tmp_path)
     record = build(plan, tmp_path / "out", lambda m: values[m["key"]])
     for p in record["passes"]:
         k, layers = read_ktx2(tmp_path / "out" / p["samples"][0]["files"][0])

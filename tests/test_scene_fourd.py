@@ -6,12 +6,11 @@ import struct
 
 import numpy as np
 import pytest
-from conftest import run_cli
+from conftest import generate_members, run_cli
 from test_scene_build import read_ktx2, read_oiio
 
 from stbn import scene, textures
-from stbn.generate import generate
-from stbn.scene_output import build, member_values
+from stbn.scene_output import build
 from stbn.stratified import strata
 
 # 16x16 = 256 values a frame: unorm8 keeps every rank, so strata read back exactly.
@@ -28,11 +27,7 @@ MANIFEST = {"tile": [16, 16], "pass": [
 def made(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("fourd")
     plan = scene.plan(scene.parse(MANIFEST))
-    values = {}
-    for m in plan["members"]:
-        generate(m["spec"], m["key"], tmp / m["key"])
-        values[m["key"]] = member_values(tmp / m["key"], m)
-    return plan, values, tmp
+    return plan, generate_members(plan, tmp), tmp
 
 
 def pass_of(plan, name):

@@ -3,6 +3,8 @@ import json
 
 import pytest
 
+from conftest import request_and_build_agree
+
 from stbn import scene
 from test_service import Service, cli
 
@@ -56,15 +58,7 @@ def test_request_writes_the_same_files_as_a_local_build(svc, tmp_path):
                     '[[pass]]\nname = "dither"\nsampling = "scalar"\ndepth = 4\n'
                     '[[pass]]\nname = "shadow"\nsampling = "unitvec2"\ndepth = 4\nspp = 2\n'
                     '[[pass]]\nname = "alpha"\nsampling = "scalar"\ndepth = 4\nbits = 4\n')
-    r = cli("scene", "request", str(path), "-o", str(tmp_path / "remote"), "--server", svc.url, "-q")
-    assert r.returncode == 0, r.stderr
-    assert r.stdout.split() == [m["key"] for m in scene.plan(scene.parse(MANIFEST))["members"]]
-    r = cli("scene", "build", str(path), "-o", str(tmp_path / "local"), "-q")
-    assert r.returncode == 0, r.stderr
-    local = sorted(p.name for p in (tmp_path / "local").iterdir())
-    assert local == sorted(p.name for p in (tmp_path / "remote").iterdir())
-    for name in local:
-        assert (tmp_path / "local" / name).read_bytes() == (tmp_path / "remote" / name).read_bytes(), name
+    request_and_build_agree(cli, path, tmp_path, svc.url)
 
 
 def test_a_posted_scene_is_recorded_once_and_listed(svc):
@@ -176,13 +170,6 @@ def test_4d_and_stratified_passes_through_the_service(svc, tmp_path):
     assert sizes == [[8, 8, 4, 2], [8, 8, 4]]
     bad = svc.http.post("/scenes", json={"pass": [{"name": "g", "sampling": "scalar", "spp_axis": "w"}]})
     assert bad.status_code == 422 and "spp_axis: w makes sample s the W index s" in bad.text
-    r = cli("scene", "request", str(path), "-o", str(tmp_path / "remote"), "--server", svc.url, "-q")
-    assert r.returncode == 0, r.stderr
-    r = cli("scene", "build", str(path), "-o", str(tmp_path / "local"), "-q")
-    assert r.returncode == 0, r.stderr
-    local = sorted(p.name for p in (tmp_path / "local").iterdir())
-    assert local == sorted(p.name for p in (tmp_path / "remote").iterdir())
-    for name in local:
-        assert (tmp_path / "local" / name).read_bytes() == (tmp_path / "remote" / name).read_bytes(), name
+    request_and_build_agree(cli, path, tmp_path, svc.url)
     grain = json.loads((tmp_path / "local" / "scene.json").read_text())["passes"][0]
     assert grain["layers"] == 8 and [s["first_layer"] for s in grain["samples"]] == [0, 4]
