@@ -47,7 +47,7 @@ SECONDS_PER_READ = 1e-8
 
 
 def estimated_seconds(spec):
-    """Run time of a stratified spec on the 2-core CI machine: the work bound of spec.py."""
+    """Run time of a stratified spec on the 2-core CI machine: the work bound of stbn.kinds."""
     w, h, d = spec["size"]
     taps = stratified_taps((w, h, d), spec["sigma_xy"], spec["sigma_z"]).count
     return w * h * d * (taps + 2 * d + h + 4 * w) * SECONDS_PER_READ
