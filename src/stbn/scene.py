@@ -30,13 +30,11 @@ and scene.json atomically. The rules (all documented in MANIFEST_HELP and the RE
   scalar into its 4th channel, 2-channel masks pair up (taking up to two scalars),
   scalars go four to a texture; only a lone 3-channel mask in KTX2/DDS is padded.
 """
-import hashlib
 import json
 import math
 import os
 import pathlib
 import re
-import shutil
 import sys
 
 from stbn import ENGINE_VERSION, filters
