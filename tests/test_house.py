@@ -96,7 +96,7 @@ def test_every_module_has_one_name_under_src():
     modules = _package_modules()
     # The three top-level folders are in the package, through src/stbn's links.
     assert {"stbn.kernels.void_and_cluster", "stbn.service.api", "stbn.client.cli"} <= set(modules)
-    if pathlib.Path(stbn.__file__).resolve().is_relative_to(ROOT):    # an editable install
+    if pathlib.Path(stbn.__file__).resolve().is_relative_to(ROOT / "src"):    # an editable install
         for name, path in modules.items():
             assert pathlib.Path(importlib.util.find_spec(name).origin).resolve() == path.resolve()
 
