@@ -19,7 +19,7 @@ pixels with the smallest key. A candidate is applied when no pixel in its footpr
 ({p, q} plus all taps around them) is claimed by a smaller key: accepted swaps are
 then pairwise independent, so their gains add up exactly. A problem may check only
 its first `check` taps (filter_loss.py: wide losses, whose far taps are weak) and try
-`partners` partners within `radius` instead of PARTNERS within PARTNER_RADIUS; the
+`partners` partners within `radius` instead of PARTNERS within ENERGY_RADIUS; the
 result is as deterministic, but accepted swaps may then interact through the unchecked
 taps.
 """
@@ -33,9 +33,8 @@ from stbn.rng import STREAMS, random_bits, stream_key
 VALUE_SCALE = 1 << 12        # fixed point of the components (values in [-1, 1])
 VALUE_ONE = 1 << 15          # the value term's table at distance 0
 PARTNERS = 4                 # K: partners tried per proposer
-PARTNER_RADIUS = 3           # partners lie within +-R pixels in x and y (Problem.radius)
-# The STBN energy's partners come from farther: 64x64x64 unitvec3 after 1024 steps has
-# FAST error 1.251e-2 at R 3, 1.225e-2 at 5, 1.210e-2 at 8, 1.202e-2 at 16 and 1.201e-2
+# Partners lie within +-R pixels in x and y (Problem.radius). The STBN energy's come from
+# this far: 64x64x64 unitvec3 after 1024 steps has FAST error 1.251e-2 at R 3, 1.225e-2 at 5, 1.210e-2 at 8, 1.202e-2 at 16 and 1.201e-2
 # at 31 (lf_z 0.025 for all), for 1.2x the cost of a step at R 3.
 ENERGY_RADIUS = 16
 PROPOSER_SHARE = 1.0 / 64    # M = ceil(share * voxels) proposers per step
@@ -115,8 +114,6 @@ def distance_index(a, b, metric, shift=0):
 
 class Problem:
     """Geometry, taps and table of one optimisation."""
-
-    radius = PARTNER_RADIUS    # R of the partners (subclasses may keep this default)
 
     def __init__(self, size, components, sigma_i=1.9, sigma_s=1.0, exponent=None,
                  metric="l2", temporal_weight=1.0):

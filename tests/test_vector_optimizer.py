@@ -121,9 +121,11 @@ def test_taps_drop_the_tail_symmetrically():
 
 
 def test_proposers_lie_in_their_strata_and_partners_within_the_radius():
-    from stbn.kernels.filter_loss import FilterProblem
+    from stbn.kernels import filter_loss
     problem = Problem((40, 36, 4), 2)
-    assert problem.strata and problem.radius == 16 and FilterProblem.radius == 3
+    assert problem.strata and problem.radius == 16
+    spec = {"size": [40, 36, 4], "filter_xy": "gauss:1.3435", "filter_z": "ema:0.1", "combine": "product"}
+    assert filter_loss.scalar_problem(spec, 40 * 36 - 1).radius == filter_loss.RADIUS == 10
     p, q = problem.candidates(2, 0)
     g = np.arange(problem.proposers)
     assert ((p >= g * problem.n // problem.proposers) & (p * problem.proposers < (g + 1) * problem.n)).all()
