@@ -160,3 +160,28 @@ def request_and_build_agree(cli, manifest, out, url):
     assert local == sorted(p.name for p in (out / "remote").iterdir())
     for name in local:
         assert (out / "local" / name).read_bytes() == (out / "remote" / name).read_bytes(), name
+
+
+def assert_steps_match(problem, fixed, ids, seed, steps, device=None, deltas_add_up=True):
+    """Step the OpenCL swap optimiser beside the NumPy reference (which updates fixed and
+    ids in place): the same values, ids, energy and swaps after every step. deltas_add_up:
+    the energy also changes by exactly the sum of the accepted swaps' deltas (not so for
+    a problem that checks only its first taps: its swaps may interact through the rest).
+    Returns the swaps made."""
+    from stbn.kernels.swap_optimizer import SwapOptimizer
+    optimiser = SwapOptimizer(problem, fixed, ids, device)
+    energy = problem.energy(fixed)
+    assert optimiser.energy() == energy
+    swaps = 0
+    for step in range(steps):
+        accepted, change = problem.step(fixed, ids, seed, step)
+        optimiser.step(seed, step)
+        got_fixed, got_ids = optimiser.state()
+        assert (got_ids == ids).all() and (got_fixed == fixed).all(), f"step {step}"
+        new = problem.energy(fixed)
+        if deltas_add_up:
+            assert new == energy + change and (change < 0 or len(accepted) == 0), f"step {step}"
+        energy, swaps = new, swaps + len(accepted)
+    assert optimiser.swaps() == swaps and optimiser.energy() == energy
+    return swaps
+

@@ -5,12 +5,12 @@ import json
 
 import numpy as np
 import pytest
+from conftest import assert_steps_match
 
 from stbn import filters
 from stbn.kernels.filter_loss import (
     FilterProblem, energy_taps, loss_taps, scalar_table, vector_table)
 from stbn.kernels.taps import ENERGY_BUDGET, MAX_TAPS
-from stbn.kernels.swap_optimizer import SwapOptimizer
 from stbn.kernels.swap_optimizer_reference import to_fixed
 from stbn.rng import random_bits, uniform
 
@@ -89,17 +89,7 @@ def test_swap_delta_equals_full_loss_difference(make):
 ])
 def test_opencl_matches_reference(make):
     problem, fixed, ids = make()
-    device = SwapOptimizer(problem, fixed, ids)
-    energy = problem.energy(fixed)
-    assert device.energy() == energy
-    swaps = 0
-    for step in range(5):
-        accepted, _ = problem.step(fixed, ids, 11, step)
-        device.step(11, step)
-        got_fixed, got_ids = device.state()
-        assert (got_ids == ids).all() and (got_fixed == fixed).all(), f"step {step}"
-        swaps += len(accepted)
-    assert device.swaps() == swaps and device.energy() == problem.energy(fixed)
+    swaps = assert_steps_match(problem, fixed, ids, seed=11, steps=5, deltas_add_up=False)
     if problem.size[0] * problem.size[1] > 4 and len(problem.weight):
         assert swaps > 0
 

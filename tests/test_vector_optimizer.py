@@ -4,7 +4,7 @@ import json
 
 import numpy as np
 import pytest
-from conftest import run_cli
+from conftest import assert_steps_match, run_cli
 
 from stbn.kernels.swap_optimizer import SwapOptimizer, optimise
 from stbn.kernels.swap_optimizer_reference import Problem, improvement_key, to_fixed
@@ -25,20 +25,7 @@ def _start(size, c, seed=1):
 def test_kernels_match_reference(size, c, metric, device):
     problem = Problem(size, c, metric=metric)
     fixed, ids = _start(size, c)
-    device = SwapOptimizer(problem, fixed, ids, device)
-    energy = problem.energy(fixed)
-    assert device.energy() == energy
-    swaps = 0
-    for step in range(6):
-        accepted, change = problem.step(fixed, ids, 7, step)
-        device.step(7, step)
-        got_fixed, got_ids = device.state()
-        assert (got_ids == ids).all() and (got_fixed == fixed).all(), f"step {step}"
-        new = problem.energy(fixed)
-        assert new == energy + change and (change < 0 or len(accepted) == 0)
-        energy, swaps = new, swaps + len(accepted)
-    assert device.swaps() == swaps
-    assert device.energy() == energy
+    swaps = assert_steps_match(problem, fixed, ids, seed=7, steps=6, device=device)
     if size[0] * size[1] > 1:
         assert swaps > 0
 
