@@ -1,8 +1,10 @@
 """Choosing an OpenCL device and building the engines' programs once per context."""
 import functools
+import mmap
 import os
 import pathlib
 
+import numpy as np
 import pyopencl as cl
 
 KERNEL_DIR = pathlib.Path(__file__).resolve().parent
@@ -76,3 +78,39 @@ def kernels(ctx, name, defines=()):
     """Kernel objects by name: fetching one per call costs ~120 us on PoCL."""
     prg = program(ctx, name, defines)
     return {k.function_name: k for k in prg.all_kernels()}
+
+
+# Buffers from this size on get huge pages on a CPU device: a void-and-cluster step
+# touches ~40 voxels spread over a whole volume, and with 4 KiB pages nearly every one
+# is a TLB miss once the scores outgrow the TLB's reach (a few MiB). Measured on
+# 256x256x64: the engine 25% faster.
+HUGE_MIN = 4 << 20
+_HUGE = 2 << 20
+
+
+def buffer(ctx, nbytes=None, hostbuf=None, read_only=False):
+    """A device buffer of nbytes, or holding a copy of hostbuf.
+
+    On a CPU device a large one is host memory the kernels use in place
+    (USE_HOST_PTR: PoCL and other CPU runtimes do not copy an aligned pointer),
+    mapped with transparent huge pages where the OS offers them (Linux madvise). Where
+    it does not, this is an ordinary buffer; the bytes the kernels compute are the same.
+    """
+    mf = cl.mem_flags
+    flags = mf.READ_ONLY if read_only else mf.READ_WRITE
+    if hostbuf is not None:
+        hostbuf = np.ascontiguousarray(hostbuf)
+        nbytes = hostbuf.nbytes
+    cpu = all(d.type & cl.device_type.CPU for d in ctx.devices)
+    if not (cpu and nbytes >= HUGE_MIN and hasattr(mmap, "MADV_HUGEPAGE")):
+        if hostbuf is None:
+            return cl.Buffer(ctx, flags, nbytes)
+        return cl.Buffer(ctx, flags | mf.COPY_HOST_PTR, hostbuf=hostbuf)
+    # An anonymous map is page aligned and zero-filled; pyopencl keeps `memory` (and so
+    # the map) alive as long as the buffer.
+    area = mmap.mmap(-1, -(-nbytes // _HUGE) * _HUGE, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)
+    area.madvise(mmap.MADV_HUGEPAGE)
+    memory = np.frombuffer(area, dtype=np.uint8, count=nbytes)
+    if hostbuf is not None:
+        memory[:] = hostbuf.reshape(-1).view(np.uint8)
+    return cl.Buffer(ctx, flags | mf.USE_HOST_PTR, hostbuf=memory)

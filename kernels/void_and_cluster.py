@@ -9,7 +9,7 @@ import time
 import numpy as np
 import pyopencl as cl
 
-from stbn.kernels.device import context_for, describe, find_device, kernels
+from stbn.kernels.device import buffer, context_for, describe, find_device, kernels
 from stbn.kernels.taps import ENERGY_BUDGET, MAX_TAPS, energy_taps
 from stbn.kernels.void_and_cluster_reference import initial_pattern, reorganisation_limit
 
@@ -161,20 +161,18 @@ def void_and_cluster_ranks(size, sigma_xy=1.9, sigma_z=1.9, density=0.1, seed=0,
     bits = np.zeros(n, dtype=np.uint8)
     bits[ones] = 1
 
-    mf = cl.mem_flags
-    ro = mf.READ_ONLY | mf.COPY_HOST_PTR
-    buf = lambda a: cl.Buffer(ctx, ro, hostbuf=np.ascontiguousarray(a))  # noqa: E731
+    buf = lambda a: buffer(ctx, hostbuf=a, read_only=True)  # noqa: E731
     plan_b = buf(plan)
-    bits_b = cl.Buffer(ctx, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=bits)
-    energy_b = cl.Buffer(ctx, mf.READ_WRITE, 4 * n)
+    bits_b = buffer(ctx, hostbuf=bits)
+    energy_b = buffer(ctx, 4 * n)
     cl.enqueue_fill_buffer(queue, energy_b, np.int32(0), 0, 4 * n)
-    ones_b, zeros_b = (cl.Buffer(ctx, mf.READ_WRITE, 4 * n) for _ in range(2))
-    tree_ones_b, tree_zeros_b = (cl.Buffer(ctx, mf.READ_WRITE, 8 * tree_nodes) for _ in range(2))
+    ones_b, zeros_b = (buffer(ctx, 4 * n) for _ in range(2))
+    tree_ones_b, tree_zeros_b = (buffer(ctx, 8 * tree_nodes) for _ in range(2))
     # One rank buffer per queue: commands on two queues never write the same buffer.
     # The energies are not needed after phase 0: their buffer takes the cluster ranks.
-    ranks_ones_b, ranks_zeros_b = energy_b, cl.Buffer(ctx, mf.READ_WRITE, 4 * n)
+    ranks_ones_b, ranks_zeros_b = energy_b, buffer(ctx, 4 * n)
     state = np.zeros(2, dtype=np.int32)
-    state_b = cl.Buffer(ctx, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=state)
+    state_b = buffer(ctx, hostbuf=state)
     scratch = cl.LocalMemory(8 * lsize)
 
     # Set-up: energies, then scores and exact trees, one work-item per voxel or node.
@@ -219,16 +217,21 @@ def void_and_cluster_ranks(size, sigma_xy=1.9, sigma_z=1.9, density=0.1, seed=0,
                      tree_zeros_b)
     timings["voids"] = time.perf_counter() - t0
 
+    # Peak memory: these go before the ranks come back (a host-memory buffer's pages
+    # go with its last reference, not with release()).
     for b in (ones_b, zeros_b, tree_ones_b, tree_zeros_b):
-        b.release()                 # peak memory: gone before the ranks come back
+        b.release()
+    del ones_b, zeros_b, tree_ones_b, tree_zeros_b, b
     ranks, start_pattern = np.empty(n, dtype=np.int32), np.empty(n, dtype=np.uint8)
     cl.enqueue_copy(queue, ranks, ranks_zeros_b)
     cl.enqueue_copy(queue, start_pattern, bits_b)
     ranks_zeros_b.release()
+    del ranks_zeros_b, bits_b
     ranks_ones, _ = cl.enqueue_map_buffer(queue, ranks_ones_b, cl.map_flags.READ, 0, (n,), np.int32)
     np.copyto(ranks, ranks_ones, where=start_pattern.view(bool))
     del ranks_ones
     ranks_ones_b.release()
+    del ranks_ones_b, energy_b
     timings["total"] = time.perf_counter() - t_start
     facts = {"device": describe(dev), "work_group_size": lsize, "taps": taps.count,
              "parallel": parallel,
@@ -270,16 +273,15 @@ def _rank_in_parts(ctx, queue, k, plan, plan_b, size, taps, part_nodes, n, m, pr
                    tree_ones_b, tree_zeros_b):
     """The rank phases with rank_batches, one phase after the other, each on two
     work-groups (two cores). Returns the part trees, which replace the whole ones."""
-    mf = cl.mem_flags
-    near_b = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=near_table(size, taps))
-    lists_b = cl.Buffer(ctx, mf.READ_WRITE, 2 * 2 * (2 + HOLD) * 8)
-    rounds_b = cl.Buffer(ctx, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=np.zeros(2, np.uint32))
+    near_b = buffer(ctx, hostbuf=near_table(size, taps), read_only=True)
+    lists_b = buffer(ctx, 2 * 2 * (2 + HOLD) * 8)
+    rounds_b = buffer(ctx, hostbuf=np.zeros(2, np.uint32))
     tree_ones_b.release()
     tree_zeros_b.release()
     parts_at, split = int(plan[11 + 2 * MAX_LEVELS]), int(plan[12 + 2 * MAX_LEVELS])
     trees = []
     for scores_b in (ones_b, zeros_b):
-        tree_b = cl.Buffer(ctx, mf.READ_WRITE, 8 * part_nodes)
+        tree_b = buffer(ctx, 8 * part_nodes)
         for part, base in enumerate((0, split)):
             layout = parts_at + part * (1 + 2 * MAX_LEVELS)
             for level in range(1, int(plan[layout]) + 1):

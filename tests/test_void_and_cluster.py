@@ -1,4 +1,6 @@
 """The OpenCL void-and-cluster engine against its NumPy reference, and edge cases."""
+import pathlib
+
 import numpy as np
 import pyopencl as cl
 import pytest
@@ -79,6 +81,49 @@ def test_two_core_ranks_match_reference(size, kwargs, device):
     dev = find_device(device)
     if dev.type & cl.device_type.CPU and dev.max_compute_units >= 2:
         assert facts["parallel"]
+
+
+@pytest.mark.parametrize("parallel", [False, True])
+def test_host_memory_buffers_change_no_rank(parallel, device, monkeypatch):
+    """On a CPU the large buffers are host memory with huge pages (device.buffer):
+    every buffer that way, or none, gives the reference's ranks."""
+    from stbn.kernels import device as devices
+    size = (40, 24, 16)
+    want = reference_ranks(size, seed=5)
+    for threshold in (0, 1 << 62):
+        monkeypatch.setattr(devices, "HUGE_MIN", threshold)
+        got, _ = void_and_cluster_ranks(size, seed=5, device=device, parallel=parallel)
+        np.testing.assert_array_equal(got, want)
+
+
+def test_large_cpu_buffers_are_host_memory_with_huge_pages():
+    from stbn.kernels import device as devices
+    dev = devices.find_device("cpu")
+    ctx, queue = devices.context_for(dev)
+    size = 16 << 20
+    buf = devices.buffer(ctx, size)
+    assert buf.flags & cl.mem_flags.USE_HOST_PTR
+    cl.enqueue_fill_buffer(queue, buf, np.uint8(7), 0, size).wait()
+    assert (buf.hostbuf == 7).all()          # the kernels wrote the memory itself
+    small = devices.buffer(ctx, hostbuf=np.arange(10, dtype=np.int32))
+    assert not small.flags & cl.mem_flags.USE_HOST_PTR
+    thp = pathlib.Path("/sys/kernel/mm/transparent_hugepage/enabled")
+    if not thp.exists() or "[never]" in thp.read_text():
+        pytest.skip("no transparent huge pages on this machine")
+    assert _huge_kib(buf.hostbuf.ctypes.data) > 0     # its mapping has huge pages
+
+
+def _huge_kib(address):
+    """AnonHugePages (KiB) of the mapping of this process that holds address."""
+    inside = False
+    for line in open("/proc/self/smaps"):
+        head = line.split()[0]
+        if "-" in head and not head.endswith(":"):
+            lo, hi = (int(v, 16) for v in head.split("-"))
+            inside = lo <= address < hi
+        elif inside and head == "AnonHugePages:":
+            return int(line.split()[1])
+    return 0
 
 
 @pytest.mark.parametrize("n,density,seed", [(1000003, 0.1, 0), (3 << 19, 0.5, 3), (1 << 20, 1e-6, 1),
