@@ -6,6 +6,10 @@
 //   ones  (tightest cluster): score = BIAS - energy   (most energy first)
 //   zeros (largest void):     score = energy          (least energy first)
 // Energies are integers (host-built taps), so adding and removing them is exact.
+// Phase 0 keeps one 32-bit word per voxel, its `field`: the bit (one or zero) at the top,
+// the energy (below 2^31, see taps.ENERGY_BUDGET) under it; both key sets are read off it (SET_ONES, SET_ZEROS), so a
+// toggle writes one word per tap instead of an energy, two scores and a bit. The rank
+// phases then read plain score arrays (SET_SCORES), made from the field once.
 //
 // Searches use a min-tree of keys with FAN children per node (levels 1..L, all
 // in one buffer). During the rank phases scores only grow, so the tree is kept lazily:
@@ -38,8 +42,9 @@
 //
 // The host defines at build time: GROUP (the work-group size, a power of two; with
 // GROUP 1, as on CPUs, the barriers vanish and each step is plain serial code),
-// FAN_BITS, OUT, MAX_LEVELS, PLAN_HEADER and HOLD (see rank_batches).
-#if !defined(GROUP) || !defined(FAN_BITS) || !defined(OUT) || !defined(MAX_LEVELS) || !defined(PLAN_HEADER) || !defined(HOLD)
+// FAN_BITS, OUT, MAX_LEVELS, PLAN_HEADER, HOLD (see rank_batches) and the key sets
+// SET_SCORES, SET_ONES, SET_ZEROS (see score_of).
+#if !defined(GROUP) || !defined(FAN_BITS) || !defined(OUT) || !defined(MAX_LEVELS) || !defined(PLAN_HEADER) || !defined(HOLD) || !defined(SET_ONES)
 #error "void_and_cluster.cl is built by void_and_cluster.py, which defines its layout"
 #endif
 #if GROUP == 1
@@ -93,8 +98,16 @@ typedef __global const int *restrict layout_t;
 #define MIN(a, b) ((a) < (b) ? (a) : (b))   // min() on ulong is a call on PoCL
 
 inline ulong pack(uint score, uint index) { return ((ulong)score << 32) | index; }
-inline uint one_score(uchar bit, int e) { return bit ? BIAS - (uint)e : OUT; }
-inline uint zero_score(uchar bit, int e) { return bit ? OUT : (uint)e; }
+
+#define ONE 0x80000000U           // the field's bit
+// The score of a voxel in a key set, from its word: a score, or a field word.
+inline uint score_of(uint v, int set)
+{
+    uint bit = v & ONE, e = v & ~ONE;
+    if (set == SET_SCORES) return v;
+    if (set == SET_ONES) return bit ? BIAS - e : OUT;
+    return bit ? OUT : e;
+}
 
 // Minimum of v over the work-group.
 ulong group_min(ulong v, __local ulong *scratch)
@@ -117,7 +130,7 @@ ulong group_min(ulong v, __local ulong *scratch)
 
 // Minimum over the children of `node` at `level` (>= 1), shared by the work-group.
 // The tree of layout `lay` covers the voxels base, base + 1, ...
-ulong children_min(__global const uint *restrict scores,
+ulong children_min(__global const uint *restrict scores, int set,
                    __global const ulong *restrict tree, layout_t lay, uint base, int level,
                    int node, __local ulong *scratch)
 {
@@ -126,7 +139,7 @@ ulong children_min(__global const uint *restrict scores,
     ulong m = NONE;
     if (level == 1) {
         for (int j = first + (int)get_local_id(0); j < last; j += GROUP)
-            m = MIN(m, pack(scores[base + j], base + j));
+            m = MIN(m, pack(score_of(scores[base + j], set), base + j));
     } else {
         __global const ulong *src = tree + L_OFFSET(lay, level - 1);
         for (int j = first + (int)get_local_id(0); j < last; j += GROUP)
@@ -137,23 +150,23 @@ ulong children_min(__global const uint *restrict scores,
 
 // Index of the voxel with the smallest key; the caller guarantees one is not NONE. The loop's exit
 // test sits at a uniform point so that every item meets every barrier.
-uint pop_min(__global const uint *restrict scores, __global ulong *restrict tree,
+uint pop_min(__global const uint *restrict scores, int set, __global ulong *restrict tree,
              layout_t lay, uint base, __local ulong *scratch)
 {
     int levels = L_LEVELS(lay);
     // The top level (the scores themselves when levels == 0) is scanned whole.
-    ulong top = children_min(scores, tree, lay, base, levels + 1, 0, scratch);
-    int stale = pack(scores[(uint)top], (uint)top) != top;
+    ulong top = children_min(scores, set, tree, lay, base, levels + 1, 0, scratch);
+    int stale = pack(score_of(scores[(uint)top], set), (uint)top) != top;
     while (stale) {
         uint i = (uint)top - base;
         for (int level = 1; level <= levels; level++) {
             int node = i >> (FAN_BITS * level);
-            ulong m = children_min(scores, tree, lay, base, level, node, scratch);
+            ulong m = children_min(scores, set, tree, lay, base, level, node, scratch);
             if (get_local_id(0) == 0) tree[L_OFFSET(lay, level) + node] = m;
             BARRIER(CLK_GLOBAL_MEM_FENCE);
         }
-        top = children_min(scores, tree, lay, base, levels + 1, 0, scratch);
-        stale = pack(scores[(uint)top], (uint)top) != top;
+        top = children_min(scores, set, tree, lay, base, levels + 1, 0, scratch);
+        stale = pack(score_of(scores[(uint)top], set), (uint)top) != top;
     }
     return (uint)top;
 }
@@ -195,31 +208,37 @@ uint pop_min(__global const uint *restrict scores, __global ulong *restrict tree
     } \
 } while (0)
 
-// Energy that the ones of the start pattern put on every voxel (energy zeroed first).
-// One work-item adds them all: plain adds of whole rows beat per-tap atomics ~5x.
-__kernel void pattern_energy(plan_t plan, __global const int *restrict ones, int m,
-                             __global int *restrict energy)
+// The field of the start pattern (field zeroed first): the energy its ones put on every
+// voxel, and their bits. One work-item adds them all: plain adds of whole rows beat
+// per-tap atomics ~5x.
+__kernel void pattern_field(plan_t plan, __global const int *restrict ones, int m,
+                            __global uint *restrict field)
 {
     for (int i = 0; i < m; i++) {
         uint p = ones[i];
-        FOR_TAPS(p, 1, 0, 1, 0, P_COUNT(0), energy[q] += P_WEIGHT[k]);
+        FOR_TAPS(p, 1, 0, 1, 0, P_COUNT(0), field[q] += P_WEIGHT[k]);
     }
+    for (int i = 0; i < m; i++)
+        field[ones[i]] |= ONE;
 }
 
-__kernel void make_scores(__global const uchar *restrict bits,
-                          __global const int *restrict energy,
+// After phase 0: the score arrays of the rank phases and the start pattern's bits. The
+// trees stay valid: the keys are the same.
+__kernel void make_scores(__global const uint *restrict field, __global uchar *restrict bits,
                           __global uint *restrict ones, __global uint *restrict zeros,
                           int n)
 {
     int q = get_global_id(0);
     if (q >= n) return;
-    ones[q] = one_score(bits[q], energy[q]);
-    zeros[q] = zero_score(bits[q], energy[q]);
+    uint v = field[q];
+    bits[q] = v >> 31;
+    ones[q] = score_of(v, SET_ONES);
+    zeros[q] = score_of(v, SET_ZEROS);
 }
 
 // Exact tree level `level` of the layout at plan[layout], over the voxels from base
 // (one work-item per node).
-__kernel void build_level(plan_t plan, __global const uint *restrict scores,
+__kernel void build_level(plan_t plan, __global const uint *restrict scores, int set,
                           __global ulong *restrict tree, int layout, uint base, int level)
 {
     layout_t lay = plan + layout;
@@ -228,7 +247,8 @@ __kernel void build_level(plan_t plan, __global const uint *restrict scores,
     int first = node << FAN_BITS, last = MIN(first + FAN, L_COUNT(lay, level - 1));
     ulong m = NONE;
     for (int j = first; j < last; j++)
-        m = MIN(m, level == 1 ? pack(scores[base + j], base + j) : tree[L_OFFSET(lay, level - 1) + j]);
+        m = MIN(m, level == 1 ? pack(score_of(scores[base + j], set), base + j)
+                              : tree[L_OFFSET(lay, level - 1) + j]);
     tree[L_OFFSET(lay, level) + node] = m;
 }
 
@@ -242,47 +262,43 @@ inline void lower_path(__global ulong *restrict tree, layout_t lay, uint base, u
     }
 }
 
-// Flip voxel p between one and zero, keeping energies, both key sets and both trees
-// valid. Keys may fall here, so one work-item does it (bounds are lowered in place).
-// Only the keys of the set p joins fall: a new one raises the energy around it (the
-// zeros' keys grow, the ones' keys fall), a removed one lowers it; p's own key in the
-// set it leaves becomes OUT. Grown keys need no tree work (bounds may be low).
-void toggle(plan_t plan, uint p, __global uchar *restrict bits,
-            __global int *restrict energy,
-            __global uint *restrict ones, __global uint *restrict zeros,
+// Flip voxel p between one and zero, keeping the field and both trees valid. Keys may
+// fall here, so one work-item does it (bounds are lowered in place). Only the keys of
+// the set p joins fall: a new one raises the energy around it (the zeros' keys grow,
+// the ones' keys fall), a removed one lowers it; p's own key in the set it leaves
+// becomes OUT. Grown keys need no tree work (bounds may be low). Energies stay in
+// [0, 2^31), so adding to a word never touches its bit.
+void toggle(plan_t plan, uint p, __global uint *restrict field,
             __global ulong *restrict tree_ones, __global ulong *restrict tree_zeros)
 {
-    uchar bit = !bits[p];
-    int sign = bit ? 1 : -1;
-    __global ulong *restrict falling = bit ? tree_ones : tree_zeros;
-    bits[p] = bit;
+    uint was = field[p];
+    int joins = was & ONE ? SET_ZEROS : SET_ONES;
+    uint sign = joins == SET_ONES ? 1 : (uint)-1;
+    __global ulong *restrict falling = joins == SET_ONES ? tree_ones : tree_zeros;
+    field[p] = was ^ ONE;
     FOR_TAPS(p, 1, 0, 1, 0, P_COUNT(0), {
-        int e = energy[q] + sign * P_WEIGHT[k];
-        energy[q] = e;
-        uint s1 = one_score(bits[q], e), s0 = zero_score(bits[q], e);
-        ones[q] = s1;
-        zeros[q] = s0;
-        lower_path(falling, P_WHOLE, 0, q, pack(bit ? s1 : s0, q));
+        uint v = field[q] + sign * (uint)P_WEIGHT[k];
+        field[q] = v;
+        lower_path(falling, P_WHOLE, 0, q, pack(score_of(v, joins), q));
     });
 }
 
 // Phase 0: move the tightest cluster to the largest void, up to `iterations` times or
 // until they coincide. state[0] = 1 once converged, state[1] counts iterations.
-__kernel void reorganise(plan_t plan, __global uchar *restrict bits,
-                         __global int *restrict energy, __global uint *restrict ones,
-                         __global uint *restrict zeros, __global ulong *restrict tree_ones,
+__kernel void reorganise(plan_t plan, __global uint *restrict field,
+                         __global ulong *restrict tree_ones,
                          __global ulong *restrict tree_zeros, __global int *restrict state,
                          int iterations, __local ulong *scratch)
 {
     int lead = get_local_id(0) == 0;
     int converged = state[0];
     for (int it = 0; it < iterations && !converged; it++) {
-        uint c = pop_min(ones, tree_ones, P_WHOLE, 0, scratch);
-        if (lead) toggle(plan, c, bits, energy, ones, zeros, tree_ones, tree_zeros);
+        uint c = pop_min(field, SET_ONES, tree_ones, P_WHOLE, 0, scratch);
+        if (lead) toggle(plan, c, field, tree_ones, tree_zeros);
         BARRIER(CLK_GLOBAL_MEM_FENCE);
-        uint v = pop_min(zeros, tree_zeros, P_WHOLE, 0, scratch);
+        uint v = pop_min(field, SET_ZEROS, tree_zeros, P_WHOLE, 0, scratch);
         if (lead) {
-            toggle(plan, v, bits, energy, ones, zeros, tree_ones, tree_zeros);
+            toggle(plan, v, field, tree_ones, tree_zeros);
             state[0] = v == c;
             state[1] += 1;
         }
@@ -301,7 +317,7 @@ __kernel void rank_steps(plan_t plan, __global uint *restrict scores,
 {
     int lid = get_local_id(0);
     for (int s = 0; s < steps; s++) {
-        uint p = pop_min(scores, tree, P_WHOLE, 0, scratch);
+        uint p = pop_min(scores, SET_SCORES, tree, P_WHOLE, 0, scratch);
         if (lid == 0) { ranks[p] = rank0 + s * rank_step; scores[p] = OUT; }
         BARRIER(CLK_GLOBAL_MEM_FENCE);
         // The items share the runs; OUT scores grow too, see OUT.
@@ -384,7 +400,7 @@ __kernel void rank_batches(plan_t plan, __global uint *restrict scores,
     while (done < steps) {
         round++;
         // 1. Hold the part's HOLD smallest keys.
-        uint c = pop_min(scores, trees, lay, lo, 0);
+        uint c = pop_min(scores, SET_SCORES, trees, lay, lo, 0);
         ulong bound = pack(scores[c], c);
         while (bound < ((ulong)OUT << 32)) {
             if (nheld == HOLD) {
@@ -398,7 +414,7 @@ __kernel void rank_batches(plan_t plan, __global uint *restrict scores,
             }
             held[nheld++] = bound;
             scores[c] = OUT;
-            c = pop_min(scores, trees, lay, lo, 0);
+            c = pop_min(scores, SET_SCORES, trees, lay, lo, 0);
             bound = pack(scores[c], c);
         }
         // 2. Publish this round's list, then wait for the other part's.

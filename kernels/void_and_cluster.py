@@ -17,6 +17,9 @@ FAN_BITS = 5          # children per tree node: 2^FAN_BITS (32: 14% faster than 
 MAX_LEVELS = 8        # tree levels the plan has room for (32^8 nodes: any allowed size)
 STEPS_PER_LAUNCH = 16384
 HOLD = 8              # candidates each part holds per round of rank_batches
+# The key sets a tree can search (the kernel's score_of): a score array, or the ones or
+# the zeros of phase 0's field.
+SET_SCORES, SET_ONES, SET_ZEROS = 0, 1, 2
 NEAR_LIMIT = 1 << 22  # largest tap-weight-by-offset table rank_batches may use
 # rank_batches spins on the other work-group: two such kernels at once in one process
 # could each hold a core waiting for a group that never starts.
@@ -151,42 +154,35 @@ def void_and_cluster_ranks(size, sigma_xy=1.9, sigma_z=1.9, density=0.1, seed=0,
     # The kernels read the plan's layout from these defines: nothing to keep in sync.
     k = kernels(ctx, "void_and_cluster",
                 (("GROUP", lsize), ("FAN_BITS", FAN_BITS), ("OUT", f"{OUT:#x}U"),
-                 ("MAX_LEVELS", MAX_LEVELS), ("PLAN_HEADER", header), ("HOLD", HOLD)))
-    k_energy, k_scores, k_level = k["pattern_energy"], k["make_scores"], k["build_level"]
+                 ("MAX_LEVELS", MAX_LEVELS), ("PLAN_HEADER", header), ("HOLD", HOLD),
+                 ("SET_SCORES", SET_SCORES), ("SET_ONES", SET_ONES), ("SET_ZEROS", SET_ZEROS)))
+    k_field, k_scores, k_level = k["pattern_field"], k["make_scores"], k["build_level"]
     k_reorg = k["reorganise"]
     progress = progress or (lambda phase, done, total: None)
 
     ones = initial_pattern(n, density, seed)
     m = len(ones)
-    bits = np.zeros(n, dtype=np.uint8)
-    bits[ones] = 1
 
     buf = lambda a: buffer(ctx, hostbuf=a, read_only=True)  # noqa: E731
     plan_b = buf(plan)
-    bits_b = buffer(ctx, hostbuf=bits)
-    energy_b = buffer(ctx, 4 * n)
-    cl.enqueue_fill_buffer(queue, energy_b, np.int32(0), 0, 4 * n)
-    ones_b, zeros_b = (buffer(ctx, 4 * n) for _ in range(2))
+    field_b = buffer(ctx, 4 * n)
+    cl.enqueue_fill_buffer(queue, field_b, np.uint32(0), 0, 4 * n)
     tree_ones_b, tree_zeros_b = (buffer(ctx, 8 * tree_nodes) for _ in range(2))
-    # One rank buffer per queue: commands on two queues never write the same buffer.
-    # The energies are not needed after phase 0: their buffer takes the cluster ranks.
-    ranks_ones_b, ranks_zeros_b = energy_b, buffer(ctx, 4 * n)
     state = np.zeros(2, dtype=np.int32)
     state_b = buffer(ctx, hostbuf=state)
     scratch = cl.LocalMemory(8 * lsize)
 
-    # Set-up: energies, then scores and exact trees, one work-item per voxel or node.
+    # Set-up: the field, then exact trees of its ones and zeros, a work-item per node.
     ones_list_b = buf(ones.astype(np.int32))
-    k_energy(queue, (1,), (1,), plan_b, ones_list_b, np.int32(m), energy_b)
-    k_scores(queue, (n,), None, bits_b, energy_b, ones_b, zeros_b, np.int32(n))
+    k_field(queue, (1,), (1,), plan_b, ones_list_b, np.int32(m), field_b)
     for level in range(1, levels + 1):
         count = int(plan[5 + level])
-        for scores_b, tree_b in ((ones_b, tree_ones_b), (zeros_b, tree_zeros_b)):
-            k_level(queue, (count,), None, plan_b, scores_b, tree_b, np.int32(4),
-                    np.uint32(0), np.int32(level))
+        for key_set, tree_b in ((SET_ONES, tree_ones_b), (SET_ZEROS, tree_zeros_b)):
+            k_level(queue, (count,), None, plan_b, field_b, np.int32(key_set), tree_b,
+                    np.int32(4), np.uint32(0), np.int32(level))
     queue.finish()
     ones_list_b.release()
-    del ones, bits
+    del ones
     timings = {"setup": time.perf_counter() - t_start}
 
     # Phase 0: reorganise the start pattern (the host only polls the done flag).
@@ -195,14 +191,23 @@ def void_and_cluster_ranks(size, sigma_xy=1.9, sigma_z=1.9, density=0.1, seed=0,
     moves = 0
     while moves < limit:
         batch = min(STEPS_PER_LAUNCH // 4, limit - moves)
-        k_reorg(queue, (lsize,), (lsize,), plan_b, bits_b, energy_b,
-                ones_b, zeros_b, tree_ones_b, tree_zeros_b, state_b, np.int32(batch), scratch)
+        k_reorg(queue, (lsize,), (lsize,), plan_b, field_b, tree_ones_b, tree_zeros_b,
+                state_b, np.int32(batch), scratch)
         cl.enqueue_copy(queue, state, state_b)
         moves = int(state[1])
         progress("reorganise", moves, moves if state[0] else moves + 1)
         if state[0]:
             break
     timings["reorganise"] = time.perf_counter() - t0
+
+    # The rank phases' scores (the trees hold their keys already) and the start
+    # pattern's bits. One rank buffer per queue: commands on two queues never write the
+    # same buffer. The field is not needed after this: its buffer takes the cluster ranks.
+    bits_b = buffer(ctx, n)
+    ones_b, zeros_b = (buffer(ctx, 4 * n) for _ in range(2))
+    k_scores(queue, (n,), None, field_b, bits_b, ones_b, zeros_b, np.int32(n))
+    queue.finish()                  # before the second queue reads them
+    ranks_ones_b, ranks_zeros_b = field_b, buffer(ctx, 4 * n)
 
     # Phase 1 strips clusters (ranks m-1 .. 0); phases 2-3 fill voids (ranks m .. N-1).
     t0 = time.perf_counter()
@@ -231,7 +236,7 @@ def void_and_cluster_ranks(size, sigma_xy=1.9, sigma_z=1.9, density=0.1, seed=0,
     np.copyto(ranks, ranks_ones, where=start_pattern.view(bool))
     del ranks_ones
     ranks_ones_b.release()
-    del ranks_ones_b, energy_b
+    del ranks_ones_b, field_b
     timings["total"] = time.perf_counter() - t_start
     facts = {"device": describe(dev), "work_group_size": lsize, "taps": taps.count,
              "parallel": parallel,
@@ -286,7 +291,8 @@ def _rank_in_parts(ctx, queue, k, plan, plan_b, size, taps, part_nodes, n, m, pr
             layout = parts_at + part * (1 + 2 * MAX_LEVELS)
             for level in range(1, int(plan[layout]) + 1):
                 k["build_level"](queue, (int(plan[layout + 1 + level]),), None, plan_b, scores_b,
-                                 tree_b, np.int32(layout), np.uint32(base), np.int32(level))
+                                 np.int32(SET_SCORES), tree_b, np.int32(layout), np.uint32(base),
+                                 np.int32(level))
         trees.append(tree_b)
     t0 = time.perf_counter()
     for phase, scores_b, tree_b, ranks_b, total, rank0, step in (
