@@ -6,13 +6,18 @@ Exit codes: 0 ok, 1 the work failed, 2 bad usage or input (one line on stderr).
 """
 import json
 import math
+import os
 import pathlib
 import sys
 
-from stbn import spec as specs
-from stbn.analysis import FILTER_XY, FILTER_Z
-from stbn.client.common import Parser, ProgressBar, UsageError, add_spec_flags, check_output, spec_from_args
-from stbn.kinds import KINDS
+# Before NumPy loads: no figure of ours uses threaded BLAS, and OpenBLAS's threads spin
+# for ~0.1 s of CPU at start-up, on the core the engine's second queue runs on.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+from stbn import spec as specs  # noqa: E402
+from stbn.analysis import FILTER_XY, FILTER_Z  # noqa: E402
+from stbn.client.common import Parser, ProgressBar, UsageError, add_spec_flags, check_output, spec_from_args  # noqa: E402
+from stbn.kinds import KINDS  # noqa: E402
 
 
 def _figure(value):
