@@ -1,4 +1,5 @@
 """`stbn serve`: the API on uvicorn in this process, jobs in worker processes."""
+import gc
 import logging
 import os
 import pathlib
@@ -50,6 +51,11 @@ def run(cfg):
         threading.Thread(target=_resender, args=(store, runner, cfg.visibility_timeout), daemon=True).start()
     try:
         app = create_app(cfg, store, cache, runner)
+        # Everything loaded so far lives as long as the process: out of the collector's
+        # sight, a full collection no longer walks ~10^5 objects (a pause of tens of ms
+        # that every request in flight waits out: the p99 of cache hits).
+        gc.collect()
+        gc.freeze()
         print(f"stbn serve: http://{cfg.host}:{cfg.port}  cache {cache.root}  "
               + (f"broker {_redacted(cfg.broker)}" if cfg.broker else f"workers {cfg.workers}"),
               file=sys.stderr, flush=True)
