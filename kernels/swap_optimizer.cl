@@ -17,7 +17,9 @@
 // LINEAR_TOP (optional, see TERM), CHECK (accept checks the claims of the first CHECK
 // taps of each pixel; all taps when not defined), VAL (the values' storage type: short
 // where they fit, which halves the memory traffic of the taps; int when not defined).
-// `geom`: [0..2] W, H, D, [3] tap count, then dx[T], dy[T], dz[T], weight[T].
+// `geom`: [0..2] W, H, D, [3] tap count, then dx[T], dy[T], dz[T], weight[T], delta[T]
+// (the linear step of each tap from a voxel at least reach from every edge) and the
+// reach along x, y, z (the axis length where the taps wrap it).
 #if !defined(C) || !defined(NONE) || !defined(INDEX_BITS) || !defined(GOLDEN)
 #error "swap_optimizer.cl is built by swap_optimizer.py, which defines its constants"
 #endif
@@ -36,6 +38,8 @@
 #define G_DY (geom + 4 + G_TAPS)
 #define G_DZ (geom + 4 + 2 * G_TAPS)
 #define G_WEIGHT (geom + 4 + 3 * G_TAPS)
+#define G_DELTA (geom + 4 + 4 * G_TAPS)
+#define G_REACH (geom + 4 + 5 * G_TAPS)
 
 typedef __global const int *geom_t;
 
@@ -58,7 +62,12 @@ inline int tap_from(geom_t geom, int k, int x, int y, int z)
     return (z * h + y) * w + x;
 }
 
-#define COORDS(p) int x = (p) % G_W, y = ((p) / G_W) % G_H, z = (p) / (G_W * G_H)
+// p's coordinates, and whether its taps reach without a wrap: then tap k reaches
+// p + delta[k] (TAP), the same voxel as tap_from's, without its wraps and products.
+#define COORDS(p) int x = (p) % G_W, y = ((p) / G_W) % G_H, z = (p) / (G_W * G_H); \
+    int inside = x >= G_REACH[0] && x < G_W - G_REACH[0] && y >= G_REACH[1] && \
+                 y < G_H - G_REACH[1] && z >= G_REACH[2] && z < G_D - G_REACH[2]
+#define TAP(k, p) (inside ? (p) + G_DELTA[k] : tap_from(geom, k, x, y, z))
 
 // Table index of the distance between two fixed-point values (see table_layout in the
 // reference): |dv| summed for L1 or one component, else |dv|^2 >> SHIFT.
@@ -103,7 +112,7 @@ long side_delta(geom_t geom, __global const VAL *vals, __global const ushort *ta
     long sum = 0;
     COORDS(a);
     for (int k = 0; k < G_TAPS; k++) {
-        int r = tap_from(geom, k, x, y, z);
+        int r = TAP(k, a);
         if (r == b) continue;
         __global const VAL *vr = vals + r * C;
         sum += (long)G_WEIGHT[k] * (TERM(vb, vr) - TERM(va, vr));
@@ -122,7 +131,7 @@ __kernel void local_energy(geom_t geom, __global const VAL *vals, __global const
     long sum = 0;
     COORDS(p);
     for (int k = 0; k < G_TAPS; k++)
-        sum += (long)G_WEIGHT[k] * TERM(vp, vals + tap_from(geom, k, x, y, z) * C);
+        sum += (long)G_WEIGHT[k] * TERM(vp, vals + TAP(k, p) * C);
     energy[p] = sum;
 }
 
@@ -152,7 +161,8 @@ __kernel void propose(geom_t geom, __global const VAL *vals, __global const usho
 #else
     int p = (int)(((w0 >> 32) * (ulong)n) >> 32);
 #endif
-    int x = p % w, y = (p / w) % h, z = p / (w * h), zbase = z * w * h;
+    COORDS(p);
+    int zbase = z * w * h;
     int q[K], vq[K][C], vp[C];
     long delta[K];
     load(vp, vals, p);
@@ -166,7 +176,7 @@ __kernel void propose(geom_t geom, __global const VAL *vals, __global const usho
     }
     // p's side for all partners at once: its neighbours' old terms are shared.
     for (int t = 0; t < G_TAPS; t++) {
-        int r = tap_from(geom, t, x, y, z);
+        int r = TAP(t, p);
         __global const VAL *vr = vals + r * C;
         int old = TERM(vp, vr);
         for (int k = 0; k < K; k++)

@@ -13,6 +13,7 @@ import pyopencl as cl
 from stbn.kernels.device import context_for, describe, find_device, kernels
 from stbn.kernels.swap_optimizer_reference import (
     CHECK_EVERY, INDEX_BITS, NONE, exact_sum, step_key)
+from stbn.kernels.taps import interior_steps
 from stbn.rng import COUNTER_STEP
 
 STOP_SHARE = 1e-4         # stop when a window accepts at most this share of voxels
@@ -52,7 +53,8 @@ class SwapOptimizer:
 
         p, n, m = problem, problem.n, problem.proposers
         w, h, d = p.size
-        geom = np.concatenate([[w, h, d, len(p.weight)], p.dx, p.dy, p.dz, p.weight]).astype(np.int32)
+        geom = np.concatenate([[w, h, d, len(p.weight)], p.dx, p.dy, p.dz, p.weight,
+                               *interior_steps((w, h, d), (p.dx, p.dy, p.dz))]).astype(np.int32)
         mf = cl.mem_flags
         rw = mf.READ_WRITE | mf.COPY_HOST_PTR
         const = lambda a: cl.Buffer(self.ctx, mf.READ_ONLY | mf.COPY_HOST_PTR,  # noqa: E731

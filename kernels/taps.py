@@ -76,6 +76,24 @@ def cached(build):
     return lookup
 
 
+def reach(offsets, n):
+    """How far taps (offsets in [0, n)) reach along an axis of length n, or n if they
+    wrap around it (then no point is far enough from the edges to skip the wrap)."""
+    signed = np.where(offsets > n // 2, offsets - n, offsets)
+    r = int(np.abs(signed).max()) if len(offsets) else 0
+    return r if 2 * r + 1 <= n else n
+
+
+def interior_steps(size, offsets):
+    """(linear step of every tap from a voxel at least `reach` from each edge, the
+    reaches along x, y, z): such a voxel's taps need no wrap. size: W, H, D; offsets:
+    the taps' dx, dy, dz, each in [0, size)."""
+    (w, h, _), (dx, dy, dz) = size, offsets
+    signed = [np.where(o > n // 2, o - n, o) for o, n in zip(offsets, size)]
+    return (signed[0] + w * (signed[1] + h * signed[2]),
+            [reach(o, n) for o, n in zip(offsets, size)])
+
+
 def folded_gaussian(sigma, length):
     """1-D Gaussian exp(-d^2 / 2 sigma^2) truncated below TAIL, summed modulo `length`,
     as Decimals correct to PRECISION digits: the taps must not depend on the

@@ -10,7 +10,7 @@ import numpy as np
 import pyopencl as cl
 
 from stbn.kernels.device import buffer, context_for, describe, find_device, kernels
-from stbn.kernels.taps import ENERGY_BUDGET, MAX_TAPS, energy_taps
+from stbn.kernels.taps import ENERGY_BUDGET, MAX_TAPS, energy_taps, reach
 from stbn.kernels.void_and_cluster_reference import initial_pattern, reorganisation_limit
 
 FAN_BITS = 5          # children per tree node: 2^FAN_BITS (32: 14% faster than 16 on a CPU)
@@ -47,7 +47,7 @@ def _slab(size, taps):
     w, h, d, t = (tuple(size) + (1,))[:4]
     for stride, length, offsets in ((w * h * d, t, taps.dt), (w * h, d, taps.dz), (w, h, taps.dy)):
         if length > 1:
-            return stride, length, length // 2, _reach(offsets, length)
+            return stride, length, length // 2, reach(offsets, length)
     return None
 
 
@@ -56,7 +56,7 @@ def near_sides(size, taps):
     axis length where the taps wrap it."""
     lengths = (tuple(size) + (1,))[:4]
     return [n if r == n else 2 * r + 1 for n, r in
-            ((n, _reach(o, n)) for o, n in zip((taps.dx, taps.dy, taps.dz, taps.dt), lengths))]
+            ((n, reach(o, n)) for o, n in zip((taps.dx, taps.dy, taps.dz, taps.dt), lengths))]
 
 
 def near_table(size, taps):
@@ -64,7 +64,7 @@ def near_table(size, taps):
     lengths = (tuple(size) + (1,))[:4]
     index = []
     for o, n in zip((taps.dx, taps.dy, taps.dz, taps.dt), lengths):
-        r = _reach(o, n)
+        r = reach(o, n)
         index.append(o if r == n else np.where(o > n // 2, o - n, o) + r)
     table = np.zeros(near_sides(size, taps)[::-1], dtype=np.int32)
     table[index[3], index[2], index[1], index[0]] = taps.weight
@@ -102,19 +102,11 @@ def make_plan(size, taps):
     part0, nodes0 = _layout(split)
     part1, nodes1 = _layout(n - split, nodes0)
     header = [w, h, d, t] + whole + [taps.count] + [
-        _reach(taps.dx, w), _reach(taps.dy, h), _reach(taps.dz, d), _reach(taps.dt, t),
+        reach(taps.dx, w), reach(taps.dy, h), reach(taps.dz, d), reach(taps.dt, t),
         len(runs) - 1, parts_at if slab else 0, split] + list(slab or (1, 1, 0, 0)) + sides
     assert len(header) == header_length
     plan = np.concatenate([header] + body + [part0, part1]).astype(np.int32)
     return plan, tree_nodes, header_length, (nodes0 + nodes1 if slab else None)
-
-
-def _reach(offsets, n):
-    """How far the taps reach along an axis of length n, or n if they wrap around it
-    (then no point is far enough from the edges to skip the wrap)."""
-    signed = np.where(offsets > n // 2, offsets - n, offsets)
-    r = int(np.abs(signed).max()) if len(offsets) else 0
-    return r if 2 * r + 1 <= n else n
 
 
 def _group_size(dev):
