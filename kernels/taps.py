@@ -88,7 +88,7 @@ def interior_steps(size, offsets):
     """(linear step of every tap from a voxel at least `reach` from each edge, the
     reaches along x, y, z): such a voxel's taps need no wrap. size: W, H, D; offsets:
     the taps' dx, dy, dz, each in [0, size)."""
-    (w, h, _), (dx, dy, dz) = size, offsets
+    w, h, _ = size
     signed = [np.where(o > n // 2, o - n, o) for o, n in zip(offsets, size)]
     return (signed[0] + w * (signed[1] + h * signed[2]),
             [reach(o, n) for o, n in zip(offsets, size)])
