@@ -38,6 +38,7 @@ from stbn.kernels.void_and_cluster import void_and_cluster_ranks
 ranks, facts = void_and_cluster_ranks(tuple(int(v) for v in sys.argv[1].split("x")),
                                       parallel=sys.argv[2] == "parts")
 print(json.dumps({"timings": facts["timings"], "parallel": facts["parallel"],
+                  "one_core_from": facts["one_core_from_step"],
                   "sha256": hashlib.sha256(ranks.tobytes()).hexdigest()}))
 """
 MODES = [("one queue per phase", 1), ("one queue per phase", 2), ("parts", 2)]
@@ -61,7 +62,8 @@ def threads(size, repeats):
                      f"{statistics.median(r['timings']['voids'] for r in got):.2f}",
                      f"{statistics.median(r['timings']['total'] for r in got):.2f}",
                      f"{statistics.median(o['timings']['voids'] / r['timings']['voids'] for o, r in zip(one, got)):.2f}x",
-                     got[0]["sha256"][:16], str(len(hashes) == 1)])
+                     got[0]["sha256"][:16], str(len(hashes) == 1),
+                     "; ".join(str(r["one_core_from"]) for r in got) if got[0]["parallel"] else ""])
     return rows
 
 
@@ -96,11 +98,15 @@ def main():
     body = table(["case", "wall s (whole command)", "CPU s", "engine s", "steps us/voxel", "vs reference",
                   "peak RSS MiB", "lf_xy", "lf_z", "FAST err @ last frame", "hist. dev. (64 bins)"],
                  rows)
-    size = "64x64x32" if "--quick" in sys.argv else "128x128x64"
+    speed = ["64x64x32"] if "--quick" in sys.argv else ["128x128x64", "256x256x64"]
     body += "\n\nEngine alone, rank phases on 1 and 2 PoCL threads (medians of 2 alternating " \
-            "runs; \"vs first\": the first row's rank phases time over this row's, run by run):" \
-            "\n\n" + table(["size", "rank phases", "PoCL threads", "rank phases wall s",
-                            "engine wall s", "vs first", "sha256", "same bytes"], threads(size, 2))
+            "runs; \"vs first\": the first row's rank phases time over this row's, run by run; " \
+            "rank_batches falls back to one core for the rest of a phase from the step in the " \
+            "last column, per run, where it is slower than one core; by default it runs from " \
+            "4M voxels on):\n\n" + \
+            table(["size", "rank phases", "PoCL threads", "rank phases wall s", "engine wall s",
+                   "vs first", "sha256", "same bytes", "one core from step"],
+                  [row for size in speed for row in threads(size, 2)])
     body += (f"\n\nLoad average at the end: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores "
              "(other jobs share the machine: compare rows of one run, and CPU beside wall).")
     write_section("scalar", "Scalar STBN (`stbn generate scalar`, defaults, npy)", body)

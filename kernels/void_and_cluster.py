@@ -21,8 +21,13 @@ HOLD = 8              # candidates each part holds per round of rank_batches
 # the zeros of phase 0's field.
 SET_SCORES, SET_ONES, SET_ZEROS = 0, 1, 2
 NEAR_LIMIT = 1 << 22  # largest tap-weight-by-offset table rank_batches may use
+SLOWER = 1.25         # rank_batches slower per step than one core by this: use one core
+# Two cores pay from here on (rank phases 1.45x at 256x256x64, 1.4x at 512x512x128); at
+# 128x128x64 the meetings cost what they save, and phase 1 beside phases 2-3 is as fast.
+PARALLEL_MIN = 1 << 22
 # rank_batches spins on the other work-group: two such kernels at once in one process
-# could each hold a core waiting for a group that never starts.
+# could each hold a core waiting for a group that never starts. A second caller while
+# one runs ranks on one core.
 _PARALLEL = threading.Lock()
 # Scores of voxels out of the search (see OUT in the kernel): above every real score,
 # and never wrapped by the taps they still receive.
@@ -120,17 +125,16 @@ def _group_size(dev):
 
 def void_and_cluster_ranks(size, sigma_xy=1.9, sigma_z=1.9, density=0.1, seed=0,
                            device=None, progress=None, group_size=None, taps=None,
-                           sigma_w=None, axes=None, parallel=False):
+                           sigma_w=None, axes=None, parallel=None):
     """Volume ranks 0..N-1 (int32, shape (D, H, W), or (T, D, H, W) for a 4-D size)
     and a dict of run facts. sigma_w and axes: the 4th axis's energy (taps.py).
 
     progress(phase, done, total) is called between kernel launches. taps: another
     energy (a taps.Taps within ENERGY_BUDGET) instead of the STBN Gaussians.
-    parallel: rank on two cores with rank_batches where it can run (a CPU with two
-    compute units). The ranks are the same either way. Off by default: its two
-    work-groups meet every ~13 steps, and where the cores are shared with other jobs
-    each meeting waits for a scheduler time slice (12-25x slower than one core on a
-    loaded 2-core machine); on idle cores it is unmeasured.
+    parallel: True ranks on two cores with rank_batches where it can run (a CPU with
+    two compute units), falling back to one core where that is slower (_rank_in_parts);
+    False: one core for each phase, the two phases side by side; None: True from
+    PARALLEL_MIN voxels on. The ranks are the same either way.
     """
     t_start = time.perf_counter()
     dev = find_device(device)
@@ -142,7 +146,7 @@ def void_and_cluster_ranks(size, sigma_xy=1.9, sigma_z=1.9, density=0.1, seed=0,
     levels = int(plan[4])
     can = (lsize == 1 and dev.type & cl.device_type.CPU and dev.max_compute_units >= 2
            and part_nodes is not None and int(np.prod(near_sides(size, taps))) <= NEAR_LIMIT)
-    parallel = bool(can and parallel)
+    parallel = bool(can and (n >= PARALLEL_MIN if parallel is None else parallel))
     # The kernels read the plan's layout from these defines: nothing to keep in sync.
     k = kernels(ctx, "void_and_cluster",
                 (("GROUP", lsize), ("FAN_BITS", FAN_BITS), ("OUT", f"{OUT:#x}U"),
@@ -203,11 +207,16 @@ def void_and_cluster_ranks(size, sigma_xy=1.9, sigma_z=1.9, density=0.1, seed=0,
 
     # Phase 1 strips clusters (ranks m-1 .. 0); phases 2-3 fill voids (ranks m .. N-1).
     t0 = time.perf_counter()
+    fell_back = []
+    parallel = parallel and _PARALLEL.acquire(blocking=False)
     if parallel:
-        with _PARALLEL:
-            tree_ones_b, tree_zeros_b = _rank_in_parts(
-                ctx, queue, k, plan, plan_b, size, taps, part_nodes, n, m, progress, timings,
-                ones_b, zeros_b, ranks_ones_b, ranks_zeros_b, tree_ones_b, tree_zeros_b)
+        try:
+            fell_back = _rank_in_parts(
+                ctx, queue, k, plan, plan_b, size, taps, part_nodes, m, progress, timings, scratch,
+                ((ones_b, tree_ones_b, ranks_ones_b, m, m - 1, -1, "clusters"),
+                 (zeros_b, tree_zeros_b, ranks_zeros_b, n - m, m, 1, "voids")))
+        finally:
+            _PARALLEL.release()
     else:
         _rank_on_one(ctx, queue, k["rank_steps"], lsize, plan_b, scratch, n, m, progress,
                      timings, ones_b, zeros_b, ranks_ones_b, ranks_zeros_b, tree_ones_b,
@@ -231,7 +240,7 @@ def void_and_cluster_ranks(size, sigma_xy=1.9, sigma_z=1.9, density=0.1, seed=0,
     del ranks_ones_b, field_b
     timings["total"] = time.perf_counter() - t_start
     facts = {"device": describe(dev), "work_group_size": lsize, "taps": taps.count,
-             "parallel": parallel,
+             "parallel": parallel, "one_core_from_step": fell_back,
              "reorganise_moves": moves, "initial_ones": m, "timings": timings}
     return ranks.reshape(tuple(size[::-1])), facts
 
@@ -265,19 +274,22 @@ def _rank_on_one(ctx, queue, k_rank, lsize, plan_b, scratch, n, m, progress, tim
     progress("clusters", m, m)
 
 
-def _rank_in_parts(ctx, queue, k, plan, plan_b, size, taps, part_nodes, n, m, progress,
-                   timings, ones_b, zeros_b, ranks_ones_b, ranks_zeros_b,
-                   tree_ones_b, tree_zeros_b):
-    """The rank phases with rank_batches, one phase after the other, each on two
-    work-groups (two cores). Returns the part trees, which replace the whole ones."""
+def _rank_in_parts(ctx, queue, k, plan, plan_b, size, taps, part_nodes, m, progress,
+                   timings, scratch, phases):
+    """The rank phases one after the other, each on two work-groups (two cores) with
+    rank_batches. A phase's first launch runs rank_steps on one core: its time per
+    step is the pace to keep. Where a launch of rank_batches falls behind it by more
+    than SLOWER (the cores are shared with other work, and each meeting of the two
+    groups waits for a time slice: 12-25x slower than one core at load 10), the rest
+    of the phase runs on one core. Any tree built from the scores stays valid for the
+    rest, since keys only grow, so a switch needs no rebuild. Returns the steps (of
+    both phases, in order) from which a phase went on on one core."""
     near_b = buffer(ctx, hostbuf=near_table(size, taps), read_only=True)
     lists_b = buffer(ctx, 2 * 2 * (2 + HOLD) * 8)
     rounds_b = buffer(ctx, hostbuf=np.zeros(2, np.uint32))
-    tree_ones_b.release()
-    tree_zeros_b.release()
     parts_at, split = int(plan[11 + 2 * MAX_LEVELS]), int(plan[12 + 2 * MAX_LEVELS])
-    trees = []
-    for scores_b in (ones_b, zeros_b):
+    part_trees = []
+    for scores_b, _, _, _, _, _, _ in phases:
         tree_b = buffer(ctx, 8 * part_nodes)
         for part, base in enumerate((0, split)):
             layout = parts_at + part * (1 + 2 * MAX_LEVELS)
@@ -285,16 +297,26 @@ def _rank_in_parts(ctx, queue, k, plan, plan_b, size, taps, part_nodes, n, m, pr
                 k["build_level"](queue, (int(plan[layout + 1 + level]),), None, plan_b, scores_b,
                                  np.int32(SET_SCORES), tree_b, np.int32(layout), np.uint32(base),
                                  np.int32(level))
-        trees.append(tree_b)
+        part_trees.append(tree_b)
     t0 = time.perf_counter()
-    for phase, scores_b, tree_b, ranks_b, total, rank0, step in (
-            ("clusters", ones_b, trees[0], ranks_ones_b, m, m - 1, -1),
-            ("voids", zeros_b, trees[1], ranks_zeros_b, n - m, m, 1)):
+    fell_back, steps_before = [], 0
+    for (scores_b, tree_b, ranks_b, total, rank0, step, phase), part_tree_b in zip(phases, part_trees):
+        pace, one_core = None, False    # one core's seconds per step in this phase
         for done in range(0, total, STEPS_PER_LAUNCH):
             steps = min(STEPS_PER_LAUNCH, total - done)
-            k["rank_batches"](queue, (2,), (1,), plan_b, scores_b, tree_b, ranks_b, near_b,
-                              lists_b, rounds_b, np.int32(rank0 + step * done), np.int32(step),
-                              np.int32(steps)).wait()
+            first = np.int32(rank0 + step * done)
+            t = time.perf_counter()
+            if pace is None or one_core:
+                k["rank_steps"](queue, (1,), (1,), plan_b, scores_b, tree_b, ranks_b, first,
+                                np.int32(step), np.int32(steps), scratch).wait()
+                pace = pace or (time.perf_counter() - t) / steps
+            else:
+                k["rank_batches"](queue, (2,), (1,), plan_b, scores_b, part_tree_b, ranks_b, near_b,
+                                  lists_b, rounds_b, first, np.int32(step), np.int32(steps)).wait()
+                if (time.perf_counter() - t) / steps > SLOWER * pace:
+                    one_core = True
+                    fell_back.append(steps_before + done + steps)
             progress(phase, done + steps, total)
+        steps_before += total
         timings.setdefault("clusters", time.perf_counter() - t0)
-    return trees
+    return fell_back

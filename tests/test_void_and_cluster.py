@@ -83,6 +83,39 @@ def test_two_core_ranks_match_reference(size, kwargs, device):
         assert facts["parallel"]
 
 
+@pytest.mark.parametrize("slower", [0.0, float("inf")])
+def test_two_core_phases_fall_back_to_one_core_with_the_same_ranks(slower, device, monkeypatch):
+    """Each phase starts on one core (its pace); a two-core launch slower than that
+    (SLOWER 0: every one) hands the rest of the phase to one core, on the trees as
+    they are. Launches of 256 steps: one-core, two-core and one-core launches mix."""
+    from stbn.kernels import void_and_cluster as vac
+    from stbn.kernels.device import find_device
+    dev = find_device(device)
+    if not (dev.type & cl.device_type.CPU and dev.max_compute_units >= 2):
+        pytest.skip("two-core ranking needs a CPU device with two compute units")
+    monkeypatch.setattr(vac, "STEPS_PER_LAUNCH", 256)
+    monkeypatch.setattr(vac, "SLOWER", slower)
+    size = (40, 24, 16)
+    got, facts = void_and_cluster_ranks(size, seed=5, device=device, parallel=True)
+    np.testing.assert_array_equal(got, reference_ranks(size, seed=5))
+    m = facts["initial_ones"]
+    assert facts["parallel"]
+    assert facts["one_core_from_step"] == ([512, m + 512] if slower == 0 else [])
+
+
+def test_two_cores_by_default_from_parallel_min_voxels(device, monkeypatch):
+    from stbn.kernels import void_and_cluster as vac
+    from stbn.kernels.device import find_device
+    dev = find_device(device)
+    two = bool(dev.type & cl.device_type.CPU and dev.max_compute_units >= 2)
+    size = (40, 24, 16)
+    for least, expected in ((15360, two), (15361, False)):
+        monkeypatch.setattr(vac, "PARALLEL_MIN", least)
+        got, facts = void_and_cluster_ranks(size, seed=5, device=device)
+        assert facts["parallel"] == expected
+        np.testing.assert_array_equal(got, reference_ranks(size, seed=5))
+
+
 @pytest.mark.parametrize("parallel", [False, True])
 def test_host_memory_buffers_change_no_rank(parallel, device, monkeypatch):
     """On a CPU the large buffers are host memory with huge pages (device.buffer):
