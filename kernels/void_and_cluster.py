@@ -21,7 +21,8 @@ HOLD = 8              # candidates each part holds per round of rank_batches
 # the zeros of phase 0's field.
 SET_SCORES, SET_ONES, SET_ZEROS = 0, 1, 2
 NEAR_LIMIT = 1 << 22  # largest tap-weight-by-offset table rank_batches may use
-SLOWER = 1.25         # rank_batches slower per step than one core by this: use one core
+SLOWER = 1.5          # two rank_batches launches in a row slower per step than one core
+                      # by this: one core (a loaded machine makes them 12-25x slower)
 # Two cores pay from here on (rank phases 1.45x at 256x256x64, 1.4x at 512x512x128); at
 # 128x128x64 the meetings cost what they save, and phase 1 beside phases 2-3 is as fast.
 PARALLEL_MIN = 1 << 22
@@ -278,8 +279,8 @@ def _rank_in_parts(ctx, queue, k, plan, plan_b, size, taps, part_nodes, m, progr
                    timings, scratch, phases):
     """The rank phases one after the other, each on two work-groups (two cores) with
     rank_batches. A phase's first launch runs rank_steps on one core: its time per
-    step is the pace to keep. Where a launch of rank_batches falls behind it by more
-    than SLOWER (the cores are shared with other work, and each meeting of the two
+    step is the pace to keep. Where two launches of rank_batches in a row fall behind
+    it by more than SLOWER (the cores are shared with other work, and each meeting of the two
     groups waits for a time slice: 12-25x slower than one core at load 10), the rest
     of the phase runs on one core. Any tree built from the scores stays valid for the
     rest, since keys only grow, so a switch needs no rebuild. Returns the steps (of
@@ -301,7 +302,7 @@ def _rank_in_parts(ctx, queue, k, plan, plan_b, size, taps, part_nodes, m, progr
     t0 = time.perf_counter()
     fell_back, steps_before = [], 0
     for (scores_b, tree_b, ranks_b, total, rank0, step, phase), part_tree_b in zip(phases, part_trees):
-        pace, one_core = None, False    # one core's seconds per step in this phase
+        pace, one_core, behind = None, False, 0    # pace: one core's seconds per step
         for done in range(0, total, STEPS_PER_LAUNCH):
             steps = min(STEPS_PER_LAUNCH, total - done)
             first = np.int32(rank0 + step * done)
@@ -313,7 +314,8 @@ def _rank_in_parts(ctx, queue, k, plan, plan_b, size, taps, part_nodes, m, progr
             else:
                 k["rank_batches"](queue, (2,), (1,), plan_b, scores_b, part_tree_b, ranks_b, near_b,
                                   lists_b, rounds_b, first, np.int32(step), np.int32(steps)).wait()
-                if (time.perf_counter() - t) / steps > SLOWER * pace:
+                behind = behind + 1 if (time.perf_counter() - t) / steps > SLOWER * pace else 0
+                if behind == 2:
                     one_core = True
                     fell_back.append(steps_before + done + steps)
             progress(phase, done + steps, total)

@@ -85,9 +85,9 @@ def test_two_core_ranks_match_reference(size, kwargs, device):
 
 @pytest.mark.parametrize("slower", [0.0, float("inf")])
 def test_two_core_phases_fall_back_to_one_core_with_the_same_ranks(slower, device, monkeypatch):
-    """Each phase starts on one core (its pace); a two-core launch slower than that
-    (SLOWER 0: every one) hands the rest of the phase to one core, on the trees as
-    they are. Launches of 256 steps: one-core, two-core and one-core launches mix."""
+    """Each phase starts on one core (its pace); two two-core launches in a row slower
+    than that (SLOWER 0: every one) hand the rest of the phase to one core, on the
+    trees as they are. Launches of 256 steps: one-core, two-core and one-core mix."""
     from stbn.kernels import void_and_cluster as vac
     from stbn.kernels.device import find_device
     dev = find_device(device)
@@ -100,7 +100,7 @@ def test_two_core_phases_fall_back_to_one_core_with_the_same_ranks(slower, devic
     np.testing.assert_array_equal(got, reference_ranks(size, seed=5))
     m = facts["initial_ones"]
     assert facts["parallel"]
-    assert facts["one_core_from_step"] == ([512, m + 512] if slower == 0 else [])
+    assert facts["one_core_from_step"] == ([768, m + 768] if slower == 0 else [])
 
 
 def test_two_cores_by_default_from_parallel_min_voxels(device, monkeypatch):
