@@ -76,11 +76,15 @@ def cached(build):
     return lookup
 
 
+def signed(offsets, n):
+    """Tap offsets in [0, n) as signed ones in (-n/2, n/2]."""
+    return np.where(offsets > n // 2, offsets - n, offsets)
+
+
 def reach(offsets, n):
     """How far taps (offsets in [0, n)) reach along an axis of length n, or n if they
     wrap around it (then no point is far enough from the edges to skip the wrap)."""
-    signed = np.where(offsets > n // 2, offsets - n, offsets)
-    r = int(np.abs(signed).max()) if len(offsets) else 0
+    r = int(np.abs(signed(offsets, n)).max()) if len(offsets) else 0
     return r if 2 * r + 1 <= n else n
 
 
@@ -89,8 +93,8 @@ def interior_steps(size, offsets):
     reaches along x, y, z): such a voxel's taps need no wrap. size: W, H, D; offsets:
     the taps' dx, dy, dz, each in [0, size)."""
     w, h, _ = size
-    signed = [np.where(o > n // 2, o - n, o) for o, n in zip(offsets, size)]
-    return (signed[0] + w * (signed[1] + h * signed[2]),
+    sx, sy, sz = (signed(o, n) for o, n in zip(offsets, size))
+    return (sx + w * (sy + h * sz),
             [reach(o, n) for o, n in zip(offsets, size)])
 
 

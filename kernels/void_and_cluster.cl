@@ -6,10 +6,11 @@
 //   ones  (tightest cluster): score = BIAS - energy   (most energy first)
 //   zeros (largest void):     score = energy          (least energy first)
 // Energies are integers (host-built taps), so adding and removing them is exact.
-// Phase 0 keeps one 32-bit word per voxel, its `field`: the bit (one or zero) at the top,
-// the energy (below 2^31, see taps.ENERGY_BUDGET) under it; both key sets are read off it (SET_ONES, SET_ZEROS), so a
-// toggle writes one word per tap instead of an energy, two scores and a bit. The rank
-// phases then read plain score arrays (SET_SCORES), made from the field once.
+// Phase 0 keeps one 32-bit word per voxel, its `field`: the bit (one or zero) at the
+// top, the energy (below 2^31, see taps.ENERGY_BUDGET) under it. Both key sets are read
+// off it (SET_ONES, SET_ZEROS), so a toggle writes one word per tap instead of an
+// energy, two scores and a bit. The rank phases read plain score arrays (SET_SCORES),
+// made from the field once.
 //
 // Searches use a min-tree of keys with FAN children per node (levels 1..L, all
 // in one buffer). During the rank phases scores only grow, so the tree is kept lazily:

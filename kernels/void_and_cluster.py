@@ -10,7 +10,7 @@ import numpy as np
 import pyopencl as cl
 
 from stbn.kernels.device import buffer, context_for, describe, find_device, kernels
-from stbn.kernels.taps import ENERGY_BUDGET, MAX_TAPS, energy_taps, reach
+from stbn.kernels.taps import ENERGY_BUDGET, MAX_TAPS, energy_taps, reach, signed
 from stbn.kernels.void_and_cluster_reference import initial_pattern, reorganisation_limit
 
 FAN_BITS = 5          # children per tree node: 2^FAN_BITS (32: 14% faster than 16 on a CPU)
@@ -71,7 +71,7 @@ def near_table(size, taps):
     index = []
     for o, n in zip((taps.dx, taps.dy, taps.dz, taps.dt), lengths):
         r = reach(o, n)
-        index.append(o if r == n else np.where(o > n // 2, o - n, o) + r)
+        index.append(o if r == n else signed(o, n) + r)
     table = np.zeros(near_sides(size, taps)[::-1], dtype=np.int32)
     table[index[3], index[2], index[1], index[0]] = taps.weight
     return table.ravel()
@@ -92,7 +92,6 @@ def make_plan(size, taps):
     whole, tree_nodes = _layout(n)
     slab = _slab(size, taps)
     split = slab[0] * slab[2] if slab else 0
-    signed = lambda o, n: np.where(o > n // 2, o - n, o)  # noqa: E731
     sx, sy, sz, st = signed(taps.dx, w), signed(taps.dy, h), signed(taps.dz, d), signed(taps.dt, t)
     order = np.lexsort((sx, sy, sz, st))
     sx, sy, sz, st = sx[order], sy[order], sz[order], st[order]
