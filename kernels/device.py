@@ -109,7 +109,10 @@ def buffer(ctx, nbytes=None, hostbuf=None, read_only=False):
     # An anonymous map is page aligned and zero-filled; pyopencl keeps `memory` (and so
     # the map) alive as long as the buffer.
     area = mmap.mmap(-1, -(-nbytes // _HUGE) * _HUGE, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)
-    area.madvise(mmap.MADV_HUGEPAGE)
+    try:
+        area.madvise(mmap.MADV_HUGEPAGE)
+    except OSError:         # a kernel without transparent huge pages: 4 KiB pages then
+        pass
     memory = np.frombuffer(area, dtype=np.uint8, count=nbytes)
     if hostbuf is not None:
         memory[:] = hostbuf.reshape(-1).view(np.uint8)

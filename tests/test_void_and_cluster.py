@@ -146,6 +146,22 @@ def test_large_cpu_buffers_are_host_memory_with_huge_pages():
     assert _huge_kib(buf.hostbuf.ctypes.data) > 0     # its mapping has huge pages
 
 
+def test_large_cpu_buffers_without_huge_pages(monkeypatch):
+    """Where the kernel refuses the advice (no transparent huge pages: EINVAL, here an
+    advice it does not know), the buffer is host memory with ordinary pages."""
+    import mmap
+    from stbn.kernels import device as devices
+    if not hasattr(mmap, "MADV_HUGEPAGE"):
+        pytest.skip("no madvise here")
+    monkeypatch.setattr(mmap, "MADV_HUGEPAGE", 0x7FFF)
+    ctx, queue = devices.context_for(devices.find_device("cpu"))
+    buf = devices.buffer(ctx, hostbuf=np.arange(2 << 20, dtype=np.int32))
+    assert buf.flags & cl.mem_flags.USE_HOST_PTR
+    out = np.empty(2 << 20, dtype=np.int32)
+    cl.enqueue_copy(queue, out, buf)
+    np.testing.assert_array_equal(out, np.arange(2 << 20))
+
+
 def _huge_kib(address):
     """AnonHugePages (KiB) of the mapping of this process that holds address."""
     inside = False
