@@ -279,11 +279,11 @@ def _rank_in_parts(ctx, queue, k, plan, plan_b, size, taps, part_nodes, m, progr
     """The rank phases one after the other, each on two work-groups (two cores) with
     rank_batches. A phase's first launch runs rank_steps on one core: its time per
     step is the pace to keep. Where two launches of rank_batches in a row fall behind
-    it by more than SLOWER (the cores are shared with other work, and each meeting of the two
-    groups waits for a time slice: 12-25x slower than one core at load 10), the rest
-    of the phase runs on one core. Any tree built from the scores stays valid for the
-    rest, since keys only grow, so a switch needs no rebuild. Returns the steps (of
-    both phases, in order) from which a phase went on on one core."""
+    it by more than SLOWER (the cores are shared with other work, and each meeting of
+    the two groups waits for a time slice: 12-25x slower than one core at load 10),
+    the rest of the phase runs on one core. Any tree built from the scores stays valid
+    for the rest, since keys only grow, so a switch needs no rebuild. Returns the steps
+    (of both phases, in order) from which a phase went on on one core."""
     near_b = buffer(ctx, hostbuf=near_table(size, taps), read_only=True)
     lists_b = buffer(ctx, 2 * 2 * (2 + HOLD) * 8)
     rounds_b = buffer(ctx, hostbuf=np.zeros(2, np.uint32))
