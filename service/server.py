@@ -52,7 +52,7 @@ def run(cfg):
     try:
         app = create_app(cfg, store, cache, runner)
         # Everything loaded so far lives as long as the process: out of the collector's
-        # sight, a full collection no longer walks ~10^5 objects (a pause of tens of ms
+        # sight, a full collection no longer walks ~6x10^4 objects (a pause of ~23 ms
         # that every request in flight waits out: the p99 of cache hits).
         gc.collect()
         gc.freeze()
