@@ -143,7 +143,6 @@ def void_and_cluster_ranks(size, sigma_xy=1.9, sigma_z=1.9, density=0.1, seed=0,
     n = int(np.prod(size))
     taps = energy_taps(size, sigma_xy, sigma_z, sigma_w, axes) if taps is None else taps
     plan, tree_nodes, header, part_nodes = make_plan(size, taps)
-    levels = int(plan[4])
     can = (lsize == 1 and dev.type & cl.device_type.CPU and dev.max_compute_units >= 2
            and part_nodes is not None and int(np.prod(near_sides(size, taps))) <= NEAR_LIMIT)
     parallel = bool(can and (n >= PARALLEL_MIN if parallel is None else parallel))
@@ -171,11 +170,8 @@ def void_and_cluster_ranks(size, sigma_xy=1.9, sigma_z=1.9, density=0.1, seed=0,
     # Set-up: the field, then exact trees of its ones and zeros, a work-item per node.
     ones_list_b = buf(ones.astype(np.int32))
     k_field(queue, (1,), (1,), plan_b, ones_list_b, np.int32(m), field_b)
-    for level in range(1, levels + 1):
-        count = int(plan[5 + level])
-        for key_set, tree_b in ((SET_ONES, tree_ones_b), (SET_ZEROS, tree_zeros_b)):
-            k_level(queue, (count,), None, plan_b, field_b, np.int32(key_set), tree_b,
-                    np.int32(4), np.uint32(0), np.int32(level))
+    for key_set, tree_b in ((SET_ONES, tree_ones_b), (SET_ZEROS, tree_zeros_b)):
+        _build_tree(queue, k_level, plan, plan_b, field_b, key_set, tree_b)
     queue.finish()
     ones_list_b.release()
     del ones
@@ -245,6 +241,14 @@ def void_and_cluster_ranks(size, sigma_xy=1.9, sigma_z=1.9, density=0.1, seed=0,
     return ranks.reshape(tuple(size[::-1])), facts
 
 
+def _build_tree(queue, k_level, plan, plan_b, keys_b, key_set, tree_b, layout=4, base=0):
+    """Exact levels of the tree whose layout is at plan[layout] (the whole volume's by
+    default), over key set key_set of keys_b from voxel base: a work-item per node."""
+    for level in range(1, int(plan[layout]) + 1):
+        k_level(queue, (int(plan[layout + 1 + level]),), None, plan_b, keys_b, np.int32(key_set),
+                tree_b, np.int32(layout), np.uint32(base), np.int32(level))
+
+
 def _rank_on_one(ctx, queue, k_rank, lsize, plan_b, scratch, n, m, progress, timings,
                  ones_b, zeros_b, ranks_ones_b, ranks_zeros_b, tree_ones_b, tree_zeros_b):
     """The rank phases with rank_steps. Phase 1 shares no written buffer with phases
@@ -289,14 +293,11 @@ def _rank_in_parts(ctx, queue, k, plan, plan_b, size, taps, part_nodes, m, progr
     rounds_b = buffer(ctx, hostbuf=np.zeros(2, np.uint32))
     parts_at, split = int(plan[11 + 2 * MAX_LEVELS]), int(plan[12 + 2 * MAX_LEVELS])
     part_trees = []
-    for scores_b, _, _, _, _, _, _ in phases:
+    for scores_b, *_ in phases:
         tree_b = buffer(ctx, 8 * part_nodes)
         for part, base in enumerate((0, split)):
-            layout = parts_at + part * (1 + 2 * MAX_LEVELS)
-            for level in range(1, int(plan[layout]) + 1):
-                k["build_level"](queue, (int(plan[layout + 1 + level]),), None, plan_b, scores_b,
-                                 np.int32(SET_SCORES), tree_b, np.int32(layout), np.uint32(base),
-                                 np.int32(level))
+            _build_tree(queue, k["build_level"], plan, plan_b, scores_b, SET_SCORES, tree_b,
+                        parts_at + part * (1 + 2 * MAX_LEVELS), base)
         part_trees.append(tree_b)
     t0 = time.perf_counter()
     fell_back, steps_before = [], 0

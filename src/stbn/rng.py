@@ -37,7 +37,9 @@ STREAMS = {name: first for table in (MASK_STREAMS, ANALYSIS_STREAMS)
 
 def splitmix64(x):
     """SplitMix64 finaliser applied elementwise to a uint64 array (wrapping). In place
-    on one copy and one scratch array: 2.3x faster than fresh temporaries on 4M values."""
+    on one copy and one scratch array: where memory touched for the first time is slow
+    (this project's machine: 4M values 0.29 s against 0.38 s with a fresh array per
+    operation), fewer new arrays; the same time where memory is reused."""
     z = np.array(x, dtype=np.uint64)      # a copy, also of a scalar (0-d)
     t = np.empty_like(z)
     with np.errstate(over="ignore"):
