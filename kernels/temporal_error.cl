@@ -108,13 +108,16 @@ __kernel void scalar_filter(__global const ushort *first_on, int frames, int w, 
 {
     int r = get_global_id(0);
     if (r >= rows) return;
-    float hist[(TP + 1) * 8];
+    // Vector arrays and casts instead of vload8 / vstore8: PoCL calls those as functions
+    // (a sixth of the kernel's time); the arithmetic is the same.
+    float8 hist8[TP + 1];
+    float *hist = (float *)hist8;
     float8 state[TP];
     __global double *a1 = m1 + (size_t)r * frames * TP, *a2 = m2 + (size_t)r * frames * TP;
     for (size_t i = 0; i < (size_t)frames * TP; i++) a1[i] = a2[i] = 0.0;
     for (int b = 0; b * 8 < w; b++) {
         for (int z = 0; z < frames; z++) {
-            for (int s = 0; s <= TP; s++) vstore8((float8)(0.0f), s, hist);
+            for (int s = 0; s <= TP; s++) hist8[s] = (float8)(0.0f);
             for (int k = 0; k < time_taps[z]; k++) {
                 __global const ushort *frame = first_on + (size_t)(z - k) * src_rows * pw + b * 8;
                 for (int j = 0; j < col_taps; j++) {
@@ -123,7 +126,8 @@ __kernel void scalar_filter(__global const ushort *first_on, int frames, int w, 
                     __global const ushort *row = frame + (size_t)yy * pw;
                     if (b * 8 + 8 <= w) {
                         for (int i = 0; i < row_taps; i++) {
-                            int8 bin = convert_int8(vload8(0, row + row_off[i])) * 8;
+                            __global const ushort *o = row + row_off[i];
+                            int8 bin = (int8)(o[0], o[1], o[2], o[3], o[4], o[5], o[6], o[7]) * 8;
                             float add = row_w[i];
 #define LANE(c, l) hist[bin.c + l] += cw * add;
                             LANE(s0, 0) LANE(s1, 1) LANE(s2, 2) LANE(s3, 3)
@@ -143,19 +147,21 @@ __kernel void scalar_filter(__global const ushort *first_on, int frames, int w, 
             for (int s0 = 0; s0 < TP; s0 += 8) {
                 float8 v[8];
                 for (int q = 0; q < 8; q++) {
-                    f += vload8(s0 + q, hist);
+                    f += hist8[s0 + q];
                     v[q] = mode == 2 ? state[s0 + q] + alpha * (f - state[s0 + q]) : f;
                     state[s0 + q] = v[q];
                 }
                 // p: thresholds s0 .. s0 + 7 of pixel b * 8 + lane c
-                double8 c1 = vload8(0, z1 + s0), c2 = vload8(0, z2 + s0);
+                // z1 + s0: a multiple of 8 doubles from the buffer's start, so aligned
+                __global double8 *d1 = (__global double8 *)(z1 + s0), *d2 = (__global double8 *)(z2 + s0);
+                double8 c1 = *d1, c2 = *d2;
 #define PIXEL(c) { double8 p = convert_double8((float8)(v[0].c, v[1].c, v[2].c, v[3].c, \
                                                           v[4].c, v[5].c, v[6].c, v[7].c)); \
                    c1 += p; c2 += p * p; }
                 PIXEL(s0) PIXEL(s1) PIXEL(s2) PIXEL(s3) PIXEL(s4) PIXEL(s5) PIXEL(s6) PIXEL(s7)
 #undef PIXEL
-                vstore8(c1, 0, z1 + s0);
-                vstore8(c2, 0, z2 + s0);
+                *d1 = c1;
+                *d2 = c2;
             }
         }
     }
