@@ -23,13 +23,26 @@ def peak_rss_mib():
     return max(own, kids) / 1024.0
 
 
+def compile_package():
+    """Bytecode of the stbn modules, as a regular pip install writes it: from an editable
+    install with PYTHONDONTWRITEBYTECODE set, every start would compile them (~40 ms)."""
+    import compileall
+    import importlib.util
+    for name in ("stbn", "stbn.client", "stbn.kernels", "stbn.service"):
+        for folder in importlib.util.find_spec(name).submodule_search_locations:
+            compileall.compile_dir(folder, maxlevels=0, quiet=1)
+
+
 def generate(kind, size, *flags):
-    """One `stbn generate KIND --size SIZE --format npy` process, as a user runs it:
-    (wall s, its resource usage, its mask.json, its mask.npy values)."""
+    """One `stbn generate KIND --size SIZE --format npy` process, as a user runs it (the
+    console script beside this Python): (wall s, its resource usage, its mask.json, its
+    mask.npy values)."""
     import numpy as np
+    script = os.path.join(os.path.dirname(sys.executable), "stbn")
+    command = [script] if os.path.exists(script) else [sys.executable, "-m", "stbn.client.cli"]
     with tempfile.TemporaryDirectory() as tmp:
         out = os.path.join(tmp, "mask")
-        cmd = [sys.executable, "-m", "stbn.client.cli", "generate", kind, "--size", size,
+        cmd = [*command, "generate", kind, "--size", size,
                "--format", "npy", "-o", out, "--quiet", *flags]
         start = time.perf_counter()
         proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)

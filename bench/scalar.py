@@ -1,8 +1,9 @@
 """Scalar STBN benchmark: the `stbn generate scalar` command as users run it.
 
-Each row is a fresh process (start-up, device set-up, generation, analysis and writing
-included), timed from outside, with its own peak RSS. Quality figures come from the
-mask.json the run wrote. CPU s is the process's user + system time (steadier than wall
+Each row is a fresh `stbn` process (start-up, device set-up, generation, analysis and
+writing included), timed from outside, with its own peak RSS; rows up to 128x128x64 give
+the median of REPEATS such runs. The package's bytecode is compiled first, as a regular
+install has it. Quality figures come from the mask.json the run wrote. CPU s is the process's user + system time (steadier than wall
 time on a shared machine); "steps us/voxel" (phase 0 and the rank phases, wall) shows
 how the engine's cost grows with size.
 A second table runs the engine alone on one and on two PoCL threads, alternating, and
@@ -16,7 +17,7 @@ import subprocess
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from results import generate, table, write_section  # noqa: E402
+from results import compile_package, generate, table, write_section  # noqa: E402
 
 import numpy as np  # noqa: E402
 
@@ -27,9 +28,13 @@ REFERENCE = {"64x64x32": (2.6, 0.00078, 0.0057, None),
              "128x128x64": (77.0, 0.00077, 0.0072, 5.07e-3)}
 
 
-def run(size, *extra):
-    wall, usage, record, _ = generate("scalar", size, *extra)
-    return wall, usage.ru_utime + usage.ru_stime, usage.ru_maxrss / 1024.0, record
+def run(size, *extra, repeats=1):
+    """Median wall and CPU s of `repeats` runs, their largest peak RSS and a mask.json
+    (the same mask every time)."""
+    runs = [generate("scalar", size, *extra) for _ in range(repeats)]
+    return (statistics.median(r[0] for r in runs),
+            statistics.median(r[1].ru_utime + r[1].ru_stime for r in runs),
+            max(r[1].ru_maxrss for r in runs) / 1024.0, runs[0][2])
 
 
 # One engine run in a fresh process: its timings and the sha256 of its ranks.
@@ -67,7 +72,13 @@ def threads(size, repeats):
     return rows
 
 
+# Short runs are noisy on a shared machine: their rows give the median of REPEATS.
+SHORT = {"32x32x16", "64x64x32", "128x128x64"}
+REPEATS = 5
+
+
 def main():
+    compile_package()
     sizes = ["32x32x16", "64x64x32"] if "--quick" in sys.argv else \
         ["32x32x16", "64x64x32", "128x128x64", "256x256x64"] + \
         ([] if "--no-512" in sys.argv else ["512x512x128"])
@@ -75,7 +86,7 @@ def main():
     for size in sizes:
         variants = [("slice", ())] + ([("volume", ("--ranks", "volume"))] if size == "128x128x64" else [])
         for ranks, extra in variants:
-            wall, cpu, rss, rec = run(size, *extra)
+            wall, cpu, rss, rec = run(size, *extra, repeats=REPEATS if size in SHORT else 1)
             q, t = rec["quality"], rec["timings"]
             ref = REFERENCE.get(size)
             voxels = np.prod([int(v) for v in size.split("x")])
@@ -95,8 +106,8 @@ def main():
     rows.append([f"{white_size} white noise", "", "", "", "", "", "", f"{analysis.lf_xy(white):.5f}",
                  f"{analysis.lf_z(white):.4f}", f"{analysis.fast_temporal_error(white)[-1]:.3e}",
                  f"{analysis.histogram_deviation(white):.3f}"])
-    body = table(["case", "wall s (whole command)", "CPU s", "engine s", "steps us/voxel", "vs reference",
-                  "peak RSS MiB", "lf_xy", "lf_z", "FAST err @ last frame", "hist. dev. (64 bins)"],
+    body = table(["case", f"wall s (whole command; median of {REPEATS} up to 128x128x64)", "CPU s",
+                  "engine s", "steps us/voxel", "vs reference", "peak RSS MiB", "lf_xy", "lf_z", "FAST err @ last frame", "hist. dev. (64 bins)"],
                  rows)
     speed = ["64x64x32"] if "--quick" in sys.argv else ["128x128x64", "256x256x64"]
     body += "\n\nEngine alone, rank phases on 1 and 2 PoCL threads (medians of 2 alternating " \

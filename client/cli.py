@@ -201,10 +201,7 @@ def _cmd_devices(args):
     return 0
 
 
-def build_parser():
-    parser = Parser(prog="stbn", description="Spatiotemporal blue-noise masks.")
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=Parser)
-
+def _add_generate(sub):
     gen = sub.add_parser("generate", help="make a mask on this machine")
     kinds = gen.add_subparsers(dest="kind", required=True, parser_class=Parser)
     for kind in KINDS:
@@ -215,8 +212,10 @@ def build_parser():
         p.add_argument("--device", default=None,
                        help="OpenCL device: 'P:D', 'cpu', 'gpu' or part of its name")
         p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
-        p.set_defaults(func=_cmd_generate)
+        p.set_defaults(func=_cmd_generate, quick_exit=True)
 
+
+def _add_analyze(sub):
     ana = sub.add_parser("analyze", help="quality figures of a mask (ours or another tool's)")
     ana.add_argument("path", help="mask folder, .npy or image file")
     ana.add_argument("--json", action="store_true", help="print JSON")
@@ -231,6 +230,8 @@ def build_parser():
                           "beside the baselines) into DIR; needs stbn[plot]")
     ana.set_defaults(func=_cmd_analyze)
 
+
+def _add_points(sub):
     pts = sub.add_parser("points", help="per-frame point sets of a thresholded scalar mask")
     pts.add_argument("path", help="mask folder, .npy or image file")
     pts.add_argument("--density", required=True, metavar="P",
@@ -242,23 +243,55 @@ def build_parser():
                      help="output file (default points.FORMAT beside the mask)")
     pts.set_defaults(func=_cmd_points)
 
+
+def _add_devices(sub):
     dev = sub.add_parser("devices", help="list OpenCL devices")
     dev.set_defaults(func=_cmd_devices)
 
-    from stbn.client import remote      # serve, request, status, fetch, cancel
+
+def _add_remote(sub):        # serve, request, status, fetch, cancel
+    from stbn.client import remote
     remote.register(sub)
-    from stbn.client import scene_cli   # scene plan, build, request
+
+
+def _add_scene(sub):         # scene plan, build, request
+    from stbn.client import scene_cli
     scene_cli.register(sub)
-    from stbn.client import evaluate    # evaluate dither / ao
+
+
+def _add_evaluate(sub):      # evaluate dither / ao
+    from stbn.client import evaluate
     evaluate.register(sub)
+
+
+# Each command with the function that adds it (and the others it adds), in --help order.
+COMMANDS = {"generate": _add_generate, "analyze": _add_analyze, "points": _add_points,
+            "devices": _add_devices, "serve": _add_remote, "worker": _add_remote,
+            "request": _add_remote, "status": _add_remote, "fetch": _add_remote,
+            "cancel": _add_remote, "scene": _add_scene, "evaluate": _add_evaluate}
+
+
+def build_parser(command=None):
+    """The `stbn` parser; with a known command, only the part that parses it (the others
+    import the service, scene and evaluation modules: ~30 ms of a short run)."""
+    parser = Parser(prog="stbn", description="Spatiotemporal blue-noise masks.")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=Parser)
+    adders = [COMMANDS[command]] if command in COMMANDS else COMMANDS.values()
+    for add in dict.fromkeys(adders):
+        add(sub)
     return parser
 
 
-def main(argv=None):
+def main(argv=None, quick_exit=False):
+    """Run one command; returns its exit code. quick_exit (the console script): after a
+    command that sets it (generate) has published its files, leave with os._exit: the
+    OpenCL runtime's and the interpreter's teardown (~40 ms of a 1.5 s generate) has
+    nothing left to keep."""
     from stbn.kernels.device import DeviceError
+    argv = sys.argv[1:] if argv is None else list(argv)
     try:
-        args = build_parser().parse_args(argv)
-        return args.func(args)
+        args = build_parser(argv[0] if argv else None).parse_args(argv)
+        code = args.func(args)
     except (UsageError, specs.SpecError, DeviceError) as e:
         print(f"stbn: error: {e}", file=sys.stderr)
         return 2
@@ -268,10 +301,20 @@ def main(argv=None):
     except Exception as e:   # one line, not a traceback; the work failed
         print(f"stbn: failed: {type(e).__name__}: {e}", file=sys.stderr)
         return 1
+    if quick_exit and getattr(args, "quick_exit", False):
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    return code
+
+
+def console():
+    """The `stbn` console script."""
+    sys.exit(main(quick_exit=True))
 
 
 if __name__ == "__main__":
     # Run the installed module's main so that its exception classes are the ones that
     # stbn.client.remote raises (under -m this file is also loaded as __main__).
-    from stbn.client.cli import main as installed_main
-    sys.exit(installed_main())
+    from stbn.client.cli import console
+    console()

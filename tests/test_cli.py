@@ -1,6 +1,10 @@
 """The `stbn` command as users run it: subprocesses, exit codes, files, bytes."""
 import hashlib
 import json
+import os
+import pathlib
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -114,3 +118,37 @@ def test_single_frame_mask_reports_no_temporal_figure(tmp_path, cli):
 def test_devices_lists_pocl(cli):
     r = cli("devices")
     assert r.returncode == 0 and "0:0" in r.stdout
+
+
+def test_quick_exit_leaves_nothing_unwritten(tmp_path):
+    """The console script leaves generate with os._exit: its piped report must still
+    come out whole (the lines of the report of the mask.json it wrote, whose timings are
+    in key order) and exit 0."""
+    import io
+    from stbn.client.cli import print_report
+    script = pathlib.Path(sys.executable).with_name("stbn")
+    out = tmp_path / "m"
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}   # pipes buffer
+    r = subprocess.run([str(script), "generate", "scalar", "--size", "24x20x6", "--format", "npy",
+                        "-o", str(out), "--report", "-q"], capture_output=True, text=True,
+                       env=env, timeout=600)
+    assert r.returncode == 0, r.stderr
+    want = io.StringIO()
+    print_report(json.loads((out / "mask.json").read_text()), out=want)
+    lines = want.getvalue().splitlines()
+    assert sorted(r.stdout.splitlines()) == sorted(lines) and r.stdout.endswith(lines[-1] + "\n")
+    assert r.stderr.startswith("wrote 1 file(s)")
+
+
+def test_every_command_parses_with_its_own_part_of_the_parser():
+    """main builds only the parser of the command asked for (COMMANDS): the table must
+    name every command, and each part must parse its command as the whole parser does."""
+    from stbn.client import cli as c
+    whole = c.build_parser()
+    choices = next(a for a in whole._actions if a.dest == "command").choices
+    assert set(choices) == set(c.COMMANDS)
+    argv = ["generate", "scalar", "--size", "8x8x2", "-o", "x"]
+    assert vars(c.build_parser("generate").parse_args(argv)) == vars(whole.parse_args(argv))
+    for name in c.COMMANDS:
+        part = c.build_parser(name)
+        assert name in next(a for a in part._actions if a.dest == "command").choices
