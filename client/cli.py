@@ -316,5 +316,5 @@ def console():
 if __name__ == "__main__":
     # Run the installed module's main so that its exception classes are the ones that
     # stbn.client.remote raises (under -m this file is also loaded as __main__).
-    from stbn.client.cli import console
-    console()
+    from stbn.client.cli import console as installed_console
+    installed_console()
