@@ -10,7 +10,7 @@ import time
 import numpy as np
 import pyopencl as cl
 
-from stbn.kernels.device import context_for, describe, find_device, kernels
+from stbn.kernels.device import context_for, describe, find_device, program
 from stbn.kernels.swap_optimizer_reference import (
     CHECK_EVERY, INDEX_BITS, NONE, exact_sum, step_key)
 from stbn.kernels.taps import interior_steps
@@ -47,7 +47,10 @@ class SwapOptimizer:
         fits = fixed.size == 0 or (fixed.min() >= -2**15 and fixed.max() < 2**15)
         self.val_dtype = np.int16 if fits else np.int32
         defines += (("VAL", "short" if fits else "int"),)
-        k = kernels(self.ctx, "swap_optimizer", defines)
+        # Kernel objects of its own: their arguments are this optimiser's buffers, and two
+        # optimisers of one problem may be alive at once.
+        prg = program(self.ctx, "swap_optimizer", defines)
+        k = {name: cl.Kernel(prg, name) for name in ("local_energy", "propose", "claim", "accept")}
         self.k_energy, self.k_propose = k["local_energy"], k["propose"]
         self.k_claim, self.k_accept = k["claim"], k["accept"]
 

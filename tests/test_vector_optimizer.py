@@ -131,3 +131,20 @@ def test_values_are_stored_as_int16_where_they_fit(device):
     big = (np.arange(90, dtype=np.int32) * 401).reshape(90, 1)        # past int16
     opt = SwapOptimizer(wide, big, np.arange(90, dtype=np.int32), device)
     assert opt.val_dtype == np.int32 and (opt.state()[0] == big).all()
+
+
+def test_two_optimisers_of_one_problem_step_apart(device):
+    """Each optimiser has kernel objects of its own: one made second must not redirect
+    the first one's steps to its buffers (both built from one program)."""
+    problem = Problem((12, 10, 4), 3)
+    fixed, ids = _start((12, 10, 4), 3)
+    first = SwapOptimizer(problem, fixed, ids, device)
+    second = SwapOptimizer(problem, fixed, ids, device)
+    for step in range(4):
+        first.step(3, step)
+    want_fixed, want_ids = fixed.copy(), ids.copy()
+    for step in range(4):
+        problem.step(want_fixed, want_ids, 3, step)
+    got_fixed, got_ids = first.state()
+    assert (got_ids == want_ids).all() and (got_fixed == want_fixed).all()
+    assert (second.state()[1] == ids).all() and second.swaps() == 0 < first.swaps()
