@@ -186,3 +186,19 @@ def test_time_budget_is_recorded(tmp_path):
     e = rec["engine"]
     assert e["stopped"] in ("time_budget", "converged") and 0 < e["steps"] < 10**6
     assert rec["spec"]["iterations"] == 10**6 and rec["spec"]["time_budget"] == 0.3
+
+
+def test_cosine_energy_defaults_bring_its_z_column_down():
+    """cosine's own value term (kinds.COSINE_ENERGY) against the other kinds' default, at
+    equal steps: the temporal low frequencies (lf_z) fall; the other kinds keep sigma_s 1
+    and exponent auto; explicit values still win."""
+    from stbn import analysis
+    from stbn.engines import vector_engine
+    kinds = ("cosine", "unitvec", "hemisphere")
+    assert [request({"kind": k})[0]["sigma_s"] for k in kinds] == [3.0, 1.0, 1.0]
+    assert request({"kind": "cosine", "exponent": "auto"})[0]["exponent"] == "auto"
+    lf = {}
+    for name, energy in (("cosine", {}), ("old", {"sigma_s": 1.0, "exponent": "auto"})):
+        spec, _ = request({"kind": "cosine", "size": [32, 32, 16], "iterations": 600, **energy})
+        lf[name] = analysis.lf_z(vector_engine(spec)["values"])
+    assert lf["cosine"] < 0.75 * lf["old"]

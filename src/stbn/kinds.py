@@ -108,21 +108,34 @@ def _image(value):
     return check_image(value)
 
 
-# Vector kinds (swap optimiser): the energy and the optimisation schedule.
-SWAP = [
-    Field("sigma_i", 1.9, lambda v: number("sigma_i", v, *SIGMA_I_RANGE, lo_open=False),
-          "position sigma of the energy (px)", "S"),
-    Field("sigma_s", 1.0, lambda v: number("sigma_s", v, 0, 64), "value sigma of the energy", "S"),
-    Field("exponent", "auto", _exponent, "value distance exponent, auto = components / 3",
-          "{auto,E}"),
-    Field("distance", "l2", lambda v: choice("distance", v, ("l2", "l1")), "value distance",
-          "{l2,l1}"),
-    Field("temporal_weight", 3.0, lambda v: number("temporal_weight", v, 0, 16, lo_open=False),
-          "weight of the same-column (temporal) pairs; 1 is the talk's energy", "W"),
-    Field("start", "curve", lambda v: choice("start", v, ("curve", "random")),
-          "curve: a scalar STBN mask's ranks mapped along a curve through value space; "
-          "random: a random arrangement", "{curve,random}"),
-] + schedule(4000)
+def swap_fields(sigma_s=1.0, exponent="auto"):
+    """Fields of the vector kinds (swap optimiser): the energy and the schedule; a kind may
+    have its own value-term defaults (cosine: COSINE_ENERGY)."""
+    return [
+        Field("sigma_i", 1.9, lambda v: number("sigma_i", v, *SIGMA_I_RANGE, lo_open=False),
+              "position sigma of the energy (px)", "S"),
+        Field("sigma_s", sigma_s, lambda v: number("sigma_s", v, 0, 64),
+              "value sigma of the energy", "S"),
+        Field("exponent", exponent, _exponent, "value distance exponent, auto = components / 3",
+              "{auto,E}"),
+        Field("distance", "l2", lambda v: choice("distance", v, ("l2", "l1")), "value distance",
+              "{l2,l1}"),
+        Field("temporal_weight", 3.0, lambda v: number("temporal_weight", v, 0, 16, lo_open=False),
+              "weight of the same-column (temporal) pairs; 1 is the talk's energy", "W"),
+        Field("start", "curve", lambda v: choice("start", v, ("curve", "random")),
+              "curve: a scalar STBN mask's ranks mapped along a curve through value space; "
+              "random: a random arrangement", "{curve,random}"),
+    ] + schedule(4000)
+
+
+# Cosine-weighted directions crowd towards the pole, where the default value term
+# exp(-|dv| / 1) hardly tells them apart: their z column stayed low-frequency (128x128x64
+# after 2048 steps: lf_z 0.030, FAST error 9.5e-3). A wider, steeper value term,
+# exp(-|dv|^1.5 / 3^2), weighs the pairs nearly as |dv|^1.5, whose sum over the taps
+# is small where the spectrum's low frequencies are: lf_z 0.014 with FAST error 1.01e-2
+# (bench/vector.py). Unit vectors and the uniform hemisphere keep the defaults: there
+# it costs more FAST error than it saves lf_z (64x64x32 unitvec3: 1.24e-2 against 1.14e-2).
+COSINE_ENERGY = {"sigma_s": 3.0, "exponent": 1.5}
 VECTOR = [
     Field("dim", 2, lambda v: integer("dim", v, 1, 4), "components", "{1,2,3,4}"),
     Field("range", "unit", lambda v: choice("range", v, ("unit", "signed")),
@@ -268,8 +281,8 @@ class Kind:
         return encoding.decode_pdf(mask, spec["format"], self.components(spec))
 
 
-def _vector(name, fields, check=_swap_check):
-    return Kind(name, fields + SWAP + FILTER, check, _optimised_seconds, "stbn.engines:vector_engine",
+def _vector(name, fields, check=_swap_check, energy=None):
+    return Kind(name, fields + swap_fields(**(energy or {})) + FILTER, check, _optimised_seconds, "stbn.engines:vector_engine",
                 True, _components, lambda spec: not (spec["kind"] == "vector" and spec["range"] == "unit"),
                 _curve_parameters)
 
@@ -283,7 +296,7 @@ KINDS = {k.name: k for k in [
     Kind("scalar", SCALAR + FILTER + schedule(0), _scalar_check, _optimised_seconds,
          "stbn.engines:scalar_engine"),
     _vector("vector", VECTOR), _vector("unitvec", UNITVEC), _vector("hemisphere", []),
-    _vector("cosine", []), _vector("envmap", ENVMAP, _envmap_check),
+    _vector("cosine", [], energy=COSINE_ENERGY), _vector("envmap", ENVMAP, _envmap_check),
     # The talk's baselines (stbn.baselines): white has no fields of its own; the 2-D
     # blue noises take the scalar engine's sigma_xy and density.
     _baseline("white", []), _baseline("bn2d", BN2D), _baseline("bn2d-golden", BN2D)]}
