@@ -17,6 +17,9 @@ from stbn.kernels.taps import interior_steps
 from stbn.rng import COUNTER_STEP
 
 STOP_SHARE = 1e-4         # stop when a window accepts at most this share of voxels
+# Candidates per work-group on a CPU (128x128x64 unitvec3, 1280 steps: 14.7 s at 16, 14.8
+# at 1 and 8, 17.5 s with PoCL's choice; the same swaps whatever the grouping).
+CPU_GROUP = 16
 
 
 def _checkpoint_steps(limit):
@@ -79,12 +82,17 @@ class SwapOptimizer:
         self.k_accept.set_args(self.geom_b, self.vals_b, self.ids_b, *cand, self.claim_b,
                                self.stats_b, np.int32(m))
         self.k_energy.set_args(self.geom_b, self.vals_b, self.table_b, self.energy_b)
-        self.global_m = (m,)
+        # On a CPU, work-groups of CPU_GROUP candidates: with the global size alone PoCL made a
+        # few large groups, and one core waited out the other's last one. Items past m
+        # return at once, so the global size is rounded up.
+        group = CPU_GROUP if self.dev.type & cl.device_type.CPU else None
+        self.local_m = (group,) if group else None
+        self.global_m = (-(-m // group) * group if group else m,)
         # PoCL compiles a kernel at its first launch: do that now, as a no-op (m = 0),
         # so that it is not counted as optimisation time.
         for kernel, m_arg in ((self.k_propose, 8), (self.k_claim, 4), (self.k_accept, 8)):
             kernel.set_arg(m_arg, np.int32(0))
-            cl.enqueue_nd_range_kernel(self.queue, kernel, self.global_m, None)
+            cl.enqueue_nd_range_kernel(self.queue, kernel, self.global_m, self.local_m)
             kernel.set_arg(m_arg, np.int32(m))
         cl.enqueue_nd_range_kernel(self.queue, self.k_energy, (n,), None)
 
@@ -92,7 +100,7 @@ class SwapOptimizer:
         """Enqueue one step (no wait)."""
         self.k_propose.set_arg(7, np.uint64(step_key(seed, index)))
         for k in (self.k_propose, self.k_claim, self.k_accept):
-            cl.enqueue_nd_range_kernel(self.queue, k, self.global_m, None)
+            cl.enqueue_nd_range_kernel(self.queue, k, self.global_m, self.local_m)
 
     def swaps(self):
         cl.enqueue_copy(self.queue, self.stats, self.stats_b)
