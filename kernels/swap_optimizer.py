@@ -17,9 +17,11 @@ from stbn.kernels.taps import interior_steps
 from stbn.rng import COUNTER_STEP
 
 STOP_SHARE = 1e-4         # stop when a window accepts at most this share of voxels
-# Candidates per work-group on a CPU (128x128x64 unitvec3, 1280 steps: 14.7 s at 16, 14.8
-# at 1 and 8, 17.5 s with PoCL's choice; the same swaps whatever the grouping).
-CPU_GROUP = 16
+# Candidates per work-group on a CPU, in-process A/B runs of the same steps: 128x128x64
+# unitvec3 (640 steps) 8.7 s at 1, 8.8 s at 16, 10.2 s with PoCL's choice; a 64x64x32
+# filter loss (833 taps, 256 steps) 6.5 s at 1, 7.0 s at 16, 6.8 s with PoCL's choice.
+# The swaps are the same whatever the grouping.
+CPU_GROUP = 1
 
 
 def _checkpoint_steps(limit):
@@ -82,9 +84,9 @@ class SwapOptimizer:
         self.k_accept.set_args(self.geom_b, self.vals_b, self.ids_b, *cand, self.claim_b,
                                self.stats_b, np.int32(m))
         self.k_energy.set_args(self.geom_b, self.vals_b, self.table_b, self.energy_b)
-        # On a CPU, work-groups of CPU_GROUP candidates: with the global size alone PoCL made a
-        # few large groups, and one core waited out the other's last one. Items past m
-        # return at once, so the global size is rounded up.
+        # On a CPU, work-groups of CPU_GROUP candidates: with the global size alone PoCL made
+        # a few large groups, and one core waited out the other's last one. Items past m
+        # return at once, so the global size may be rounded up.
         group = CPU_GROUP if self.dev.type & cl.device_type.CPU else None
         self.local_m = (group,) if group else None
         self.global_m = (-(-m // group) * group if group else m,)
