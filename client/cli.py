@@ -302,8 +302,11 @@ def main(argv=None, quick_exit=False):
         print(f"stbn: failed: {type(e).__name__}: {e}", file=sys.stderr)
         return 1
     if quick_exit and getattr(args, "quick_exit", False):
-        sys.stdout.flush()
-        sys.stderr.flush()
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except OSError:      # the reader has gone (`| head`): nothing left to tell it
+                pass
         os._exit(code)
     return code
 

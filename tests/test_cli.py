@@ -152,3 +152,20 @@ def test_every_command_parses_with_its_own_part_of_the_parser():
     for name in c.COMMANDS:
         part = c.build_parser(name)
         assert name in next(a for a in part._actions if a.dest == "command").choices
+
+
+def test_quick_exit_to_a_closed_pipe_is_quiet(tmp_path):
+    """A reader that has gone (`stbn generate --report | head -1`) gets no traceback: the
+    files are published, the exit code is the command's."""
+    script = pathlib.Path(sys.executable).with_name("stbn")
+    read, write = os.pipe()
+    os.close(read)                       # every write to stdout fails with EPIPE
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}
+    try:
+        r = subprocess.run([str(script), "generate", "scalar", "--size", "16x16x4", "-o",
+                            str(tmp_path / "m"), "--report", "-q"], stdout=write,
+                           stderr=subprocess.PIPE, text=True, env=env, timeout=600)
+    finally:
+        os.close(write)
+    assert r.returncode == 0 and "Traceback" not in r.stderr and "Broken" not in r.stderr, r.stderr
+    assert (tmp_path / "m" / "mask.json").exists()
