@@ -48,14 +48,15 @@ CHECK_EVERY = 32             # steps between the host's reads of the swap counte
 TAIL = 0.02
 
 
-def position_taps(size, sigma_i, temporal_weight=1.0):
+def position_taps(size, sigma_i, temporal_weight=1.0, tail=None):
     """Integer taps exp(-d^2 / sigma_i^2) of the slice and column, without the voxel
-    itself (a pixel's pair with itself never changes) and without those below TAIL of
-    the largest. Column taps are multiplied by temporal_weight (1: the talk's energy),
-    all rescaled if one would pass int32."""
+    itself (a pixel's pair with itself never changes) and without those below `tail`
+    (None: TAIL) of the largest. Column taps are multiplied by temporal_weight (1: the
+    talk's energy), all rescaled if one would pass int32."""
+    tail = TAIL if tail is None else tail
     s = sigma_i / math.sqrt(2.0)          # taps.py uses exp(-d^2 / 2 s^2)
     t = energy_taps(size, s, s)
-    keep = ((t.dx != 0) | (t.dy != 0) | (t.dz != 0)) & (t.weight >= TAIL * t.weight.max(initial=0))
+    keep = ((t.dx != 0) | (t.dy != 0) | (t.dz != 0)) & (t.weight >= tail * t.weight.max(initial=0))
     weight = t.weight[keep].astype(np.int64)
     if temporal_weight != 1.0:
         w = np.where(t.dz[keep] != 0, weight * float(temporal_weight), weight.astype(np.float64))
@@ -116,13 +117,13 @@ class Problem:
     """Geometry, taps and table of one optimisation."""
 
     def __init__(self, size, components, sigma_i=1.9, sigma_s=1.0, exponent=None,
-                 metric="l2", temporal_weight=1.0):
+                 metric="l2", temporal_weight=1.0, tail=None):
         self.size = tuple(size)
         self.n = size[0] * size[1] * size[2]
         self.components = components
         self.metric = metric
         self.exponent = components / 3.0 if exponent is None else exponent
-        self.dx, self.dy, self.dz, self.weight = position_taps(size, sigma_i, temporal_weight)
+        self.dx, self.dy, self.dz, self.weight = position_taps(size, sigma_i, temporal_weight, tail)
         self.table = value_table(components, self.exponent, sigma_s, metric)
         self.shift = table_layout(components, metric)[0]
         self.proposers = max(1, math.ceil(PROPOSER_SHARE * self.n))

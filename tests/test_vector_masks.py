@@ -202,3 +202,23 @@ def test_cosine_energy_defaults_bring_its_z_column_down():
         spec, _ = request({"kind": "cosine", "size": [32, 32, 16], "iterations": 600, **energy})
         lf[name] = analysis.lf_z(vector_engine(spec)["values"])
     assert lf["cosine"] < 0.75 * lf["old"]
+
+
+def test_unitvec_energy_defaults_widen_the_gaussian_over_the_same_taps():
+    """unitvec's own position term (kinds.UNITVEC_ENERGY): sigma_i 2.1 cut at 4% keeps
+    exactly the offsets of sigma_i 1.9 cut at 2% (a step costs the same), with flatter
+    weights, and the FAST error at equal steps is lower; other kinds keep 1.9, no cut."""
+    from stbn import analysis
+    from stbn.engines import vector_engine
+    from stbn.kernels.swap_optimizer_reference import position_taps
+    old, new = position_taps((128, 128, 64), 1.9), position_taps((128, 128, 64), 2.1, tail=0.04)
+    assert sorted(zip(*old[:3])) == sorted(zip(*new[:3]))
+    assert new[3].min() / new[3].max() > old[3].min() / old[3].max()
+    cuts = [request({"kind": k})[0].get("tap_cut") for k in ("unitvec", "vector", "cosine")]
+    assert cuts == [0.04, None, None]
+    fast = {}
+    for name, energy in (("unitvec", {}), ("old", {"sigma_i": 1.9, "tap_cut": 0.02})):
+        spec, _ = request({"kind": "unitvec", "dim": 3, "size": [32, 32, 16], "iterations": 600,
+                           **energy})
+        fast[name] = analysis.fast_temporal_error(vector_engine(spec)["values"])[-1]
+    assert fast["unitvec"] < fast["old"]

@@ -148,7 +148,7 @@ def vector_engine(spec, device=None, progress=None, report=False):
     c = start.shape[-1]
     problem = Problem(spec["size"], c, spec["sigma_i"], spec["sigma_s"],
                       None if spec["exponent"] == "auto" else spec["exponent"],
-                      spec["distance"], spec["temporal_weight"])
+                      spec["distance"], spec["temporal_weight"], spec.get("tap_cut"))
     t_draw = time.perf_counter() - t0
     if spec["start"] == "curve":
         order = _curve_start(spec, draw, device, progress)

@@ -108,12 +108,15 @@ def _image(value):
     return check_image(value)
 
 
-def swap_fields(sigma_s=1.0, exponent="auto"):
+def swap_fields(sigma_i=1.9, sigma_s=1.0, exponent="auto", tap_cut=None):
     """Fields of the vector kinds (swap optimiser): the energy and the schedule; a kind may
-    have its own value-term defaults (cosine: COSINE_ENERGY)."""
+    have its own energy defaults (UNITVEC_ENERGY, COSINE_ENERGY)."""
     return [
-        Field("sigma_i", 1.9, lambda v: number("sigma_i", v, *SIGMA_I_RANGE, lo_open=False),
+        Field("sigma_i", sigma_i, lambda v: number("sigma_i", v, *SIGMA_I_RANGE, lo_open=False),
               "position sigma of the energy (px)", "S"),
+        Field("tap_cut", tap_cut, lambda v: v if v is None else number("tap_cut", v, 0, 0.5),
+              "position taps below this share of the largest are left out (default 0.02)",
+              "C", optional=True, json_type="number"),
         Field("sigma_s", sigma_s, lambda v: number("sigma_s", v, 0, 64),
               "value sigma of the energy", "S"),
         Field("exponent", exponent, _exponent, "value distance exponent, auto = components / 3",
@@ -136,6 +139,13 @@ def swap_fields(sigma_s=1.0, exponent="auto"):
 # (bench/vector.py). Unit vectors and the uniform hemisphere keep the defaults: there
 # it costs more FAST error than it saves lf_z (64x64x32 unitvec3: 1.24e-2 against 1.14e-2).
 COSINE_ENERGY = {"sigma_s": 3.0, "exponent": 1.5}
+# Unit vectors: a wider position Gaussian over the same footprint. At sigma_i 1.9 the taps
+# kept (2% of the largest and up) reach 3.76 px, at 2.1 with a 4% cut just as far (50
+# taps either way), so a step costs the same; the flatter weights match FAST's filter
+# better (its autocorrelation is wider than the energy's Gaussian). 128x128x64 unitvec3
+# after 4000 steps: FAST error 1.097e-2 against 1.106e-2, lf_z 0.0123 against 0.0118;
+# 64x64x32 after 2000 steps: dim 2 7.20e-3 against 7.45e-3, dim 1 4.03e-3 against 4.22e-3.
+UNITVEC_ENERGY = {"sigma_i": 2.1, "tap_cut": 0.04}
 VECTOR = [
     Field("dim", 2, lambda v: integer("dim", v, 1, 4), "components", "{1,2,3,4}"),
     Field("range", "unit", lambda v: choice("range", v, ("unit", "signed")),
@@ -181,7 +191,7 @@ def _optimised_seconds(spec):
         w, h, d = spec["size"]
         return w * h * d * (loss + 1 + SCALAR_OVERHEAD) / SCALAR_RATE + swap_seconds(loss)
     try:
-        taps = loss or len(position_taps(spec["size"], spec["sigma_i"])[3])
+        taps = loss or len(position_taps(spec["size"], spec["sigma_i"], tail=spec.get("tap_cut"))[3])
     except ValueError as e:
         raise SpecError("sigma_i", f"too large for this size: {e}") from None
     seconds = 0.0
@@ -295,7 +305,7 @@ def _baseline(name, fields):
 KINDS = {k.name: k for k in [
     Kind("scalar", SCALAR + FILTER + schedule(0), _scalar_check, _optimised_seconds,
          "stbn.engines:scalar_engine"),
-    _vector("vector", VECTOR), _vector("unitvec", UNITVEC), _vector("hemisphere", []),
+    _vector("vector", VECTOR), _vector("unitvec", UNITVEC, energy=UNITVEC_ENERGY), _vector("hemisphere", []),
     _vector("cosine", [], energy=COSINE_ENERGY), _vector("envmap", ENVMAP, _envmap_check),
     # The talk's baselines (stbn.baselines): white has no fields of its own; the 2-D
     # blue noises take the scalar engine's sigma_xy and density.
