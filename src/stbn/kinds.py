@@ -115,8 +115,8 @@ def swap_fields(sigma_i=1.9, sigma_s=1.0, exponent="auto", tap_cut=None):
         Field("sigma_i", sigma_i, lambda v: number("sigma_i", v, *SIGMA_I_RANGE, lo_open=False),
               "position sigma of the energy (px)", "S"),
         Field("tap_cut", tap_cut, lambda v: v if v is None else number("tap_cut", v, 0, 0.5),
-              "position taps below this share of the largest are left out (default 0.02)",
-              "C", optional=True, json_type="number"),
+              "position taps below this share of the largest are left out"
+              + ("" if tap_cut else " (None: 0.02)"), "C", optional=True, json_type="number"),
         Field("sigma_s", sigma_s, lambda v: number("sigma_s", v, 0, 64),
               "value sigma of the energy", "S"),
         Field("exponent", exponent, _exponent, "value distance exponent, auto = components / 3",
