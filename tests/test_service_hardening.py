@@ -296,7 +296,8 @@ def test_minus_zero_is_the_same_mask_as_zero(svc):
 def test_huge_integers_in_float_fields_are_422(svc):
     for body in ({**TINY, "sigma": 10**400}, {**TINY, "sigma_z": -10**400},
                  {**TINY, "kind": "vector", "temporal_weight": 10**400},
-                 {**TINY, "kind": "vector", "time_budget": 10**400}):
+                 {**TINY, "kind": "vector", "time_budget": 10**400},
+                 {**TINY, "kind": "unitvec", "tap_cut": 10**400}):
         r = svc.http.post("/masks", json=body)
         assert r.status_code == 422, (body, r.status_code)
         assert " must be in " in r.json()["detail"]

@@ -10,7 +10,7 @@ from stbn import distributions
 from stbn.client.cli import main
 from stbn.generate import generate
 from stbn.masks import load_mask
-from stbn.spec import normalize, request
+from stbn.spec import SpecError, normalize, request
 
 
 def _make(tmp_path, name, **spec):
@@ -222,3 +222,6 @@ def test_unitvec_energy_defaults_widen_the_gaussian_over_the_same_taps():
                            **energy})
         fast[name] = analysis.fast_temporal_error(vector_engine(spec)["values"])[-1]
     assert fast["unitvec"] < fast["old"]
+    for bad in (0, -0.0, 0.6, float("nan"), "x", True):     # no taps, or not a share
+        with pytest.raises(SpecError, match=r"^tap_cut: must be (in \(0, 0.5\]|a number)"):
+            normalize({"kind": "vector", "tap_cut": bad})
