@@ -3,6 +3,7 @@
 Each script owns one section of RESULTS.md (between its markers) and replaces only
 that, so benches can run separately.
 """
+import functools
 import os
 import pathlib
 import platform
@@ -23,9 +24,11 @@ def peak_rss_mib():
     return max(own, kids) / 1024.0
 
 
+@functools.cache
 def compile_package():
     """Bytecode of the stbn modules, as a regular pip install writes it: from an editable
-    install with PYTHONDONTWRITEBYTECODE set, every start would compile them (~40 ms)."""
+    install with PYTHONDONTWRITEBYTECODE set, every start would compile them (~40 ms).
+    Once per bench, before its first timed command."""
     import compileall
     import importlib.util
     for name in ("stbn", "stbn.client", "stbn.kernels", "stbn.service"):
@@ -38,6 +41,7 @@ def generate(kind, size, *flags):
     console script beside this Python): (wall s, its resource usage, its mask.json, its
     mask.npy values)."""
     import numpy as np
+    compile_package()
     script = os.path.join(os.path.dirname(sys.executable), "stbn")
     command = [script] if os.path.exists(script) else [sys.executable, "-m", "stbn.client.cli"]
     with tempfile.TemporaryDirectory() as tmp:

@@ -2,10 +2,11 @@
 
 Each row is a fresh `stbn` process (start-up, device set-up, generation, analysis and
 writing included), timed from outside, with its own peak RSS; rows up to 128x128x64 give
-the median of REPEATS such runs. The package's bytecode is compiled first, as a regular
-install has it. Quality figures come from the mask.json the run wrote. CPU s is the process's user + system time (steadier than wall
-time on a shared machine); "steps us/voxel" (phase 0 and the rank phases, wall) shows
-how the engine's cost grows with size.
+the median of REPEATS such runs (results.generate compiles the package's bytecode first,
+as a regular install has it). Quality figures come from the mask.json the run wrote.
+CPU s is the process's user + system time (steadier than wall time on a shared
+machine); "steps us/voxel" (phase 0 and the rank phases, wall) shows how the engine's
+cost grows with size.
 A second table runs the engine alone on one and on two PoCL threads, alternating, and
 compares the wall time of its rank phases and the sha256 of the ranks.
 Usage: python bench/scalar.py [--quick | --no-512]
@@ -17,7 +18,7 @@ import subprocess
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from results import compile_package, generate, table, write_section  # noqa: E402
+from results import generate, table, write_section  # noqa: E402
 
 import numpy as np  # noqa: E402
 
@@ -78,7 +79,6 @@ REPEATS = 5
 
 
 def main():
-    compile_package()
     sizes = ["32x32x16", "64x64x32"] if "--quick" in sys.argv else \
         ["32x32x16", "64x64x32", "128x128x64", "256x256x64"] + \
         ([] if "--no-512" in sys.argv else ["512x512x128"])
