@@ -43,9 +43,9 @@
 //
 // The host defines at build time: GROUP (the work-group size, a power of two; with
 // GROUP 1, as on CPUs, the barriers vanish and each step is plain serial code),
-// FAN_BITS, OUT, MAX_LEVELS, PLAN_HEADER, HOLD (see rank_batches) and the key sets
+// FAN_BITS, OUT, MAX_LEVELS, PLAN_HEADER, HOLD and CAP (see rank_batches) and the key sets
 // SET_SCORES, SET_ONES, SET_ZEROS (see score_of).
-#if !defined(GROUP) || !defined(FAN_BITS) || !defined(OUT) || !defined(MAX_LEVELS) || !defined(PLAN_HEADER) || !defined(HOLD) || !defined(SET_ONES)
+#if !defined(GROUP) || !defined(FAN_BITS) || !defined(OUT) || !defined(MAX_LEVELS) || !defined(PLAN_HEADER) || !defined(HOLD) || !defined(CAP) || !defined(SET_ONES)
 #error "void_and_cluster.cl is built by void_and_cluster.py, which defines its layout"
 #endif
 #if GROUP == 1
@@ -332,27 +332,32 @@ __kernel void rank_steps(plan_t plan, __global uint *restrict scores,
 // The voxels are split into two parts along the slowest axis, [0, S) and [S, N); each
 // part has its own tree, and one work-group (one core on a CPU) owns it: it alone
 // reads and writes the part's keys, tree and ranks. A round:
-//  1. each part holds its HOLD smallest keys (taken out of its tree: score OUT) and
-//     notes `bound`, the smallest key left in its tree;
-//  2. the parts swap their lists (spinning on the other's round counter);
-//  3. both run the serial steps among the held candidates: the smallest candidate is
+//  1. each part takes keys out of its tree (score OUT) until it holds HOLD of them (or
+//     more, see 2), and while the tree's smallest is below the largest held (which goes
+//     back); `bound` is the smallest key left in its tree;
+//  2. the parts swap their lists (spinning on the other's round counter). The one that
+//     waits takes its next keys out of the tree meanwhile (up to CAP held): they are
+//     at least its bound, so no pick of this round can be among them, and they save
+//     it work next round. The parts' work differs from round to round (the picks fall
+//     in one part or the other), so this turns much of the waiting into work;
+//  3. both run the serial steps among the listed candidates: the smallest candidate is
 //     the volume's smallest while it is below both bounds, since every voxel not held
 //     has a key of at least its part's bound, and keys only grow. Its rank is the next;
-//     its taps raise the candidates it reaches (the `near` table: tap weight by offset).
-//     Both parts compute the same picks from the same lists;
+//     its taps raise the candidates it reaches (the `near` table: tap weight by offset),
+//     and those the part took while waiting. Both parts compute the same picks from
+//     the same lists;
 //  4. each part adds the picks' taps to its own voxels and keeps its unpicked
 //     candidates, with their raised keys, for the next round.
 // Work-groups of one launch must run at once (the host launches this on CPUs with at
 // least two compute units, one such kernel at a time).
 
-// Index of offset d (-n < d < n) along a `near` axis of length n, or -1 beyond the
-// taps' reach r (r = n: the taps wrap the axis, every offset is in).
-inline int near_index(int d, int n, int r)
+// Index of offset d (-n < d < n) along a `near` axis of length n: (d + r) mod n, where
+// r is the taps' reach (r = n: the taps wrap the axis). It is beyond the reach exactly
+// where it is past the table's side (2r + 1, or n), since 2r < n unless r = n (taps.reach).
+inline uint near_index(int d, int n, int r)
 {
-    int o = d < 0 ? d + n : d;
-    if (r == n) return o;
-    int sd = o > n / 2 ? o - n : o;
-    return (sd < -r || sd > r) ? -1 : sd + r;
+    int o = (d < 0 ? d + n : d) + r;
+    return o >= n ? o - n : o;
 }
 
 typedef struct { int x, y, z, t; } coords_t;
@@ -363,14 +368,17 @@ inline coords_t coords_of(plan_t plan, uint p)
     return c;
 }
 
-// Weight of the tap that carries energy from a to b (0 if none).
+// Weight of the tap that carries energy from a to b (0 if none). Nearly every pair is out
+// of reach along x already: that test alone first (a well-predicted branch). Inlined:
+// PoCL made it a call.
+__attribute__((always_inline))
 inline int near_weight(plan_t plan, __global const int *restrict near, coords_t a, coords_t b)
 {
-    int it = near_index(b.t - a.t, P_T, P_REACH[3]);
-    int iz = near_index(b.z - a.z, P_D, P_REACH[2]);
-    int iy = near_index(b.y - a.y, P_H, P_REACH[1]);
-    int ix = near_index(b.x - a.x, P_W, P_REACH[0]);
-    if ((it | iz | iy | ix) < 0) return 0;
+    uint ix = near_index(b.x - a.x, P_W, P_REACH[0]);
+    if (ix >= (uint)P_NEAR[0]) return 0;
+    uint iy = near_index(b.y - a.y, P_H, P_REACH[1]), iz = near_index(b.z - a.z, P_D, P_REACH[2]),
+         it = near_index(b.t - a.t, P_T, P_REACH[3]);
+    if ((iy >= (uint)P_NEAR[1]) | (iz >= (uint)P_NEAR[2]) | (it >= (uint)P_NEAR[3])) return 0;
     return near[((it * P_NEAR[2] + iz) * P_NEAR[1] + iy) * P_NEAR[0] + ix];
 }
 
@@ -384,7 +392,9 @@ inline int reaches_part(plan_t plan, uint p, int g)
     return g ? (s + r >= first1 || s - r < 0) : (s - r < first1 || s + r >= n);
 }
 
-#define LIST (2 + HOLD)     // a published list: bound, count, then the held keys
+// A published list: bound, count, then the held keys and their coordinates (x | y << 32,
+// z | t << 32) after them.
+#define LIST (2 + 3 * CAP)
 
 __kernel void rank_batches(plan_t plan, __global uint *restrict scores,
                            __global ulong *restrict trees, __global int *restrict ranks,
@@ -395,7 +405,8 @@ __kernel void rank_batches(plan_t plan, __global uint *restrict scores,
     int g = get_group_id(0);
     layout_t lay = P_PARTS + g * LAYOUT_INTS;
     uint lo = g ? P_SPLIT : 0, hi = g ? (uint)P_COUNT(0) : P_SPLIT;
-    ulong held[HOLD];
+    ulong held[CAP];
+    coords_t held_at[CAP];        // worked out once, when a voxel is taken
     int nheld = 0, done = 0;
     uint round = atomic_or(&rounds[g], 0);     // both parts ended the last launch here
     while (done < steps) {
@@ -404,15 +415,18 @@ __kernel void rank_batches(plan_t plan, __global uint *restrict scores,
         uint c = pop_min(scores, SET_SCORES, trees, lay, lo, 0);
         ulong bound = pack(scores[c], c);
         while (bound < ((ulong)OUT << 32)) {
-            if (nheld == HOLD) {
+            if (nheld >= HOLD) {
                 int worst = 0;
-                for (int i = 1; i < HOLD; i++) worst = held[i] > held[worst] ? i : worst;
+                for (int i = 1; i < nheld; i++) worst = held[i] > held[worst] ? i : worst;
                 if (held[worst] < bound) break;
                 uint v = (uint)held[worst];           // back into the tree
                 scores[v] = (uint)(held[worst] >> 32);
                 lower_path(trees, lay, lo, v, held[worst]);
-                held[worst] = held[--nheld];
+                nheld--;
+                held[worst] = held[nheld];
+                held_at[worst] = held_at[nheld];
             }
+            held_at[nheld] = coords_of(plan, c);
             held[nheld++] = bound;
             scores[c] = OUT;
             c = pop_min(scores, SET_SCORES, trees, lay, lo, 0);
@@ -422,25 +436,39 @@ __kernel void rank_batches(plan_t plan, __global uint *restrict scores,
         __global volatile ulong *list = lists + (round & 1) * 2 * LIST;
         list[g * LIST] = bound;
         list[g * LIST + 1] = nheld;
-        for (int i = 0; i < nheld; i++) list[g * LIST + 2 + i] = held[i];
+        for (int i = 0; i < nheld; i++) {
+            list[g * LIST + 2 + i] = held[i];
+            list[g * LIST + 2 + CAP + 2 * i] = (uint)held_at[i].x | (ulong)held_at[i].y << 32;
+            list[g * LIST + 3 + CAP + 2 * i] = (uint)held_at[i].z | (ulong)held_at[i].t << 32;
+        }
         mem_fence(CLK_GLOBAL_MEM_FENCE);
         atomic_xchg(&rounds[g], round);
-        while (atomic_or(&rounds[1 - g], 0) < round)
-            ;
+        // Waiting, take the next keys out of the tree for the next round (they are not in
+        // this round's list: at least its bound).
+        int ahead = nheld;
+        while (atomic_or(&rounds[1 - g], 0) < round) {
+            if (ahead == CAP || bound >= ((ulong)OUT << 32)) continue;
+            held_at[ahead] = coords_of(plan, c);
+            held[ahead++] = bound;
+            scores[c] = OUT;
+            c = pop_min(scores, SET_SCORES, trees, lay, lo, 0);
+            bound = pack(scores[c], c);
+        }
         // 3. The serial steps among both parts' candidates (part 0's first).
-        ulong key[2 * HOLD];
-        coords_t at[2 * HOLD];
+        ulong key[2 * CAP];
+        coords_t at[2 * CAP];
         int count = 0, mine = 0;
         for (int h = 0; h < 2; h++) {
             if (h == g) mine = count;
             for (int i = 0; i < (int)list[h * LIST + 1]; i++) {
+                ulong xy = list[h * LIST + 2 + CAP + 2 * i], zt = list[h * LIST + 3 + CAP + 2 * i];
                 key[count] = list[h * LIST + 2 + i];
-                at[count] = coords_of(plan, (uint)key[count]);
+                at[count] = (coords_t){(int)(uint)xy, (int)(xy >> 32), (int)(uint)zt, (int)(zt >> 32)};
                 count++;
             }
         }
         ulong limit = MIN(list[0], list[LIST]);
-        uint picks[2 * HOLD];
+        uint picks[2 * CAP];
         int npicks = 0;
         while (done + npicks < steps) {
             int j = 0;
@@ -450,6 +478,8 @@ __kernel void rank_batches(plan_t plan, __global uint *restrict scores,
             key[j] = NONE;
             for (int i = 0; i < count; i++)
                 if (key[i] != NONE) key[i] += (ulong)near_weight(plan, near, at[j], at[i]) << 32;
+            for (int i = nheld; i < ahead; i++)
+                held[i] += (ulong)near_weight(plan, near, at[j], held_at[i]) << 32;
         }
         // 4. Ranks and taps of the picks on this part's voxels; keep the unpicked.
         for (int i = 0; i < npicks; i++) {
@@ -462,7 +492,14 @@ __kernel void rank_batches(plan_t plan, __global uint *restrict scores,
         done += npicks;
         int kept = 0;
         for (int i = mine; i < mine + nheld; i++)
-            if (key[i] != NONE) held[kept++] = key[i];
+            if (key[i] != NONE) {
+                held_at[kept] = at[i];
+                held[kept++] = key[i];
+            }
+        for (int i = nheld; i < ahead; i++) {
+            held_at[kept] = held_at[i];
+            held[kept++] = held[i];
+        }
         nheld = kept;
     }
     for (int i = 0; i < nheld; i++) {              // the next launch starts from the trees

@@ -16,7 +16,9 @@ from stbn.kernels.void_and_cluster_reference import initial_pattern, reorganisat
 FAN_BITS = 5          # children per tree node: 2^FAN_BITS (32: 14% faster than 16 on a CPU)
 MAX_LEVELS = 8        # tree levels the plan has room for (32^8 nodes: any allowed size)
 STEPS_PER_LAUNCH = 16384
-HOLD = 8              # candidates each part holds per round of rank_batches
+HOLD = 8              # candidates each part of rank_batches takes each round,
+CAP = 16              # and at most, with those it takes while it waits for the other
+                      # (1.04x against none; 12 or 24: slower than 16)
 # The key sets a tree can search (the kernel's score_of): a score array, or the ones or
 # the zeros of phase 0's field.
 SET_SCORES, SET_ONES, SET_ZEROS = 0, 1, 2
@@ -149,7 +151,7 @@ def void_and_cluster_ranks(size, sigma_xy=1.9, sigma_z=1.9, density=0.1, seed=0,
     # The kernels read the plan's layout from these defines: nothing to keep in sync.
     k = kernels(ctx, "void_and_cluster",
                 (("GROUP", lsize), ("FAN_BITS", FAN_BITS), ("OUT", f"{OUT:#x}U"),
-                 ("MAX_LEVELS", MAX_LEVELS), ("PLAN_HEADER", header), ("HOLD", HOLD),
+                 ("MAX_LEVELS", MAX_LEVELS), ("PLAN_HEADER", header), ("HOLD", HOLD), ("CAP", CAP),
                  ("SET_SCORES", SET_SCORES), ("SET_ONES", SET_ONES), ("SET_ZEROS", SET_ZEROS)))
     k_field, k_scores, k_level = k["pattern_field"], k["make_scores"], k["build_level"]
     k_reorg = k["reorganise"]
@@ -289,7 +291,7 @@ def _rank_in_parts(ctx, queue, k, plan, plan_b, size, taps, part_nodes, m, progr
     for the rest, since keys only grow, so a switch needs no rebuild. Returns the steps
     (of both phases, in order) from which a phase went on on one core."""
     near_b = buffer(ctx, hostbuf=near_table(size, taps), read_only=True)
-    lists_b = buffer(ctx, 2 * 2 * (2 + HOLD) * 8)
+    lists_b = buffer(ctx, 2 * 2 * (2 + 3 * CAP) * 8)
     rounds_b = buffer(ctx, hostbuf=np.zeros(2, np.uint32))
     parts_at, split = int(plan[11 + 2 * MAX_LEVELS]), int(plan[12 + 2 * MAX_LEVELS])
     part_trees = []
