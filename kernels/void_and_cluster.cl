@@ -45,6 +45,9 @@
 // GROUP 1, as on CPUs, the barriers vanish and each step is plain serial code),
 // FAN_BITS, OUT, MAX_LEVELS, PLAN_HEADER, HOLD and CAP (see rank_batches) and the key sets
 // SET_SCORES, SET_ONES, SET_ZEROS (see score_of).
+#if defined(CAP) && CAP != 16 && CAP != 32
+#error "rank_batches tests 16 candidates a vector, 64 at most: CAP is 16 or 32"
+#endif
 #if !defined(GROUP) || !defined(FAN_BITS) || !defined(OUT) || !defined(MAX_LEVELS) || !defined(PLAN_HEADER) || !defined(HOLD) || !defined(CAP) || !defined(SET_ONES)
 #error "void_and_cluster.cl is built by void_and_cluster.py, which defines its layout"
 #endif
@@ -335,7 +338,9 @@ __kernel void rank_steps(plan_t plan, __global uint *restrict scores,
 //  1. each part takes keys out of its tree (score OUT) until it holds HOLD of them (or
 //     more, see 2), and while the tree's smallest is below the largest held (which goes
 //     back); `bound` is the smallest key left in its tree;
-//  2. the parts swap their lists (spinning on the other's round counter). The one that
+//  2. the parts swap their lists, each in key order (spinning on the other's round
+//     counter; the cores meet once a round, and a meeting costs about a round trip
+//     between them, ~1000 cycles on a 2-core VM, so a round takes many steps). The one that
 //     waits takes its next keys out of the tree meanwhile (up to CAP held): they are
 //     at least its bound, so no pick of this round can be among them, and they save
 //     it work next round. The parts' work differs from round to round (the picks fall
@@ -345,7 +350,9 @@ __kernel void rank_steps(plan_t plan, __global uint *restrict scores,
 //     has a key of at least its part's bound, and keys only grow. Its rank is the next;
 //     its taps raise the candidates it reaches (the `near` table: tap weight by offset),
 //     and those the part took while waiting. Both parts compute the same picks from
-//     the same lists;
+//     the same lists. The candidates are walked in key order (the two lists merged;
+//     a raised one moves up), and a vector test along x (near_x) finds the few a pick
+//     can reach;
 //  4. each part adds the picks' taps to its own voxels and keeps its unpicked
 //     candidates, with their raised keys, for the next round.
 // Work-groups of one launch must run at once (the host launches this on CPUs with at
@@ -380,6 +387,23 @@ inline int near_weight(plan_t plan, __global const int *restrict near, coords_t 
          it = near_index(b.t - a.t, P_T, P_REACH[3]);
     if ((iy >= (uint)P_NEAR[1]) | (iz >= (uint)P_NEAR[2]) | (it >= (uint)P_NEAR[3])) return 0;
     return near[((it * P_NEAR[2] + iz) * P_NEAR[1] + iy) * P_NEAR[0] + ix];
+}
+
+// Bit i set where lane i of xs lies within the taps' reach of x0 along x (near_index's
+// test, 16 lanes at once: nearly every candidate fails it, so the full test runs on
+// few). A lane of FAR never does.
+#define FAR (1 << 29)
+inline uint near_x(plan_t plan, int16 xs, int x0)
+{
+    int16 d = xs - x0;
+    int16 o = select(d, d + P_W, d < 0) + P_REACH[0];
+    o = select(o, o - P_W, o >= P_W);
+    int16 b = (o < P_NEAR[0]) & (int16)(1, 2, 4, 8, 16, 32, 64, 128, 256, 512, 1024, 2048,
+                                          4096, 8192, 16384, 32768);
+    int8 b8 = b.lo | b.hi;
+    int4 b4 = b8.lo | b8.hi;
+    int2 b2 = b4.lo | b4.hi;
+    return (uint)(b2.x | b2.y);
 }
 
 // Whether the taps of p, in the other part, can reach part g: p's slab lies within the
@@ -432,7 +456,19 @@ __kernel void rank_batches(plan_t plan, __global uint *restrict scores,
             c = pop_min(scores, SET_SCORES, trees, lay, lo, 0);
             bound = pack(scores[c], c);
         }
-        // 2. Publish this round's list, then wait for the other part's.
+        // 2. Publish this round's list in key order (an insertion sort: the kept are
+        // nearly in order, the new come out of the tree in order), then wait for the other's.
+        for (int i = 1; i < nheld; i++) {
+            ulong k = held[i];
+            coords_t a = held_at[i];
+            int o = i;
+            for (; o > 0 && held[o - 1] > k; o--) {
+                held[o] = held[o - 1];
+                held_at[o] = held_at[o - 1];
+            }
+            held[o] = k;
+            held_at[o] = a;
+        }
         __global volatile ulong *list = lists + (round & 1) * 2 * LIST;
         list[g * LIST] = bound;
         list[g * LIST + 1] = nheld;
@@ -457,6 +493,7 @@ __kernel void rank_batches(plan_t plan, __global uint *restrict scores,
         // 3. The serial steps among both parts' candidates (part 0's first).
         ulong key[2 * CAP];
         coords_t at[2 * CAP];
+        int xs[3 * CAP];          // x of the listed, then of the taken ahead; FAR: none
         int count = 0, mine = 0;
         for (int h = 0; h < 2; h++) {
             if (h == g) mine = count;
@@ -464,22 +501,45 @@ __kernel void rank_batches(plan_t plan, __global uint *restrict scores,
                 ulong xy = list[h * LIST + 2 + CAP + 2 * i], zt = list[h * LIST + 3 + CAP + 2 * i];
                 key[count] = list[h * LIST + 2 + i];
                 at[count] = (coords_t){(int)(uint)xy, (int)(xy >> 32), (int)(uint)zt, (int)(zt >> 32)};
+                xs[count] = at[count].x;
                 count++;
             }
         }
+        for (int i = count; i < 2 * CAP; i++) xs[i] = FAR;
+        for (int i = 0; i < CAP; i++) xs[2 * CAP + i] = nheld + i < ahead ? held_at[nheld + i].x : FAR;
         ulong limit = MIN(list[0], list[LIST]);
+        // The candidates in key order (the lists merged); a raised one moves up the order.
+        uchar order[2 * CAP];
+        int count0 = (int)list[1];
+        for (int a = 0, b = count0, o = 0; o < count; o++)
+            order[o] = b == count || (a < count0 && key[a] < key[b]) ? a++ : b++;
+        int nvec = (count + 15) / 16, avec = (ahead - nheld + 15) / 16;
         uint picks[2 * CAP];
         int npicks = 0;
-        while (done + npicks < steps) {
-            int j = 0;
-            for (int i = 1; i < count; i++) j = key[i] < key[j] ? i : j;
-            if (count == 0 || key[j] >= limit) break;
+        while (done + npicks < steps && npicks < count) {
+            int j = order[npicks];
+            if (key[j] >= limit) break;
             picks[npicks++] = (uint)key[j];
             key[j] = NONE;
-            for (int i = 0; i < count; i++)
-                if (key[i] != NONE) key[i] += (ulong)near_weight(plan, near, at[j], at[i]) << 32;
-            for (int i = nheld; i < ahead; i++)
+            xs[j] = FAR;
+            int x0 = at[j].x;
+            ulong m = 0;
+            for (int v = 0; v < nvec; v++) m |= (ulong)near_x(plan, vload16(v, xs), x0) << (16 * v);
+            for (; m; m &= m - 1) {
+                int i = 63 - clz(m & -m), w = near_weight(plan, near, at[j], at[i]);
+                if (!w) continue;
+                key[i] += (ulong)w << 32;
+                int o = npicks;
+                while (order[o] != i) o++;
+                for (; o + 1 < count && key[order[o + 1]] < key[i]; o++) order[o] = order[o + 1];
+                order[o] = i;
+            }
+            m = 0;
+            for (int v = 0; v < avec; v++) m |= (ulong)near_x(plan, vload16(CAP / 8 + v, xs), x0) << (16 * v);
+            for (; m; m &= m - 1) {
+                int i = nheld + 63 - clz(m & -m);
                 held[i] += (ulong)near_weight(plan, near, at[j], held_at[i]) << 32;
+            }
         }
         // 4. Ranks and taps of the picks on this part's voxels; keep the unpicked.
         for (int i = 0; i < npicks; i++) {

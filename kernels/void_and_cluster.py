@@ -16,9 +16,10 @@ from stbn.kernels.void_and_cluster_reference import initial_pattern, reorganisat
 FAN_BITS = 5          # children per tree node: 2^FAN_BITS (32: 14% faster than 16 on a CPU)
 MAX_LEVELS = 8        # tree levels the plan has room for (32^8 nodes: any allowed size)
 STEPS_PER_LAUNCH = 16384
-HOLD = 8              # candidates each part of rank_batches takes each round,
-CAP = 16              # and at most, with those it takes while it waits for the other
-                      # (1.04x against none; 12 or 24: slower than 16)
+HOLD = 16             # candidates each part of rank_batches takes each round,
+CAP = 32              # and at most, with those it takes while it waits for the other
+                      # (16 and 32 against 8 and 16: ~28 picks a round instead of ~13,
+                      # half the meetings of the two cores; 1.03x on 256x256x64)
 # The key sets a tree can search (the kernel's score_of): a score array, or the ones or
 # the zeros of phase 0's field.
 SET_SCORES, SET_ONES, SET_ZEROS = 0, 1, 2
