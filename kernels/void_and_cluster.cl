@@ -506,7 +506,8 @@ __kernel void rank_batches(plan_t plan, __global uint *restrict scores,
             }
         }
         for (int i = count; i < 2 * CAP; i++) xs[i] = FAR;
-        for (int i = 0; i < CAP; i++) xs[2 * CAP + i] = nheld + i < ahead ? held_at[nheld + i].x : FAR;
+        for (int i = 0; i < CAP; i++)
+            xs[2 * CAP + i] = nheld + i < ahead ? held_at[nheld + i].x : FAR;
         ulong limit = MIN(list[0], list[LIST]);
         // The candidates in key order (the lists merged); a raised one moves up the order.
         uchar order[2 * CAP];
@@ -524,7 +525,8 @@ __kernel void rank_batches(plan_t plan, __global uint *restrict scores,
             xs[j] = FAR;
             int x0 = at[j].x;
             ulong m = 0;
-            for (int v = 0; v < nvec; v++) m |= (ulong)near_x(plan, vload16(v, xs), x0) << (16 * v);
+            for (int v = 0; v < nvec; v++)
+                m |= (ulong)near_x(plan, vload16(v, xs), x0) << (16 * v);
             for (; m; m &= m - 1) {
                 int i = 63 - clz(m & -m), w = near_weight(plan, near, at[j], at[i]);
                 if (!w) continue;
@@ -535,7 +537,8 @@ __kernel void rank_batches(plan_t plan, __global uint *restrict scores,
                 order[o] = i;
             }
             m = 0;
-            for (int v = 0; v < avec; v++) m |= (ulong)near_x(plan, vload16(CAP / 8 + v, xs), x0) << (16 * v);
+            for (int v = 0; v < avec; v++)
+                m |= (ulong)near_x(plan, vload16(CAP / 8 + v, xs), x0) << (16 * v);
             for (; m; m &= m - 1) {
                 int i = nheld + 63 - clz(m & -m);
                 held[i] += (ulong)near_weight(plan, near, at[j], held_at[i]) << 32;

@@ -16,6 +16,8 @@ from stbn.kernels.void_and_cluster_reference import initial_pattern, reorganisat
 FAN_BITS = 5          # children per tree node: 2^FAN_BITS (32: 14% faster than 16 on a CPU)
 MAX_LEVELS = 8        # tree levels the plan has room for (32^8 nodes: any allowed size)
 STEPS_PER_LAUNCH = 16384
+BATCH_STEPS = 65536   # most steps a launch of rank_batches (its start and end cost both
+                      # cores a meeting and their held keys; 1.03x against 16384)
 HOLD = 16             # candidates each part of rank_batches takes each round,
 CAP = 32              # and at most, with those it takes while it waits for the other
                       # (16 and 32 against 8 and 16: ~28 picks a round instead of ~13,
@@ -288,9 +290,10 @@ def _rank_in_parts(ctx, queue, k, plan, plan_b, size, taps, part_nodes, m, progr
     step is the pace to keep. Where two launches of rank_batches in a row fall behind
     it by more than SLOWER (the cores are shared with other work, and each meeting of
     the two groups waits for a time slice: 12-25x slower than one core at load 10),
-    the rest of the phase runs on one core. Any tree built from the scores stays valid
-    for the rest, since keys only grow, so a switch needs no rebuild. Returns the steps
-    (of both phases, in order) from which a phase went on on one core."""
+    the rest of the phase runs on one core. Launches on pace double in length, up to
+    BATCH_STEPS; a slow one sets them back to STEPS_PER_LAUNCH. Any tree built from the
+    scores stays valid for the rest, since keys only grow, so a switch needs no rebuild.
+    Returns the steps (of both phases, in order) from which a phase went on on one core."""
     near_b = buffer(ctx, hostbuf=near_table(size, taps), read_only=True)
     lists_b = buffer(ctx, 2 * 2 * (2 + 3 * CAP) * 8)
     rounds_b = buffer(ctx, hostbuf=np.zeros(2, np.uint32))
@@ -305,9 +308,10 @@ def _rank_in_parts(ctx, queue, k, plan, plan_b, size, taps, part_nodes, m, progr
     t0 = time.perf_counter()
     fell_back, steps_before = [], 0
     for (scores_b, tree_b, ranks_b, total, rank0, step, phase), part_tree_b in zip(phases, part_trees):
-        pace, one_core, behind = None, False, 0    # pace: one core's seconds per step
-        for done in range(0, total, STEPS_PER_LAUNCH):
-            steps = min(STEPS_PER_LAUNCH, total - done)
+        pace, one_core, behind, done = None, False, 0, 0   # pace: one core's seconds per step
+        batch = STEPS_PER_LAUNCH
+        while done < total:
+            steps = min(STEPS_PER_LAUNCH if pace is None or one_core else batch, total - done)
             first = np.int32(rank0 + step * done)
             t = time.perf_counter()
             if pace is None or one_core:
@@ -318,10 +322,14 @@ def _rank_in_parts(ctx, queue, k, plan, plan_b, size, taps, part_nodes, m, progr
                 k["rank_batches"](queue, (2,), (1,), plan_b, scores_b, part_tree_b, ranks_b, near_b,
                                   lists_b, rounds_b, first, np.int32(step), np.int32(steps)).wait()
                 behind = behind + 1 if (time.perf_counter() - t) / steps > SLOWER * pace else 0
+                # Longer launches while on pace; after a slow one, short ones again,
+                # so that a loaded machine costs little before the switch.
+                batch = STEPS_PER_LAUNCH if behind else min(2 * batch, BATCH_STEPS)
                 if behind == 2:
                     one_core = True
                     fell_back.append(steps_before + done + steps)
-            progress(phase, done + steps, total)
+            done += steps
+            progress(phase, done, total)
         steps_before += total
         timings.setdefault("clusters", time.perf_counter() - t0)
     return fell_back
