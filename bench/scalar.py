@@ -23,6 +23,7 @@ from results import generate, table, write_section  # noqa: E402
 import numpy as np  # noqa: E402
 
 from stbn import analysis  # noqa: E402
+from stbn.kernels.void_and_cluster import PARALLEL_MIN  # noqa: E402
 
 # The public reference generator (NVIDIA SDK ScalarApp), run on the 2-core CI machine.
 REFERENCE = {"64x64x32": (2.6, 0.00078, 0.0057, None),
@@ -76,6 +77,7 @@ def threads(size, repeats):
 # Short runs are noisy on a shared machine: their rows give the median of REPEATS.
 SHORT = {"32x32x16", "64x64x32", "128x128x64"}
 REPEATS = 5
+THREAD_REPEATS = 3
 
 
 def main():
@@ -110,14 +112,14 @@ def main():
                   "engine s", "steps us/voxel", "vs reference", "peak RSS MiB", "lf_xy", "lf_z", "FAST err @ last frame", "hist. dev. (64 bins)"],
                  rows)
     speed = ["64x64x32"] if "--quick" in sys.argv else ["128x128x64", "256x256x64"]
-    body += "\n\nEngine alone, rank phases on 1 and 2 PoCL threads (medians of 2 alternating " \
+    body += f"\n\nEngine alone, rank phases on 1 and 2 PoCL threads (medians of {THREAD_REPEATS} alternating " \
             "runs; \"vs first\": the first row's rank phases time over this row's, run by run; " \
             "rank_batches falls back to one core for the rest of a phase from the step in the " \
             "last column, per run, where it is slower than one core; by default it runs from " \
-            "4M voxels on):\n\n" + \
+            f"{PARALLEL_MIN} voxels on):\n\n" + \
             table(["size", "rank phases", "PoCL threads", "rank phases wall s", "engine wall s",
                    "vs first", "sha256", "same bytes", "one core from step"],
-                  [row for size in speed for row in threads(size, 2)])
+                  [row for size in speed for row in threads(size, THREAD_REPEATS)])
     body += (f"\n\nLoad average at the end: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores "
              "(other jobs share the machine: compare rows of one run, and CPU beside wall).")
     write_section("scalar", "Scalar STBN (`stbn generate scalar`, defaults, npy)", body)
