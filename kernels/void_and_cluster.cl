@@ -517,17 +517,18 @@ __kernel void rank_batches(plan_t plan, __global uint *restrict scores,
         int nvec = (count + 15) / 16, avec = (ahead - nheld + 15) / 16;
         uint picks[2 * CAP];
         int npicks = 0;
+        ulong live = ~0UL;        // unpicked lanes (xs stays as it is: no store before the loads)
         while (done + npicks < steps && npicks < count) {
             int j = order[npicks];
             if (key[j] >= limit) break;
             picks[npicks++] = (uint)key[j];
             key[j] = NONE;
-            xs[j] = FAR;
+            live &= ~(1UL << j);
             int x0 = at[j].x;
             ulong m = 0;
             for (int v = 0; v < nvec; v++)
                 m |= (ulong)near_x(plan, vload16(v, xs), x0) << (16 * v);
-            for (; m; m &= m - 1) {
+            for (m &= live; m; m &= m - 1) {
                 int i = 63 - clz(m & -m), w = near_weight(plan, near, at[j], at[i]);
                 if (!w) continue;
                 key[i] += (ulong)w << 32;
