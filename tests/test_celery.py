@@ -15,14 +15,13 @@ import time
 import pytest
 from conftest import run_cli
 from conftest import Child
-from test_service import STBN, TINY, Service, _free_port, check_files
+from test_service import SLOW, STBN, TINY, Service, _free_port, check_files
 
 from stbn.spec import spec_key
 
 REDIS = shutil.which("redis-server")
 pytestmark = pytest.mark.skipif(REDIS is None, reason="redis-server is not installed (apt-get install redis-server)")
 LEASE = ["--lease-seconds", "2", "--visibility-timeout", "4"]
-SLOW = {**TINY, "size": [128, 128, 32]}        # a few seconds: long enough to be caught running
 
 
 class Redis:
@@ -146,7 +145,7 @@ def test_a_worker_killed_mid_job_is_delivered_again_with_the_same_bytes(farm, tm
     check_files(a, body)
     assert farm.redis.store.generations(key) == 2
     assert a.http.get(f"/masks/{key}").json()["error"] is None
-    local = run_cli("generate", "scalar", "--size", "128x128x32", "--format", "npy",
+    local = run_cli("generate", "scalar", "--size", "x".join(map(str, SLOW["size"])), "--format", "npy",
                     "-o", tmp_path / "local", "-q", timeout=120)
     assert local.returncode == 0, local.stderr
     assert a.http.get(f"/masks/{key}/files/mask.npy").content == (tmp_path / "local" / "mask.npy").read_bytes()

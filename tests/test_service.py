@@ -16,6 +16,9 @@ from conftest import STBN, Service, _free_port, run_cli, write_exr  # noqa: F401
 from stbn.spec import SpecError, normalize, spec_key
 
 TINY = {"kind": "scalar", "size": [16, 16, 4], "format": "npy"}
+# A job long enough to be caught running: a few heartbeats (lease / 5) at the least. The
+# engine keeps getting faster: 128x128x32 took seconds once, 0.6 s now on two cores.
+SLOW = {**TINY, "size": [256, 256, 32]}
 
 
 def cli(*args, env=None):
@@ -254,7 +257,7 @@ def test_queue_full_cancel_and_tokens(tmp_path):
 
 
 def test_kill_during_job_then_restart_completes(tmp_path):
-    spec = {**TINY, "size": [128, 128, 32]}
+    spec = SLOW
     key = spec_key(spec)
     first = Service(tmp_path / "cache", "--workers", "1", "--lease-seconds", "2")
     try:

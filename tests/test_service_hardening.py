@@ -20,7 +20,7 @@ import pytest
 
 from stbn.service.hits import CHECK_S
 from stbn.spec import spec_key
-from test_service import STBN, TINY, Service, _free_port, check_files, cli, svc  # noqa: F401 (svc: the shared fixture)
+from test_service import SLOW, STBN, TINY, Service, _free_port, check_files, cli, svc  # noqa: F401 (svc: the shared fixture)
 from conftest import write_exr
 
 
@@ -506,7 +506,7 @@ def test_a_lost_or_broken_queue_file_is_rebuilt_from_the_entries(tmp_path):
 def test_a_worker_killed_while_writing_then_deleted_leaves_no_staging(tmp_path):
     s = Service(tmp_path / "cache", "--workers", "1", "--lease-seconds", "1")
     try:
-        spec = {**TINY, "size": [128, 128, 32], "seed": 130}
+        spec = {**SLOW, "seed": 130}
         key = spec_key(spec)
         s.http.post("/masks", json=spec)
         _until(lambda: s.http.get(f"/masks/{key}").json()["phase"], what="the job to run")
