@@ -111,15 +111,17 @@ def main():
     body = table(["case", f"wall s (whole command; median of {REPEATS} up to 128x128x64)", "CPU s",
                   "engine s", "steps us/voxel", "vs reference", "peak RSS MiB", "lf_xy", "lf_z", "FAST err @ last frame", "hist. dev. (64 bins)"],
                  rows)
-    speed = ["64x64x32"] if "--quick" in sys.argv else ["128x128x64", "256x256x64"]
+    speed = [("64x64x32", THREAD_REPEATS)] if "--quick" in sys.argv else \
+        [("128x128x64", THREAD_REPEATS), ("256x256x64", THREAD_REPEATS)] + \
+        ([] if "--no-512" in sys.argv else [("512x512x128", 1)])     # ~3 min a repeat
     body += f"\n\nEngine alone, rank phases on 1 and 2 PoCL threads (medians of {THREAD_REPEATS} alternating " \
-            "runs; \"vs first\": the first row's rank phases time over this row's, run by run; " \
+            "runs, 512x512x128 one; \"vs first\": the first row's rank phases time over this row's, run by run; " \
             "rank_batches falls back to one core for the rest of a phase from the step in the " \
             "last column, per run, where it is slower than one core; by default it runs from " \
             f"{PARALLEL_MIN} voxels on):\n\n" + \
             table(["size", "rank phases", "PoCL threads", "rank phases wall s", "engine wall s",
                    "vs first", "sha256", "same bytes", "one core from step"],
-                  [row for size in speed for row in threads(size, THREAD_REPEATS)])
+                  [row for size, repeats in speed for row in threads(size, repeats)])
     body += (f"\n\nLoad average at the end: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores "
              "(other jobs share the machine: compare rows of one run, and CPU beside wall).")
     write_section("scalar", "Scalar STBN (`stbn generate scalar`, defaults, npy)", body)

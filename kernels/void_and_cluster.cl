@@ -340,11 +340,11 @@ __kernel void rank_steps(plan_t plan, __global uint *restrict scores,
 //     back); `bound` is the smallest key left in its tree;
 //  2. the parts swap their lists, each in key order (spinning on the other's round
 //     counter; the cores meet once a round, and a meeting costs about a round trip
-//     between them, ~1000 cycles on a 2-core VM, so a round takes many steps). The one that
-//     waits takes its next keys out of the tree meanwhile (up to CAP held): they are
-//     at least its bound, so no pick of this round can be among them, and they save
-//     it work next round. The parts' work differs from round to round (the picks fall
-//     in one part or the other), so this turns much of the waiting into work;
+//     between them, ~1000 cycles on a 2-core VM, so a round takes many steps). The
+//     one that waits takes its next keys out of the tree meanwhile (up to CAP held):
+//     they are at least its bound, so no pick of this round can be among them, and
+//     they save it work next round. The parts' work differs from round to round (the
+//     picks fall in one part or the other), so this turns much of the waiting into work;
 //  3. both run the serial steps among the listed candidates: the smallest candidate is
 //     the volume's smallest while it is below both bounds, since every voxel not held
 //     has a key of at least its part's bound, and keys only grow. Its rank is the next;
