@@ -28,8 +28,9 @@ SET_SCORES, SET_ONES, SET_ZEROS = 0, 1, 2
 NEAR_LIMIT = 1 << 22  # largest tap-weight-by-offset table rank_batches may use
 SLOWER = 1.5          # two rank_batches launches in a row slower per step than one core
                       # by this: one core (a loaded machine makes them 12-25x slower)
-# Two cores pay from here on (rank phases against one core: 1.26x at 128x128x32, 1.33x
-# at 128x128x64, 1.74x at 256x256x64); at 64x64x32 the meetings cost what they save.
+# Two cores pay from here on (rank phases against one core: 1.26x at 128x128x32, 1.4x
+# at 128x128x64, 1.65x at 256x256x64, 1.9x at 512x512x128); at 64x64x32 the meetings
+# cost what they save (0.97x).
 PARALLEL_MIN = 1 << 19
 # rank_batches spins on the other work-group: two such kernels at once in one process
 # could each hold a core waiting for a group that never starts. A second caller while
