@@ -32,8 +32,10 @@ def _print_curve(name, curve, out):
         print(f"  {name if start == 0 else '':<10} {start:>5}: {values}", file=out)
 
 
-def print_report(record, out=sys.stdout):
-    """Phase times and quality figures: the error against run time."""
+def print_report(record, out=None):
+    """Phase times and quality figures: the error against run time (to out, or the
+    standard output of the moment)."""
+    out = sys.stdout if out is None else out
     t, q = record.get("timings", {}), record.get("quality", {})
     spec = record.get("spec", {})
     if spec:
@@ -302,17 +304,48 @@ def main(argv=None, quick_exit=False):
         print(f"stbn: failed: {type(e).__name__}: {e}", file=sys.stderr)
         return 1
     if quick_exit and getattr(args, "quick_exit", False):
-        for stream in (sys.stdout, sys.stderr):
-            try:
-                stream.flush()
-            except OSError:      # the reader has gone (`| head`): nothing left to tell it
-                pass
+        sys.stdout.flush()
+        sys.stderr.flush()
         os._exit(code)
     return code
 
 
+class _UntilGone:
+    """A standard stream that, once its reader has gone (`stbn generate --report | head`),
+    sends the rest to /dev/null: the command still finishes, publishes its files and
+    returns its own code, with no BrokenPipeError, whether or not the stream is buffered."""
+
+    def __init__(self, stream):
+        self._stream = stream
+
+    def _gone(self):
+        null = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(null, self._stream.fileno())
+        os.close(null)
+
+    def write(self, text):
+        try:
+            return self._stream.write(text)
+        except BrokenPipeError:
+            self._gone()
+            return len(text)
+
+    def flush(self):
+        try:
+            self._stream.flush()
+        except BrokenPipeError:
+            self._gone()
+            self._stream.flush()       # what was left in the buffer, now to /dev/null
+
+    def __getattr__(self, name):
+        return getattr(self._stream, name)
+
+
 def console():
     """The `stbn` console script."""
+    # A stream the shell closed (`>&-`) is None here: /dev/null stands in for it.
+    sys.stdout, sys.stderr = (_UntilGone(open(os.devnull, "w") if s is None else s)
+                              for s in (sys.stdout, sys.stderr))
     sys.exit(main(quick_exit=True))
 
 

@@ -154,13 +154,18 @@ def test_every_command_parses_with_its_own_part_of_the_parser():
         assert name in next(a for a in part._actions if a.dest == "command").choices
 
 
-def test_quick_exit_to_a_closed_pipe_is_quiet(tmp_path):
+@pytest.mark.parametrize("unbuffered", [False, True])
+def test_quick_exit_to_a_closed_pipe_is_quiet(tmp_path, unbuffered):
     """A reader that has gone (`stbn generate --report | head -1`) gets no traceback: the
-    files are published, the exit code is the command's."""
+    files are published, the exit code is the command's. Buffered, the broken pipe shows
+    at the last flush; unbuffered (PYTHONUNBUFFERED, as in many containers) at the first
+    print of the report."""
     script = pathlib.Path(sys.executable).with_name("stbn")
     read, write = os.pipe()
     os.close(read)                       # every write to stdout fails with EPIPE
     env = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}
+    if unbuffered:
+        env["PYTHONUNBUFFERED"] = "1"
     try:
         r = subprocess.run([str(script), "generate", "scalar", "--size", "16x16x4", "-o",
                             str(tmp_path / "m"), "--report", "-q"], stdout=write,
@@ -169,3 +174,15 @@ def test_quick_exit_to_a_closed_pipe_is_quiet(tmp_path):
         os.close(write)
     assert r.returncode == 0 and "Traceback" not in r.stderr and "Broken" not in r.stderr, r.stderr
     assert (tmp_path / "m" / "mask.json").exists()
+
+
+@pytest.mark.parametrize("closed,size,code", [(">&-", "16x16x4", 0), ("2>&-", "16x16x4", 0), ("2>&-", "0x4", 2)])
+def test_a_standard_stream_closed_by_the_shell(tmp_path, closed, size, code):
+    """`stbn generate ... >&-` (or 2>&-): the command runs as if the stream went to
+    /dev/null: its own exit code, its files published (or, for a bad size, none)."""
+    script = pathlib.Path(sys.executable).with_name("stbn")
+    r = subprocess.run(["sh", "-c", f'"{script}" generate scalar --size {size} -o "{tmp_path / "m"}" '
+                                    f'--report {closed}'], capture_output=True, text=True, timeout=600)
+    assert r.returncode == code, r.stderr
+    assert "Traceback" not in r.stderr
+    assert (tmp_path / "m" / "mask.json").exists() == (code == 0)
