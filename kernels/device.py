@@ -1,13 +1,20 @@
 """Choosing an OpenCL device and building the engines' programs once per context."""
 import functools
+import logging
 import mmap
 import os
 import pathlib
+import warnings
 
 import numpy as np
 import pyopencl as cl
 
 KERNEL_DIR = pathlib.Path(__file__).resolve().parent
+log = logging.getLogger("stbn.kernels")
+# A build log is for developers: program() logs it at DEBUG. pyopencl would also warn
+# about every non-empty one (again on each binary-cache hit), on a user's terminal or a
+# worker's log at WARNING.
+warnings.filterwarnings("ignore", category=cl.CompilerWarning)
 
 
 class DeviceError(ValueError):
@@ -67,10 +74,24 @@ def program(ctx, name, defines=()):
     options = ["-cl-std=CL1.2"] + [f"-D{k}={v}" for k, v in defines]
     try:    # pyopencl's binary cache: ~10 ms a program, PoCL's own from source ~65 ms
         from pyopencl.cache import create_built_program_from_source_cached
-        return create_built_program_from_source_cached(ctx, source, " ".join(options).encode(),
-                                                       ctx.devices)[0]
+        prg = create_built_program_from_source_cached(ctx, source, " ".join(options).encode(),
+                                                      ctx.devices)[0]
     except Exception:     # its failures (e.g. no writable cache) raise odd errors: build
-        return cl.Program(ctx, source).build(options=options)
+        prg = cl.Program(ctx, source).build(options=options)
+    for dev in ctx.devices:
+        text = build_log(prg, dev)
+        if text:
+            log.debug("build of %s.cl %s on %s said:\n%s", name, " ".join(options),
+                      describe(dev), text)
+    return prg
+
+
+def build_log(prg, dev):
+    """What the compiler said building prg for dev, stripped ('' when nothing)."""
+    try:
+        return prg.get_build_info(dev, cl.program_build_info.LOG).strip()
+    except cl.Error:
+        return ""
 
 
 @functools.lru_cache(maxsize=None)

@@ -155,8 +155,11 @@ __kernel void scalar_filter(__global const ushort *first_on, int frames, int w, 
                 // z1 + s0: a multiple of 8 doubles from the buffer's start, so aligned
                 __global double8 *d1 = (__global double8 *)(z1 + s0), *d2 = (__global double8 *)(z2 + s0);
                 double8 c1 = *d1, c2 = *d2;
-#define PIXEL(c) { double8 p = convert_double8((float8)(v[0].c, v[1].c, v[2].c, v[3].c, \
-                                                          v[4].c, v[5].c, v[6].c, v[7].c)); \
+// Lane by lane: convert_double8 returns an 8-wide double vector from a builtin, which
+// changes the ABI on CPUs without AVX-512 (a warning on every build); the values are
+// the same (float to double is exact).
+#define PIXEL(c) { double8 p = (double8)(v[0].c, v[1].c, v[2].c, v[3].c, \
+                                         v[4].c, v[5].c, v[6].c, v[7].c); \
                    c1 += p; c2 += p * p; }
                 PIXEL(s0) PIXEL(s1) PIXEL(s2) PIXEL(s3) PIXEL(s4) PIXEL(s5) PIXEL(s6) PIXEL(s7)
 #undef PIXEL

@@ -389,15 +389,17 @@ inline int near_weight(plan_t plan, __global const int *restrict near, coords_t 
     return near[((it * P_NEAR[2] + iz) * P_NEAR[1] + iy) * P_NEAR[0] + ix];
 }
 
-// Bit i set where lane i of xs lies within the taps' reach of x0 along x (near_index's
-// test, 16 lanes at once: nearly every candidate fails it, so the full test runs on
-// few). A lane of FAR never does.
+// Bit i set where lane i of xs[0..15] lies within the taps' reach of x0 along x
+// (near_index's test, 16 lanes at once: nearly every candidate fails it, so the full
+// test runs on few). A lane of FAR never does. The 16 lanes come by pointer and every
+// step is an operator, not a builtin: a 16-wide vector passed to or returned from a
+// function changes the ABI on CPUs without AVX-512 (PoCL warns on every build).
 #define FAR (1 << 29)
-inline uint near_x(plan_t plan, int16 xs, int x0)
+inline uint near_x(plan_t plan, const int16 *xs, int x0)
 {
-    int16 d = xs - x0;
-    int16 o = select(d, d + P_W, d < 0) + P_REACH[0];
-    o = select(o, o - P_W, o >= P_W);
+    int16 d = *xs - x0;
+    int16 o = d + ((d < 0) & P_W) + P_REACH[0];     // a comparison's lanes are 0 or -1
+    o -= (o >= P_W) & P_W;
     int16 b = (o < P_NEAR[0]) & (int16)(1, 2, 4, 8, 16, 32, 64, 128, 256, 512, 1024, 2048,
                                           4096, 8192, 16384, 32768);
     int8 b8 = b.lo | b.hi;
@@ -493,7 +495,8 @@ __kernel void rank_batches(plan_t plan, __global uint *restrict scores,
         // 3. The serial steps among both parts' candidates (part 0's first).
         ulong key[2 * CAP];
         coords_t at[2 * CAP];
-        int xs[3 * CAP];          // x of the listed, then of the taken ahead; FAR: none
+        int16 xs16[3 * CAP / 16];  // x of the listed, then of the taken ahead; FAR: none
+        int *xs = (int *)xs16;
         int count = 0, mine = 0;
         for (int h = 0; h < 2; h++) {
             if (h == g) mine = count;
@@ -527,7 +530,7 @@ __kernel void rank_batches(plan_t plan, __global uint *restrict scores,
             int x0 = at[j].x;
             ulong m = 0;
             for (int v = 0; v < nvec; v++)
-                m |= (ulong)near_x(plan, vload16(v, xs), x0) << (16 * v);
+                m |= (ulong)near_x(plan, xs16 + v, x0) << (16 * v);
             for (m &= live; m; m &= m - 1) {
                 int i = 63 - clz(m & -m), w = near_weight(plan, near, at[j], at[i]);
                 if (!w) continue;
@@ -539,7 +542,7 @@ __kernel void rank_batches(plan_t plan, __global uint *restrict scores,
             }
             m = 0;
             for (int v = 0; v < avec; v++)
-                m |= (ulong)near_x(plan, vload16(CAP / 8 + v, xs), x0) << (16 * v);
+                m |= (ulong)near_x(plan, xs16 + CAP / 8 + v, x0) << (16 * v);
             for (; m; m &= m - 1) {
                 int i = nheld + 63 - clz(m & -m);
                 held[i] += (ulong)near_weight(plan, near, at[j], held_at[i]) << 32;
