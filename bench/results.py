@@ -66,11 +66,35 @@ def table(headers, rows):
     return "\n".join(lines)
 
 
+@functools.cache
+def machine():
+    """The CPU (model, family/model, widest vectors) and the default OpenCL device: a
+    figure means little without them (PoCL's kernels ran 2x apart on two 2-core kinds)."""
+    info = {}
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                info.setdefault(key.strip(), value.strip())
+    except OSError:
+        pass
+    flags = info.get("flags", "").split()
+    vectors = "AVX-512" if "avx512f" in flags else "AVX2" if "avx2" in flags else "no AVX2"
+    cpu = (f"{info.get('model name', platform.processor() or platform.machine())} "
+           f"(family {info.get('cpu family', '?')} model {info.get('model', '?')}, {vectors})")
+    try:
+        from stbn.kernels.device import describe, find_device
+        device = describe(find_device())
+    except Exception as e:          # noqa: BLE001 - the stamp says why
+        device = f"no OpenCL device ({e})"
+    return f"{cpu}; OpenCL: {device}"
+
+
 def write_section(name, title, body):
     """Print body and store it as section `name` of RESULTS.md."""
     print(body)
     stamp = (f"_{time.strftime('%Y-%m-%d %H:%M')} on {platform.machine()}, "
-             f"{os.cpu_count()} cores, Python {sys.version.split()[0]}_")
+             f"{os.cpu_count()} cores, Python {sys.version.split()[0]}; {machine()}_")
     section = f"<!-- {name} -->\n## {title}\n\n{stamp}\n\n{body}\n<!-- /{name} -->"
     text = RESULTS.read_text() if RESULTS.exists() else "# Benchmark results\n"
     start, end = f"<!-- {name} -->", f"<!-- /{name} -->"

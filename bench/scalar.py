@@ -45,7 +45,7 @@ from stbn.kernels.void_and_cluster import void_and_cluster_ranks
 ranks, facts = void_and_cluster_ranks(tuple(int(v) for v in sys.argv[1].split("x")),
                                       parallel=sys.argv[2] == "parts")
 print(json.dumps({"timings": facts["timings"], "parallel": facts["parallel"],
-                  "one_core_from": facts["one_core_from_step"],
+                  "switches": facts["core_switches"],
                   "sha256": hashlib.sha256(ranks.tobytes()).hexdigest()}))
 """
 MODES = [("one queue per phase", 1), ("one queue per phase", 2), ("parts", 2)]
@@ -70,7 +70,7 @@ def threads(size, repeats):
                      f"{statistics.median(r['timings']['total'] for r in got):.2f}",
                      f"{statistics.median(o['timings']['voids'] / r['timings']['voids'] for o, r in zip(one, got)):.2f}x",
                      got[0]["sha256"][:16], str(len(hashes) == 1),
-                     "; ".join(str(r["one_core_from"]) for r in got) if got[0]["parallel"] else ""])
+                     "; ".join(str(r["switches"]) for r in got) if got[0]["parallel"] else ""])
     return rows
 
 
@@ -116,11 +116,12 @@ def main():
         ([] if "--no-512" in sys.argv else [("512x512x128", 1)])     # ~3 min a repeat
     body += f"\n\nEngine alone, rank phases on 1 and 2 PoCL threads (medians of {THREAD_REPEATS} alternating " \
             "runs, 512x512x128 one; \"vs first\": the first row's rank phases time over this row's, run by run; " \
-            "rank_batches falls back to one core for the rest of a phase from the step in the " \
-            "last column, per run, where it is slower than one core; by default it runs from " \
+            "the last column lists, per run, the steps where a phase went to two cores or back to " \
+            "one as [step, cores] (two cores where a CPU was idle and they beat one core by " \
+            "GAIN); by default this runs from " \
             f"{PARALLEL_MIN} voxels on):\n\n" + \
             table(["size", "rank phases", "PoCL threads", "rank phases wall s", "engine wall s",
-                   "vs first", "sha256", "same bytes", "one core from step"],
+                   "vs first", "sha256", "same bytes", "core switches"],
                   [row for size, repeats in speed for row in threads(size, repeats)])
     body += (f"\n\nLoad average at the end: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores "
              "(other jobs share the machine: compare rows of one run, and CPU beside wall).")

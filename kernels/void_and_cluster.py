@@ -3,6 +3,7 @@
 The NumPy reference, void_and_cluster_reference.py, is the specification: for the same
 request this returns the same ranks on every OpenCL device and thread count.
 """
+import os
 import threading
 import time
 
@@ -26,8 +27,17 @@ CAP = 32              # and at most, with those it takes while it waits for the 
 # the zeros of phase 0's field.
 SET_SCORES, SET_ONES, SET_ZEROS = 0, 1, 2
 NEAR_LIMIT = 1 << 22  # largest tap-weight-by-offset table rank_batches may use
-SLOWER = 1.5          # two rank_batches launches in a row slower per step than one core
-                      # by this: one core (a loaded machine makes them 12-25x slower)
+# Two cores or one, decided per launch (see _rank_in_parts): a phase starts on one core
+# (its pace), tries two where another CPU was idle meanwhile, and keeps them while they
+# beat the pace by GAIN. rank_batches' two work-groups meet every ~28 picks and spin
+# while they wait, so a core shared with other work (each meeting then waits for a time
+# slice) made them 4x slower than one core; the idle test keeps a busy machine from
+# paying for a trial at all.
+PACE_STEPS = 4096     # a phase's first launch, on one core (4% of 128x128x64's clusters)
+TRIAL_STEPS = 4096    # a first launch on two cores
+GAIN = 1.1            # two cores are kept while this much faster per step than one
+FREE_CPU = 0.7        # idle CPUs during the one-core time before a trial (/proc/stat)
+RETRY = 4 * STEPS_PER_LAUNCH   # one-core steps before the next trial, doubled each loss
 # Two cores pay from here on (rank phases against one core: 1.26x at 128x128x32, 1.4x
 # at 128x128x64, 1.65x at 256x256x64, 1.9x at 512x512x128); at 64x64x32 the meetings
 # cost what they save (0.97x).
@@ -183,8 +193,11 @@ def void_and_cluster_ranks(size, sigma_xy=1.9, sigma_z=1.9, density=0.1, seed=0,
     del ones
     timings = {"setup": time.perf_counter() - t_start}
 
-    # Phase 0: reorganise the start pattern (the host only polls the done flag).
+    # Phase 0: reorganise the start pattern (the host only polls the done flag). It runs
+    # on one core: the first window in which _rank_in_parts looks for an idle CPU.
     t0 = time.perf_counter()
+    idle = IdleCpus()
+    idle.open()
     limit = reorganisation_limit(n)
     moves = 0
     while moves < limit:
@@ -196,6 +209,7 @@ def void_and_cluster_ranks(size, sigma_xy=1.9, sigma_z=1.9, density=0.1, seed=0,
         progress("reorganise", moves, moves if state[0] else moves + 1)
         if state[0]:
             break
+    idle.close()
     timings["reorganise"] = time.perf_counter() - t0
 
     # The rank phases' scores (the trees hold their keys already) and the start
@@ -209,12 +223,12 @@ def void_and_cluster_ranks(size, sigma_xy=1.9, sigma_z=1.9, density=0.1, seed=0,
 
     # Phase 1 strips clusters (ranks m-1 .. 0); phases 2-3 fill voids (ranks m .. N-1).
     t0 = time.perf_counter()
-    fell_back = []
+    switches = []
     parallel = parallel and _PARALLEL.acquire(blocking=False)
     if parallel:
         try:
-            fell_back = _rank_in_parts(
-                ctx, queue, k, plan, plan_b, size, taps, part_nodes, m, progress, timings, scratch,
+            switches = _rank_in_parts(
+                ctx, queue, k, plan, plan_b, size, taps, part_nodes, m, progress, timings, scratch, idle,
                 ((ones_b, tree_ones_b, ranks_ones_b, m, m - 1, -1, "clusters"),
                  (zeros_b, tree_zeros_b, ranks_zeros_b, n - m, m, 1, "voids")))
         finally:
@@ -242,7 +256,7 @@ def void_and_cluster_ranks(size, sigma_xy=1.9, sigma_z=1.9, density=0.1, seed=0,
     del ranks_ones_b, field_b
     timings["total"] = time.perf_counter() - t_start
     facts = {"device": describe(dev), "work_group_size": lsize, "taps": taps.count,
-             "parallel": parallel, "one_core_from_step": fell_back,
+             "parallel": parallel, "core_switches": switches,
              "reorganise_moves": moves, "initial_ones": m, "timings": timings}
     return ranks.reshape(tuple(size[::-1])), facts
 
@@ -284,17 +298,59 @@ def _rank_on_one(ctx, queue, k_rank, lsize, plan_b, scratch, n, m, progress, tim
     progress("clusters", m, m)
 
 
+class IdleCpus:
+    """Idle CPUs on average over the windows opened and closed so far (one-core time),
+    from /proc/stat's jiffies (10 ms each): None until they hold MIN_TICKS, inf where
+    /proc/stat cannot be read (a trial's timing alone decides there)."""
+    MIN_TICKS = 10
+
+    def __init__(self):
+        self.idle = self.total = 0
+        self.at = None
+        self.readable = self._read() is not None
+
+    @staticmethod
+    def _read():
+        try:
+            with open("/proc/stat") as f:
+                lines = f.read().splitlines()
+            cpu = [int(v) for v in lines[0].split()[1:9]]
+            return cpu[3] + cpu[4], sum(cpu), sum(line[3:4].isdigit() for line in lines)
+        except (OSError, ValueError, IndexError):
+            return None
+
+    def open(self):
+        self.at = self._read() if self.readable else None
+
+    def close(self):
+        now = self._read() if self.at is not None else None
+        if now is not None:
+            self.idle += now[2] * (now[0] - self.at[0])
+            self.total += now[1] - self.at[1]
+        self.at = None
+
+    def clear(self):
+        self.idle = self.total = 0
+
+    def average(self):
+        if not self.readable:
+            return float("inf")
+        return None if self.total < self.MIN_TICKS else self.idle / self.total
+
+
 def _rank_in_parts(ctx, queue, k, plan, plan_b, size, taps, part_nodes, m, progress,
-                   timings, scratch, phases):
-    """The rank phases one after the other, each on two work-groups (two cores) with
-    rank_batches. A phase's first launch runs rank_steps on one core: its time per
-    step is the pace to keep. Where two launches of rank_batches in a row fall behind
-    it by more than SLOWER (the cores are shared with other work, and each meeting of
-    the two groups waits for a time slice: 12-25x slower than one core at load 10),
-    the rest of the phase runs on one core. Launches on pace double in length, up to
-    BATCH_STEPS; a slow one sets them back to STEPS_PER_LAUNCH. Any tree built from the
-    scores stays valid for the rest, since keys only grow, so a switch needs no rebuild.
-    Returns the steps (of both phases, in order) from which a phase went on on one core."""
+                   timings, scratch, idle, phases):
+    """The rank phases one after the other, each on one core (rank_steps) or two
+    (rank_batches' two work-groups), launch by launch; the ranks are the same either way.
+
+    A phase starts on one core: the time per step of each one-core launch is the pace.
+    Two cores get a trial launch of TRIAL_STEPS only where, over the one-core time
+    before it, FREE_CPU CPUs were idle (on a busy machine that never happens, so it
+    costs nothing), and are kept while each launch beats the pace by GAIN, the launches
+    doubling up to BATCH_STEPS. The first slower one hands the phase back to one core
+    for RETRY steps, doubled after each loss. Any tree built from the scores stays valid
+    for the rest, since keys only grow, so a switch needs no rebuild. Returns the
+    switches as [step, cores] (steps of both phases, in order)."""
     near_b = buffer(ctx, hostbuf=near_table(size, taps), read_only=True)
     lists_b = buffer(ctx, 2 * 2 * (2 + 3 * CAP) * 8)
     rounds_b = buffer(ctx, hostbuf=np.zeros(2, np.uint32))
@@ -307,30 +363,39 @@ def _rank_in_parts(ctx, queue, k, plan, plan_b, size, taps, part_nodes, m, progr
                         parts_at + part * (1 + 2 * MAX_LEVELS), base)
         part_trees.append(tree_b)
     t0 = time.perf_counter()
-    fell_back, steps_before = [], 0
+    switches, steps_before = [], 0
     for (scores_b, tree_b, ranks_b, total, rank0, step, phase), part_tree_b in zip(phases, part_trees):
-        pace, one_core, behind, done = None, False, 0, 0   # pace: one core's seconds per step
-        batch = STEPS_PER_LAUNCH
+        pace, two, wait, retry, done = None, False, 0, RETRY, 0   # pace: one core's s/step
         while done < total:
-            steps = min(STEPS_PER_LAUNCH if pace is None or one_core else batch, total - done)
+            steps = min(batch if two else PACE_STEPS if pace is None else STEPS_PER_LAUNCH,
+                        total - done)
             first = np.int32(rank0 + step * done)
             t = time.perf_counter()
-            if pace is None or one_core:
-                k["rank_steps"](queue, (1,), (1,), plan_b, scores_b, tree_b, ranks_b, first,
-                                np.int32(step), np.int32(steps), scratch).wait()
-                pace = pace or (time.perf_counter() - t) / steps
-            else:
+            if two:
                 k["rank_batches"](queue, (2,), (1,), plan_b, scores_b, part_tree_b, ranks_b, near_b,
                                   lists_b, rounds_b, first, np.int32(step), np.int32(steps)).wait()
-                behind = behind + 1 if (time.perf_counter() - t) / steps > SLOWER * pace else 0
-                # Longer launches while on pace; after a slow one, short ones again,
-                # so that a loaded machine costs little before the switch.
-                batch = STEPS_PER_LAUNCH if behind else min(2 * batch, BATCH_STEPS)
-                if behind == 2:
-                    one_core = True
-                    fell_back.append(steps_before + done + steps)
+                if (time.perf_counter() - t) / steps * GAIN <= pace:
+                    batch = min(2 * batch, BATCH_STEPS)
+                else:
+                    two, wait, retry = False, retry, 2 * retry
+                    idle.clear()
+            else:
+                idle.open()
+                k["rank_steps"](queue, (1,), (1,), plan_b, scores_b, tree_b, ranks_b, first,
+                                np.int32(step), np.int32(steps), scratch).wait()
+                idle.close()
+                pace, wait = (time.perf_counter() - t) / steps, wait - steps
+                free = idle.average() if wait <= 0 else None
+                if free is not None and free >= FREE_CPU:
+                    two, batch = True, TRIAL_STEPS
+                elif free is not None:
+                    idle.clear()    # busy: look again over the next windows
             done += steps
+            if two != bool(switches and switches[-1][1] == 2) and done < total:
+                switches.append([steps_before + done, 2 if two else 1])
             progress(phase, done, total)
+        if switches and switches[-1][1] == 2:       # the next phase starts on one core
+            switches.append([steps_before + total, 1])
         steps_before += total
         timings.setdefault("clusters", time.perf_counter() - t0)
-    return fell_back
+    return switches

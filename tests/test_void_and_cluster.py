@@ -1,4 +1,5 @@
 """The OpenCL void-and-cluster engine against its NumPy reference, and edge cases."""
+import os
 import pathlib
 
 import numpy as np
@@ -69,38 +70,96 @@ TWO_CORE_CASES = [
 ]
 
 
-@pytest.mark.parametrize("size,kwargs", TWO_CORE_CASES)
-def test_two_core_ranks_match_reference(size, kwargs, device):
+def _two_core_cpu(device):
     from stbn.kernels.device import find_device
+    dev = find_device(device)
+    if not (dev.type & cl.device_type.CPU and dev.max_compute_units >= 2):
+        pytest.skip("two-core ranking needs a CPU device with two compute units")
+
+
+def _cpus_seen(monkeypatch, free):
+    """IdleCpus reports `free` idle CPUs whenever asked."""
+    from stbn.kernels import void_and_cluster as vac
+    monkeypatch.setattr(vac.IdleCpus, "average", lambda self: free)
+
+
+@pytest.mark.parametrize("size,kwargs", TWO_CORE_CASES)
+def test_two_core_ranks_match_reference(size, kwargs, device, monkeypatch):
+    """Two cores from the second step of each phase on (an idle CPU seen, a pace of one
+    step, every two-core launch on pace)."""
+    from stbn.kernels import void_and_cluster as vac
     from stbn.kernels.filter_loss import energy_taps as filter_taps
+    _two_core_cpu(device)
+    _cpus_seen(monkeypatch, float("inf"))
+    monkeypatch.setattr(vac, "GAIN", 0.0)
+    monkeypatch.setattr(vac, "PACE_STEPS", 1)
     kwargs = dict(kwargs)
     if "filter" in kwargs:
         kwargs["taps"] = filter_taps(size, *kwargs.pop("filter"))
     got, facts = void_and_cluster_ranks(size, device=device, parallel=True, **kwargs)
     np.testing.assert_array_equal(got, reference_ranks(size, **kwargs))
-    dev = find_device(device)
-    if dev.type & cl.device_type.CPU and dev.max_compute_units >= 2:
-        assert facts["parallel"]
+    assert facts["parallel"] and facts["core_switches"][0] == [1, 2]
 
 
-@pytest.mark.parametrize("slower", [0.0, float("inf")])
-def test_two_core_phases_fall_back_to_one_core_with_the_same_ranks(slower, device, monkeypatch):
-    """Each phase starts on one core (its pace); two two-core launches in a row slower
-    than that (SLOWER 0: every one) hand the rest of the phase to one core, on the
-    trees as they are. Launches of 256 steps: one-core, two-core and one-core mix."""
+def _expected_switches(totals, pace, trial, launch, retry):
+    """The documented rule where every two-core launch loses: one core for the pace,
+    a trial, then one core for retry steps (doubling) before the next trial."""
+    out, before = [], 0
+    for total in totals:
+        done, wait, two, r = 0, 0, False, retry
+        while done < total:
+            steps = min(trial if two else pace if done == 0 else launch, total - done)
+            done += steps
+            if two:
+                two, wait, r = False, r, 2 * r
+            else:
+                wait -= steps
+                two = wait <= 0
+            if done < total and two != bool(out and out[-1][1] == 2):
+                out.append([before + done, 2 if two else 1])
+        if out and out[-1][1] == 2:
+            out.append([before + total, 1])
+        before += total
+    return out
+
+
+def test_two_core_phases_switch_with_the_same_ranks(device, monkeypatch):
+    """Every two-core launch slower than the pace (GAIN inf): each goes back to one core,
+    the next trial after RETRY steps, then twice as many; one- and two-core launches mix
+    and the ranks are the reference's."""
     from stbn.kernels import void_and_cluster as vac
-    from stbn.kernels.device import find_device
-    dev = find_device(device)
-    if not (dev.type & cl.device_type.CPU and dev.max_compute_units >= 2):
-        pytest.skip("two-core ranking needs a CPU device with two compute units")
-    monkeypatch.setattr(vac, "STEPS_PER_LAUNCH", 256)
-    monkeypatch.setattr(vac, "SLOWER", slower)
+    _two_core_cpu(device)
+    _cpus_seen(monkeypatch, float("inf"))
+    for name, value in (("STEPS_PER_LAUNCH", 256), ("PACE_STEPS", 128), ("TRIAL_STEPS", 64),
+                        ("RETRY", 512), ("GAIN", float("inf"))):
+        monkeypatch.setattr(vac, name, value)
     size = (40, 24, 16)
     got, facts = void_and_cluster_ranks(size, seed=5, device=device, parallel=True)
     np.testing.assert_array_equal(got, reference_ranks(size, seed=5))
     m = facts["initial_ones"]
-    assert facts["parallel"]
-    assert facts["one_core_from_step"] == ([768, m + 768] if slower == 0 else [])
+    want = _expected_switches((m, int(np.prod(size)) - m), 128, 64, 256, 512)
+    assert facts["core_switches"] == want and len(want) > 6
+
+
+def test_a_busy_machine_never_tries_two_cores(device, monkeypatch):
+    """No idle CPU seen during one-core time: no trial, one core throughout."""
+    _two_core_cpu(device)
+    _cpus_seen(monkeypatch, 0.2)
+    size = (40, 24, 16)
+    got, facts = void_and_cluster_ranks(size, seed=5, device=device, parallel=True)
+    np.testing.assert_array_equal(got, reference_ranks(size, seed=5))
+    assert facts["parallel"] and facts["core_switches"] == []
+
+
+def test_idle_cpus_where_proc_stat_cannot_be_read(monkeypatch):
+    from stbn.kernels import void_and_cluster as vac
+    idle = vac.IdleCpus()
+    if idle.readable:               # a real window: no figure before MIN_TICKS jiffies
+        idle.open()
+        idle.close()
+        assert idle.average() is None or 0 <= idle.average() <= os.cpu_count()
+    monkeypatch.setattr(vac.IdleCpus, "_read", staticmethod(lambda: None))
+    assert vac.IdleCpus().average() == float("inf")
 
 
 def test_two_cores_by_default_from_parallel_min_voxels(device, monkeypatch):
