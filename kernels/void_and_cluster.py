@@ -160,6 +160,7 @@ def void_and_cluster_ranks(size, sigma_xy=1.9, sigma_z=1.9, density=0.1, seed=0,
     taps = energy_taps(size, sigma_xy, sigma_z, sigma_w, axes) if taps is None else taps
     plan, tree_nodes, header, part_nodes = make_plan(size, taps)
     can = (lsize == 1 and dev.type & cl.device_type.CPU and dev.max_compute_units >= 2
+           and len(_allowed_cpus() or (0, 1)) >= 2
            and part_nodes is not None and int(np.prod(near_sides(size, taps))) <= NEAR_LIMIT)
     parallel = bool(can and (n >= PARALLEL_MIN if parallel is None else parallel))
     # The kernels read the plan's layout from these defines: nothing to keep in sync.
@@ -300,23 +301,26 @@ def _rank_on_one(ctx, queue, k_rank, lsize, plan_b, scratch, n, m, progress, tim
 
 class IdleCpus:
     """Idle CPUs on average over the windows opened and closed so far (one-core time),
-    from /proc/stat's jiffies (10 ms each): None until they hold MIN_TICKS, inf where
+    from /proc/stat's jiffies (10 ms each) of the CPUs this process may run on (a
+    container's or taskset's, not the host's): None until they hold MIN_TICKS, inf where
     /proc/stat cannot be read (a trial's timing alone decides there)."""
-    MIN_TICKS = 10
+    MIN_TICKS = 5          # 50 ms of wall time
 
     def __init__(self):
         self.idle = self.total = 0
         self.at = None
+        self.cpus = _allowed_cpus()
         self.readable = self._read() is not None
 
-    @staticmethod
-    def _read():
+    def _read(self):
+        """(idle jiffies summed over the allowed CPUs, their mean total jiffies)."""
         try:
             with open("/proc/stat") as f:
-                lines = f.read().splitlines()
-            cpu = [int(v) for v in lines[0].split()[1:9]]
-            return cpu[3] + cpu[4], sum(cpu), sum(line[3:4].isdigit() for line in lines)
-        except (OSError, ValueError, IndexError):
+                rows = [line.split() for line in f if line[:3] == "cpu" and line[3:4].isdigit()]
+            times = [[int(v) for v in row[1:9]] for row in rows
+                     if self.cpus is None or int(row[0][3:]) in self.cpus]
+            return sum(t[3] + t[4] for t in times), sum(map(sum, times)) / len(times)
+        except (OSError, ValueError, IndexError, ZeroDivisionError):
             return None
 
     def open(self):
@@ -325,7 +329,7 @@ class IdleCpus:
     def close(self):
         now = self._read() if self.at is not None else None
         if now is not None:
-            self.idle += now[2] * (now[0] - self.at[0])
+            self.idle += now[0] - self.at[0]
             self.total += now[1] - self.at[1]
         self.at = None
 
@@ -336,6 +340,13 @@ class IdleCpus:
         if not self.readable:
             return float("inf")
         return None if self.total < self.MIN_TICKS else self.idle / self.total
+
+
+def _allowed_cpus():
+    try:
+        return os.sched_getaffinity(0)
+    except (AttributeError, OSError):      # not Linux: every CPU
+        return None
 
 
 def _rank_in_parts(ctx, queue, k, plan, plan_b, size, taps, part_nodes, m, progress,
