@@ -199,7 +199,7 @@ def test_rebuild_replaces_files_and_removes_only_stale_ones(made, tmp_path):
     record = build(smaller, out, lambda m: values[m["key"]])
     names = sorted(p.name for p in out.iterdir())
     assert names == sorted([f["name"] for t in record["textures"] for f in t["files"]]
-                           + ["scene.json", "notes.txt"])
+                           + [f["name"] for f in record["shaders"]] + ["scene.json", "notes.txt"])
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
 
 

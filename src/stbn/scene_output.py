@@ -12,7 +12,7 @@ import shutil
 
 import numpy as np
 
-from stbn import masks, textures
+from stbn import masks, shaders, textures
 
 RECORD = "scene.json"
 SAFE_NAME = re.compile(r"tex[0-9]+_[A-Za-z0-9_+-]{1,240}")
@@ -108,7 +108,8 @@ def record(plan, written):
 
 
 def build(plan, out_dir, values_of):
-    """Write every texture of the plan and scene.json into out_dir, atomically.
+    """Write every texture of the plan, its shader code (stbn.shaders) and scene.json
+    into out_dir, atomically.
 
     values_of(member) -> float array (D, H, W, C) of the member's components. The plan
     may come from a server, so its names and keys are checked before any is a path."""
@@ -118,6 +119,7 @@ def build(plan, out_dir, values_of):
     for m in plan["members"]:
         if not KEY.fullmatch(str(m["key"])):
             raise ValueError(f"plan: refusing mask key {m['key']!r}")
+    code = shaders.sources(plan)            # checks the passes before any mask is made
     members = {m["key"]: m for m in plan["members"]}
     cache = {}
     staging = masks.staging_dir(out_dir)
@@ -137,7 +139,10 @@ def build(plan, out_dir, values_of):
             texels = textures.encode(values, t["storage"])
             names = textures.write(staging, t["name"], texels, t["format"], plan["layout"])
             written[t["name"]] = [staging / n for n in names]
-        masks.write_json(staging / RECORD, record(plan, written))
+        for name, text in code.items():
+            (staging / name).write_text(text)
+        masks.write_json(staging / RECORD, {**record(plan, written),
+                                            "shaders": [_digest(staging / n) for n in code]})
         publish(staging, out_dir)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
@@ -146,10 +151,11 @@ def build(plan, out_dir, values_of):
 
 
 def publish(staging, out_dir):
-    """masks.publish with scene.json as the record: the textures an old scene.json
-    listed that the new scene lacks are removed, nothing else is touched."""
+    """masks.publish with scene.json as the record: the textures (and shader files) an
+    old scene.json listed that the new scene lacks are removed, nothing else is touched."""
     masks.publish(staging, out_dir, RECORD,
-                  lambda old: [f["name"] for t in old["textures"] for f in t["files"]])
+                  lambda old: [f["name"] for t in old["textures"] for f in t["files"]]
+                  + [f["name"] for f in old.get("shaders", [])])
 
 
 def member_values(folder, member):
