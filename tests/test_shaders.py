@@ -77,6 +77,19 @@ def gpu():
     return wgpu, adapter.request_device_sync(required_features=["texture-format16bit-norm"])
 
 
+@pytest.fixture(scope="module")
+def naga():
+    """A wgpu device on any adapter (Vulkan, GL, ...): its naga validates WGSL."""
+    wgpu = pytest.importorskip("wgpu", reason="wgpu (the test extra) is not installed")
+    try:
+        adapter = wgpu.gpu.request_adapter_sync(power_preference="low-power")
+    except Exception as e:
+        pytest.skip(f"no wgpu adapter: {e}")
+    if adapter is None:
+        pytest.skip("no wgpu adapter (Debian: apt-get install mesa-vulkan-drivers for lavapipe)")
+    return adapter.request_device_sync()
+
+
 def glslang():
     tool = shutil.which("glslangValidator")
     if tool is None:
@@ -122,37 +135,49 @@ def compile_hlsl_glsl(tool, folder, lang, text):
         assert r.returncode == 0, f"{lang} {flags}: {r.stdout}{r.stderr}"
 
 
-@pytest.mark.parametrize("layout", ["ktx2", "dds", "stack-png", "slices"])
-def test_every_file_compiles(gpu, layout, tmp_path):
-    wgpu, device = gpu
-    tool = glslang()
-    sky(tmp_path)
+def odd_plan(folder, layout):
+    sky(folder)
     passes = PASSES + ODD + (FLOATS if layout in ("ktx2", "dds") else [])
-    plan = plan_of(tmp_path, layout, passes)
-    code = shaders.sources(plan)
-    wgsl = code["stbn_scene.wgsl"]
-    found = functions(wgsl)
+    return passes, shaders.sources(plan_of(folder, layout, passes))
+
+
+@pytest.mark.parametrize("layout", ["ktx2", "stack-png"])
+def test_identifiers_are_distinct(layout, tmp_path):
+    passes, code = odd_plan(tmp_path, layout)
+    found = functions(code["stbn_scene.wgsl"])
     assert [f[0] for f in found] == [p["name"] for p in passes]
     names = [f[1] for f in found]
     assert len(set(names)) == len(names) and "stbn_texel_2" in names and "stbn_a_b_2" in names
+    assert "stbn_9" in names and "stbn_pass" in names          # "9" and "_"
     assert not any("__" in n for n in re.findall(r"\b\w*stbn\w*", "".join(code.values())))
-    device.create_shader_module(code=wgsl + entry("wgsl", wgsl))     # naga: parse and validate
+    for lang, pixel in (("hlsl", "uint2"), ("glsl", "uvec2")):   # the same functions in each language
+        assert re.findall(rf"\b(stbn_\w+)\({pixel} pixel", code[f"stbn_scene.{lang}"]) == names
+
+
+@pytest.mark.parametrize("layout", ["ktx2", "dds", "stack-png", "slices"])
+def test_wgsl_compiles(naga, layout, tmp_path):
+    _, code = odd_plan(tmp_path, layout)
+    wgsl = code["stbn_scene.wgsl"]
+    naga.create_shader_module(code=wgsl + entry("wgsl", wgsl))     # naga parses and validates
+
+
+@pytest.mark.parametrize("layout", ["ktx2", "dds", "stack-png", "slices"])
+def test_glsl_and_hlsl_compile(layout, tmp_path):
+    tool = glslang()
+    _, code = odd_plan(tmp_path, layout)
+    wgsl = code["stbn_scene.wgsl"]
     for lang in ("hlsl", "glsl"):
-        text = code[f"stbn_scene.{lang}"]
-        for _, fn, _, _ in found:       # the same functions in every language
-            assert re.search(rf"\b{fn}\(uint2 pixel" if lang == "hlsl" else rf"\b{fn}\(uvec2 pixel", text)
-        compile_hlsl_glsl(tool, tmp_path, lang, text + entry(lang, wgsl))
+        compile_hlsl_glsl(tool, tmp_path, lang, code[f"stbn_scene.{lang}"] + entry(lang, wgsl))
 
 
-def test_a_compile_error_is_caught(gpu, tmp_path):
+def test_a_compile_error_is_caught(naga, tmp_path):
     """The checks above can fail: a broken line is refused by each compiler."""
-    wgpu, device = gpu
     tool = glslang()
     plan = plan_of(tmp_path, "ktx2", PASSES[:1])
     code = shaders.sources(plan)
     wgsl = code["stbn_scene.wgsl"].replace("% STBN_FRAMES_dither", "% STBN_FRAMES_missing")
     with pytest.raises(Exception, match="STBN_FRAMES_missing"):
-        device.create_shader_module(code=wgsl + entry("wgsl", wgsl))
+        naga.create_shader_module(code=wgsl + entry("wgsl", wgsl))
     for lang in ("hlsl", "glsl"):
         text = code[f"stbn_scene.{lang}"].replace("frame % STBN_FRAMES_dither", "frame % STBN_FRAMES_missing")
         with pytest.raises(AssertionError, match="STBN_FRAMES_missing"):
@@ -345,29 +370,18 @@ def expected(plan, values, p, frames):
     return np.stack(out), max(tol)
 
 
-@pytest.mark.parametrize("layout", ["ktx2", "dds", "stack-png", "slices"])
-def test_generated_functions_return_the_masks(gpu, scenes, layout):
-    """Every pass's WGSL function, run on the GPU against the scene's own textures for
-    each sample, frame and pixel (called with pixel + 3 tiles, frame + 5 depths, sample
-    + 7 spp, so the wrapping is exercised), returns the mask's value: exactly the centre
-    of the stored UNORM level (to 1e-6 after renormalising unit vectors), half and
-    float as stored; and the stored value is within one level of the npy mask's."""
-    built, values = scenes
-    plan, folder = built[layout]
-    record = json.loads((folder / "scene.json").read_text())
-    stacked = layout == "stack-png"
-    wgsl = (folder / "stbn_scene.wgsl").read_text()
-    views = [upload(gpu, *read_texture(folder, layout, t), stacked) for t in record["textures"]]
-    found = functions(wgsl)
-    assert [f[0] for f in found] == [p["name"] for p in plan["passes"]]
-    for p, (_, fn, sampled, n) in zip(plan["passes"], found):
-        part = fn[len("stbn_"):]
-        w, h = p["size"]
-        frames, spp = p["depth"], len(p["samples"])
-        args = "g.xy + 3u * STBN_TILE_{0}, f + 5u * STBN_FRAMES_{0}".format(part)
-        args += ", s + 7u * STBN_SPP_{0}".format(part) if sampled else ""
-        store = "\n".join(f"    stbn_out[i + {k}u] = v" + (f"[{k}]" if n > 1 else "") + ";" for k in range(n))
-        code = wgsl + f"""
+def runner(lang, folder, part, fn, sampled, n, size):
+    """The generated file of lang plus a compute entry main that writes pass part's
+    function at each pixel of its tile, frame and sample (called with pixel + 3 tiles,
+    frame + 5 depths, sample + 7 spp: the wrapping is exercised): WGSL text, or for
+    HLSL SPIR-V from glslangValidator, its textures given registers t0, t1, ... in
+    declaration order as the file's comment asks (binding i, as in WGSL)."""
+    w, h = size
+    args = "g.xy + 3u * STBN_TILE_{0}, f + 5u * STBN_FRAMES_{0}".format(part)
+    args += ", s + 7u * STBN_SPP_{0}".format(part) if sampled else ""
+    store = "\n".join(f"    stbn_out[i + {k}u] = v" + (f"[{k}]" if n > 1 else "") + ";" for k in range(n))
+    if lang == "wgsl":
+        return (folder / "stbn_scene.wgsl").read_text() + f"""
 @group(1) @binding(0) var<storage, read_write> stbn_out: array<f32>;
 @compute @workgroup_size(1) fn main(@builtin(global_invocation_id) g: vec3<u32>) {{
     let s = g.z / STBN_FRAMES_{part};
@@ -377,6 +391,47 @@ def test_generated_functions_return_the_masks(gpu, scenes, layout):
 {store}
 }}
 """
+    count = iter(range(1 << 10))
+    text = re.sub(r"^(Texture2D(?:Array)?<float4> stbn_\w+);$", lambda m: f"{m[1]} : register(t{next(count)});",
+                  (folder / "stbn_scene.hlsl").read_text(), flags=re.M)
+    src = folder.parent / f"run_{folder.name}_{part}.hlsl"
+    src.write_text(text + f"""
+RWStructuredBuffer<float> stbn_out : register(u0, space1);
+[numthreads(1, 1, 1)]
+void main(uint3 g : SV_DispatchThreadID) {{
+    uint s = g.z / STBN_FRAMES_{part};
+    uint f = g.z % STBN_FRAMES_{part};
+    float{n if n > 1 else ""} v = {fn}({args});
+    uint i = ((g.z * {h}u + g.y) * {w}u + g.x) * {n}u;
+{store}
+}}
+""")
+    spv = src.with_suffix(".spv")
+    r = subprocess.run([glslang(), "-D", "-V", "-e", "main", "-S", "comp", "-o", str(spv), str(src)],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
+    return spv.read_bytes()
+
+
+@pytest.mark.parametrize("lang", ["wgsl", "hlsl"])
+@pytest.mark.parametrize("layout", ["ktx2", "dds", "stack-png", "slices"])
+def test_generated_functions_return_the_masks(gpu, scenes, layout, lang):
+    """Every pass's function (WGSL; HLSL compiled to SPIR-V), run on the GPU against the
+    scene's own textures for each sample, frame and pixel, returns the mask's value:
+    exactly the centre of the stored UNORM level (to 1e-6 after renormalising unit
+    vectors), half within its precision and float as stored; and the stored level
+    holds the npy mask's value."""
+    built, values = scenes
+    plan, folder = built[layout]
+    record = json.loads((folder / "scene.json").read_text())
+    stacked = layout == "stack-png"
+    views = [upload(gpu, *read_texture(folder, layout, t), stacked) for t in record["textures"]]
+    found = functions((folder / "stbn_scene.wgsl").read_text())
+    assert [f[0] for f in found] == [p["name"] for p in plan["passes"]]
+    for p, (_, fn, sampled, n) in zip(plan["passes"], found):
+        w, h = p["size"]
+        frames, spp = p["depth"], len(p["samples"])
+        code = runner(lang, folder, fn[len("stbn_"):], fn, sampled, n, (w, h))
         got = run_compute(gpu, code, views, stacked, spp * frames * h * w * n,
                           (w, h, frames * spp)).reshape(spp, frames, h, w, n)
         want, tol = expected(plan, values, p, frames)

@@ -16,6 +16,7 @@ HELPERS = ("stbn_texel", "stbn_unorm8", "stbn_unorm16")
 UNIT = ("unitvec2", "unitvec3", "hemisphere", "cosine", "envmap")   # renormalised after decoding
 CHANNELS = re.compile(r"[rgba]{1,4}")
 TEXTURE = re.compile(r"[A-Za-z0-9_+-]{1,250}")
+COMPONENT = re.compile(r"[a-z]{1,8}")
 
 # Per language: type names, declarations and the fetch helper; {dim} is 2 or 3 (array).
 LANG = {
@@ -119,12 +120,24 @@ def _check(plan):
             chans = [s["channels"]] + ([s["pdf"]["channels"]] if "pdf" in s else [])
             texs = [s["texture"]] + ([s["pdf"]["texture"]] if "pdf" in s else [])
             if not all(isinstance(c, str) and CHANNELS.fullmatch(c) for c in chans) or \
-                    any(t not in storage for t in texs):
+                    len(chans[0]) != len(SAMPLINGS[p["sampling"]][1]) or any(t not in storage for t in texs):
                 raise ValueError(f"plan: refusing sample of pass {p['name']}: channels {chans!r}, "
                                  f"textures {texs!r}")
             for v in (*s["offset"], s.get("first_layer", 0)):
                 _uint(v)
     return storage
+
+
+def _contents(texture):
+    """What each channel holds (pass label.component), if the plan's names are plain."""
+    parts = []
+    for k, c in enumerate(texture["channels"]):
+        plain = c is None or (NAME.fullmatch(str(c.get("label")))
+                              and COMPONENT.fullmatch(str(c.get("component"))))
+        if not plain:
+            return "channels: see scene.json"
+        parts.append("rgba"[k] + "=" + ("0" if c is None else f"{c['label']}.{c['component']}"))
+    return ", ".join(parts)
 
 
 def _returns(p):
@@ -159,27 +172,27 @@ def generate(plan, lang):
            *("// " + line for line in LAYOUT_NOTE[plan["layout"]]), *PREAMBLE[lang], ""]
     for i, t in enumerate(plan["textures"]):
         w, h = t["size"]
-        chans = ", ".join("rgba"[k] + "=" + ("0" if c is None else f"{c['label']}.{c['component']}")
-                          for k, c in enumerate(t["channels"])) if all(
-            c is None or (NAME.fullmatch(str(c.get("label"))) and re.fullmatch(r"[a-z]{1,8}", str(c.get("component"))))
-            for c in t["channels"]) else "see scene.json"
         out.append(f"// {t['name']}: {_uint(w)}x{_uint(h)}, {_uint(t['layers'])} layer(s), "
-                   f"{storage[t['name']]}; {chans}")
+                   f"{storage[t['name']]}; {_contents(t)}")
         out.append(L["declare"].format(i=i, type=L["texture"][kind], name=tex_id[t["name"]]))
     out.append("")
     # The fetch: the pixel wrapped into the tile and moved by the reader's offset.
     params = [("t", L["texture"][kind]), ("pixel", u2), ("offset", u2), ("tile", u2), ("layer", u)]
-    out.append(L["fn"].format(ret=f4, name="stbn_texel",
-                              params=", ".join(L["param"].format(name=n, type=ty) for n, ty in params)) + " {")
+    out.append(_signature(L, f4, "stbn_texel", params) + " {")
     out.append("    " + L["let"].format(type=u2, name="xy", value="(pixel % tile + offset) % tile"))
     out.append(f"    return {L['load'][kind]};")
     out.append("}")
     for b in (8, 16):   # a unorm fetch reads q / (2^b - 1): back to q, then the centre of its level
-        out.append(L["fn"].format(ret=f4, name=f"stbn_unorm{b}", params=L["param"].format(name="c", type=f4))
+        out.append(_signature(L, f4, f"stbn_unorm{b}", [("c", f4)])
                    + f" {{ return (round(c * {(1 << b) - 1}.0) + 0.5) / {1 << b}.0; }}")
     for p in plan["passes"]:
         out += [""] + _pass(L, p, pass_id[p["name"]], tex_id, storage)
     return "\n".join(out) + "\n"
+
+
+def _signature(L, ret, name, params):
+    return L["fn"].format(ret=ret, name=name, params=", ".join(L["param"].format(name=a, type=ty)
+                                                              for a, ty in params))
 
 
 def _pass(L, p, part, tex_id, storage):
@@ -188,10 +201,10 @@ def _pass(L, p, part, tex_id, storage):
     ret = L["float"][n - 1]
     spp = len(p["samples"])
     w, h = p["size"]
+    reads = [f"sample {i}: {s['texture']}.{s['channels']}"
+             + (f" + pdf {s['pdf']['texture']}.r" if "pdf" in s else "") for i, s in enumerate(p["samples"])]
     out = [f"// pass {p['name']}: {p['sampling']}, {spp} sample(s), {p['depth']} frame(s), tile {w}x{h}; "
-           f"returns {holds}", "// reads " + "; ".join(
-               f"sample {i}: {s['texture']}.{s['channels']}" + (f" + pdf {s['pdf']['texture']}.r" if "pdf" in s else "")
-               for i, s in enumerate(p["samples"]))]
+           f"returns {holds}", "// reads " + "; ".join(reads)]
     consts = {"TILE": (u2, f"{u2}({w}u, {h}u)"), "FRAMES": (u, f"{p['depth']}u"),
               "LAYERS": (u, f"{p.get('layers', p['depth'])}u"), "SPP": (u, f"{spp}u")}
     for k, (ty, value) in consts.items():
@@ -202,10 +215,10 @@ def _pass(L, p, part, tex_id, storage):
                                  values=", ".join(f"{u2}({s['offset'][0]}u, {s['offset'][1]}u)"
                                                   for s in p["samples"])))
     params = [("pixel", u2), ("frame", u)] + ([("sample_index", u)] if spp > 1 else [])
-    out.append(L["fn"].format(ret=ret, name=f"stbn_{part}",
-                              params=", ".join(L["param"].format(name=a, type=ty) for a, ty in params)) + " {")
+    out.append(_signature(L, ret, f"stbn_{part}", params) + " {")
     out.append("    " + L["let"].format(type=u, name="layer", value=f"frame % STBN_FRAMES_{part}"))
-    out.append("    " + L["let"].format(type=u, name="s", value=f"sample_index % STBN_SPP_{part}" if spp > 1 else "0u"))
+    index = f"sample_index % STBN_SPP_{part}" if spp > 1 else "0u"
+    out.append("    " + L["let"].format(type=u, name="s", value=index))
 
     def value(s, index):
         def fetch(texture, channels):
@@ -216,8 +229,6 @@ def _pass(L, p, part, tex_id, storage):
                 texel = f"stbn_unorm{8 if st == 'unorm8' else 16}({texel})"
             return f"{texel}.{channels}", st
         v, st = fetch(s["texture"], s["channels"])
-        if len(s["channels"]) != len(SAMPLINGS[p["sampling"]][1]):
-            raise ValueError(f"plan: refusing sample of pass {p['name']}: channels {s['channels']!r}")
         if p.get("signed") and st.startswith("unorm"):
             v = f"({v} * 2.0 - 1.0)"
         if p["sampling"] in UNIT:
@@ -226,8 +237,9 @@ def _pass(L, p, part, tex_id, storage):
             v = f"{ret}({v}, {fetch(s['pdf']['texture'], s['pdf']['channels'][:1])[0]})"
         return v
 
-    same = all((s["texture"], s["channels"], s.get("pdf")) == (p["samples"][0]["texture"], p["samples"][0]["channels"],
-                                                              p["samples"][0].get("pdf")) for s in p["samples"])
+    def where(s):
+        return s["texture"], s["channels"], s.get("pdf")
+    same = all(where(s) == where(p["samples"][0]) for s in p["samples"])
     if not same:    # samples in different textures or channels: one branch each
         for i, s in enumerate(p["samples"][:-1]):
             out.append(f"    if (s == {i}u) {{ return {value(s, i)}; }}")
