@@ -67,8 +67,9 @@ def _cmd_build(args):
             record = build(plan, args.output, values_of)
         finally:
             bar.close()
-    print(f"wrote {sum(len(t['files']) for t in record['textures'])} file(s) and scene.json to "
-          f"{args.output} in {time.perf_counter() - t0:.2f} s", file=sys.stderr)
+    print(f"wrote {sum(len(t['files']) for t in record['textures'])} texture file(s), "
+          f"{len(record['shaders'])} shader files and scene.json to {args.output} "
+          f"in {time.perf_counter() - t0:.2f} s", file=sys.stderr)
     return 0
 
 
@@ -104,8 +105,8 @@ def _cmd_request(client, args):
             record = build(body["plan"], args.output, values_of)
         finally:
             bar.close()
-    print(f"wrote {sum(len(t['files']) for t in record['textures'])} file(s) and scene.json to "
-          f"{args.output}", file=sys.stderr)
+    print(f"wrote {sum(len(t['files']) for t in record['textures'])} texture file(s), "
+          f"{len(record['shaders'])} shader files and scene.json to {args.output}", file=sys.stderr)
     for m in body["members"]:
         print(m["key"])
     return 0

@@ -4,6 +4,7 @@ HLSL; and a real graphics client: wgpu on a Vulkan device (Mesa's lavapipe here)
 uploads every texture format and layout scenes write, reads every texel back in a
 compute pass, and runs the generated WGSL functions against the scene's own textures,
 compared with the member masks' values."""
+import hashlib
 import json
 import re
 import shutil
@@ -220,7 +221,11 @@ def scenes(tmp_path_factory):
     values = generate_members(plans["ktx2"], tmp / "members")
     built = {}
     for layout, plan in plans.items():
-        build(plan, tmp / layout, lambda m: values[m["key"]])
+        record = build(plan, tmp / layout, lambda m: values[m["key"]])
+        assert [f["name"] for f in record["shaders"]] == list(shaders.FILES.values())
+        for f in record["shaders"]:     # listed with their digests, like the textures
+            data = (tmp / layout / f["name"]).read_bytes()
+            assert f["sha256"] == hashlib.sha256(data).hexdigest() and f["bytes"] == len(data)
         built[layout] = (plan, tmp / layout)
     assert sorted({t["format"] for t in plans["ktx2"]["textures"]}) == sorted(FORMATS)
     return built, values
