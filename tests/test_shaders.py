@@ -2,8 +2,9 @@
 naga inside wgpu for WGSL, Khronos' glslangValidator for GLSL (Vulkan and OpenGL) and
 HLSL; and a real graphics client: wgpu on a Vulkan device (Mesa's lavapipe here)
 uploads every texture format and layout scenes write, reads every texel back in a
-compute pass, and runs the generated WGSL functions against the scene's own textures,
-compared with the member masks' values."""
+compute pass, and runs the generated WGSL and HLSL (as SPIR-V) functions against the
+scene's own textures, compared with the member masks' values. Each part skips, saying
+why, where its tool or a Vulkan device is missing."""
 import hashlib
 import json
 import re

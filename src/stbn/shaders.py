@@ -18,7 +18,8 @@ CHANNELS = re.compile(r"[rgba]{1,4}")
 TEXTURE = re.compile(r"[A-Za-z0-9_+-]{1,250}")
 COMPONENT = re.compile(r"[a-z]{1,8}")
 
-# Per language: type names, declarations and the fetch helper; {dim} is 2 or 3 (array).
+# Per language: type names, templates of declarations and functions, and the texel fetch
+# of a 2-D array ("array") or of one 2-D texture holding the layers stacked ("stack").
 LANG = {
     "hlsl": {"float": ["float", "float2", "float3", "float4"], "uint": "uint", "uint2": "uint2",
              "const": "static const {type} {name} = {value};",
