@@ -95,7 +95,10 @@ def _cmd_request(client, args):
         def values_of(member):
             key = member["key"]
             try:
-                resource = remote._wait(client, lambda: client.get(f"/masks/{key}"), deadline, bar)
+                # Asked for again rather than looked up: a member evicted since the scene
+                # was posted (an older mask on a small cache) is made again.
+                resource = remote._wait(client, lambda: client.post("/masks", json=member["spec"]),
+                                        deadline, bar)
             except remote.JobEnded as e:
                 raise remote.JobEnded(f"pass {member['readers'][0]}: {e}") from None
             remote.download(client, resource, pathlib.Path(tmp) / key)

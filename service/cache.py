@@ -97,20 +97,47 @@ class Cache:
                 self.open_file(key, entry["name"], entry["sha256"]).close()
         return record
 
-    def put_scene(self, plan):
-        """Record a scene plan; its key. The same plan twice is one record: the bytes
-        are canonical, and the file is written once, by a rename (never seen half-written)."""
+    def put_scene(self, plan, queue):
+        """Record a scene plan once queue() (which queues its members) has returned;
+        (its key, what queue() returned). The bytes are written to a temporary file
+        first, so a scene that cannot be stored (full disk) queues nothing, and renamed
+        into place only after queue(): a scene refused there (queue full) leaves no
+        record. The same plan twice is one record (canonical bytes); the rename also
+        dates it anew, its last use for eviction."""
         data = json.dumps(plan, sort_keys=True, separators=(",", ":")).encode()
         key = hashlib.sha256(data).hexdigest()
-        path = self.scenes / f"{key}.json"
-        if not path.exists():
-            tmp = self.scenes / f".{key}.{uuid.uuid4().hex}"
+        tmp = self.scenes / f".{key}.{uuid.uuid4().hex}"
+        try:
+            tmp.write_bytes(data)
+            queued = queue()
+            os.replace(tmp, self.scenes / f"{key}.json")
+        finally:
+            tmp.unlink(missing_ok=True)
+        return key, queued
+
+    def delete_scene(self, key):
+        """Remove a scene's record (not its masks); False if there was none."""
+        try:
+            (self.scenes / f"{key}.json").unlink()
+            return True
+        except FileNotFoundError:
+            return False
+
+    def _scene_files(self):
+        """[(mtime, bytes, key)] of the recorded scenes."""
+        found = []
+        for path in self.scenes.glob("*.json"):
             try:
-                tmp.write_bytes(data)
-                os.replace(tmp, path)
-            finally:
-                tmp.unlink(missing_ok=True)
-        return key
+                st = path.stat()
+            except FileNotFoundError:
+                continue
+            if KEY_RE.fullmatch(path.stem):
+                found.append((st.st_mtime, st.st_size, path.stem))
+        return found
+
+    def scene_bytes(self):
+        """Bytes of the scene records, which count toward the cache's size."""
+        return sum(size for _, size, _ in self._scene_files())
 
     def scene(self, key):
         """The plan of a recorded scene, or None (also for a key that is not a sha256)."""
@@ -123,13 +150,7 @@ class Cache:
 
     def scene_keys(self):
         """Keys of the recorded scenes, newest first."""
-        found = []
-        for path in self.scenes.glob("*.json"):
-            try:
-                found.append((path.stat().st_mtime_ns, path.stem))
-            except FileNotFoundError:
-                continue
-        return [key for _, key in sorted(found, reverse=True) if KEY_RE.fullmatch(key)]
+        return [key for _, _, key in sorted(self._scene_files(), reverse=True)]
 
     def sealed(self, key, spec):
         """(bytes, sha256 of mask.json) of a published entry of this key and spec, or
@@ -168,6 +189,12 @@ class Cache:
         leaves one, and a DELETE then leaves no job to clear it). A folder counts as
         left over once its key has no running job with a live lease and it has not
         changed since idle_since."""
+        for path in self.scenes.glob(".*"):        # a scene record cut short by a crash
+            try:
+                if path.stat().st_mtime < idle_since:
+                    path.unlink()
+            except FileNotFoundError:
+                pass
         live = store.live_keys()
         for path in self.entries.glob(".*"):
             key = path.name[1:].partition(".")[0]
@@ -196,15 +223,24 @@ class Cache:
                 self.discard(key)
 
     def evict(self, store, max_bytes, idle_since):
-        """Drop least recently used ready entries until the cache fits max_bytes.
+        """Drop least recently used ready entries and scene records until the cache
+        fits max_bytes (a scene's last use is its last POST).
 
         Entries being generated are not ready, and entries used since idle_since
         (being served) are skipped; both stay even if the cache stays too big.
         """
-        total = store.counts()[1]
-        for cand in store.eviction_candidates(idle_since):
+        scenes = self._scene_files()
+        total = store.counts()[1] + sum(size for _, size, _ in scenes)
+        if total <= max_bytes:
+            return
+        masks = [(c["last_used"], c["bytes"], c["key"], False) for c in store.eviction_candidates(idle_since)]
+        for _, size, key, is_scene in sorted(masks + [(t, size, key, True) for t, size, key in scenes
+                                                      if t < idle_since]):
             if total <= max_bytes:
                 break
-            if store.drop_idle(cand["key"], idle_since):
-                self.discard(cand["key"])
-                total -= cand["bytes"]
+            if is_scene:
+                if self.delete_scene(key):
+                    total -= size
+            elif store.drop_idle(key, idle_since):
+                self.discard(key)
+                total -= size

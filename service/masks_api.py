@@ -235,5 +235,5 @@ def list_masks(offset: int = Query(0, ge=0, le=2**31), limit: int = Query(50, ge
 def healthz(ctx: Context = Depends(context)):
     jobs, cache_bytes = ctx.store.counts()
     return {"ok": True, "engine_version": stbn.ENGINE_VERSION, "jobs": jobs,
-            "cache_bytes": cache_bytes, "cache_max_bytes": ctx.cfg.max_bytes,
+            "cache_bytes": cache_bytes + ctx.cache.scene_bytes(), "cache_max_bytes": ctx.cfg.max_bytes,
             "workers": ctx.runner.alive()}

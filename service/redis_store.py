@@ -315,7 +315,8 @@ class RedisStore:
 
     def eviction_candidates(self, idle_since):
         keys = self.r.zrangebyscore(f"{self.prefix}used", "-inf", f"({idle_since!r}")
-        return [{"key": r["key"], "bytes": r["bytes"]} for r in self._rows(keys) if r["status"] == "ready"]
+        return [{"key": r["key"], "bytes": r["bytes"], "last_used": r["last_used"]}
+                for r in self._rows(keys) if r["status"] == "ready"]
 
     # -- workers -------------------------------------------------------------------
 

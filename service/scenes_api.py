@@ -7,9 +7,13 @@ The plan itself is recorded in the cache folder under its scene key (Cache.put_s
 for GET /scenes and the gallery.
 """
 import logging
+import time
+
+import anyio
+import anyio.to_thread
 
 from fastapi import APIRouter, Depends, HTTPException, Query
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, Response
 
 from stbn import scene
 from stbn import spec as specs
@@ -21,6 +25,7 @@ from stbn.service.masks_api import parse_image_spec, check_limits
 from stbn.service.store import QueueFull
 
 router = APIRouter()
+MAX_MEMBERS = 256       # masks one POST /scenes may plan and queue (64 passes x 16 spp: 1024)
 log = logging.getLogger("stbn.service")
 
 
@@ -63,12 +68,25 @@ def manifest_schema():
              operation_id="post_scene", dependencies=[Depends(require_token)],
              openapi_extra={"requestBody": {"required": True, "content": {"application/json": {
                  "schema": manifest_schema()}}}})
-def post_scene(body: bytes = Depends(json_body), ctx: Context = Depends(context)):
+async def post_scene(body: bytes = Depends(json_body), ctx: Context = Depends(context)):
+    # Planned and queued in a thread, one scene at a time: posters waiting their turn
+    # hold no thread, and only one competes with the event loop for the interpreter.
+    return await anyio.to_thread.run_sync(_post_scene, body, ctx, limiter=PLANNER)
+
+
+PLANNER = anyio.CapacityLimiter(1)
+
+
+def _post_scene(body, ctx):
     cfg, store = ctx.cfg, ctx.store
     try:
+        parsed = scene.parse(scene.loads(body, "json"))
+        masks = sum(1 if p["spp_axis"] == "w" else p["spp"] for p in parsed["passes"])
+        if masks > MAX_MEMBERS:     # refused before any planning or queueing
+            raise specs.SpecError("pass", f"at most {MAX_MEMBERS} masks a scene on this server (the sum "
+                                          f"of each pass's spp, 1 for spp_axis = w), got {masks}")
         # An envmap pass's image is a name in --image-dir, checked as POST /masks checks it.
-        plan = scene.plan(scene.parse(scene.loads(body, "json")),
-                          lambda raw: parse_image_spec(raw, cfg)[0])
+        plan = scene.plan(parsed, lambda raw: parse_image_spec(raw, cfg)[0])
     except specs.SpecError as e:
         raise HTTPException(422, str(e)) from None
     for m in plan["members"]:
@@ -76,24 +94,30 @@ def post_scene(body: bytes = Depends(json_body), ctx: Context = Depends(context)
             check_limits(m["spec"], cfg)
         except specs.SpecError as e:
             raise HTTPException(413, f"pass {m['readers'][0]}: {e}") from None
-    try:           # before anything is queued: a scene that cannot be recorded queues nothing
-        key = ctx.cache.put_scene(plan)
+    def queue():
+        members = []
+        for m in plan["members"]:
+            row = store.get(m["key"])
+            if row is None or row["status"] in ("failed", "cancelled"):
+                try:
+                    row = store.submit(m["key"], m["spec"], cfg.max_queue)
+                except QueueFull:    # the members queued so far stay queued; sending again is safe
+                    raise HTTPException(503, f"queue: full ({cfg.max_queue} jobs); try again later",
+                                        {"Retry-After": "5"}) from None
+                ctx.runner.submit(m["key"])
+            elif row["status"] == "ready":
+                ctx.touch(m["key"])  # in use again: not the next one evicted
+            members.append({"key": m["key"], "url": f"/masks/{m['key']}", "status": row["status"],
+                            "readers": m["readers"]})
+        return members
+    try:           # recorded only once its members are queued (Cache.put_scene)
+        key, members = ctx.cache.put_scene(plan, queue)
     except OSError as e:
         log.warning("could not record a scene: %s", e)
         raise HTTPException(503, "storage: could not record the scene; try again later",
                             {"Retry-After": "30"}) from None
-    members = []
-    for m in plan["members"]:
-        row = store.get(m["key"])
-        if row is None or row["status"] in ("failed", "cancelled"):
-            try:
-                row = store.submit(m["key"], m["spec"], cfg.max_queue)
-            except QueueFull:    # the members queued so far stay queued; sending again is safe
-                raise HTTPException(503, f"queue: full ({cfg.max_queue} jobs); try again later",
-                                    {"Retry-After": "5"}) from None
-            ctx.runner.submit(m["key"])
-        members.append({"key": m["key"], "url": f"/masks/{m['key']}", "status": row["status"],
-                        "readers": m["readers"]})
+    if cfg.max_bytes is not None:      # scene records count toward the cache too
+        ctx.cache.evict(store, cfg.max_bytes, time.time() - cfg.lease_s)
     waiting = any(m["status"] != "ready" for m in members)
     return JSONResponse({"key": key, "url": f"/scenes/{key}", "plan": plan, "members": members,
                          "status": "waiting" if waiting else "ready"},
@@ -141,3 +165,11 @@ def get_scene(key: str, ctx: Context = Depends(context)):
     return {"key": key, "url": f"/scenes/{key}", "plan": plan, "members": members,
             "status": "ready" if now == {"ready"} else "waiting" if now & {"queued", "running"}
             else "incomplete"}
+
+
+@router.delete("/scenes/{key}", summary="Remove a recorded scene (its masks stay)",
+               operation_id="delete_scene", dependencies=[Depends(require_token)])
+def delete_scene(key: str, ctx: Context = Depends(context)):
+    lookup_scene(ctx, key)
+    ctx.cache.delete_scene(key)
+    return Response(status_code=204)

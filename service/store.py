@@ -235,7 +235,8 @@ class Store:
     def eviction_candidates(self, idle_since):
         """Ready entries, least recently used first, not used since idle_since."""
         return [dict(r) for r in self._db().execute(
-            "SELECT key, bytes FROM masks WHERE status = 'ready' AND last_used < ? ORDER BY last_used",
+            "SELECT key, bytes, last_used FROM masks WHERE status = 'ready' AND last_used < ? "
+            "ORDER BY last_used",
             (idle_since,))]
 
 

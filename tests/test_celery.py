@@ -349,7 +349,8 @@ def _same_steps(store):
     out.append(store.claim("o4", 30))
     store.fail("k1", "o4", "ValueError: bad")
     out += [row("k1"), store.adopt("k4", {"n": 4}, 50, "b" * 64), store.adopt("k4", {"n": 4}, 50, "b" * 64)]
-    out += [store.counts(), store.eviction_candidates(time.time() + 1), store.drop_idle("k4", 0.0)]
+    out += [store.counts(), [(c["key"], c["bytes"]) for c in store.eviction_candidates(time.time() + 1)]]
+    out.append(store.drop_idle("k4", 0.0))
     out += [store.drop_idle("k4", time.time() + 1), store.counts()]
     for n in range(3):                       # a job that keeps losing its worker fails
         out.append(store.claim(f"dies{n}", -1))
