@@ -31,17 +31,31 @@ def _server_error(exc):
                   {"Connection": "close"})
 
 
+ROUTERS = (masks_api.router, files_api.router, uploads_api.router, scenes_api.router, gallery.router)
+
+
+def answer_head(router):
+    """RFC 9110: every GET route answers HEAD. A GET route without a HEAD route of its
+    own (one that spares the body's work, as for files) gets one that runs it; uvicorn
+    sends its status and headers, Content-Length included, and no body."""
+    from fastapi.routing import APIRoute
+    heads = {r.path for r in router.routes if "HEAD" in getattr(r, "methods", ())}
+    for r in list(router.routes):
+        if isinstance(r, APIRoute) and "GET" in r.methods and r.path not in heads:
+            router.add_api_route(r.path, r.endpoint, methods=["HEAD"], include_in_schema=False,
+                                 name=f"{r.name}_head", dependencies=r.dependencies,
+                                 response_class=r.response_class)
+
+
 def create_app(cfg, store, cache, runner):
     app = FastAPI(title="stbn mask service", version=stbn.__version__,
                   description="Spatiotemporal blue-noise masks, generated once and shared by key.",
                   dependencies=[Depends(check_host)],
                   docs_url=None, redoc_url=None)   # /docs from local files: gallery.py
     app.state.stbn = Context(cfg, store, cache, runner)
-    app.include_router(masks_api.router)
-    app.include_router(files_api.router)
-    app.include_router(uploads_api.router)
-    app.include_router(scenes_api.router)
-    app.include_router(gallery.router)
+    for router in ROUTERS:
+        answer_head(router)
+        app.include_router(router)
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(request, exc):
