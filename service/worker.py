@@ -150,8 +150,9 @@ def transient(e):
 
 def _drop_if_cancelled(store, cache, key):
     # Cancelled while we published: leave nothing behind. (Lost to another owner
-    # after our lease ran out: the entry is theirs now, leave it.)
-    if (store.get(key) or {}).get("status") == "cancelled":
+    # after our lease ran out: the entry is theirs now, leave it.) A worker without
+    # the cache folder (--server) published nothing: its folder went with the job.
+    if cache is not None and (store.get(key) or {}).get("status") == "cancelled":
         cache.discard(key)
 
 
