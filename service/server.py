@@ -19,7 +19,8 @@ log = logging.getLogger("stbn.service")
 
 
 def run(cfg):
-    """Serve until interrupted (cfg is a checked Config)."""
+    """Serve until interrupted (cfg is a checked Config); the exit code: 0, or 3 when
+    the broker cannot be reached at the start (as the client's code for a server)."""
     import uvicorn
     from stbn.service.api import create_app
     from stbn.service.http import guarded_protocol
@@ -35,6 +36,12 @@ def run(cfg):
         from stbn.service.redis_store import RedisStore
         from stbn.service.tasks import CeleryRunner
         store = RedisStore(cfg.broker)
+        try:
+            store.check()
+        except store.unavailable as e:
+            print(f"stbn: error: --broker: cannot reach {_redacted(cfg.broker)} ({type(e).__name__}: {e})",
+                  file=sys.stderr)
+            return 3
         repair(cache, cfg.lease_s, store)
         runner = CeleryRunner(cfg.broker, cfg.visibility_timeout, store)
     else:
@@ -48,7 +55,8 @@ def run(cfg):
     runner.start()
     threading.Thread(target=_janitor, args=(cache, store, cfg.lease_s), daemon=True).start()
     if cfg.broker:
-        threading.Thread(target=_resender, args=(store, runner, cfg.visibility_timeout), daemon=True).start()
+        threading.Thread(target=_resender, args=(store, runner, cfg.lease_s, cfg.visibility_timeout),
+                         daemon=True).start()
     try:
         app = create_app(cfg, store, cache, runner)
         # Everything loaded so far lives as long as the process: out of the collector's
@@ -64,6 +72,7 @@ def run(cfg):
                     timeout_keep_alive=5)
     finally:
         runner.stop()
+    return 0
 
 
 def repair(cache, lease_s, store=None):
@@ -120,25 +129,31 @@ def _janitor(cache, store, lease_s):
             log.exception("sweeping the cache failed; trying again in %g s", lease_s)
 
 
-def _resender(store, runner, visibility_timeout):
-    """With --broker: a task for every job that has none any more. Redis delivers a dead
-    worker's task again after the visibility timeout; a job still queued, or running on
-    a lease that ran out, a timeout after that has lost its task (a replica killed
-    between storing the job and sending it, or a task given up after its retries), so
-    it is sent again, once per timeout. A needless one finds the job done and ends."""
+def _resender(store, runner, lease_s, visibility_timeout):
+    """With --broker: a task for every job that has lost its own. A running job whose
+    lease ran out has lost its worker (killed, or its machine): its task is sent again
+    at once, so that an idle worker takes the job within about a lease (Redis would
+    deliver the dead worker's copy only after the visibility timeout; that late copy
+    then finds the job done and ends). A job still queued a visibility timeout after
+    it changed has lost its task (a replica killed between storing the job and sending
+    it, or a task given up after its retries). Each is sent at most once per lease
+    (running) or timeout (queued) by each replica; a needless one finds the job done
+    or busy and ends."""
     sent = {}
     while True:
-        time.sleep(min(visibility_timeout / 4, 60.0))
+        time.sleep(max(0.5, min(lease_s / 4, visibility_timeout / 4, 60.0)))
         try:
             now = time.time()
-            stale = now - visibility_timeout
-            for status in ("queued", "running"):
-                for row in store.list(0, 10_000, status)[1]:
-                    lost = row["updated"] < stale if status == "queued" else (row["lease_until"] or 0) < stale
-                    if lost and sent.get(row["key"], 0) < stale:
-                        log.warning("job %s has no task any more; sending it again", row["key"])
-                        runner.submit(row["key"])
-                        sent[row["key"]] = now
+            lost = [(r["key"], visibility_timeout) for r in store.list(0, 10_000, "queued")[1]
+                    if r["updated"] < now - visibility_timeout]
+            lost += [(r["key"], lease_s) for r in store.list(0, 10_000, "running")[1]
+                     if (r["lease_until"] or 0) < now]
+            for key, every in lost:
+                if sent.get(key, 0) < now - every:
+                    log.warning("job %s has no task any more; sending it again", key)
+                    runner.submit(key)
+                    sent[key] = now
+            sent = {k: t for k, t in sent.items() if t >= now - visibility_timeout}
         except Exception:
             log.exception("looking for jobs without a task failed; trying again later")
 

@@ -185,7 +185,7 @@ def test_a_redis_restart_loses_no_accepted_job(farm):
 
 
 def test_a_job_whose_task_was_lost_is_sent_again(farm):
-    a = farm.api()
+    a = farm.api("--visibility-timeout", "8")    # longer than a worker takes to start, plus 2 s
     spec = {**TINY, "seed": 60}
     # As if a replica died between storing the job and sending its task.
     from stbn.spec import normalize
