@@ -55,8 +55,18 @@ def register(sub):
     wrk.set_defaults(func=_cmd_worker)
 
 
+def _celery_installed():
+    """--broker needs the celery extra; without it, one line naming it (exit 2)."""
+    try:
+        import celery, kombu, redis  # noqa: F401, E401
+    except ModuleNotFoundError:
+        raise config.ConfigError("--broker needs Celery and redis: pip install 'stbn[celery]'") from None
+
+
 def _cmd_serve(args):
     from stbn.service.server import run
+    if args.broker:
+        _celery_installed()
     cfg = config.Config(
         cache_dir=(pathlib.Path(args.cache) if args.cache else config.default_cache_dir()).absolute(),
         host=args.host, port=args.port, workers=args.workers, max_bytes=args.cache_max_bytes,
@@ -67,17 +77,16 @@ def _cmd_serve(args):
         client_timeout=args.client_timeout, broker=args.broker,
         visibility_timeout=args.visibility_timeout)
     cfg.check()
-    run(cfg)
-    return 0
+    return run(cfg)
 
 
 def _cmd_worker(args):
     import logging
     import sys
-    from stbn.service.tasks import run_worker, uploader
     if not args.broker:
         raise config.ConfigError("--broker: required (or $STBN_BROKER): the service's redis://HOST:PORT/DB")
     config.check_broker(args.broker, args.visibility_timeout, args.lease_seconds)
+    _celery_installed()
     if not 1 <= args.lease_seconds <= 86400:
         raise config.ConfigError(f"--lease-seconds: must be in [1, 86400], got {args.lease_seconds:g}")
     if args.server and not args.server.startswith(("http://", "https://")):
@@ -90,6 +99,7 @@ def _cmd_worker(args):
         os.chdir(args.image_dir)      # as `stbn serve`: specs name images relative to it
     logging.basicConfig(level=logging.INFO, stream=sys.stderr,
                         format="stbn worker: %(levelname)s %(name)s: %(message)s")
+    from stbn.service.tasks import run_worker, uploader
     cache = upload = None
     if args.cache:
         from stbn.service.cache import Cache
