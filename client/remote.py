@@ -23,6 +23,24 @@ class JobEnded(Exception):
     """The job failed or was cancelled, or the server failed: exit code 1."""
 
 
+class Busy(JobEnded):
+    """503: the server asks to try again after retry_after seconds (a queue that is
+    full, a file found corrupt and being made again)."""
+
+    def __init__(self, line, retry_after):
+        super().__init__(line)
+        self.retry_after = retry_after
+
+
+class TimedOut(JobEnded):
+    """--timeout ran out while the job of key (None before the first answer) went on."""
+
+    def __init__(self, key):
+        super().__init__(f"timeout: {key or 'the mask'} was not ready in time (raise --timeout"
+                         + (f", or `stbn fetch {key}` later)" if key else ")"))
+        self.key = key
+
+
 def _origin(url):
     """(scheme, host, port) of an httpx.URL, default ports filled in."""
     return url.scheme, url.host, url.port or {"http": 80, "https": 443}.get(url.scheme)
@@ -65,11 +83,14 @@ def _check(response):
         detail = response.text.strip() or response.reason_phrase
     if response.status_code < 500:
         raise UsageError(detail)
+    if response.status_code == 503:
+        raise Busy(f"server: 503 {detail}", _retry_after(response))
     raise JobEnded(f"server: {response.status_code} {detail}")
 
 
 def _wait(client, send, deadline, bar):
     """send() the first request, then poll until the mask is ready, honouring Retry-After."""
+    key = None
     while True:
         response = send()
         if response.status_code != 503:            # 503: queue full, send again later
@@ -80,10 +101,11 @@ def _wait(client, send, deadline, bar):
                 raise JobEnded(f"{body['key']}: {body['status']}: {body.get('error') or 'no error text'}")
             if body.get("phase"):
                 bar(body["phase"], body.get("phase_done") or 0, body.get("phase_total") or 0)
-            send = lambda key=body["key"]: client.get(f"/masks/{key}")  # noqa: E731
+            key = body["key"]
+            send = lambda: client.get(f"/masks/{key}")  # noqa: E731
         pause = _retry_after(response)
         if time.monotonic() + pause > deadline:
-            raise JobEnded("timeout: the mask was not ready in time (raise --timeout)")
+            raise TimedOut(key)
         time.sleep(pause)
 
 
@@ -118,17 +140,30 @@ def download(client, resource, out_dir):
     return len(resource["files"])
 
 
-def _get_and_wait(client, args, send):
+def _get(client, args, send):
+    """Wait for the mask (send() asks first) and download it into args.output. A 503
+    on a file (found corrupt there, being made again) is waited out and the mask asked
+    for again, within --timeout; on a timeout the key is printed for `stbn fetch`."""
     check_output(args.output)
     bar = ProgressBar(enabled=not args.quiet)
+    deadline = time.monotonic() + args.timeout
     try:
-        return _wait(client, send, time.monotonic() + args.timeout, bar)
+        while True:
+            resource = _wait(client, send, deadline, bar)
+            try:
+                n = download(client, resource, args.output)
+                break
+            except Busy as e:
+                if time.monotonic() + e.retry_after > deadline:
+                    raise TimedOut(resource["key"]) from None
+                time.sleep(e.retry_after)
+                send = lambda: client.get(f"/masks/{resource['key']}")  # noqa: E731
+    except TimedOut as e:
+        if e.key:
+            print(e.key)
+        raise
     finally:
         bar.close()
-
-
-def _finish(client, args, resource):
-    n = download(client, resource, args.output)
     print(f"wrote {n} file(s) to {args.output}", file=sys.stderr)
     print(resource["key"])
     return 0
@@ -138,18 +173,46 @@ def _cmd_request(client, args):
     raw = spec_from_args(args.kind, args)
     if args.kind != "envmap":                 # its image is a file on the server, checked there
         specs.normalize(raw)                  # same one-line errors as generate, before any I/O
-    return _finish(client, args, _get_and_wait(client, args, lambda: client.post("/masks", json=raw)))
+    return _get(client, args, lambda: client.post("/masks", json=raw))
 
 
 def _cmd_fetch(client, args):
-    return _finish(client, args, _get_and_wait(client, args, lambda: client.get(f"/masks/{args.key}")))
+    return _get(client, args, lambda: client.get(f"/masks/{args.key}"))
 
 
 def _cmd_status(client, args):
     body = _check(client.get(f"/masks/{args.key}"))
-    json.dump(body, sys.stdout, indent=2)
-    print()
+    if args.json:
+        json.dump(body, sys.stdout, indent=2)
+        print()
+    else:
+        print("\n".join(summary(body)))
     return 1 if body["status"] in ("failed", "cancelled") else 0
+
+
+def _ago(seconds):
+    for unit, size in (("d", 86400), ("h", 3600), ("min", 60)):
+        if seconds >= size:
+            return f"{seconds / size:.0f} {unit} ago"
+    return f"{max(seconds, 0):.0f} s ago"
+
+
+def summary(body):
+    """The lines of `stbn status`: the key, then state, mask, age and files."""
+    spec, now = body["spec"], time.time()
+    state = body["status"] + ("" if body["status"] == "ready" else f" {100 * body['progress']:.0f}%")
+    if body.get("phase"):
+        state += f" ({body['phase']} {body.get('phase_done') or 0}/{body.get('phase_total') or 0})"
+    lines = [body["key"], f"state   {state}",
+             f"mask    {spec.get('kind')} {'x'.join(map(str, spec.get('size', [])))} "
+             f"{spec.get('format', '')}".rstrip(),
+             f"age     made {_ago(now - body['created'])}, changed {_ago(now - body['updated'])}"]
+    if body["files"]:
+        names = ", ".join(f["name"] for f in body["files"][:4]) + (", ..." if len(body["files"]) > 4 else "")
+        lines.append(f"files   {len(body['files'])} ({sum(f['bytes'] for f in body['files'])} bytes): {names}")
+    if body.get("error"):
+        lines.append(f"error   {body['error']}")
+    return lines
 
 
 def _cmd_cancel(client, args):
@@ -169,6 +232,8 @@ def _remote(command):
             url = None
         if url is None or url.scheme not in ("http", "https") or not url.host:
             raise UsageError(f"server: must be an http:// or https:// URL, got {args.server!r}")
+        if url.port is not None and not 1 <= url.port <= 65535:   # httpx takes any number
+            raise UsageError(f"server: the port must be in [1, 65535], got {args.server!r}")
         try:
             with _client(args) as client:
                 return command(client, args)
@@ -214,8 +279,11 @@ def register(sub):
             ("fetch", "download a mask (waiting until it is ready)", _cmd_fetch, True),
             ("cancel", "cancel a job, or evict a mask from the cache", _cmd_cancel, False)):
         p = sub.add_parser(name, help=helptext)
-        p.add_argument("key", help="the mask's key (64 hex digits)")
+        p.add_argument("key", help="the mask's key: 64 hex digits"
+                       + ("" if name == "cancel" else ", or the first 16 (as generate --report and the gallery show)"))
         _client_flags(p)
         if wait:
             _wait_flags(p)
+        if name == "status":
+            p.add_argument("--json", action="store_true", help="print the whole record as JSON")
         p.set_defaults(func=_remote(func))

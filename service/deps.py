@@ -8,6 +8,7 @@ JSON {"detail": "field: message"}: one style for every route.
 import hmac
 import ipaddress
 import logging
+import re
 import sqlite3
 import time
 from dataclasses import dataclass, field
@@ -20,6 +21,7 @@ from stbn.service.cache import KEY_RE
 from stbn.service.hits import Hits, Stamps
 
 log = logging.getLogger("stbn.service")
+SHORT_KEY_RE = re.compile(r"[0-9a-f]{16}")
 
 
 @dataclass
@@ -37,8 +39,14 @@ class Context:
         read = getattr(self.store, "astamps", None)     # Redis: on the event loop
         self.stamps = Stamps(read or (lambda keys: run_in_threadpool(self.store.stamps, keys)))
 
-    def lookup(self, key):
-        """The row of key; 404 if there is none."""
+    def lookup(self, key, short=False):
+        """The row of key; 404 if there is none. short: also the one row whose key starts
+        with these 16 hex digits (what `generate --report` and the gallery show)."""
+        if short and SHORT_KEY_RE.fullmatch(key):
+            found = self.store.keys_starting(key)
+            if len(found) > 1:
+                raise HTTPException(404, f"key: {key} is the start of several masks' keys; give all 64 digits")
+            key = found[0] if found else key
         row = self.store.get(key) if KEY_RE.fullmatch(key) else None
         if row is None:
             raise HTTPException(404, f"key: no mask {key} on this server")

@@ -197,7 +197,7 @@ def _post(ctx, body, parsed):
             operation_id="get_mask")
 async def get_mask(key: str, ctx: Context = Depends(context)):
     hit = await kept_answer(ctx, key)
-    return hit or await run_in_threadpool(lambda: answer(ctx, ctx.lookup(key)))
+    return hit or await run_in_threadpool(lambda: answer(ctx, ctx.lookup(key, short=True)))
 
 
 @router.head("/masks/{key}", include_in_schema=False)

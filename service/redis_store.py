@@ -189,6 +189,15 @@ class RedisStore:
     def get(self, key):
         return _row(self.r.hgetall(f"{self.prefix}mask:{key}"))
 
+    def keys_starting(self, prefix):
+        """store.Store.keys_starting: at most two keys that start with prefix (a scan)."""
+        found = []
+        for name in self.r.scan_iter(match=f"{self.prefix}mask:{prefix}*", count=1000):
+            found.append(name[len(self.prefix) + 5:])
+            if len(found) == 2:
+                break
+        return sorted(found)
+
     async def astamps(self, keys):
         """store.Store.stamps without blocking, for the event loop (service.hits): the
         HMGETs of a round sent together on a connection of its own, taken from a free

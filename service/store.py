@@ -81,6 +81,11 @@ class Store:
         row = self._db().execute("SELECT * FROM masks WHERE key = ?", (key,)).fetchone()
         return dict(row) if row else None
 
+    def keys_starting(self, prefix):
+        """At most two keys that start with prefix (lower-case hex)."""
+        return [r[0] for r in self._db().execute(
+            "SELECT key FROM masks WHERE key >= ? AND key < ? ORDER BY key LIMIT 2", (prefix, prefix + "g"))]
+
     def stamps(self, keys):
         """[(status, record_sha256, updated) or None] of keys: service.hits checks them."""
         marks = ",".join("?" * len(keys))

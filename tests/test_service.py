@@ -172,7 +172,7 @@ def test_cli_request_status_fetch_cancel(svc, tmp_path):
         assert hashlib.sha256((out / f["name"]).read_bytes()).hexdigest() == f["sha256"]
     assert sorted(p.name for p in out.iterdir()) == sorted(f["name"] for f in body["files"])
 
-    st = cli("status", key, "--server", svc.url)
+    st = cli("status", key, "--server", svc.url, "--json")
     assert st.returncode == 0 and json.loads(st.stdout)["status"] == "ready"
     fetched = cli("fetch", key, "--server", svc.url, "-o", str(tmp_path / "b"))
     assert fetched.returncode == 0, fetched.stderr
