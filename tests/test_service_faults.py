@@ -75,6 +75,26 @@ def test_scene_records_count_in_the_cache_are_evicted_and_can_be_deleted(tmp_pat
         s.stop()
 
 
+def test_hostile_scene_and_short_keys_are_404_and_touch_nothing(tmp_path):
+    s = Service(tmp_path / "cache", "--workers", "1")
+    try:
+        posted = s.http.post("/scenes", json=_manifest(3)).json()
+        mask = posted["members"][0]["key"]
+        s.wait(mask)
+        for key in ("..%2F..%2Fqueue.sqlite3", "%2E%2E", "0" * 64, posted["key"].upper(), posted["key"] + "0",
+                    posted["key"][:16], "*", "%00", ".." + posted["key"][2:], mask):
+            assert s.http.delete(f"/scenes/{key}").status_code in (404, 405), key
+        for key in (mask[:16].upper(), mask[:15] + "%", mask[:16] + "%00", "*" * 16, ".." * 8, mask[:17]):
+            r = s.http.get(f"/masks/{key}")
+            assert r.status_code == 404 and r.json()["detail"].startswith("key: no mask"), (key, r.text)
+        assert s.http.get(f"/masks/{mask[:16]}").json()["key"] == mask
+        assert s.http.get(f"/scenes/{posted['key']}").status_code == 200
+        assert sorted(p.name for p in (s.cache / "scenes").iterdir()) == [f"{posted['key']}.json"]
+        assert (s.cache / "queue.sqlite3").exists() and (s.cache / "entries" / mask).is_dir()
+    finally:
+        s.stop()
+
+
 # -- 4: a member evicted while `stbn scene request` waits ------------------------------
 
 def test_scene_request_makes_a_member_evicted_meanwhile_again(tmp_path):
