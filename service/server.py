@@ -136,24 +136,26 @@ def _resender(store, runner, lease_s, visibility_timeout):
     deliver the dead worker's copy only after the visibility timeout; that late copy
     then finds the job done and ends). A job still queued a visibility timeout after
     it changed has lost its task (a replica killed between storing the job and sending
-    it, or a task given up after its retries). Each is sent at most once per lease
-    (running) or timeout (queued) by each replica; a needless one finds the job done
-    or busy and ends."""
-    sent = {}
+    it, or a task given up after its retries). Each replica sends one task per lapsed
+    lease, or per quiet queued job, and again only a visibility timeout later (so no
+    worker at all for hours piles up no copies); a needless one finds the job done or
+    busy and ends."""
+    sent = {}       # key -> (the row's mark when its task was last sent, when)
     while True:
         time.sleep(max(0.5, min(lease_s / 4, visibility_timeout / 4, 60.0)))
         try:
             now = time.time()
-            lost = [(r["key"], visibility_timeout) for r in store.list(0, 10_000, "queued")[1]
+            lost = [(r["key"], r["updated"]) for r in store.list(0, 10_000, "queued")[1]
                     if r["updated"] < now - visibility_timeout]
-            lost += [(r["key"], lease_s) for r in store.list(0, 10_000, "running")[1]
+            lost += [(r["key"], r["lease_until"]) for r in store.list(0, 10_000, "running")[1]
                      if (r["lease_until"] or 0) < now]
-            for key, every in lost:
-                if sent.get(key, 0) < now - every:
+            for key, mark in lost:
+                last = sent.get(key)
+                if last is None or last[0] != mark or last[1] < now - visibility_timeout:
                     log.warning("job %s has no task any more; sending it again", key)
                     runner.submit(key)
-                    sent[key] = now
-            sent = {k: t for k, t in sent.items() if t >= now - visibility_timeout}
+                    sent[key] = (mark, now)
+            sent = {k: v for k, v in sent.items() if v[1] >= now - visibility_timeout}
         except Exception:
             log.exception("looking for jobs without a task failed; trying again later")
 
