@@ -197,7 +197,7 @@ def _post(ctx, body, parsed):
             operation_id="get_mask")
 async def get_mask(key: str, ctx: Context = Depends(context)):
     hit = await kept_answer(ctx, key)
-    return hit or await run_in_threadpool(lambda: answer(ctx, ctx.lookup(key)))
+    return hit or await run_in_threadpool(lambda: answer(ctx, ctx.lookup(key, short=True)))
 
 
 @router.head("/masks/{key}", include_in_schema=False)
@@ -235,5 +235,5 @@ def list_masks(offset: int = Query(0, ge=0, le=2**31), limit: int = Query(50, ge
 def healthz(ctx: Context = Depends(context)):
     jobs, cache_bytes = ctx.store.counts()
     return {"ok": True, "engine_version": stbn.ENGINE_VERSION, "jobs": jobs,
-            "cache_bytes": cache_bytes, "cache_max_bytes": ctx.cfg.max_bytes,
+            "cache_bytes": cache_bytes + ctx.cache.scene_bytes(), "cache_max_bytes": ctx.cfg.max_bytes,
             "workers": ctx.runner.alive()}

@@ -189,6 +189,15 @@ class RedisStore:
     def get(self, key):
         return _row(self.r.hgetall(f"{self.prefix}mask:{key}"))
 
+    def keys_starting(self, prefix):
+        """store.Store.keys_starting: at most two keys that start with prefix (a scan)."""
+        found = []
+        for name in self.r.scan_iter(match=f"{self.prefix}mask:{prefix}*", count=1000):
+            found.append(name[len(self.prefix) + 5:])
+            if len(found) == 2:
+                break
+        return sorted(found)
+
     async def astamps(self, keys):
         """store.Store.stamps without blocking, for the event loop (service.hits): the
         HMGETs of a round sent together on a connection of its own, taken from a free
@@ -315,7 +324,8 @@ class RedisStore:
 
     def eviction_candidates(self, idle_since):
         keys = self.r.zrangebyscore(f"{self.prefix}used", "-inf", f"({idle_since!r}")
-        return [{"key": r["key"], "bytes": r["bytes"]} for r in self._rows(keys) if r["status"] == "ready"]
+        return [{"key": r["key"], "bytes": r["bytes"], "last_used": r["last_used"]}
+                for r in self._rows(keys) if r["status"] == "ready"]
 
     # -- workers -------------------------------------------------------------------
 

@@ -81,6 +81,11 @@ class Store:
         row = self._db().execute("SELECT * FROM masks WHERE key = ?", (key,)).fetchone()
         return dict(row) if row else None
 
+    def keys_starting(self, prefix):
+        """At most two keys that start with prefix (lower-case hex)."""
+        return [r[0] for r in self._db().execute(
+            "SELECT key FROM masks WHERE key >= ? AND key < ? ORDER BY key LIMIT 2", (prefix, prefix + "g"))]
+
     def stamps(self, keys):
         """[(status, record_sha256, updated) or None] of keys: service.hits checks them."""
         marks = ",".join("?" * len(keys))
@@ -235,7 +240,8 @@ class Store:
     def eviction_candidates(self, idle_since):
         """Ready entries, least recently used first, not used since idle_since."""
         return [dict(r) for r in self._db().execute(
-            "SELECT key, bytes FROM masks WHERE status = 'ready' AND last_used < ? ORDER BY last_used",
+            "SELECT key, bytes, last_used FROM masks WHERE status = 'ready' AND last_used < ? "
+            "ORDER BY last_used",
             (idle_since,))]
 
 

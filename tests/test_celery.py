@@ -185,7 +185,7 @@ def test_a_redis_restart_loses_no_accepted_job(farm):
 
 
 def test_a_job_whose_task_was_lost_is_sent_again(farm):
-    a = farm.api()
+    a = farm.api("--visibility-timeout", "8")    # longer than a worker takes to start, plus 2 s
     spec = {**TINY, "seed": 60}
     # As if a replica died between storing the job and sending its task.
     from stbn.spec import normalize
@@ -349,7 +349,8 @@ def _same_steps(store):
     out.append(store.claim("o4", 30))
     store.fail("k1", "o4", "ValueError: bad")
     out += [row("k1"), store.adopt("k4", {"n": 4}, 50, "b" * 64), store.adopt("k4", {"n": 4}, 50, "b" * 64)]
-    out += [store.counts(), store.eviction_candidates(time.time() + 1), store.drop_idle("k4", 0.0)]
+    out += [store.counts(), [(c["key"], c["bytes"]) for c in store.eviction_candidates(time.time() + 1)]]
+    out.append(store.drop_idle("k4", 0.0))
     out += [store.drop_idle("k4", time.time() + 1), store.counts()]
     for n in range(3):                       # a job that keeps losing its worker fails
         out.append(store.claim(f"dies{n}", -1))
