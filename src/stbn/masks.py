@@ -21,6 +21,10 @@ EXTENSIONS = {"png8": "png", "png16": "png", "exr-half": "exr", "exr-float": "ex
 PIXEL_TYPES = {"png8": "uint8", "png16": "uint16", "tiff16": "uint16",
                "exr-half": "half", "exr-float": "float"}
 BITS = {"uint8": 8, "uint16": 16}
+# Mask texels are linear data, not colours: a PNG carries no sRGB, gAMA or cHRM chunk
+# (OpenImageIO writes all three unless told the data has no colour space, "Raw"), so
+# engines and image tools read its numbers as they are. EXR and TIFF get no such tag.
+PNG_COLORSPACE = "Raw"
 HALF_MAX = 65504.0          # largest finite half: larger values would be stored as +inf
 # The largest value below 1 that each float format holds: a value in [0, 1) must not
 # round up to 1.0 (float32 rounds 1 - 2^-25, half rounds 1 - 2^-12 up to 1).
@@ -64,6 +68,8 @@ def _write_image(path, frames, fmt, attributes):
     spec.channelnames = ("Y",) if c == 1 else ("R", "G", "B", "A")[:c]
     if fmt.startswith("exr"):
         spec.attribute("compression", "zip")
+    if EXTENSIONS[fmt] == "png":
+        spec.attribute("oiio:ColorSpace", PNG_COLORSPACE)
     # The 4th channel of vector masks is data (pdf), not coverage: store it as given.
     spec.attribute("oiio:UnassociatedAlpha", 1)
     for k, v in attributes.items():

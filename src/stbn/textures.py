@@ -12,6 +12,8 @@ import struct
 
 import numpy as np
 
+from stbn import masks
+
 # name -> (Vulkan VkFormat, DXGI_FORMAT, channels, NumPy type)
 FORMATS = {
     "R8": (9, 61, 1, np.uint8), "RG8": (16, 49, 2, np.uint8), "RGBA8": (37, 28, 4, np.uint8),
@@ -139,6 +141,7 @@ def write_png(path, image):
     h, w, c = image.shape
     spec = oiio.ImageSpec(w, h, c, "uint8" if image.dtype == np.uint8 else "uint16")
     spec.attribute("oiio:UnassociatedAlpha", 1)   # a 2nd/4th channel is data, not coverage
+    spec.attribute("oiio:ColorSpace", masks.PNG_COLORSPACE)   # linear data: no colour chunks
     spec.attribute("Software", "stbn")
     out = oiio.ImageOutput.create(str(path))
     if out is None or not out.open(str(path), spec):

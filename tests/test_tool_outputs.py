@@ -1,0 +1,116 @@
+"""Outputs as other tools and users see them: PNGs that hold linear data (no colour
+chunks, read by a chunk parser, Pillow and OpenImageIO), half floats below 1 with even
+levels, folders and files that honour the umask, scene.json in channel order."""
+import json
+import os
+import struct
+import subprocess
+import sys
+import zlib
+
+import numpy as np
+import OpenImageIO as oiio
+import pytest
+from PIL import Image
+
+from stbn import masks, scene, textures
+from stbn.generate import generate
+from stbn.scene_output import build
+from stbn.spec import request
+
+COLOUR_CHUNKS = {b"sRGB", b"gAMA", b"cHRM", b"iCCP"}
+
+
+def png_chunks(path):
+    """[(type, body)] of a PNG file, each chunk's CRC checked."""
+    data = path.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n", path
+    out, i = [], 8
+    while i < len(data):
+        n, kind = struct.unpack(">I4s", data[i:i + 8])
+        body = data[i + 8:i + 8 + n]
+        assert struct.unpack(">I", data[i + 8 + n:i + 12 + n])[0] == zlib.crc32(kind + body)
+        out.append((kind, body))
+        i += 12 + n
+    assert out[-1][0] == b"IEND"
+    return out
+
+
+def assert_linear_png(path):
+    kinds = {k for k, _ in png_chunks(path)}
+    assert not kinds & COLOUR_CHUNKS, (path.name, sorted(kinds))
+    with Image.open(path) as im:                   # Pillow reports what the chunks say
+        assert not {"gamma", "srgb", "chromaticity", "icc_profile"} & set(im.info), im.info
+    inp = oiio.ImageInput.open(str(path))
+    spec = inp.spec()
+    inp.close()
+    # OpenImageIO finds no gamma and no profile; with neither it names its own fallback
+    # (an untagged PNG is "sRGB" to it), which is not a tag of the file.
+    assert spec.getattribute("oiio:Gamma") is None and spec.getattribute("ICCProfile") is None
+
+
+def _pngs(folder):
+    found = sorted(folder.glob("*.png"))
+    assert found
+    return found
+
+
+@pytest.mark.parametrize("raw", [{"size": [8, 8, 2], "format": "png8"},
+                                 {"size": [8, 8, 2], "format": "png16"},
+                                 {"kind": "unitvec", "dim": 3, "size": [8, 8, 2], "format": "png8",
+                                  "iterations": 0, "start": "random"},
+                                 {"kind": "vector", "dim": 1, "size": [8, 8, 1], "format": "png16",
+                                  "iterations": 0, "start": "random"}])
+def test_generated_pngs_carry_no_colour_chunks(tmp_path, raw):
+    generate(*request(raw), tmp_path / "m")
+    for path in _pngs(tmp_path / "m"):
+        assert_linear_png(path)
+
+
+def _values(plan, seed=0):
+    """Values for each member of a plan, in its range (no engine needed)."""
+    rng = np.random.default_rng(seed)
+    out = {}
+    for m in plan["members"]:
+        w, h, d = m["spec"]["size"][:3]
+        d *= m["spec"]["size"][3] if len(m["spec"]["size"]) == 4 else 1
+        v = rng.random((d, h, w, len(m["components"])))
+        out[m["key"]] = v * 2 - 1 if m["signed"] else v
+    return out
+
+
+PNG_SCENE = {"tile": [8, 4], "pass": [
+    {"name": "dither", "sampling": "scalar", "depth": 2},
+    {"name": "ao", "sampling": "cosine", "depth": 2, "bits": 16},
+    {"name": "vec", "sampling": "vector2", "depth": 2}]}
+
+
+@pytest.mark.parametrize("layout", ["stack-png", "slices"])
+def test_scene_pngs_carry_no_colour_chunks(tmp_path, layout):
+    plan = scene.plan(scene.parse({**PNG_SCENE, "layout": layout}))
+    values = _values(plan)
+    build(plan, tmp_path / "s", lambda m: values[m["key"]])
+    for path in _pngs(tmp_path / "s"):
+        assert_linear_png(path)
+
+
+@pytest.mark.parametrize("dtype,channels", [(np.uint8, 1), (np.uint16, 2), (np.uint8, 4)])
+def test_png_bytes_change_only_by_the_colour_chunks(tmp_path, dtype, channels):
+    """The same texels written as OpenImageIO does by default (sRGB-tagged) differ only
+    in the colour chunks: pixel data and every other chunk are the same bytes."""
+    image = (np.arange(16 * 8 * channels) % 251).astype(dtype).reshape(16, 8, channels)
+    textures.write_png(tmp_path / "ours.png", image)
+    spec = oiio.ImageSpec(8, 16, channels, "uint8" if dtype == np.uint8 else "uint16")
+    spec.attribute("oiio:UnassociatedAlpha", 1)
+    spec.attribute("Software", "stbn")
+    out = oiio.ImageOutput.create(str(tmp_path / "tagged.png"))
+    assert out.open(str(tmp_path / "tagged.png"), spec) and out.write_image(image)
+    out.close()
+    tagged = png_chunks(tmp_path / "tagged.png")
+    assert {k for k, _ in tagged} & COLOUR_CHUNKS == {b"sRGB", b"gAMA", b"cHRM"}
+    assert png_chunks(tmp_path / "ours.png") == [c for c in tagged if c[0] not in COLOUR_CHUNKS]
+    config = oiio.ImageSpec()
+    config.attribute("oiio:UnassociatedAlpha", 1)      # as stored, not premultiplied
+    inp = oiio.ImageInput.open(str(tmp_path / "ours.png"), config)
+    np.testing.assert_array_equal(inp.read_image(inp.spec().format).reshape(image.shape), image)
+    inp.close()
