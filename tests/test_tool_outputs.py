@@ -114,3 +114,46 @@ def test_png_bytes_change_only_by_the_colour_chunks(tmp_path, dtype, channels):
     inp = oiio.ImageInput.open(str(tmp_path / "ours.png"), config)
     np.testing.assert_array_equal(inp.read_image(inp.spec().format).reshape(image.shape), image)
     inp.close()
+
+
+def _even_half_levels(values):
+    """Each frame of 4096 ranks in half: values below 0.5 exact, above it two ranks to
+    every half value (the grid is 2^-11 there), the top one 1 - 2^-11."""
+    for frame in np.asarray(values, dtype=np.float64).reshape(len(values), -1):
+        assert frame.max() == 1 - 2 ** -11 and frame.min() == 0
+        top, counts = np.unique(frame[frame >= 0.5], return_counts=True)
+        assert len(top) == 1024 and (counts == 2).all()
+        assert len(np.unique(frame[frame < 0.5])) == 2048
+
+
+def test_r16f_layers_stay_below_one_with_even_levels(tmp_path):
+    from test_scene_build import read_ktx2
+    plan = scene.plan(scene.parse({"tile": [64, 64], "pass": [
+        {"name": "t", "sampling": "scalar", "encoding": "float", "bits": 11, "depth": 2}]}))
+    (tex,) = plan["textures"]
+    assert tex["format"] == "R16F"
+    rng = np.random.default_rng(1)
+    ranks = np.stack([rng.permutation(4096).reshape(64, 64) for _ in range(2)])
+    values = (ranks / 4096.0).astype(np.float32).astype(np.float64)[..., None]   # as npy holds them
+    record = build(plan, tmp_path / "s", lambda m: values)
+    _, layers = read_ktx2(tmp_path / "s" / record["textures"][0]["files"][0]["name"])
+    _even_half_levels(layers[..., 0])
+    # the same rule as exr-half masks: one function, one result
+    np.testing.assert_array_equal(layers[..., 0], masks.below_one(values[..., 0], "exr-half"))
+    assert "rounded down" in record["passes"][0]["samples"][0]["encoding"]
+
+
+def test_exr_half_masks_have_even_levels(tmp_path):
+    generate(*request({"size": [64, 64, 2], "format": "exr-half"}), tmp_path / "h")
+    _even_half_levels(masks.load_mask(tmp_path / "h"))
+
+
+def test_below_one_rounds_half_down_and_float_to_nearest():
+    v = np.array([0.0, 0.25, 0.5 + 2 ** -12, 0.75 + 3 * 2 ** -12, 1 - 2 ** -12, 1 - 2 ** -30])
+    half = masks.below_one(v, "half")
+    np.testing.assert_array_equal(half, [0, 0.25, 0.5, 0.75 + 2 ** -11, 1 - 2 ** -11, 1 - 2 ** -11])
+    assert (half.astype(np.float16) == half).all() and (half <= v).all()
+    out = v.copy()
+    assert masks.below_one(out, "exr-half", out=out) is out and (out == half).all()
+    assert masks.below_one(v, "npy")[-1] == 1 - 2 ** -24 and masks.below_one(v, "float")[2] == v[2]
+    assert masks.below_one(v, "unorm8") is v and masks.below_one(v, "png16") is v

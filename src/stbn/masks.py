@@ -4,8 +4,8 @@ Integer formats store floor(value * 2^bits) (clipped to 2^bits - 1), so a value 
 rank / count gives each level of a frame floor or ceil of count / 2^bits pixels (exactly
 count / 2^bits when 2^bits divides the count, e.g. 64x64 in png8; 24x20 in png8 has
 levels of 1 and 2 pixels). Float formats store the values as they are, except that
-values in [0, 1) are kept below 1 in the file's precision (below_one) and exr-half
-clamps to its largest finite value (HALF_MAX).
+values in [0, 1) stay below 1 in the file's precision (below_one: half rounds them
+down) and exr-half clamps to its largest finite value (HALF_MAX).
 """
 import json
 import os
@@ -26,16 +26,30 @@ BITS = {"uint8": 8, "uint16": 16}
 # engines and image tools read its numbers as they are. EXR and TIFF get no such tag.
 PNG_COLORSPACE = "Raw"
 HALF_MAX = 65504.0          # largest finite half: larger values would be stored as +inf
-# The largest value below 1 that each float format holds: a value in [0, 1) must not
-# round up to 1.0 (float32 rounds 1 - 2^-25, half rounds 1 - 2^-12 up to 1).
-BELOW_ONE = {"exr-half": 1.0 - 2.0 ** -11, "exr-float": 1.0 - 2.0 ** -24, "npy": 1.0 - 2.0 ** -24}
+# Values in [0, 1) in a float file or texture: float32 (npy, exr-float, R32F) rounds to
+# nearest, its top value kept below 1 (1 - 2^-25 would round up to 1.0); half (exr-half,
+# R16F) rounds down to its grid, so no value reaches 1.0 and every half value above 0.5
+# holds the same number of ranks (to nearest, 4096 ranks a frame gave 3 and 1 by turns).
+FLOAT_TOP = 1.0 - 2.0 ** -24
+PRECISION = {"exr-half": "half", "half": "half",
+             "exr-float": "float", "npy": "float", "float": "float"}
 
 
 def below_one(values, fmt, out=None):
-    """Values in [0, 1) as the file will store them: still below 1 after rounding
-    (into `out` if given: values itself saves a copy of the volume)."""
-    top = BELOW_ONE.get(fmt)
-    return values if top is None else np.minimum(values, top, out=out)
+    """Values in [0, 1) as the file will store them, below 1 (fmt: a mask format or a
+    texture storage; integer ones are left as they are). Into `out` if given: values
+    itself saves a copy of the volume."""
+    precision = PRECISION.get(fmt)
+    if precision == "float":
+        return np.minimum(values, FLOAT_TOP, out=out)
+    if precision != "half":
+        return values
+    half = np.asarray(values).astype(np.float16)
+    half = np.where(half > values, np.nextafter(half, np.float16(0)), half)
+    if out is None:
+        return half.astype(np.asarray(values).dtype)
+    out[...] = half
+    return out
 
 
 def quantize(values, bits):

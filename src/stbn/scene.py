@@ -506,7 +506,9 @@ def _components(sampling, names):
 
 def _encoding(storage, signed):
     """How a stored component decodes."""
-    if storage in ("half", "float"):
+    if storage == "half":
+        return "the value as a half float, rounded down to its precision (below 1)"
+    if storage == "float":
         return "the value as a float"
     b = 8 if storage == "unorm8" else 16
     return (f"unorm{b}: q = min(floor(c * {1 << b}), {(1 << b) - 1}); a UNORM fetch reads "

@@ -132,8 +132,11 @@ def build(plan, out_dir, values_of):
                 if m["key"] not in cache:
                     cache[m["key"]] = np.asarray(values_of(m), dtype=np.float64)
                 v = cache[m["key"]][..., m["components"].index(c["component"])]
-                signed_unorm = m["signed"] and t["storage"].startswith("unorm")
-                values[..., i] = v * 0.5 + 0.5 if signed_unorm else v
+                if m["signed"] and t["storage"].startswith("unorm"):
+                    v = v * 0.5 + 0.5
+                elif not m["signed"]:       # in [0, 1): below 1 as R16F/R32F store it
+                    v = masks.below_one(v, t["storage"])
+                values[..., i] = v
             texels = textures.encode(values, t["storage"])
             names = textures.write(staging, t["name"], texels, t["format"], plan["layout"])
             written[t["name"]] = [staging / n for n in names]
