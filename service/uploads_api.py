@@ -24,6 +24,7 @@ from fastapi import APIRouter, Depends, HTTPException, Request
 from fastapi.concurrency import run_in_threadpool
 from starlette.requests import ClientDisconnect
 
+from stbn import masks
 from stbn.service.cache import KEY_RE, RECORD, sha256_of
 from stbn.service.deps import Context, context, require_token
 from stbn.service.store import storage_full
@@ -85,7 +86,7 @@ def _owned(ctx, key, owner):
 
 def _publish(ctx, key, owner, record_sha256, tar_path):
     row = _owned(ctx, key, owner)
-    staging = pathlib.Path(tempfile.mkdtemp(prefix=f".{key}.", dir=ctx.cache.entries))
+    staging = masks.temp_dir(ctx.cache.entries, f".{key}.")     # the umask's mode, as generate()'s entries
     try:
         nbytes = _unpack(tar_path, staging)
         with open(staging / RECORD, "rb") as f:

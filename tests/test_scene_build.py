@@ -11,7 +11,7 @@ import pytest
 
 from conftest import generate_members
 
-from stbn import scene, textures
+from stbn import masks, scene, textures
 from stbn.scene_output import build
 
 # tile 20x16 = 320 values per frame, so bits 16 needs (and gets) 16-bit storage.
@@ -66,6 +66,8 @@ def expected(plan, values, sample, pass_):
     v = values[m["key"]]
     storage = next(t["storage"] for t in plan["textures"] if t["name"] == sample["texture"])
     x = v * 0.5 + 0.5 if m["signed"] and storage.startswith("unorm") else v
+    if not m["signed"]:             # R16F rounds [0, 1) down to its grid (masks.below_one)
+        x = masks.below_one(x, storage)
     return textures.encode(x, storage), x, storage
 
 

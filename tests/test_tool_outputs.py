@@ -157,3 +157,65 @@ def test_below_one_rounds_half_down_and_float_to_nearest():
     assert masks.below_one(out, "exr-half", out=out) is out and (out == half).all()
     assert masks.below_one(v, "npy")[-1] == 1 - 2 ** -24 and masks.below_one(v, "float")[2] == v[2]
     assert masks.below_one(v, "unorm8") is v and masks.below_one(v, "png16") is v
+
+
+@pytest.fixture(params=[0o022, 0o027])
+def umask(request):
+    old = os.umask(request.param)
+    try:
+        yield request.param
+    finally:
+        os.umask(old)
+
+
+def _modes(folder, umask):
+    """Assert folder and everything in it have the umask's modes (no 0700 / 0600)."""
+    assert folder.stat().st_mode & 0o777 == 0o777 & ~umask, oct(folder.stat().st_mode)
+    for path in folder.iterdir():
+        assert path.stat().st_mode & 0o777 == 0o666 & ~umask, (path.name, oct(path.stat().st_mode))
+
+
+def test_outputs_honour_the_umask(tmp_path, umask):
+    from stbn import plots, points
+    generate(*request({"size": [8, 8, 2], "format": "png8"}), tmp_path / "new" / "m")
+    _modes(tmp_path / "new" / "m", umask)
+    plan = scene.plan(scene.parse({**PNG_SCENE, "layout": "ktx2"}))
+    values = _values(plan)
+    build(plan, tmp_path / "scene", lambda m: values[m["key"]])
+    _modes(tmp_path / "scene", umask)
+    plt = plots.pyplot()
+    plots.save(plt.figure(), tmp_path / "plots" / "a.png")
+    points.write_atomic(tmp_path / "plots" / "p.csv", "csv", np.zeros((1, 2, 2), bool), {})
+    _modes(tmp_path / "plots", umask)
+    assert not [p for p in tmp_path.rglob(".*")]          # no temporary left behind
+
+
+@pytest.mark.parametrize("mode", [0o750, 0o775, 0o700])
+@pytest.mark.parametrize("full", [False, True])
+def test_an_existing_output_folder_keeps_its_mode(tmp_path, umask, mode, full):
+    out = tmp_path / "shared"
+    out.mkdir()
+    if full:
+        (out / "notes.txt").write_text("mine")
+    out.chmod(mode)
+    for seed in (0, 1):          # a first mask into it, then one replacing it
+        generate(*request({"size": [8, 8, 2], "format": "png8", "seed": seed}), out)
+        assert out.stat().st_mode & 0o777 == mode
+        for path in out.glob("mask*"):
+            assert path.stat().st_mode & 0o777 == 0o666 & ~umask
+    assert (out / "notes.txt").exists() == full
+
+
+def test_cli_outputs_honour_the_umask(tmp_path):
+    """The commands themselves, under umask 027: generate, scene build, analyze --plot."""
+    manifest = tmp_path / "s.json"
+    manifest.write_text(json.dumps({**PNG_SCENE, "tile": [4, 4]}))
+    cmds = [["generate", "scalar", "--size", "8x8x2", "-o", tmp_path / "m", "-q"],
+            ["scene", "build", manifest, "-o", tmp_path / "s", "-q"],
+            ["analyze", tmp_path / "m", "--plot", tmp_path / "p"]]
+    for args in cmds:
+        r = subprocess.run([sys.executable, "-m", "stbn.client.cli", *map(str, args)], capture_output=True,
+                           text=True, preexec_fn=lambda: os.umask(0o027), timeout=600)
+        assert r.returncode == 0, r.stderr
+    for name in ("m", "s", "p"):
+        _modes(tmp_path / name, 0o027)

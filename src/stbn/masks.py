@@ -11,8 +11,8 @@ import json
 import os
 import pathlib
 import re
+import secrets
 import shutil
-import tempfile
 
 import numpy as np
 
@@ -142,29 +142,53 @@ def write_json(path, record):
     pathlib.Path(path).write_text(json.dumps(record, indent=2, sort_keys=True) + "\n")
 
 
+def _fresh(parent, prefix, suffix, make):
+    """make(path) for a new random name in parent; tempfile's folders and files are 0700
+    and 0600, which another user of a shared drive cannot read: these honour the umask."""
+    for _ in range(100):
+        path = pathlib.Path(parent) / f"{prefix}{secrets.token_hex(6)}{suffix}"
+        try:
+            return make(path)
+        except FileExistsError:
+            continue
+    raise FileExistsError(f"{parent}: no free temporary name")
+
+
+def temp_dir(parent, prefix):
+    """A new folder in parent, mode 0777 less the umask."""
+    return _fresh(parent, prefix, "", lambda path: os.mkdir(path) or path)
+
+
+def temp_file(parent, prefix, suffix=""):
+    """(fd, path) of a new file in parent open for writing, mode 0666 less the umask."""
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0) | getattr(os, "O_BINARY", 0)
+    return _fresh(parent, prefix, suffix, lambda path: (os.open(path, flags, 0o666), path))
+
+
 def staging_dir(out_dir):
     """A fresh temporary folder beside out_dir (same file system, so renames are atomic)."""
     out_dir = pathlib.Path(out_dir).absolute()
     out_dir.parent.mkdir(parents=True, exist_ok=True)
-    return pathlib.Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
+    return temp_dir(out_dir.parent, f".{out_dir.name}.")
 
 
 def publish(staging, out_dir, record="mask.json", listed=None):
     """Move a finished staging folder to out_dir atomically.
 
-    A new out_dir appears whole (one rename). Into an existing folder every file is
-    renamed into place, the record (mask.json, or a scene's scene.json) last, so no
-    file is ever seen half written; files of what it replaces (listed(old record) -
-    default: the record's "files") that the new one lacks are removed, other files are
-    left alone.
+    A new out_dir appears whole (one rename). Into an existing folder (which keeps its
+    mode, owner and group) every file is renamed into place, the record (mask.json, or
+    a scene's scene.json) last, so no file is ever seen half written; files of what it
+    replaces (listed(old record) - default: the record's "files") that the new one
+    lacks are removed, other files are left alone.
     """
     staging, out_dir = pathlib.Path(staging), pathlib.Path(out_dir).absolute()
-    try:
-        os.rename(staging, out_dir)
-        return
-    except OSError:
-        if not out_dir.is_dir():
-            raise
+    if not out_dir.is_dir():
+        try:
+            os.rename(staging, out_dir)
+            return
+        except OSError:
+            if not out_dir.is_dir():
+                raise
     names = sorted(os.listdir(staging), key=lambda n: n == record)
     stale = set(_listed_files(out_dir / record, listed or _record_files)) - set(names)
     for name in names:

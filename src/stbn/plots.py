@@ -7,9 +7,10 @@ curves against frames or run time. Every PNG is written atomically.
 """
 import os
 import pathlib
-import tempfile
 
 import numpy as np
+
+from stbn import masks
 
 MISSING = "--plot needs matplotlib: pip install 'stbn[plot]'"
 
@@ -32,7 +33,7 @@ def save(fig, path):
     """fig as a PNG at path, atomically (a temporary file renamed into place)."""
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".png", dir=path.parent)
+    fd, tmp = masks.temp_file(path.parent, f".{path.name}.", ".png")
     try:
         with os.fdopen(fd, "wb") as f:
             fig.savefig(f, format="png", dpi=100)

@@ -9,9 +9,10 @@ and the temporal figures run along z within each group.
 import json
 import os
 import pathlib
-import tempfile
 
 import numpy as np
+
+from stbn import masks
 
 from stbn.analysis import ANALYSIS_SEED, lf_xy
 from stbn.rng import STREAMS, random_subset
@@ -119,7 +120,7 @@ def write_atomic(path, fmt, on, record):
     """Write the point lists (and, for json, the figures) to path atomically."""
     path = pathlib.Path(path).absolute()
     rows = point_lists(on)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    fd, tmp = masks.temp_file(path.parent, f".{path.name}.")
     try:
         with os.fdopen(fd, "wb") as f:
             if fmt == "npy":
