@@ -174,8 +174,9 @@ def test_scene_json_tells_the_engine_how_to_index(made, tmp_path):
     record = build(plan, tmp_path / "s", lambda m: values[m["key"]])
     ao = next(p for p in record["passes"] if p["name"] == "ao")
     assert ao["index"].startswith("texel(pixel, frame) = mask[(pixel + offset) mod (20, 16)][frame mod 4]")
-    assert ao["components"] == {"x": "component x", "y": "component y",
-                                "z": "component z (pdf = z / pi per steradian)"}
+    # in channel order, so the i-th component is channels[i] (sorted keys put w before x)
+    assert ao["components"] == [{"name": "x", "meaning": "component x"}, {"name": "y", "meaning": "component y"},
+                                {"name": "z", "meaning": "component z (pdf = z / pi per steradian)"}]
     assert "component = 2 c - 1" in ao["samples"][0]["encoding"] and ao["samples"][0]["channels"] == "rgb"
     dither = next(p for p in record["passes"] if p["name"] == "dither")
     grain = next(p for p in record["passes"] if p["name"] == "grain")

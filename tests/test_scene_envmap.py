@@ -81,7 +81,8 @@ def test_plan_keeps_the_pdf_in_an_r32f_texture(made):
     assert member["components"] == ["x", "y", "z", "pdf"]
     assert member["spec"]["format"] == "exr-float" and member["spec"]["image_sha256"]
     assert member["spec"]["image"] == str((folder / "sky.exr").resolve())
-    assert set(env["components"]) == {"x", "y", "z", "pdf"} and "steradian" in env["components"]["pdf"]
+    assert [c["name"] for c in env["components"]] == ["x", "y", "z", "pdf"]
+    assert "steradian" in env["components"][3]["meaning"]
     assert env["image"] == "sky.exr"
 
 

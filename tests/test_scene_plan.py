@@ -141,7 +141,7 @@ def test_floats_and_different_depths_are_not_packed():
 def test_describe_says_why():
     text = "\n".join(describe(plan_of([{"name": "ao", "sampling": "cosine", "filter_z": "ema:0.1"},
                                        {"name": "d", "sampling": "scalar", "filter_z": "ema:0.1"}])))
-    for words in ("95% of its weight", "pdf = z / pi", "tex0_ao+d", "RGBA8", "bytes", "left out"):
+    for words in ("95% of its weight", "pdf = z / pi", "tex0_ao-d", "RGBA8", "bytes", "left out"):
         assert words in text
 
 

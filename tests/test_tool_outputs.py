@@ -219,3 +219,65 @@ def test_cli_outputs_honour_the_umask(tmp_path):
         assert r.returncode == 0, r.stderr
     for name in ("m", "s", "p"):
         _modes(tmp_path / name, 0o027)
+
+
+# DXGI_FORMAT values from Microsoft's dxgiformat.h, to check the DDS headers against
+DXGI = {"DXGI_FORMAT_R8_UNORM": 61, "DXGI_FORMAT_R8G8_UNORM": 49, "DXGI_FORMAT_R8G8B8A8_UNORM": 28,
+        "DXGI_FORMAT_R16_UNORM": 56, "DXGI_FORMAT_R16G16_UNORM": 35,
+        "DXGI_FORMAT_R16G16B16A16_UNORM": 11, "DXGI_FORMAT_R16_FLOAT": 54, "DXGI_FORMAT_R32_FLOAT": 41}
+FORMATS_SCENE = {"tile": [4, 4], "pass": [          # one texture of each format
+    {"name": "v4", "sampling": "vector4", "depth": 2},                                  # RGBA8
+    {"name": "ao", "sampling": "cosine", "depth": 2, "bits": 12},                      # RGBA16
+    {"name": "d", "sampling": "scalar", "depth": 2, "bits": 4},                        # R8
+    {"name": "v_2", "sampling": "vector2", "depth": 2},                                # RG8
+    {"name": "v16", "sampling": "vector2", "depth": 1, "bits": 16},                    # RG16
+    {"name": "s16", "sampling": "scalar", "depth": 1, "bits": 16, "tile": [20, 16]},   # R16
+    {"name": "h", "sampling": "scalar", "depth": 2, "encoding": "float", "bits": 4},   # R16F
+    {"name": "f", "sampling": "scalar", "depth": 1, "encoding": "float", "bits": 12,
+     "tile": [64, 64]}]}                                                               # R32F
+
+
+def test_scene_json_lists_components_in_channel_order(tmp_path):
+    plan = scene.plan(scene.parse({**FORMATS_SCENE, "layout": "ktx2"}))
+    values = _values(plan)
+    record = build(plan, tmp_path / "s", lambda m: values[m["key"]])
+    v4 = next(p for p in record["passes"] if p["name"] == "v4")
+    assert [c["name"] for c in v4["components"]] == ["x", "y", "z", "w"]
+    assert v4["samples"][0]["channels"] == "rgba"
+    on_disk = json.loads((tmp_path / "s" / "scene.json").read_text())
+    assert on_disk["passes"][0]["components"] == v4["components"]      # a list: not re-sorted
+    for t in record["textures"]:
+        assert "+" not in t["name"] and all(c.isalnum() or c in "_-" for c in t["name"]), t["name"]
+        assert "+" not in t["files"][0]["name"]
+
+
+@pytest.mark.parametrize("layout", ["ktx2", "dds"])
+def test_scene_json_names_formats_as_vulkan_and_dxgi_do(tmp_path, layout):
+    from test_scene_build import read_ktx2
+    plan = scene.plan(scene.parse({**FORMATS_SCENE, "layout": layout}))
+    values = _values(plan)
+    record = build(plan, tmp_path / "s", lambda m: values[m["key"]])
+    seen = set()
+    for t in record["textures"]:
+        path = tmp_path / "s" / t["files"][0]["name"]
+        seen.add(t["format"])
+        if layout == "ktx2":          # pyktx2's own VkFormat enum names the file's format
+            k, _ = read_ktx2(path)
+            assert k.vkFormat.name == t["vk_format"]
+        else:                         # the DX10 header's DXGI_FORMAT
+            assert struct.unpack("<I", path.read_bytes()[128:132])[0] == DXGI[t["dxgi_format"]]
+    assert seen == set(textures.FORMATS)
+    for p in record["passes"]:
+        for s in p["samples"]:
+            t = next(t for t in record["textures"] if t["name"] == s["texture"])
+            assert (s["vk_format"], s["dxgi_format"]) == (t["vk_format"], t["dxgi_format"])
+
+
+def test_png_scene_names_the_upload_format():
+    plan = scene.plan(scene.parse({**PNG_SCENE, "layout": "slices"}))
+    from stbn.scene_output import api_names
+    got = {t["format"]: api_names(t) for t in plan["textures"]}
+    assert got["PNG 16-bit x3"] == {"vk_format": "VK_FORMAT_R16G16B16A16_UNORM",
+                                    "dxgi_format": "DXGI_FORMAT_R16G16B16A16_UNORM"}
+    assert got["PNG 8-bit x2"]["vk_format"] == "VK_FORMAT_R8G8_UNORM"
+    assert got["PNG 8-bit x1"]["dxgi_format"] == "DXGI_FORMAT_R8_UNORM"

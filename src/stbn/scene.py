@@ -493,15 +493,19 @@ def plan(scene, image_spec=None):
 
 
 def _components(sampling, names):
+    """[{name, meaning}] in channel order: the i-th is a sample's channels[i]."""
     if sampling == "scalar":
-        return {"value": "threshold in [0, 1): its rank in the frame / pixels (each frame an "
-                         "exact permutation)"}
+        return [{"name": "value", "meaning": "threshold in [0, 1): its rank in the frame / "
+                                             "pixels (each frame an exact permutation)"}]
     if sampling == "envmap":
-        return {**{n: f"component {n} of the unit direction ({ENVMAP_DIRECTIONS})" for n in names},
-                "pdf": "the direction's density per steradian (the env map's luminance / its "
-                       "integral over the sphere): weigh the sample by 1 / pdf"}
-    return {n: f"component {n}" + (f" (pdf = {PDF[sampling]})" if n == "z" and sampling == "cosine" else "")
-            for n in names}
+        return [{"name": n, "meaning": f"component {n} of the unit direction ({ENVMAP_DIRECTIONS})"}
+                for n in names] + [
+            {"name": "pdf", "meaning": "the direction's density per steradian (the env map's "
+                                       "luminance / its integral over the sphere): weigh the "
+                                       "sample by 1 / pdf"}]
+    return [{"name": n, "meaning": f"component {n}" + (f" (pdf = {PDF[sampling]})"
+                                                       if n == "z" and sampling == "cosine" else "")}
+            for n in names]
 
 
 def _encoding(storage, signed):
@@ -551,7 +555,8 @@ def _pack(slots, layout):
             width = FORMATS[fmt][2]
         channels_of = [(s, comp) for s in b for comp in s["components"]] + [(None, None)] * (width - used)
         w, h = b[0]["size"]
-        textures.append({"name": f"tex{i}_" + "+".join(s["label"] for s in b), "format": fmt,
+        # labels joined by "-": no "+" or other character that a shell or URL treats apart
+        textures.append({"name": f"tex{i}_" + "-".join(s["label"] for s in b), "format": fmt,
                          "storage": storage, "size": [w, h], "layers": b[0]["depth"],
                          "bytes": w * h * b[0]["depth"] * width * BYTES[storage],
                          "padding": width - used, "channels_of": channels_of})

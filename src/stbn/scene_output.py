@@ -15,7 +15,7 @@ import numpy as np
 from stbn import masks, textures
 
 RECORD = "scene.json"
-SAFE_NAME = re.compile(r"tex[0-9]+_[A-Za-z0-9_+-]{1,240}")
+SAFE_NAME = re.compile(r"tex[0-9]+_[A-Za-z0-9_+-]{1,240}")   # "+": names of older servers' plans
 KEY = re.compile(r"[0-9a-f]{64}")
 
 
@@ -79,10 +79,21 @@ def _digest(path):
     return {"name": path.name, "bytes": len(data), "sha256": hashlib.sha256(data).hexdigest()}
 
 
+def api_names(texture):
+    """Vulkan and DXGI names of a plan texture's format (PNG: the format its texels
+    upload as, 3 channels padded to 4)."""
+    fmt = texture["format"]
+    if fmt not in textures.FORMATS:
+        fmt = textures.format_for(len(texture["channels"]), texture["storage"])
+    vk, dxgi = textures.API_NAMES[fmt]
+    return {"vk_format": vk, "dxgi_format": dxgi}
+
+
 def record(plan, written):
     """scene.json: what an engine needs to bind and index every pass (written: texture
     name -> paths of its files)."""
     files = {name: [p.name for p in paths] for name, paths in written.items()}
+    names = {t["name"]: api_names(t) for t in plan["textures"]}
     passes = []
     for p in plan["passes"]:
         four = p.get("spp_axis") == "w"
@@ -92,12 +103,14 @@ def record(plan, written):
             "spp_axis": p.get("spp_axis", "none"), "bits": p["bits"], "components": p["components"],
             "index": index_rule(plan["layout"], p["size"], p["depth"], four),
             "samples": [{"sample": i, "texture": s["texture"], "files": files[s["texture"]],
-                         "format": s["format"], "channels": s["channels"], "encoding": s["encoding"],
+                         "format": s["format"], **names[s["texture"]],
+                         "channels": s["channels"], "encoding": s["encoding"],
                          "offset": s["offset"], "first_layer": s.get("first_layer", 0),
                          "mask_key": s["key"],
-                         **({"pdf": {**s["pdf"], "files": files[s["pdf"]["texture"]]}} if "pdf" in s else {})}
+                         **({"pdf": {**s["pdf"], **names[s["pdf"]["texture"]],
+                                     "files": files[s["pdf"]["texture"]]}} if "pdf" in s else {})}
                         for i, s in enumerate(p["samples"])]})
-    texs = [{"name": t["name"], "format": t["format"], "size": t["size"], "layers": t["layers"],
+    texs = [{"name": t["name"], "format": t["format"], **names[t["name"]], "size": t["size"], "layers": t["layers"],
              "channels": {"rgba"[i]: (None if c is None else f"{c['label']}.{c['component']}")
                           for i, c in enumerate(t["channels"])},
              "files": [_digest(f) for f in written[t["name"]]]} for t in plan["textures"]]
