@@ -30,8 +30,15 @@ def encode_scalar(values):
             **({"frame_order": FRAME_ORDER} if values.ndim == 4 else {})}
 
 
-def encode_vector(values, pdf, pdf_max, signed, fmt):
-    """(D, H, W, 4) file channels of vector values (D, H, W, C) and their pdf (D, H, W)."""
+NVIDIA_ENCODING = (
+    "NVIDIA's STBN pack (names nvidia): RGBA 8-bit, R, G, B = floor(c * 256) of "
+    "c = component * 0.5 + 0.5 (unused 0), A = floor(a * 256) of a = (pdf - least pdf) / "
+    "(largest pdf - least pdf) over the mask (1 where the pdf is constant), clipped to 255")
+
+
+def encode_vector(values, pdf, pdf_max, signed, fmt, nvidia=False):
+    """(D, H, W, 4) file channels of vector values (D, H, W, C) and their pdf (D, H, W);
+    nvidia: the channels of NVIDIA's pack (signed, 1-3 components, png8)."""
     c = values.shape[-1]
     integer = fmt in ("png8", "png16", "tiff16")
     comps = values * 0.5 + 0.5 if integer and signed else values
@@ -39,6 +46,10 @@ def encode_vector(values, pdf, pdf_max, signed, fmt):
         return {"channels": comps, "encoding": VECTOR_ENCODING}
     rgba = np.zeros(values.shape[:3] + (4,))
     rgba[..., :c] = comps
+    if nvidia:
+        lo, hi = pdf.min(), pdf.max()
+        rgba[..., 3] = 1.0 if hi == lo else (pdf - lo) / (hi - lo)
+        return {"channels": rgba, "encoding": NVIDIA_ENCODING}
     if integer and signed:
         rgba[..., c:3] = 0.5                      # an unused component reads as 0
     rgba[..., 3] = pdf / pdf_max if integer else pdf

@@ -32,6 +32,7 @@ MAX_FLOAT_LEVELS = 1 << 24
 FORMATS = ("png8", "png16", "exr-half", "exr-float", "tiff16", "npy")
 STACK_FORMATS = ("exr-half", "exr-float", "tiff16")
 LAYOUTS = ("slices", "stack")
+NAMES = ("stbn", "nvidia")
 
 
 class SpecError(ValueError):
@@ -119,6 +120,11 @@ COMMON = [
           "{" + ",".join(FORMATS) + "}"),
     Field("layout", "slices", lambda v: choice("layout", v, LAYOUTS),
           "one file per frame, or one multi-image file (EXR/TIFF)", "{slices,stack}"),
+    # stbn (None in the canonical spec: older keys stay) or the file names and 8-bit
+    # PNGs of NVIDIA's STBN pack, which engine code loads by name (masks.nvidia_stem).
+    Field("names", None, lambda v: None if v in (None, "stbn") else choice("names", v, NAMES),
+          "file names: stbn (mask_0000.png ...) or nvidia (NVIDIA's STBN pack: "
+          "stbn_scalar_2Dx1Dx1D_WxHxDx1_0.png ..., png8)", "{stbn,nvidia}", optional=True),
 ]
 
 

@@ -58,8 +58,8 @@ def generate(spec, key, out_dir, device=None, progress=None, report=False):
         result.pop(name, None)
     staging = masks.staging_dir(out_dir)
     try:
-        names = masks.write_files(staging, encoded.pop("channels"), spec["format"],
-                                  spec["layout"], npy_values=values)
+        names = masks.write_files(staging, encoded.pop("channels"), spec["format"], spec["layout"],
+                                  npy_values=values, stem=spec.get("names") and masks.nvidia_stem(spec))
         timings["writing"] = time.perf_counter() - t2
         record = _record(spec, key, encoded, result, timings, quality, staging, names)
         if filtered:

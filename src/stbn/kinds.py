@@ -279,7 +279,7 @@ class Kind:
         if not self.vector:
             return encoding.encode_scalar(result["values"])
         return encoding.encode_vector(result["values"], result["pdf"], result["pdf_max"],
-                                      self.signed(spec), spec["format"])
+                                      self.signed(spec), spec["format"], spec.get("names") == "nvidia")
 
     def decode(self, spec, mask):
         """Values of a mask read back from its files (stbn.masks.load_mask)."""

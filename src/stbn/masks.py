@@ -69,9 +69,33 @@ def _pixels(frame, fmt):
     return np.asarray(frame, dtype=np.float32)
 
 
-def frame_names(depth, fmt):
+def frame_names(depth, fmt, stem=None):
+    """mask_0000.EXT ... or, with a stem (names nvidia), STEM_0.png ... unpadded, as the
+    pack names its frames."""
+    if stem:
+        return [f"{stem}_{z}.{EXTENSIONS[fmt]}" for z in range(depth)]
     digits = max(4, len(str(depth - 1)))
     return [f"mask_{z:0{digits}d}.{EXTENSIONS[fmt]}" for z in range(depth)]
+
+
+def nvidia_stem(spec):
+    """The file name stem of a spec in NVIDIA's STBN pack (names nvidia), e.g.
+    stbn_vec2_2Dx1D_128x128x64; ValueError (one line) where the pack has no such file."""
+    kind, size = spec["kind"], spec["size"]
+    if len(size) == 4:
+        raise ValueError("the pack's scalar masks are 3-D (WxHxDx1); got a 4-D size")
+    shape = "x".join(map(str, size))
+    if kind == "scalar":
+        return f"stbn_scalar_2Dx1Dx1D_{shape}x1"
+    if kind == "vector" and spec["dim"] <= 3 and spec["range"] == "signed":
+        return f"stbn_vec{spec['dim']}_2Dx1D_{shape}"
+    if kind == "unitvec":
+        return f"stbn_unitvec{spec['dim']}_2Dx1D_{shape}"
+    if kind == "cosine":
+        return f"stbn_unitvec3_cosine_2Dx1D_{shape}"
+    raise ValueError("the pack has scalar, vector (dim 1-3, range signed), unitvec (dim 1-3) "
+                     f"and cosine masks; got {kind}"
+                     + (f" dim {spec['dim']} range {spec['range']}" if kind == "vector" else ""))
 
 
 def _write_image(path, frames, fmt, attributes):
@@ -102,11 +126,11 @@ def _write_image(path, frames, fmt, attributes):
         out.close()
 
 
-def write_files(folder, channels, fmt, layout, npy_values):
+def write_files(folder, channels, fmt, layout, npy_values, stem=None):
     """Write the mask files into folder; returns their names.
 
     channels: (D, H, W, C) values in file order (already in [0, 1] for integer
-    formats). npy_values: what mask.npy holds.
+    formats). npy_values: what mask.npy holds. stem: frame files STEM_0 ... (names nvidia).
     """
     folder = pathlib.Path(folder)
     if fmt == "npy":
@@ -120,7 +144,7 @@ def write_files(folder, channels, fmt, layout, npy_values):
         name = f"mask.{EXTENSIONS[fmt]}"
         _write_image(folder / name, list(channels), fmt, attrs)
         return [name]
-    names = frame_names(len(channels), fmt)
+    names = frame_names(len(channels), fmt, stem)
     for name, frame in zip(names, channels):
         _write_image(folder / name, [frame], fmt, attrs)
     return names

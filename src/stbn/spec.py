@@ -8,7 +8,7 @@ CLI and the API can show the same line.
 import hashlib
 import json
 
-from stbn import ENGINE_VERSION
+from stbn import ENGINE_VERSION, masks
 from stbn.fields import COMMON, STACK_FORMATS, SpecError
 from stbn.kinds import KINDS
 
@@ -23,6 +23,18 @@ def _check_filters(spec):
     if spec["filter_xy"] == spec["filter_z"] == "none" and spec["combine"] != "product":
         raise SpecError("combine", "applies only with filter_xy or filter_z, "
                                    f"got {spec['combine']!r} with both none")
+
+
+def _check_names(spec):
+    if spec["names"] is None:
+        return
+    if spec["format"] != "png8":
+        raise SpecError("format", f"names nvidia writes the pack's 8-bit PNGs: must be png8, "
+                                  f"got {spec['format']}")
+    try:
+        masks.nvidia_stem(spec)
+    except ValueError as e:
+        raise SpecError("names", str(e)) from None
 
 
 # Shorthands accepted on input and expanded before anything else: name -> fields.
@@ -53,6 +65,8 @@ def normalize(raw):
     unknown = sorted(set(raw) - names)
     if unknown:
         raise SpecError(unknown[0], f"unknown field for kind {kind} (allowed: {', '.join(sorted(names))})")
+    if raw.get("names") == "nvidia" and raw.get("format") is None:
+        raw["format"] = "png8"              # the pack's files are 8-bit PNGs
     spec = {"kind": kind}
     try:
         for f in fields:
@@ -62,6 +76,7 @@ def normalize(raw):
         if spec["layout"] == "stack" and spec["format"] not in STACK_FORMATS:
             raise SpecError("layout", f"stack needs format {', '.join(STACK_FORMATS)}, got {spec['format']}")
         _check_filters(spec)
+        _check_names(spec)
         KINDS[kind].check(spec)
     except SpecError as e:   # report it under the name the user wrote
         if e.field in typed:
