@@ -111,3 +111,24 @@ def test_cli_names(tmp_path, cli):
         r = cli("generate", "scalar", "--size", "8x8x2", *args, "-o", tmp_path / "bad", "-q")
         assert r.returncode == 2 and r.stderr.startswith(words) and len(r.stderr.splitlines()) == 1, r.stderr
         assert not (tmp_path / "bad").exists()
+
+
+def test_service_serves_the_pack_names(tmp_path, cli):
+    from conftest import Service
+    svc = Service(tmp_path / "cache")
+    try:
+        bad = svc.http.post("/masks", json={"size": [8, 8, 2], "names": "nvidia", "format": "png16"})
+        assert bad.status_code == 422 and "format: names nvidia" in bad.text
+        spec, key = request({"size": [8, 8, 2], "names": "nvidia"})
+        r = svc.http.post("/masks", json={"size": [8, 8, 2], "names": "nvidia"})
+        assert r.status_code in (200, 202) and r.json()["key"] == key
+        body = svc.wait(key)
+        assert [f["name"] for f in body["files"]] == ["stbn_scalar_2Dx1Dx1D_8x8x2x1_0.png",
+                                                      "stbn_scalar_2Dx1Dx1D_8x8x2x1_1.png", "mask.json"]
+        r = cli("fetch", key, "--server", svc.url, "-o", tmp_path / "f")
+        assert r.returncode == 0, r.stderr
+        generate(spec, key, tmp_path / "local")
+        for name in ("stbn_scalar_2Dx1Dx1D_8x8x2x1_0.png", "stbn_scalar_2Dx1Dx1D_8x8x2x1_1.png"):
+            assert (tmp_path / "f" / name).read_bytes() == (tmp_path / "local" / name).read_bytes()
+    finally:
+        svc.stop()
