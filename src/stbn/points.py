@@ -13,7 +13,6 @@ import pathlib
 import numpy as np
 
 from stbn import masks
-
 from stbn.analysis import ANALYSIS_SEED, lf_xy
 from stbn.rng import STREAMS, random_subset
 
