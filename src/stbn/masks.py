@@ -28,8 +28,9 @@ PNG_COLORSPACE = "Raw"
 HALF_MAX = 65504.0          # largest finite half: larger values would be stored as +inf
 # Values in [0, 1) in a float file or texture: float32 (npy, exr-float, R32F) rounds to
 # nearest, its top value kept below 1 (1 - 2^-25 would round up to 1.0); half (exr-half,
-# R16F) rounds down to its grid, so no value reaches 1.0 and every half value above 0.5
-# holds the same number of ranks (to nearest, 4096 ranks a frame gave 3 and 1 by turns).
+# R16F) rounds down to its grid, as integer formats floor, so no value reaches 1.0 and
+# levels are as even as the grid allows (4096 ranks a frame: two on every half value
+# above 0.5, where rounding to nearest gave 3 and 1 by turns).
 FLOAT_TOP = 1.0 - 2.0 ** -24
 PRECISION = {"exr-half": "half", "half": "half",
              "exr-float": "float", "npy": "float", "float": "float"}
