@@ -11,7 +11,7 @@ import pytest
 
 from conftest import generate_members
 
-from stbn import scene, textures
+from stbn import masks, scene, textures
 from stbn.scene_output import build
 
 # tile 20x16 = 320 values per frame, so bits 16 needs (and gets) 16-bit storage.
@@ -66,6 +66,8 @@ def expected(plan, values, sample, pass_):
     v = values[m["key"]]
     storage = next(t["storage"] for t in plan["textures"] if t["name"] == sample["texture"])
     x = v * 0.5 + 0.5 if m["signed"] and storage.startswith("unorm") else v
+    if not m["signed"]:             # R16F rounds [0, 1) down to its grid (masks.below_one)
+        x = masks.below_one(x, storage)
     return textures.encode(x, storage), x, storage
 
 
@@ -172,8 +174,9 @@ def test_scene_json_tells_the_engine_how_to_index(made, tmp_path):
     record = build(plan, tmp_path / "s", lambda m: values[m["key"]])
     ao = next(p for p in record["passes"] if p["name"] == "ao")
     assert ao["index"].startswith("texel(pixel, frame) = mask[(pixel + offset) mod (20, 16)][frame mod 4]")
-    assert ao["components"] == {"x": "component x", "y": "component y",
-                                "z": "component z (pdf = z / pi per steradian)"}
+    # in channel order, so the i-th component is channels[i] (sorted keys put w before x)
+    assert ao["components"] == [{"name": "x", "meaning": "component x"}, {"name": "y", "meaning": "component y"},
+                                {"name": "z", "meaning": "component z (pdf = z / pi per steradian)"}]
     assert "component = 2 c - 1" in ao["samples"][0]["encoding"] and ao["samples"][0]["channels"] == "rgb"
     dither = next(p for p in record["passes"] if p["name"] == "dither")
     grain = next(p for p in record["passes"] if p["name"] == "grain")

@@ -78,7 +78,8 @@ def generate(spec, key, out_dir, device=None, progress=None, report=False):
 def _write(staging, channels, spec, values):
     """The mask's files in staging: their names and the seconds it took."""
     t = time.perf_counter()
-    names = masks.write_files(staging, channels, spec["format"], spec["layout"], npy_values=values)
+    names = masks.write_files(staging, channels, spec["format"], spec["layout"], npy_values=values,
+                              stem=spec.get("names") and masks.nvidia_stem(spec))
     return names, time.perf_counter() - t
 
 

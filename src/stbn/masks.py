@@ -4,15 +4,15 @@ Integer formats store floor(value * 2^bits) (clipped to 2^bits - 1), so a value 
 rank / count gives each level of a frame floor or ceil of count / 2^bits pixels (exactly
 count / 2^bits when 2^bits divides the count, e.g. 64x64 in png8; 24x20 in png8 has
 levels of 1 and 2 pixels). Float formats store the values as they are, except that
-values in [0, 1) are kept below 1 in the file's precision (below_one) and exr-half
-clamps to its largest finite value (HALF_MAX).
+values in [0, 1) stay below 1 in the file's precision (below_one: half rounds them
+down) and exr-half clamps to its largest finite value (HALF_MAX).
 """
 import json
 import os
 import pathlib
 import re
+import secrets
 import shutil
-import tempfile
 
 import numpy as np
 
@@ -21,17 +21,36 @@ EXTENSIONS = {"png8": "png", "png16": "png", "exr-half": "exr", "exr-float": "ex
 PIXEL_TYPES = {"png8": "uint8", "png16": "uint16", "tiff16": "uint16",
                "exr-half": "half", "exr-float": "float"}
 BITS = {"uint8": 8, "uint16": 16}
+# Mask texels are linear data, not colours: a PNG carries no sRGB, gAMA or cHRM chunk
+# (OpenImageIO writes all three unless told the data has no colour space, "Raw"), so
+# engines and image tools read its numbers as they are. EXR and TIFF get no such tag.
+PNG_COLORSPACE = "Raw"
 HALF_MAX = 65504.0          # largest finite half: larger values would be stored as +inf
-# The largest value below 1 that each float format holds: a value in [0, 1) must not
-# round up to 1.0 (float32 rounds 1 - 2^-25, half rounds 1 - 2^-12 up to 1).
-BELOW_ONE = {"exr-half": 1.0 - 2.0 ** -11, "exr-float": 1.0 - 2.0 ** -24, "npy": 1.0 - 2.0 ** -24}
+# Values in [0, 1) in a float file or texture: float32 (npy, exr-float, R32F) rounds to
+# nearest, its top value kept below 1 (1 - 2^-25 would round up to 1.0); half (exr-half,
+# R16F) rounds down to its grid, as integer formats floor, so no value reaches 1.0 and
+# levels are as even as the grid allows (4096 ranks a frame: two on every half value
+# above 0.5, where rounding to nearest gave 3 and 1 by turns).
+FLOAT_TOP = 1.0 - 2.0 ** -24
+PRECISION = {"exr-half": "half", "half": "half",
+             "exr-float": "float", "npy": "float", "float": "float"}
 
 
 def below_one(values, fmt, out=None):
-    """Values in [0, 1) as the file will store them: still below 1 after rounding
-    (into `out` if given: values itself saves a copy of the volume)."""
-    top = BELOW_ONE.get(fmt)
-    return values if top is None else np.minimum(values, top, out=out)
+    """Values in [0, 1) as the file will store them, below 1 (fmt: a mask format or a
+    texture storage; integer ones are left as they are). Into `out` if given: values
+    itself saves a copy of the volume."""
+    precision = PRECISION.get(fmt)
+    if precision == "float":
+        return np.minimum(values, FLOAT_TOP, out=out)
+    if precision != "half":
+        return values
+    half = np.asarray(values).astype(np.float16)
+    half = np.where(half > values, np.nextafter(half, np.float16(0)), half)
+    if out is None:
+        return half.astype(np.asarray(values).dtype)
+    out[...] = half
+    return out
 
 
 def quantize(values, bits):
@@ -51,9 +70,33 @@ def _pixels(frame, fmt):
     return np.asarray(frame, dtype=np.float32)
 
 
-def frame_names(depth, fmt):
+def frame_names(depth, fmt, stem=None):
+    """mask_0000.EXT ... or, with a stem (names nvidia), STEM_0.png ... unpadded, as the
+    pack names its frames."""
+    if stem:
+        return [f"{stem}_{z}.{EXTENSIONS[fmt]}" for z in range(depth)]
     digits = max(4, len(str(depth - 1)))
     return [f"mask_{z:0{digits}d}.{EXTENSIONS[fmt]}" for z in range(depth)]
+
+
+def nvidia_stem(spec):
+    """The file name stem of a spec in NVIDIA's STBN pack (names nvidia), e.g.
+    stbn_vec2_2Dx1D_128x128x64; ValueError (one line) where the pack has no such file."""
+    kind, size = spec["kind"], spec["size"]
+    if len(size) == 4:
+        raise ValueError("the pack's scalar masks are 3-D (WxHxDx1); got a 4-D size")
+    shape = "x".join(map(str, size))
+    if kind == "scalar":
+        return f"stbn_scalar_2Dx1Dx1D_{shape}x1"
+    if kind == "vector" and spec["dim"] <= 3 and spec["range"] == "signed":
+        return f"stbn_vec{spec['dim']}_2Dx1D_{shape}"
+    if kind == "unitvec":
+        return f"stbn_unitvec{spec['dim']}_2Dx1D_{shape}"
+    if kind == "cosine":
+        return f"stbn_unitvec3_cosine_2Dx1D_{shape}"
+    raise ValueError("the pack has scalar, vector (dim 1-3, range signed), unitvec (dim 1-3) "
+                     f"and cosine masks; got {kind}"
+                     + (f" dim {spec['dim']} range {spec['range']}" if kind == "vector" else ""))
 
 
 def _write_image(path, frames, fmt, attributes):
@@ -64,6 +107,8 @@ def _write_image(path, frames, fmt, attributes):
     spec.channelnames = ("Y",) if c == 1 else ("R", "G", "B", "A")[:c]
     if fmt.startswith("exr"):
         spec.attribute("compression", "zip")
+    if EXTENSIONS[fmt] == "png":
+        spec.attribute("oiio:ColorSpace", PNG_COLORSPACE)
     # The 4th channel of vector masks is data (pdf), not coverage: store it as given.
     spec.attribute("oiio:UnassociatedAlpha", 1)
     for k, v in attributes.items():
@@ -82,11 +127,11 @@ def _write_image(path, frames, fmt, attributes):
         out.close()
 
 
-def write_files(folder, channels, fmt, layout, npy_values):
+def write_files(folder, channels, fmt, layout, npy_values, stem=None):
     """Write the mask files into folder; returns their names.
 
     channels: (D, H, W, C) values in file order (already in [0, 1] for integer
-    formats). npy_values: what mask.npy holds.
+    formats). npy_values: what mask.npy holds. stem: frame files STEM_0 ... (names nvidia).
     """
     folder = pathlib.Path(folder)
     if fmt == "npy":
@@ -100,7 +145,7 @@ def write_files(folder, channels, fmt, layout, npy_values):
         name = f"mask.{EXTENSIONS[fmt]}"
         _write_image(folder / name, list(channels), fmt, attrs)
         return [name]
-    names = frame_names(len(channels), fmt)
+    names = frame_names(len(channels), fmt, stem)
     for name, frame in zip(names, channels):
         _write_image(folder / name, [frame], fmt, attrs)
     return names
@@ -122,29 +167,53 @@ def write_json(path, record):
     pathlib.Path(path).write_text(json.dumps(record, indent=2, sort_keys=True) + "\n")
 
 
+def _fresh(parent, prefix, suffix, make):
+    """make(path) for a new random name in parent; tempfile's folders and files are 0700
+    and 0600, which another user of a shared drive cannot read: these honour the umask."""
+    for _ in range(100):
+        path = pathlib.Path(parent) / f"{prefix}{secrets.token_hex(6)}{suffix}"
+        try:
+            return make(path)
+        except FileExistsError:
+            continue
+    raise FileExistsError(f"{parent}: no free temporary name")
+
+
+def temp_dir(parent, prefix):
+    """A new folder in parent, mode 0777 less the umask."""
+    return _fresh(parent, prefix, "", lambda path: os.mkdir(path) or path)
+
+
+def temp_file(parent, prefix, suffix=""):
+    """(fd, path) of a new file in parent open for writing, mode 0666 less the umask."""
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0) | getattr(os, "O_BINARY", 0)
+    return _fresh(parent, prefix, suffix, lambda path: (os.open(path, flags, 0o666), path))
+
+
 def staging_dir(out_dir):
     """A fresh temporary folder beside out_dir (same file system, so renames are atomic)."""
     out_dir = pathlib.Path(out_dir).absolute()
     out_dir.parent.mkdir(parents=True, exist_ok=True)
-    return pathlib.Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
+    return temp_dir(out_dir.parent, f".{out_dir.name}.")
 
 
 def publish(staging, out_dir, record="mask.json", listed=None):
     """Move a finished staging folder to out_dir atomically.
 
-    A new out_dir appears whole (one rename). Into an existing folder every file is
-    renamed into place, the record (mask.json, or a scene's scene.json) last, so no
-    file is ever seen half written; files of what it replaces (listed(old record) -
-    default: the record's "files") that the new one lacks are removed, other files are
-    left alone.
+    A new out_dir appears whole (one rename). Into an existing folder (which keeps its
+    mode, owner and group) every file is renamed into place, the record (mask.json, or
+    a scene's scene.json) last, so no file is ever seen half written; files of what it
+    replaces (listed(old record) - default: the record's "files") that the new one
+    lacks are removed, other files are left alone.
     """
     staging, out_dir = pathlib.Path(staging), pathlib.Path(out_dir).absolute()
-    try:
-        os.rename(staging, out_dir)
-        return
-    except OSError:
-        if not out_dir.is_dir():
-            raise
+    if not out_dir.is_dir():
+        try:
+            os.rename(staging, out_dir)
+            return
+        except OSError:
+            if not out_dir.is_dir():
+                raise
     names = sorted(os.listdir(staging), key=lambda n: n == record)
     stale = set(_listed_files(out_dir / record, listed or _record_files)) - set(names)
     for name in names:

@@ -12,11 +12,24 @@ import struct
 
 import numpy as np
 
+from stbn import masks
+
 # name -> (Vulkan VkFormat, DXGI_FORMAT, channels, NumPy type)
 FORMATS = {
     "R8": (9, 61, 1, np.uint8), "RG8": (16, 49, 2, np.uint8), "RGBA8": (37, 28, 4, np.uint8),
     "R16": (70, 56, 1, np.uint16), "RG16": (77, 35, 2, np.uint16), "RGBA16": (91, 11, 4, np.uint16),
     "R16F": (76, 54, 1, np.float16), "R32F": (100, 41, 1, np.float32),
+}
+# name -> (VkFormat, DXGI_FORMAT) as the two APIs spell them
+API_NAMES = {
+    "R8": ("VK_FORMAT_R8_UNORM", "DXGI_FORMAT_R8_UNORM"),
+    "RG8": ("VK_FORMAT_R8G8_UNORM", "DXGI_FORMAT_R8G8_UNORM"),
+    "RGBA8": ("VK_FORMAT_R8G8B8A8_UNORM", "DXGI_FORMAT_R8G8B8A8_UNORM"),
+    "R16": ("VK_FORMAT_R16_UNORM", "DXGI_FORMAT_R16_UNORM"),
+    "RG16": ("VK_FORMAT_R16G16_UNORM", "DXGI_FORMAT_R16G16_UNORM"),
+    "RGBA16": ("VK_FORMAT_R16G16B16A16_UNORM", "DXGI_FORMAT_R16G16B16A16_UNORM"),
+    "R16F": ("VK_FORMAT_R16_SFLOAT", "DXGI_FORMAT_R16_FLOAT"),
+    "R32F": ("VK_FORMAT_R32_SFLOAT", "DXGI_FORMAT_R32_FLOAT"),
 }
 KTX2_IDENTIFIER = b"\xabKTX 20\xbb\r\n\x1a\n"
 _DFD_CHANNEL = (0, 1, 2, 15)              # KHR_DF_CHANNEL_RGBSDA_R, G, B, ALPHA
@@ -139,6 +152,7 @@ def write_png(path, image):
     h, w, c = image.shape
     spec = oiio.ImageSpec(w, h, c, "uint8" if image.dtype == np.uint8 else "uint16")
     spec.attribute("oiio:UnassociatedAlpha", 1)   # a 2nd/4th channel is data, not coverage
+    spec.attribute("oiio:ColorSpace", masks.PNG_COLORSPACE)   # linear data: no colour chunks
     spec.attribute("Software", "stbn")
     out = oiio.ImageOutput.create(str(path))
     if out is None or not out.open(str(path), spec):
