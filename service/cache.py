@@ -10,8 +10,11 @@ Scenes are small JSON records under scenes/KEY.json (KEY: the sha256 of the cano
 plan), beside the entries, so every replica that shares the cache folder sees them,
 whichever job store (SQLite or Redis) it runs on.
 """
+import contextlib
+import fcntl
 import hashlib
 import json
+import logging
 import os
 import pathlib
 import re
@@ -20,6 +23,7 @@ import uuid
 
 KEY_RE = re.compile(r"[0-9a-f]{64}")
 RECORD = "mask.json"
+log = logging.getLogger("stbn.service.cache")
 
 
 class Corrupt(Exception):
@@ -56,29 +60,35 @@ class Cache:
 
     def _check(self, path, f, expected):
         sig = _signature(os.fstat(f.fileno()))
-        if self._verified.get(path) == sig:
-            return
-        if sha256_of(f) != expected:
-            raise Corrupt(f"{path.name} does not match its sha256")
-        self._verified[path] = sig
+        if self._verified.get(path) != sig:
+            if sha256_of(f) != expected:
+                raise Corrupt(f"{path.name} does not match its sha256")
+            self._verified[path] = sig
+        return sig
 
     def open_file(self, key, name, expected):
-        """The file opened for reading after its sha256 check; raises Corrupt."""
+        """The file opened for reading after its sha256 check; raises Corrupt. Its
+        attribute `checked` is the signature of the bytes that matched (unchanged())."""
         path = self.entry(key) / name
         try:
             f = open(path, "rb")
         except FileNotFoundError:
             raise Corrupt(f"{name} is missing") from None
         try:
-            self._check(path, f, expected)
+            f.checked = self._check(path, f, expected)
         except BaseException:
             f.close()
             raise
         return f
 
-    def unchanged(self, key, name, f):
-        """Whether the open file f still holds the bytes whose sha256 was checked."""
-        return self._verified.get(self.entry(key) / name) == _signature(os.fstat(f.fileno()))
+    @staticmethod
+    def unchanged(f):
+        """Whether the file f (from open_file) still holds the bytes whose sha256 was
+        checked. An entry evicted meanwhile is unlinked, which changes only the ctime:
+        the same inode with no links left still holds them (nobody writes our files)."""
+        st = os.fstat(f.fileno())
+        sig = _signature(st)
+        return sig == f.checked or (st.st_nlink == 0 and sig[:4] == f.checked[:4])
 
     def record(self, key, record_sha256):
         """The checked mask.json of a ready entry, its files checked too; raises Corrupt."""
@@ -155,28 +165,51 @@ class Cache:
         self._records.pop(key, None)
 
     def _remove(self, path):
-        """Move a folder to the trash (one rename, so it vanishes whole), then delete it."""
+        """Move a folder or file to the trash (one rename, so it vanishes whole), then delete it."""
         target = self.trash / f"{path.name.lstrip('.')}.{uuid.uuid4().hex}"
         try:
             os.rename(path, target)
         except FileNotFoundError:
             return
-        shutil.rmtree(target, ignore_errors=True)
+        _delete(target)
+
+    def empty_trash(self):
+        """Delete what removals cut short by a crash left in the trash."""
+        for leftover in self.trash.iterdir():
+            _delete(leftover)
+
+    @contextlib.contextmanager
+    def publishing(self):
+        """Held while an upload is checked against its job and renamed into place, in
+        every process that shares this folder: of two uploads of one job, the one
+        answered 200 is the one whose files are published."""
+        with open(self.root / "publish.lock", "a") as f:
+            fcntl.flock(f, fcntl.LOCK_EX)
+            try:
+                yield
+            finally:
+                fcntl.flock(f, fcntl.LOCK_UN)
 
     def sweep(self, store, idle_since):
-        """Remove staging folders that no live job owns (a worker killed while writing
-        leaves one, and a DELETE then leaves no job to clear it). A folder counts as
-        left over once its key has no running job with a live lease and it has not
-        changed since idle_since."""
+        """Remove staging folders (and upload bodies) that no live job owns: a worker
+        or service killed while writing leaves one. A key with no active job (it was
+        cancelled, failed, evicted or made since) has no writer left: its leftovers go
+        at once. A key whose job is active but has no live lease goes once its folder
+        has not changed since idle_since (its worker may only be late to renew)."""
+        from stbn.service.store import ACTIVE
         live = store.live_keys()
         for path in self.entries.glob(".*"):
             key = path.name[1:].partition(".")[0]
-            try:
-                old = path.stat().st_mtime < idle_since
-            except FileNotFoundError:
+            if key in live:
                 continue
-            if key not in live and old:
-                self._remove(path)
+            row = store.get(key) if KEY_RE.fullmatch(key) else None
+            if row is not None and row["status"] in ACTIVE:
+                try:
+                    if path.stat().st_mtime >= idle_since:
+                        continue
+                except FileNotFoundError:
+                    continue
+            self._remove(path)
 
     def adopt_orphans(self, store):
         """Rows for published entries that have none (the queue file was lost), and
@@ -208,3 +241,16 @@ class Cache:
             if store.drop_idle(cand["key"], idle_since):
                 self.discard(cand["key"])
                 total -= cand["bytes"]
+
+
+def _delete(path):
+    """Delete a file or a folder tree; what cannot be deleted is logged, not hidden."""
+    def failed(function, name, exc_info):
+        log.warning("could not remove %s: %s", name, exc_info[1])
+    try:
+        if path.is_dir() and not path.is_symlink():
+            shutil.rmtree(path, onerror=failed)     # onexc from Python 3.12 only
+        else:
+            path.unlink(missing_ok=True)
+    except OSError as e:
+        failed(None, path, (None, e))

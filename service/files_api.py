@@ -107,7 +107,8 @@ def serve_file(ctx, key, name, request, body=True):
     def check(f):
         # Before the last block leaves: had the file changed since its sha256 was
         # checked, the client gets a cut-off body, never a 200 that fails its ETag.
-        if not ctx.cache.unchanged(key, name, f):
+        # (Evicted meanwhile is not changed: the open file still holds those bytes.)
+        if not ctx.cache.unchanged(f):
             ctx.regenerate(key, f"{name} changed while it was sent")
             raise Corrupt(f"{name} changed while it was sent")
     if length <= SMALL:          # most frames: one read here, no thread hop per block

@@ -4,7 +4,6 @@ import logging
 import os
 import pathlib
 import resource
-import shutil
 import signal
 import sqlite3
 import sys
@@ -71,8 +70,7 @@ def repair(cache, lease_s, store=None):
     removals cut short, a lost or unreadable queue file (rebuilt from the entries on
     disk), and staging folders that no live job owns. With a store given (Redis), only
     the cache folder is repaired against it."""
-    for leftover in cache.trash.iterdir():        # removals cut short by a crash
-        shutil.rmtree(leftover, ignore_errors=True)
+    cache.empty_trash()                           # removals cut short by a crash
     if store is not None:
         cache.adopt_orphans(store)
         cache.sweep(store, time.time() - lease_s)
