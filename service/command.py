@@ -37,6 +37,9 @@ def register(sub):
     srv.add_argument("--visibility-timeout", type=float, default=d.visibility_timeout,
                      help="with --broker: a task a worker has not finished this long after it took it "
                           f"(it died) is delivered again (default {d.visibility_timeout:g})")
+    srv.add_argument("--verify-uploads", type=int, default=d.verify_uploads, metavar="N",
+                     help="make 1 in N masks that `stbn worker --server` uploads again here and "
+                          "refuse one whose bytes differ (default 0: never)")
     srv.set_defaults(func=_cmd_serve)
 
     wrk = sub.add_parser("worker", help="run jobs of a `stbn serve --broker` service (any machine)")
@@ -65,7 +68,7 @@ def _cmd_serve(args):
         max_iterations=args.max_iterations, max_queue=args.max_queue,
         image_dir=pathlib.Path(args.image_dir).absolute() if args.image_dir else None,
         client_timeout=args.client_timeout, broker=args.broker,
-        visibility_timeout=args.visibility_timeout)
+        visibility_timeout=args.visibility_timeout, verify_uploads=args.verify_uploads)
     cfg.check()
     run(cfg)
     return 0

@@ -35,6 +35,7 @@ class Config:
     client_timeout: float = 10.0      # a request must arrive whole within this (408)
     broker: str | None = None         # redis://HOST:PORT/DB: Celery jobs, state in Redis
     visibility_timeout: float = 3600.0   # a task unacknowledged this long is delivered again
+    verify_uploads: int = 0           # make 1 in N uploaded masks again and compare; 0: never
 
     def check(self):
         if self.workers < 0:
@@ -55,6 +56,9 @@ class Config:
                 raise ConfigError(f"{flag}: must be >= {lo}, got {value}")
         if not 0.1 <= self.client_timeout <= 3600:      # also false for nan
             raise ConfigError(f"--client-timeout: must be in [0.1, 3600] seconds, got {self.client_timeout:g}")
+        if not 0 <= self.verify_uploads <= 1_000_000:
+            raise ConfigError(f"--verify-uploads: must be in [0, 1000000] (1 in N uploads; 0: never), "
+                              f"got {self.verify_uploads}")
         check_broker(self.broker, self.visibility_timeout, self.lease_s)
         if self.image_dir is not None and not self.image_dir.is_dir():
             raise ConfigError(f"--image-dir: {self.image_dir} is not a folder")
