@@ -144,6 +144,9 @@ def run_worker(broker, visibility_timeout, lease_s, cache=None, upload=None, max
     w = WorkerState
     w.store, w.cache, w.upload, w.lease_s, w.max_bytes = RedisStore(broker), cache, upload, lease_s, max_bytes
     w.owner = f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
+    if upload is not None:
+        from stbn.service.worker import clean_orphans
+        clean_orphans()                       # job folders of --server workers killed here
     signals.worker_shutting_down.connect(lambda **kw: w.stopping.set(), weak=False)
     threading.Thread(target=_announce, args=(w,), daemon=True).start()
     app = celery_app(broker, visibility_timeout)

@@ -89,7 +89,7 @@ def run_job(store, cache, key, spec, owner, lease_s, stopping, parent_pid, max_b
         # be the one its key names (generate() refuses a spec whose key differs).
         spec = normalize(spec)
         if upload is not None:
-            with tempfile.TemporaryDirectory(prefix="stbn-job-") as tmp:
+            with tempfile.TemporaryDirectory(prefix=job_prefix()) as tmp:
                 gen = store.log_generation(key, owner)
                 try:
                     generate(spec, key, pathlib.Path(tmp) / key, progress=job)
@@ -134,6 +134,36 @@ def run_job(store, cache, key, spec, owner, lease_s, stopping, parent_pid, max_b
     finally:
         job.over.set()
         beat.join()
+
+
+def job_prefix(pid=None):
+    """The start of the name of a --server worker's job folder in TMPDIR: it names its
+    process, so that a later worker can tell the folders of dead ones."""
+    return f"stbn-job-{os.getpid() if pid is None else pid}.{socket.gethostname()}."
+
+
+def clean_orphans():
+    """Remove the job folders in TMPDIR of workers of this machine that are gone (killed
+    mid-job: nothing else removes them). Those of live processes stay."""
+    import re
+    import shutil
+    pattern = re.compile(r"stbn-job-(\d+)\.")
+    for path in pathlib.Path(tempfile.gettempdir()).glob("stbn-job-*"):
+        m = pattern.match(path.name)
+        if not m or not path.name.startswith(job_prefix(m.group(1))) or _alive(int(m.group(1))):
+            continue
+        log.info("removing %s, left by a worker that is gone", path)
+        shutil.rmtree(path, onerror=lambda f, name, e: log.warning("could not remove %s: %s", name, e[1]))
+
+
+def _alive(pid):
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:      # another user's: alive
+        pass
+    return True
 
 
 class Unavailable(Exception):
