@@ -94,7 +94,10 @@ def _safe_name(name):
 
 
 def download(client, resource, out_dir):
-    """All files of a ready mask into out_dir, each checked against its sha256, published whole."""
+    """All files of a ready mask into out_dir, each checked against its sha256, published
+    whole. A body cut off midway (the server found the file changed, or the connection
+    broke) fails with one line, and nothing is written."""
+    import httpx
     from stbn import masks
     staging = masks.staging_dir(out_dir)
     try:
@@ -105,10 +108,15 @@ def download(client, resource, out_dir):
                     r.read()
                     _check(r)
                     raise JobEnded(f"server: {r.status_code} for {f['name']}")
-                for block in r.iter_bytes():
-                    h.update(block)
-                    size += len(block)
-                    out.write(block)
+                try:
+                    for block in r.iter_bytes():
+                        h.update(block)
+                        size += len(block)
+                        out.write(block)
+                except httpx.TransportError as e:
+                    raise JobEnded(f"{f['name']}: the download was cut off after {size} of "
+                                   f"{f['bytes']} bytes ({type(e).__name__}); nothing was written, "
+                                   "try again") from None
             if h.hexdigest() != f["sha256"] or size != f["bytes"]:
                 raise JobEnded(f"{f['name']}: downloaded bytes do not match their sha256")
         masks.publish(staging, out_dir)
