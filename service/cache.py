@@ -171,12 +171,12 @@ class Cache:
             os.rename(path, target)
         except FileNotFoundError:
             return
-        _delete(target)
+        remove_path(target)
 
     def empty_trash(self):
         """Delete what removals cut short by a crash left in the trash."""
         for leftover in self.trash.iterdir():
-            _delete(leftover)
+            remove_path(leftover)
 
     @contextlib.contextmanager
     def publishing(self):
@@ -243,7 +243,7 @@ class Cache:
                 total -= cand["bytes"]
 
 
-def _delete(path):
+def remove_path(path):
     """Delete a file or a folder tree; what cannot be deleted is logged, not hidden."""
     def failed(function, name, exc_info):
         log.warning("could not remove %s: %s", name, exc_info[1])

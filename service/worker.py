@@ -24,7 +24,7 @@ import threading
 import time
 import uuid
 
-from stbn.service.cache import Cache, RECORD
+from stbn.service.cache import Cache, RECORD, remove_path
 from stbn.service.store import Store, storage_full
 
 POLL_S = 0.5           # an idle worker looks for work this often (submit() wakes it sooner)
@@ -146,14 +146,13 @@ def clean_orphans():
     """Remove the job folders in TMPDIR of workers of this machine that are gone (killed
     mid-job: nothing else removes them). Those of live processes stay."""
     import re
-    import shutil
     pattern = re.compile(r"stbn-job-(\d+)\.")
     for path in pathlib.Path(tempfile.gettempdir()).glob("stbn-job-*"):
         m = pattern.match(path.name)
         if not m or not path.name.startswith(job_prefix(m.group(1))) or _alive(int(m.group(1))):
             continue
         log.info("removing %s, left by a worker that is gone", path)
-        shutil.rmtree(path, onerror=lambda f, name, e: log.warning("could not remove %s: %s", name, e[1]))
+        remove_path(path)
 
 
 def _alive(pid):

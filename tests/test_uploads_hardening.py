@@ -16,7 +16,7 @@ import time
 
 import numpy as np
 import pytest
-from conftest import Service, run_cli
+from conftest import STBN, Service, run_cli
 from test_celery import REDIS, Redis, Worker, _running
 from test_service import SLOW, TINY, check_files
 
@@ -347,8 +347,7 @@ def test_a_killed_workers_staging_is_gone_once_its_job_is_cancelled_and_the_serv
 
 def _fetch_paused(svc, key, out, meanwhile):
     """`stbn fetch` stopped once its first bytes are written, meanwhile(), then resumed."""
-    proc = subprocess.Popen([*map(str, [pathlib.Path(os.sys.executable).with_name("stbn")]), "fetch", key,
-                             "--server", svc.url, "-o", str(out), "-q", "--timeout", "60"],
+    proc = subprocess.Popen(STBN + ["fetch", key, "--server", svc.url, "-o", str(out), "-q", "--timeout", "60"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 60
     while not any(p.stat().st_size for p in out.parent.glob(f".{out.name}.*/*") if p.is_file()):
@@ -391,3 +390,54 @@ def test_a_download_of_an_evicted_file_ends_whole_and_a_cut_off_one_fails_clearl
         assert not (tmp_path / "cut").exists() and not list(tmp_path.glob(".cut.*"))
     finally:
         svc.stop()
+
+
+HONEST = [
+    {"kind": "scalar", "size": [8, 8, 4], "format": "png16"},
+    {"kind": "scalar", "size": [8, 8, 4], "format": "exr-half", "layout": "stack"},
+    {"kind": "scalar", "size": [8, 8, 2, 2], "format": "npy", "ranks": "volume"},
+    {"kind": "scalar", "size": [8, 8, 4], "format": "tiff16", "time": "stratified"},
+    {"kind": "bn2d", "size": [8, 8, 4], "format": "png8"},
+    {"kind": "white", "size": [8, 8, 4], "format": "exr-float"},
+    {"kind": "unitvec", "size": [8, 8, 4], "format": "png8", "iterations": 10},
+    {"kind": "unitvec", "dim": 2, "size": [8, 8, 4], "format": "npy", "iterations": 10},
+    {"kind": "hemisphere", "size": [8, 8, 4], "format": "exr-half", "iterations": 10},
+    {"kind": "cosine", "size": [8, 8, 4], "format": "tiff16", "iterations": 10},
+    {"kind": "cosine", "size": [8, 8, 4], "format": "exr-float", "iterations": 10},
+    {"kind": "vector", "dim": 2, "range": "signed", "size": [8, 8, 4], "format": "png16", "iterations": 10},
+    {"kind": "vector", "dim": 1, "size": [8, 8, 4], "format": "exr-half", "iterations": 10},
+    {"kind": "vector", "dim": 4, "size": [8, 8, 4], "format": "npy", "iterations": 10},
+]
+
+
+@pytest.mark.parametrize("raw", HONEST, ids=lambda r: f"{r['kind']}-{r['format']}")
+def test_honest_masks_pass_the_upload_checks_and_tampered_ones_do_not(raw, tmp_path):
+    """The checks must never refuse what generate() writes; each kind's tampering is caught."""
+    from stbn.kinds import KINDS
+    from stbn.service import upload_check
+    spec, key, files = _made(tmp_path, raw)
+    folder = tmp_path / "made" / key
+    assert sorted(files) == sorted(upload_check.file_names(spec) + ["mask.json"])
+    upload_check.check_files(spec, folder)
+    kind = KINDS[spec["kind"]]
+    name = upload_check.file_names(spec)[0]
+    if spec["format"] == "npy":
+        shape = tuple(spec["size"][::-1]) + ((kind.components(spec),) if kind.vector else ())
+        data = upload_check._npy(folder / name, shape).reshape(-1, 8, 8, shape[-1] if kind.vector else 1)
+    else:
+        data = upload_check._image(folder / name, 8, 8, 4 if kind.vector else 1, spec["format"],
+                                   4 if spec["layout"] == "stack" else 1)
+    tampered = data.copy()
+    if not kind.vector:
+        tampered[0, 0, 0] = tampered[0, 0, 1]        # one rank twice
+    elif spec["kind"] == "vector" and spec["dim"] == 4:
+        tampered[0, 0, 0] = 1.5                      # out of range
+    elif spec["format"] == "npy" or spec["kind"] in upload_check.DIRECTIONS:
+        tampered[0, 0, 0, 0] = tampered[0, 0, 0, 0] // 2 if tampered.dtype.kind == "u" else tampered[0, 0, 0, 0] / 2
+        tampered[0, 0, 0, 1] = tampered[0, 0, 0, 0]  # no longer a unit vector
+    else:
+        tampered[0, 0, 0, 2] = tampered[0, 0, 0, 2] + 1   # an unused channel
+    check = upload_check._vector if kind.vector else upload_check._ranks
+    args = (spec, kind, tampered, name) if kind.vector else (spec, tampered, name)
+    with pytest.raises(upload_check.Refused, match=name):
+        check(*args)
