@@ -346,13 +346,14 @@ def test_a_killed_workers_staging_is_gone_once_its_job_is_cancelled_and_the_serv
 
 
 def _fetch_paused(svc, key, out, meanwhile):
-    """`stbn fetch` stopped once its first bytes are written, meanwhile(), then resumed."""
+    """`stbn fetch` stopped as soon as it has the file's answer (it opens its output file
+    then; the server is mid-file, held back by the socket buffers), meanwhile(), then resumed."""
     proc = subprocess.Popen(STBN + ["fetch", key, "--server", svc.url, "-o", str(out), "-q", "--timeout", "60"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 60
-    while not any(p.stat().st_size for p in out.parent.glob(f".{out.name}.*/*") if p.is_file()):
+    while not list(out.parent.glob(f".{out.name}.*/*")):
         assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
-        time.sleep(0.01)
+        time.sleep(0.001)
     proc.send_signal(signal.SIGSTOP)
     try:
         meanwhile()
