@@ -110,22 +110,28 @@ def uploader(server, token=None):
     """upload(key, owner, folder) for run_job: PUT the entry's files as one tar to the
     service (uploads_api); False if the job is no longer ours there."""
     import hashlib
+    import json
     import tarfile
     import tempfile
     import httpx
+    from stbn.kinds import estimated_seconds
     from stbn.service.worker import Unavailable
     headers = {"Authorization": f"Bearer {token}"} if token else {}
     http = httpx.Client(base_url=server.rstrip("/"), headers=headers, timeout=120.0)
 
     def upload(key, owner, folder):
-        record_sha256 = hashlib.sha256((folder / "mask.json").read_bytes()).hexdigest()
+        record = (folder / "mask.json").read_bytes()
+        record_sha256 = hashlib.sha256(record).hexdigest()
+        # A service with --verify-uploads may make the mask again before it answers.
+        answer_s = 120.0 + 2 * estimated_seconds(json.loads(record)["spec"])
         with tempfile.TemporaryFile() as tar_file:
             with tarfile.open(fileobj=tar_file, mode="w:") as tar:
                 for path in sorted(folder.iterdir()):
                     tar.add(path, arcname=path.name, recursive=False)
             tar_file.seek(0)
             r = http.put(f"/masks/{key}/upload", params={"owner": owner}, content=tar_file,
-                         headers={"X-Record-SHA256": record_sha256, "Content-Type": "application/x-tar"})
+                         headers={"X-Record-SHA256": record_sha256, "Content-Type": "application/x-tar"},
+                         timeout=httpx.Timeout(120.0, read=answer_s))
         if r.status_code == 409:
             return False
         if r.status_code in (502, 503, 504):

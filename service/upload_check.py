@@ -11,7 +11,6 @@ compares the bytes (same_as_local).
 import math
 import pathlib
 import tempfile
-import threading
 
 import numpy as np
 
@@ -22,7 +21,6 @@ DIRECTIONS = ("unitvec", "hemisphere", "cosine", "envmap")   # unit vectors
 UPPER = ("hemisphere", "cosine")                              # z >= 0
 CONSTANT_PDF = ("vector", "unitvec", "hemisphere")
 IMAGE_FORMATS = {"png": "png", "exr": "openexr", "tif": "tiff"}   # OpenImageIO's names
-_one_at_a_time = threading.Lock()     # local generations of --verify-uploads
 
 
 class Refused(ValueError):
@@ -186,12 +184,12 @@ def _vector(spec, kind, data, name):
 def same_as_local(spec, key, listed):
     """Raise Refused unless a local generation of spec has the files listed
     ({name: sha256}), byte for byte. Specs whose bytes depend on the machine's speed
-    (time_budget > 0) are not compared. One generation at a time per process."""
+    (time_budget > 0) are not compared."""
     if spec.get("time_budget"):
         return
     from stbn.generate import generate
     from stbn.spec import normalize
-    with _one_at_a_time, tempfile.TemporaryDirectory(prefix="stbn-verify-") as tmp:
+    with tempfile.TemporaryDirectory(prefix="stbn-verify-") as tmp:
         record = generate(normalize(spec), key, pathlib.Path(tmp) / key)
     for entry in record["files"]:
         if listed.get(entry["name"]) != entry["sha256"]:

@@ -17,6 +17,8 @@ marked ready, both under the cache's publish lock, so that of two uploads of one
 the one answered 200 is the one published. The job must still be running under this
 owner: a job cancelled or taken over meanwhile answers 409 and nothing is published.
 """
+import asyncio
+import concurrent.futures
 import json
 import logging
 import os
@@ -42,6 +44,7 @@ router = APIRouter()
 log = logging.getLogger("stbn.service.uploads")
 MAX_FILES = 64
 NAME_RE = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,99}")     # as generate() names files
+_verifier = concurrent.futures.ThreadPoolExecutor(1, "stbn-verify")   # one generation at a time
 BYTES_PER_VOXEL = 64           # the largest entry per voxel: several channels, values as npy
 
 
@@ -83,9 +86,23 @@ async def _receive(ctx, key, owner, record_sha256, request, limit):
                     out.write(chunk)
             except ClientDisconnect:
                 raise HTTPException(400, "body: the worker went away before sending it") from None
-        return await run_in_threadpool(_publish, ctx, key, owner, record_sha256, tar_path)
+        staging, spec, listed, nbytes = await run_in_threadpool(_unpack_checked, ctx, key, owner,
+                                                                record_sha256, tar_path)
     finally:
         os.unlink(tar_path)
+    try:
+        if ctx.cfg.verify_uploads and secrets.randbelow(ctx.cfg.verify_uploads) == 0:
+            # on a thread of its own: uploads waiting for it hold none of the API's threads
+            sha256s = {n: e["sha256"] for n, e in listed.items()}
+            try:
+                await asyncio.get_running_loop().run_in_executor(
+                    _verifier, upload_check.same_as_local, spec, key, sha256s)
+            except upload_check.Refused as e:
+                log.error("upload of %s by %s refused: %s", key, owner, e)
+                raise HTTPException(422, str(e)) from None
+        return await run_in_threadpool(_publish, ctx, key, owner, record_sha256, staging, nbytes)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)     # gone already once published
 
 
 def _owned(ctx, key, owner):
@@ -95,7 +112,9 @@ def _owned(ctx, key, owner):
     return row
 
 
-def _publish(ctx, key, owner, record_sha256, tar_path):
+def _unpack_checked(ctx, key, owner, record_sha256, tar_path):
+    """(staging folder, spec, {name: file entry}, bytes) of the upload unpacked and
+    checked, all but --verify-uploads."""
     row = _owned(ctx, key, owner)
     spec = json.loads(row["spec"])
     staging = pathlib.Path(tempfile.mkdtemp(prefix=f".{key}.", dir=ctx.cache.entries))
@@ -111,21 +130,25 @@ def _publish(ctx, key, owner, record_sha256, tar_path):
                     raise HTTPException(422, f"{name}: does not match its sha256 in {RECORD}")
         try:
             upload_check.check_files(spec, staging)
-            if ctx.cfg.verify_uploads and secrets.randbelow(ctx.cfg.verify_uploads) == 0:
-                upload_check.same_as_local(spec, key, {n: e["sha256"] for n, e in listed.items()})
         except upload_check.Refused as e:
             log.error("upload of %s by %s refused: %s", key, owner, e)
             raise HTTPException(422, str(e)) from None
-        with ctx.cache.publishing():     # checked and renamed as one step (two uploads of one job)
-            _owned(ctx, key, owner)
-            ctx.cache.discard(key)       # whatever was there belongs to no ready row
-            os.rename(staging, ctx.cache.entry(key))
-            finished = ctx.store.finish(key, owner, nbytes, record_sha256)
-            if not finished and (ctx.store.get(key) or {}).get("status") != "ready":
-                ctx.cache.discard(key)   # cancelled in the last moment: leave nothing behind
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
+    return staging, spec, listed, nbytes
+
+
+def _publish(ctx, key, owner, record_sha256, staging, nbytes):
+    """Rename the checked staging folder into place and mark the job ready, both under
+    the publish lock; 409 if the job is no longer this owner's."""
+    with ctx.cache.publishing():         # checked and renamed as one step (two uploads of one job)
+        _owned(ctx, key, owner)
+        ctx.cache.discard(key)           # whatever was there belongs to no ready row
+        os.rename(staging, ctx.cache.entry(key))
+        finished = ctx.store.finish(key, owner, nbytes, record_sha256)
+        if not finished and (ctx.store.get(key) or {}).get("status") != "ready":
+            ctx.cache.discard(key)       # cancelled in the last moment: leave nothing behind
     if not finished:
         raise HTTPException(409, f"owner: the job of {key} is not yours any more")
     if ctx.cfg.max_bytes is not None:

@@ -222,6 +222,11 @@ def test_verify_uploads_makes_the_mask_again_and_refuses_other_bytes(farm, tmp_p
     _nothing_written(farm.cache, key)
     assert _upload(svc, key, files).status_code == 200
     check_files(svc, svc.http.get(f"/masks/{key}").json())
+    # A real remote worker's upload is made again too, and accepted: the same bytes.
+    farm.worker("--server", svc.url, "--token", TOKEN)
+    key = svc.http.post("/masks", json={**raw, "seed": 94}, headers=AUTH).json()["key"]
+    check_files(svc, svc.wait(key, timeout=120))
+    assert f"upload of {key}" not in svc.output()
     for bad in ("-1", "x", "2000000"):
         r = run_cli("serve", "--cache", tmp_path / "c", "--verify-uploads", bad, timeout=60)
         assert r.returncode == 2 and r.stderr.count("\n") == 1 and "--verify-uploads" in r.stderr, r.stderr
