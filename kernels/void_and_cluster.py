@@ -377,6 +377,7 @@ def _rank_in_parts(ctx, queue, k, plan, plan_b, size, taps, part_nodes, m, progr
     switches, steps_before = [], 0
     for (scores_b, tree_b, ranks_b, total, rank0, step, phase), part_tree_b in zip(phases, part_trees):
         pace, two, wait, retry, done = None, False, 0, RETRY, 0   # pace: one core's s/step
+        batch = TRIAL_STEPS
         while done < total:
             steps = min(batch if two else PACE_STEPS if pace is None else STEPS_PER_LAUNCH,
                         total - done)

@@ -22,7 +22,6 @@ import concurrent.futures
 import json
 import logging
 import os
-import pathlib
 import re
 import secrets
 import shutil

@@ -3,7 +3,6 @@ cache, members evicted under `stbn scene request`, HEAD on every GET route, the
 client's keys, timeouts and retries, the server's start-up lines, and remote workers
 that are cancelled or killed. Real `stbn serve`, redis-server and `stbn worker`."""
 import json
-import os
 import pathlib
 import re
 import subprocess
@@ -14,7 +13,7 @@ import pytest
 from conftest import request_and_build_agree
 
 from stbn import scene
-from stbn.spec import normalize, spec_key
+from stbn.spec import spec_key
 from test_celery import REDIS, Redis, _running, farm  # noqa: F401 (farm: the fixture)
 from test_service import SLOW, TINY, Service, _free_port, check_files, cli
 
