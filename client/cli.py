@@ -4,6 +4,7 @@ service/command.py; what they all share in common.py.
 
 Exit codes: 0 ok, 1 the work failed, 2 bad usage or input (one line on stderr).
 """
+import argparse
 import json
 import math
 import os
@@ -14,6 +15,7 @@ import sys
 # for ~0.1 s of CPU at start-up, on the core the engine's second queue runs on.
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
+import numpy as np  # noqa: E402
 from stbn import spec as specs  # noqa: E402
 from stbn.analysis import FILTER_XY, FILTER_Z  # noqa: E402
 from stbn.client.common import Parser, ProgressBar, UsageError, add_spec_flags, check_output, spec_from_args  # noqa: E402
@@ -21,8 +23,9 @@ from stbn.kinds import KINDS  # noqa: E402
 
 
 def _figure(value):
-    """A quality figure for a table: n/a where it is undefined (e.g. lf_z of D = 1)."""
-    return f"{'n/a':>9}" if value is None else f"{value:9.3e}"
+    """A quality figure for a table: n/a where it is undefined (None, or a NaN such as
+    lf_z of D = 1)."""
+    return f"{'n/a':>9}" if value is None or not math.isfinite(value) else f"{value:9.3e}"
 
 
 def _print_curve(name, curve, out):
@@ -32,32 +35,62 @@ def _print_curve(name, curve, out):
         print(f"  {name if start == 0 else '':<10} {start:>5}: {values}", file=out)
 
 
+# The phases of a run in the order they happen (mask.json stores them sorted by name).
+PHASES = ("setup", "draw", "start", "reorganise", "clusters", "voids", "frames", "strata",
+          "optimise", "total", "engine_wall", "analysis", "writing")
+FIGURES = ("lf_xy", "lf_z", "lf_w", "lf_zw", "fast_error_last", "histogram_deviation")
+
+
+def _stopped(record):
+    """Why an optimising run stopped, in words, or None."""
+    engine, spec = record.get("engine") or {}, record.get("spec") or {}
+    if "stopped" not in engine:
+        return None
+    why = {"iterations": f"all {spec.get('iterations', '?')} steps done",
+           "time_budget": f"the time budget of {spec.get('time_budget', '?')} s was spent",
+           "converged": "converged (a window of steps swapped almost nothing)"}
+    return f"after {engine.get('steps', '?')} steps: {why.get(engine['stopped'], engine['stopped'])}"
+
+
 def print_report(record, out=None):
-    """Phase times and quality figures: the error against run time (to out, or the
-    standard output of the moment)."""
+    """Phase times and quality figures, each beside white noise's (record["white"],
+    where given), and the error against run time (to out, or the standard output of
+    the moment)."""
     out = sys.stdout if out is None else out
-    t, q = record.get("timings", {}), record.get("quality", {})
+    t, q = record.get("timings") or {}, record.get("quality", {})
+    white = record.get("white") or {}
+    wq, wf = white.get("quality") or {}, white.get("filtered_error") or {}
     spec = record.get("spec", {})
     if spec:
         size = "x".join(str(v) for v in spec.get("size", []))
-        print(f"mask      {spec.get('kind')} {size}  key {record.get('key', '')[:16]}", file=out)
+        print(f"mask      {spec.get('kind')} {size}  key {(record.get('key') or '')[:16]}", file=out)
     if record.get("device"):
         print(f"device    {record['device']}", file=out)
-    for name, seconds in t.items():
-        print(f"  {name:<16} {seconds:9.3f} s", file=out)
-    for name in ("lf_xy", "lf_z", "lf_w", "lf_zw", "fast_error_last", "histogram_deviation"):
+    if _stopped(record):
+        print(f"stopped   {_stopped(record)}", file=out)
+    for name in [n for n in PHASES if n in t] + [n for n in t if n not in PHASES]:
+        print(f"  {name:<19} {t[name]:9.3f} s", file=out)
+    beside = (lambda v: " " + _figure(v)) if white else (lambda v: "")  # noqa: E731
+    if white:
+        print(f"  {'':<19} {'mask':>9} {'white':>9}", file=out)
+    for name in FIGURES:
         if name in q:
-            print(f"  {name:<16} {_figure(q[name])}", file=out)
+            print(f"  {name:<19} {_figure(q[name])}{beside(wq.get(name))}", file=out)
     if "fast_error" in q:
-        print(f"  {'filters':<16} {FILTER_XY} + {FILTER_Z}", file=out)
+        print(f"  {'filters':<19} {FILTER_XY} + {FILTER_Z}", file=out)
     _print_curve("fast_error", q.get("fast_error") or [], out)
+    if white:
+        _print_curve("white", wq.get("fast_error") or [], out)
     filtered = record.get("filtered_error")
     if filtered:                               # the same under the user's filters
-        print(f"  {'filters':<16} {filtered['filter_xy']} + {filtered['filter_z']}", file=out)
-        print(f"  {'error_last':<16} {_figure(filtered['error_last'])}", file=out)
+        print(f"  {'filters':<19} {filtered['filter_xy']} + {filtered['filter_z']}", file=out)
+        print(f"  {'error_last':<19} {_figure(filtered['error_last'])}{beside(wf.get('error_last'))}",
+              file=out)
         if filtered.get("no_figure"):
-            print(f"  {'':<16} no figure: {filtered['no_figure']}", file=out)
+            print(f"  {'':<19} no figure: {filtered['no_figure']}", file=out)
         _print_curve("error", filtered["error"], out)
+        if white:
+            _print_curve("white", wf.get("error") or [], out)
     points = (record.get("engine") or {}).get("checkpoints")
     if points:                                 # optimising engines: error against time
         names = ("fast_error_last", "lf_xy", "lf_z") + (("error_last",) if "error_last" in points[0] else ())
@@ -67,6 +100,62 @@ def print_report(record, out=None):
             figures = " ".join(_figure(c.get(k)) for k in names)
             print(f"  {c['seconds']:8.3f} {c['steps']:7d} {c['swaps']:8d} {c['energy']:9.6f} {figures}",
                   file=out)
+        if white:
+            values = dict(wq, error_last=wf.get("error_last"))
+            print(f"  {'white':>8} {'':>7} {'':>8} {'':>9} " + " ".join(_figure(values.get(k)) for k in names),
+                  file=out)
+
+
+def _saved_record(path):
+    """The mask.json beside a mask (or in its folder), if it is one of ours: (meta path,
+    record); else (meta path, None)."""
+    meta = path / "mask.json" if path.is_dir() else path.parent / "mask.json"
+    if not meta.exists():
+        return meta, None
+    try:
+        saved = json.loads(meta.read_text())
+    except (OSError, ValueError) as e:
+        raise UsageError(f"path: {meta}: {e}") from None
+    ours = isinstance(saved, dict) and (saved.get("spec") or {}).get("kind") in KINDS
+    return meta, saved if ours else None
+
+
+def _read_mask(path, shape=None, kind=None):
+    """(mask, four_d, notes, meta, saved) of a mask path: ours decoded by its mask.json,
+    another tool's by stbn.foreign (its --shape / --kind)."""
+    from stbn import foreign
+    if not path.exists():
+        raise UsageError(f"path: {path} does not exist")
+    meta, saved = _saved_record(path)
+    try:
+        if saved is None:
+            return (*foreign.read(path, shape, kind), meta, None)
+        for flag, value in (("--shape", shape), ("--kind", kind)):
+            if value is not None:
+                raise UsageError(f"{flag}: {meta} gives this mask's size and kind")
+        values = np.asarray(foreign.read_values(path), dtype=np.float64)
+        foreign.check_finite(values)
+    except foreign.BadMask as e:
+        raise UsageError(f"path: {path}: {e.message}" if e.field == "path" else str(e)) from None
+    except OSError as e:
+        raise UsageError(f"path: {e}") from None
+    spec = saved["spec"]
+    mask = KINDS[spec["kind"]].decode(spec, values if values.ndim > 2 else values[None])
+    size = spec.get("size") or []
+    if len(size) == 4:                        # a 4-D mask: frames in its frame_order
+        if mask.size != math.prod(size):
+            raise UsageError(f"path: {mask.size} values do not make the 4-D size {size} of {meta}")
+        mask = mask.reshape(tuple(size[::-1]))
+    return mask, len(size) == 4, [], meta, saved
+
+
+def _white(mask, four_d, record):
+    """White noise's figures for the same size (analysis.white_like), under the same
+    filters as the record's filtered_error."""
+    from stbn import analysis
+    f = record.get("filtered_error")
+    pair = (f["filter_xy"], f["filter_z"]) if f else None
+    return analysis.figures(analysis.white_like(mask, four_d), four_d, pair)
 
 
 def _cmd_generate(args):
@@ -80,15 +169,17 @@ def _cmd_generate(args):
     finally:
         bar.close()
     t = record["timings"]
-    print(f"wrote {len(record['files'])} file(s) to {args.output} "
+    # mask.json counted as fetch counts it: every file of the folder
+    print(f"wrote {len(record['files']) + 1} file(s) to {args.output} "
           f"in {t['engine_wall'] + t['analysis'] + t['writing']:.2f} s", file=sys.stderr)
     if args.report:
-        print_report(record)
+        mask, four_d = _read_mask(pathlib.Path(args.output))[:2]
+        print_report(dict(record, white=_white(mask, four_d, record)))
     return 0
 
 
 def _cmd_analyze(args):
-    from stbn import analysis, filters, masks
+    from stbn import analysis, filters, foreign
     for flag, text, parse in (("--filter-xy", args.filter_xy, filters.parse_xy),
                               ("--filter-z", args.filter_z, filters.parse_z)):
         try:
@@ -96,6 +187,12 @@ def _cmd_analyze(args):
                 parse(text)
         except filters.FilterError as e:
             raise UsageError(f"{flag}: {e}") from None
+    shape = None
+    if args.shape is not None:
+        try:
+            shape = foreign.parse_shape(args.shape)
+        except ValueError as e:
+            raise UsageError(f"--shape: {e}") from None
     if args.plot:                              # before any work: a missing extra is usage
         from stbn import plots
         try:
@@ -104,32 +201,20 @@ def _cmd_analyze(args):
             raise UsageError(str(e)) from None
         check_output(args.plot)
     path = pathlib.Path(args.path)
-    if not path.exists():
-        raise UsageError(f"path: {path} does not exist")
-    try:
-        mask = masks.load_mask(path)
-    except OSError as e:
-        raise UsageError(f"path: {e}") from None
-    record, engine = {}, {}
-    meta = path / "mask.json" if path.is_dir() else path.parent / "mask.json"
-    if meta.exists():                         # our own mask: show its run time too
-        saved = json.loads(meta.read_text())
-        if (saved.get("spec") or {}).get("kind") in KINDS:
-            mask = KINDS[saved["spec"]["kind"]].decode(saved["spec"], mask)
-        record.update(spec=saved.get("spec"), key=saved.get("key"), timings=saved.get("timings"))
-        engine = saved.get("engine") or {}
-    size = (record.get("spec") or {}).get("size") or []
-    if len(size) == 4:                        # a 4-D mask: frames in its frame_order
-        if mask.size != math.prod(size):
-            raise UsageError(f"path: {mask.size} values do not make the 4-D size {size} of {meta}")
+    mask, four_d, notes, meta, saved = _read_mask(path, shape, args.kind)
+    saved = saved or {}
+    record = {"spec": saved.get("spec"), "key": saved.get("key"), "timings": saved.get("timings")}
+    record = {k: v for k, v in record.items() if v is not None}
+    engine = saved.get("engine") or {}
+    if four_d:
         for flag, value in (("--filter-xy", args.filter_xy), ("--filter-z", args.filter_z),
                             ("--plot", args.plot)):
             if value is not None:
-                raise UsageError(f"{flag}: applies to 3-D masks; this one is 4-D {size}")
-        mask = mask.reshape(tuple(size[::-1]))
-        record.update(quality=analysis.quality_4d(mask), shape=list(mask.shape))
-    else:
-        record.update(quality=analysis.quality(mask), shape=list(mask.shape))
+                raise UsageError(f"{flag}: applies to 3-D masks; this one is 4-D {list(mask.shape[::-1])}")
+    record.update(quality=analysis.quality_4d(mask) if four_d else analysis.quality(mask),
+                  shape=list(mask.shape))
+    if notes:
+        record["notes"] = notes
     spec = record.get("spec") or {}
     pair = (spec.get("filter_xy", "none"), spec.get("filter_z", "none"))   # adapted to these
     asked = args.filter_xy is not None or args.filter_z is not None      # the user's filters
@@ -140,48 +225,62 @@ def _cmd_analyze(args):
             record["filtered_error"] = analysis.filtered_error(mask, *pair)
         except filters.FilterError as e:       # only a hand-edited mask.json gets here
             raise UsageError(f"{meta}: filter: {e}") from None
+    record["white"] = _white(mask, four_d, record)
     if args.plot:
         from stbn import plots
-        paths, notes = plots.analysis_figures(
+        paths, plot_notes = plots.analysis_figures(
             mask, dict(record, engine=engine), args.plot,
             args.filter_xy or FILTER_XY, args.filter_z or FILTER_Z)
-        for line in [f"wrote {p}" for p in paths] + notes:
+        for line in [f"wrote {p}" for p in paths] + plot_notes:
             print(line, file=sys.stderr)
     if args.json:
-        json.dump(record, sys.stdout, indent=2)
+        json.dump(_json_ready(record), sys.stdout, indent=2)
         print()
     else:
         print(f"shape     {tuple(record['shape'])}")
-        print_report(record)
+        for line in notes:
+            print(f"note      {line}")
+        print_report(dict(record, engine=engine) if engine else record)
     return 0
 
 
+def _json_ready(value):
+    """NaN and inf as null: what --json prints is valid JSON, and n/a in tables."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _json_ready(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_ready(v) for v in value]
+    return value
+
+
 def _cmd_points(args):
-    from stbn import masks, points
+    from stbn import points
+    flag = "--density" if args.fraction is None else "--fraction"   # --density: the old name
+    text = args.fraction if args.fraction is not None else args.density
+    if text is None:
+        raise UsageError("--fraction: required: the share of pixels on per frame, in (0, 1]")
     try:
-        density = float(args.density)
+        density = float(text)
     except ValueError:
         density = float("nan")
     if not 0 < density <= 1:            # also NaN
-        raise UsageError(f"--density: must be in (0, 1], got {args.density!r}")
+        raise UsageError(f"{flag}: must be in (0, 1], got {text!r}")
     path = pathlib.Path(args.path)
     if not path.exists():
         raise UsageError(f"path: {path} does not exist")
     out = pathlib.Path(args.output or (path if path.is_dir() else path.parent) / f"points.{args.format}")
     if out.is_dir() or not out.parent.is_dir():
         raise UsageError(f"output: {out} must be a file in an existing folder")
-    try:
-        mask = masks.load_mask(path)
-    except OSError as e:
-        raise UsageError(f"path: {e}") from None
-    meta = path / "mask.json" if path.is_dir() else path.parent / "mask.json"
-    saved = json.loads(meta.read_text()).get("spec") or {} if meta.exists() else {}
-    size = saved.get("size") or []
-    if saved.get("kind", "scalar") != "scalar" or (mask.ndim != 3 and len(size) != 4):
-        raise UsageError(f"path: points need a scalar mask, got kind {saved.get('kind', '?')} "
-                         f"of shape {mask.shape}")
+    mask, four_d, notes, _, saved = _read_mask(path)
+    kind = (saved or {}).get("spec", {}).get("kind", "scalar")
+    if kind != "scalar" or (mask.ndim != 3 and not four_d):
+        raise UsageError(f"path: points need a scalar mask, got kind {kind} of shape {mask.shape}")
+    for line in notes:
+        print(f"stbn: note: {line}", file=sys.stderr)
     frames = mask.reshape(-1, *mask.shape[-2:])
-    depth = size[2] if len(size) == 4 else frames.shape[0]
+    depth = mask.shape[1] if four_d else frames.shape[0]
     on = points.threshold(frames, density)
     figures = points.quality(on, density, depth)
     points.write_atomic(out, args.format, on, {"mask": str(path), "quality": figures})
@@ -221,6 +320,12 @@ def _add_analyze(sub):
     ana = sub.add_parser("analyze", help="quality figures of a mask (ours or another tool's)")
     ana.add_argument("path", help="mask folder, .npy or image file")
     ana.add_argument("--json", action="store_true", help="print JSON")
+    ana.add_argument("--shape", metavar="WxHxD[xT]", default=None,
+                     help="another tool's values in this size (the order of --size; "
+                          "with --kind vector, WxHxD and the components last)")
+    ana.add_argument("--kind", choices=("scalar", "vector"), default=None,
+                     help="how to read another tool's 4-D array: scalar (T, D, H, W) or "
+                          "vector (D, H, W, C); without it, a last axis of up to 4 is C")
     ana.add_argument("--filter-xy", metavar="F", default=None,
                      help="also the temporal error under this spatial filter: gauss:SIGMA, "
                           f"box:N, binomial:N or none (default {FILTER_XY})")
@@ -236,8 +341,10 @@ def _add_analyze(sub):
 def _add_points(sub):
     pts = sub.add_parser("points", help="per-frame point sets of a thresholded scalar mask")
     pts.add_argument("path", help="mask folder, .npy or image file")
-    pts.add_argument("--density", required=True, metavar="P",
-                     help="share of pixels on per frame: those with value < P, P in (0, 1]")
+    pts.add_argument("--fraction", metavar="P", default=None,
+                     help="share of pixels on per frame: those with value < P, P in (0, 1] "
+                          "(required)")
+    pts.add_argument("--density", metavar="P", default=None, help=argparse.SUPPRESS)  # old name
     pts.add_argument("--format", default="csv", choices=("csv", "npy", "json"),
                      help="csv: frame,x,y rows; npy: int64 (N, 3) rows; json: frames of [x, y] "
                           "with the figures (default csv)")

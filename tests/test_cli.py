@@ -122,10 +122,10 @@ def test_devices_lists_pocl(cli):
 
 def test_quick_exit_leaves_nothing_unwritten(tmp_path):
     """The console script leaves generate with os._exit: its piped report must still
-    come out whole (the lines of the report of the mask.json it wrote, whose timings are
-    in key order) and exit 0."""
+    come out whole (the lines of the report of the mask.json it wrote, with white noise's
+    figures beside) and exit 0."""
     import io
-    from stbn.client.cli import print_report
+    from stbn.client.cli import _read_mask, _white, print_report
     script = pathlib.Path(sys.executable).with_name("stbn")
     out = tmp_path / "m"
     env = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}   # pipes buffer
@@ -134,10 +134,12 @@ def test_quick_exit_leaves_nothing_unwritten(tmp_path):
                        env=env, timeout=600)
     assert r.returncode == 0, r.stderr
     want = io.StringIO()
-    print_report(json.loads((out / "mask.json").read_text()), out=want)
+    record = json.loads((out / "mask.json").read_text())
+    mask, four_d = _read_mask(out)[:2]
+    print_report(dict(record, white=_white(mask, four_d, record)), out=want)
     lines = want.getvalue().splitlines()
-    assert sorted(r.stdout.splitlines()) == sorted(lines) and r.stdout.endswith(lines[-1] + "\n")
-    assert r.stderr.startswith("wrote 1 file(s)")
+    assert r.stdout.splitlines() == lines
+    assert r.stderr.splitlines()[-1].startswith("wrote 2 file(s)")   # mask.npy and mask.json
 
 
 def test_every_command_parses_with_its_own_part_of_the_parser():

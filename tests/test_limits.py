@@ -111,5 +111,5 @@ def test_analyze_computes_the_figures_once(tmp_path, capsys, monkeypatch):
     quality = analysis.quality
     monkeypatch.setattr(analysis, "quality", lambda m: calls.append(m.shape) or quality(m))
     assert cli.main(["analyze", str(tmp_path / "v"), "--json"]) == 0
-    assert calls == [(4, 16, 16, 2)]
+    assert calls == [(4, 16, 16, 2)] * 2          # the mask, then white noise beside it
     assert json.loads(capsys.readouterr().out)["shape"] == [4, 16, 16, 2]

@@ -212,6 +212,24 @@ def quality_4d(mask):
     }
 
 
+def white_like(mask, four_d=False, seed=ANALYSIS_SEED):
+    """The mask's own texels (a vector whole) in a random order: white noise with the
+    mask's value distribution, whose figures stand beside the mask's in reports."""
+    m = np.asarray(mask)
+    n = m.size if m.ndim == 3 or four_d else int(np.prod(m.shape[:3]))
+    order = np.argsort(uniform(seed, STREAMS["white_shuffle"], n), kind="stable")
+    return m.reshape(n, -1)[order].reshape(m.shape)
+
+
+def figures(mask, four_d=False, pair=None):
+    """{"quality": ..., "filtered_error": ... (under the filter pair, if given)} of a
+    mask: (T, D, H, W) where four_d."""
+    out = {"quality": quality_4d(mask) if four_d else quality(mask)}
+    if pair is not None:
+        out["filtered_error"] = filtered_error(mask, *pair)
+    return out
+
+
 def white_noise(size, seed=0):
     """Unoptimised reference: i.i.d. uniform values of the same shape."""
     return uniform(seed, STREAMS["white_noise"], int(np.prod(size))).reshape(tuple(size[::-1]))

@@ -30,6 +30,7 @@ ANALYSIS_STREAMS = {
                                            # set for every frame; + frame before vc-3)
     "ao_rotation": (2 << 40, 1),           # evaluate: per-pixel rotation of the AO reference rays
     "white_points": (3 << 40, MAX_COUNT),  # + frame: white point sets beside `stbn points`
+    "white_shuffle": (4 << 40, 1),         # analysis.white_like: the texel order
 }
 STREAMS = {name: first for table in (MASK_STREAMS, ANALYSIS_STREAMS)
            for name, (first, _) in table.items()}
