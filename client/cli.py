@@ -18,8 +18,9 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 from stbn import spec as specs  # noqa: E402
 from stbn.analysis import FILTER_XY, FILTER_Z  # noqa: E402
-from stbn.client.common import Parser, ProgressBar, UsageError, add_spec_flags, check_output, spec_from_args  # noqa: E402
-from stbn.kinds import KINDS  # noqa: E402
+from stbn.client.common import (Parser, ProgressBar, UsageError, add_spec_flags, check_output,  # noqa: E402
+                                flag_error, spec_from_args)
+from stbn.kinds import KINDS, PURPOSES  # noqa: E402
 
 
 def _figure(value):
@@ -161,7 +162,10 @@ def _white(mask, four_d, record):
 def _cmd_generate(args):
     from stbn.generate import generate
     raw = spec_from_args(args.kind, args)
-    spec, key = specs.request(raw)           # fail before any work or file
+    try:
+        spec, key = specs.request(raw)       # fail before any work or file
+    except specs.SpecError as e:
+        raise flag_error(e, args.kind) from None
     check_output(args.output)
     bar = ProgressBar(enabled=not args.quiet)
     try:
@@ -199,7 +203,7 @@ def _cmd_analyze(args):
             plots.pyplot()
         except plots.PlotUnavailable as e:
             raise UsageError(str(e)) from None
-        check_output(args.plot)
+        check_output(args.plot, "--plot")
     path = pathlib.Path(args.path)
     mask, four_d, notes, meta, saved = _read_mask(path, shape, args.kind)
     saved = saved or {}
@@ -306,7 +310,7 @@ def _add_generate(sub):
     gen = sub.add_parser("generate", help="make a mask on this machine")
     kinds = gen.add_subparsers(dest="kind", required=True, parser_class=Parser)
     for kind in KINDS:
-        p = kinds.add_parser(kind, help=f"{kind} mask")
+        p = kinds.add_parser(kind, help=PURPOSES[kind], description=PURPOSES[kind])
         add_spec_flags(p, kind)
         p.add_argument("-o", "--output", required=True, help="output folder")
         p.add_argument("--report", action="store_true", help="print phase times and quality")
@@ -383,7 +387,10 @@ COMMANDS = {"generate": _add_generate, "analyze": _add_analyze, "points": _add_p
 def build_parser(command=None):
     """The `stbn` parser; with a known command, only the part that parses it (the others
     import the service, scene and evaluation modules: ~30 ms of a short run)."""
+    import stbn
     parser = Parser(prog="stbn", description="Spatiotemporal blue-noise masks.")
+    parser.add_argument("--version", action="version",
+                        version=f"stbn {stbn.__version__} (engine {stbn.ENGINE_VERSION})")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=Parser)
     adders = [COMMANDS[command]] if command in COMMANDS else COMMANDS.values()
     for add in dict.fromkeys(adders):
@@ -398,11 +405,13 @@ def main(argv=None, quick_exit=False):
     nothing left to keep."""
     from stbn.kernels.device import DeviceError
     argv = sys.argv[1:] if argv is None else list(argv)
+    args = None
     try:
         args = build_parser(argv[0] if argv else None).parse_args(argv)
         code = args.func(args)
     except (UsageError, specs.SpecError, DeviceError) as e:
-        print(f"stbn: error: {e}", file=sys.stderr)
+        typed = isinstance(e, DeviceError) and getattr(args, "device", None) is not None
+        print(f"stbn: error: {'--' if typed else ''}{e}", file=sys.stderr)   # --device: ...
         return 2
     except KeyboardInterrupt:
         print("stbn: interrupted", file=sys.stderr)

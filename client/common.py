@@ -35,13 +35,18 @@ def _flag(name):
 
 
 def add_spec_flags(parser, kind):
-    """One flag per spec field of `kind` (plus aliases such as --sigma)."""
-    fields = specs.fields_of(kind)
+    """One flag per spec field of `kind` (plus aliases such as --sigma), but no filter
+    flags for the baselines, which refuse any filter. A field whose default is None
+    (filled in from others) says its default in its own help."""
+    from stbn.fields import FILTER
+    from stbn.kinds import BASELINES
+    skipped = {f.name for f in FILTER} if kind in BASELINES else set()
+    fields = [f for f in specs.fields_of(kind) if f.name not in skipped]
     names = {f.name for f in fields}
     for f in fields:
         shown = "x".join(map(str, f.default)) if isinstance(f.default, list) else f.default
         parser.add_argument(_flag(f.name), dest=f.name, default=None, metavar=f.metavar,
-                            help=f"{f.help} (default {shown})")
+                            help=f.help if f.default is None else f"{f.help} (default {shown})")
     for alias, targets in specs.ALIASES.items():
         if all(t in names for t in targets):
             parser.add_argument(_flag(alias), dest=alias, default=None, metavar="S",
@@ -97,8 +102,15 @@ class ProgressBar:
             self.bar = None
 
 
-def check_output(path):
-    """-o must be a folder or not exist yet (checked before any work)."""
+def check_output(path, flag="--output"):
+    """-o (or flag) must be a folder or not exist yet (checked before any work)."""
     path = pathlib.Path(path)
     if path.exists() and not path.is_dir():
-        raise UsageError(f"output: {path} exists and is not a folder")
+        raise UsageError(f"{flag}: {path} exists and is not a folder")
+
+
+def flag_error(error, kind):
+    """A SpecError of a spec given by flags, as the CLI shows it: its field as the flag
+    typed (--time-budget, not time_budget); other errors as they are."""
+    names = {f.name for f in specs.fields_of(kind)} | set(specs.ALIASES)
+    return UsageError(f"{_flag(error.field)}: {error.message}") if error.field in names else error

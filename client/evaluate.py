@@ -3,6 +3,7 @@ the baselines and STBN (stbn.evaluate), printed and, with --plot, drawn."""
 import pathlib
 import sys
 import tempfile
+import time
 
 import numpy as np
 
@@ -11,23 +12,41 @@ from stbn import evaluate as ev
 FILTERED = {"filter_xy": f"gauss:{ev.BLUR_SIGMA}", "filter_z": f"ema:{ev.ALPHA}"}
 
 
+DEFAULTS = {"size": "64x64x32", "frames": 64}
+QUICK = {"size": "32x32x16", "frames": 32}     # --quick: a first look in a few minutes
+
+
 def _masks(specs, seed, device, note):
     """name -> values of each spec (via stbn.generate, as any mask); a spec that
-    generate() refuses (e.g. over the work bound at a large --size) is skipped with a note."""
+    generate() refuses (e.g. over the work bound at a large --size) is skipped with a note.
+    Says up front what the masks will take (kinds.estimated_seconds, the 2-core CI
+    machine's rates) and then each mask as it starts."""
     from stbn.generate import generate
+    from stbn.kinds import estimated_seconds
     from stbn.masks import load_mask
     from stbn.spec import SpecError, request
+    made = []
+    for name, spec in specs:
+        try:
+            made.append((name, *request(dict(spec, seed=spec.get("seed", 0) + seed, format="npy"))))
+        except SpecError as e:
+            note(f"skipped {name}: {e}")
+    seconds = [estimated_seconds(spec) for _, spec, _ in made]
+    note(f"making {len(made)} masks: about {_duration(sum(seconds))} on an idle 2-core CPU")
     out = {}
+    t0 = time.monotonic()
     with tempfile.TemporaryDirectory(prefix="stbn-evaluate-") as tmp:
-        for i, (name, spec) in enumerate(specs):
-            try:
-                generate(*request(dict(spec, seed=spec.get("seed", 0) + seed, format="npy")),
-                         pathlib.Path(tmp) / str(i), device=device)
-            except SpecError as e:
-                note(f"skipped {name}: {e}")
-                continue
+        for i, ((name, spec, key), estimate) in enumerate(zip(made, seconds)):
+            note(f"  mask {i + 1}/{len(made)} {name} (about {_duration(estimate)}; "
+                 f"{_duration(time.monotonic() - t0)} so far)")
+            generate(spec, key, pathlib.Path(tmp) / str(i), device=device)
             out[name] = load_mask(pathlib.Path(tmp) / str(i))
+    note(f"  masks made in {_duration(time.monotonic() - t0)}")
     return out
+
+
+def _duration(seconds):
+    return f"{seconds:.0f} s" if seconds < 120 else f"{seconds / 60:.0f} min"
 
 
 def _dither_runs(args, note):
@@ -80,8 +99,21 @@ def _table(curves, depth, out):
 
 def _cmd_evaluate(args):
     from stbn.client.common import UsageError, check_output
-    from stbn.fields import check_size
-    args.size = check_size(args.size)
+    from stbn.fields import SpecError, check_size
+    if args.quick:
+        for flag, value in (("--size", args.size), ("--frames", args.frames)):
+            if value is not None:
+                raise UsageError(f"--quick: sets --size {QUICK['size']} and --frames "
+                                 f"{QUICK['frames']}; give it or {flag}, not both")
+    chosen = QUICK if args.quick else DEFAULTS
+    args.size = chosen["size"] if args.size is None else args.size
+    args.frames = chosen["frames"] if args.frames is None else args.frames
+    try:
+        args.size = check_size(args.size)
+    except SpecError as e:
+        raise UsageError(f"--size: {e.message}") from None
+    if len(args.size) != 3:
+        raise UsageError(f"--size: must be WxHxD (a 3-D mask), got {'x'.join(map(str, args.size))}")
     if not 1 <= args.frames <= 4096:
         raise UsageError(f"--frames: must be an integer in [1, 4096], got {args.frames}")
     if not (0 < args.alpha <= 1) or not (0 <= args.blur <= 64):
@@ -92,7 +124,7 @@ def _cmd_evaluate(args):
             plots.pyplot()
         except plots.PlotUnavailable as e:
             raise UsageError(str(e)) from None
-        check_output(args.plot)
+        check_output(args.plot, "--plot")
     note = lambda line: print(line, file=sys.stderr)  # noqa: E731
     try:
         runs = (_dither_runs if args.scene == "dither" else _ao_runs)(args, note)
@@ -100,8 +132,15 @@ def _cmd_evaluate(args):
         raise UsageError(str(e)) from None
     print(f"{args.scene}: RMSE per frame after a Gaussian blur (sigma {args.blur:g}) and an "
           f"EMA (alpha {args.alpha:g}), {args.frames} frames")
+    done, total, t0 = 0, 2 * len(runs), time.monotonic()
     for moving in (False, True):
-        curves = {name: run(moving) for name, run in runs.items()}
+        curves = {}
+        for name, run in runs.items():       # the curves: an estimate from those done
+            curves[name] = run(moving)
+            done += 1
+            spent = time.monotonic() - t0
+            note(f"  curve {done}/{total} {name}, {'moving' if moving else 'still'}: "
+                 f"{_duration(spent)} so far, about {_duration(spent / done * (total - done))} left")
         camera = f"moving camera ({ev.MOTION[0]}, {ev.MOTION[1]}) px/frame" if moving else "still camera"
         print(camera)
         _table(curves, args.size[2], sys.stdout)
@@ -125,8 +164,12 @@ def register(sub):
             s.add_argument("image", nargs="?", default=ev.IMAGES[0],
                            help=f"image file, or one of {', '.join(ev.IMAGES)} "
                                 f"(scikit-image's; default {ev.IMAGES[0]})")
-        s.add_argument("--size", default="64x64x32", metavar="WxHxD", help="mask size (default 64x64x32)")
-        s.add_argument("--frames", type=int, default=64, metavar="N", help="frames (default 64)")
+        s.add_argument("--size", default=None, metavar="WxHxD",
+                       help=f"mask size (default {DEFAULTS['size']})")
+        s.add_argument("--frames", type=int, default=None, metavar="N",
+                       help=f"frames (default {DEFAULTS['frames']})")
+        s.add_argument("--quick", action="store_true",
+                       help=f"a first look: --size {QUICK['size']} --frames {QUICK['frames']}")
         s.add_argument("--seed", type=int, default=0, metavar="N", help="mask seed offset")
         s.add_argument("--blur", type=float, default=ev.BLUR_SIGMA, metavar="S",
                        help=f"Gaussian blur sigma in px (default {ev.BLUR_SIGMA})")

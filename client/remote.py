@@ -13,8 +13,8 @@ import sys
 import time
 
 from stbn import spec as specs
-from stbn.kinds import KINDS
-from stbn.client.common import ProgressBar, UsageError, add_spec_flags, check_output, spec_from_args
+from stbn.kinds import KINDS, PURPOSES
+from stbn.client.common import ProgressBar, UsageError, add_spec_flags, check_output, flag_error, spec_from_args
 
 DEFAULT_SERVER = "http://127.0.0.1:8000"
 
@@ -137,7 +137,10 @@ def _finish(client, args, resource):
 def _cmd_request(client, args):
     raw = spec_from_args(args.kind, args)
     if args.kind != "envmap":                 # its image is a file on the server, checked there
-        specs.normalize(raw)                  # same one-line errors as generate, before any I/O
+        try:                                  # same one-line errors as generate, before any I/O
+            specs.normalize(raw)
+        except specs.SpecError as e:
+            raise flag_error(e, args.kind) from None
     return _finish(client, args, _get_and_wait(client, args, lambda: client.post("/masks", json=raw)))
 
 
@@ -203,7 +206,7 @@ def register(sub):
     req = sub.add_parser("request", help="get a mask from a service (made there once, then cached)")
     kinds = req.add_subparsers(dest="kind", required=True, parser_class=type(req))
     for kind in KINDS:
-        p = kinds.add_parser(kind, help=f"{kind} mask")
+        p = kinds.add_parser(kind, help=PURPOSES[kind], description=PURPOSES[kind])
         add_spec_flags(p, kind)
         _client_flags(p)
         _wait_flags(p)

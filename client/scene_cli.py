@@ -48,6 +48,16 @@ def _cmd_plan(args):
     return 0
 
 
+def _naming(bar, member, members, quiet):
+    """The progress of one member's mask, its phases named after the passes that read
+    it (a line to say which is being made, even where stderr is a log)."""
+    label = ", ".join(member["readers"])
+    if not quiet:
+        print(f"stbn: mask {members[member['key']] + 1}/{len(members)} for {label}", file=sys.stderr,
+              flush=True)
+    return lambda phase, done, total: bar(f"{label}: {phase}", done, total)
+
+
 def _cmd_build(args):
     from stbn.generate import generate
     from stbn.scene_output import build, member_values
@@ -55,11 +65,13 @@ def _cmd_build(args):
     check_output(args.output)
     bar = ProgressBar(enabled=not args.quiet)
     t0 = time.perf_counter()
+    members = {m["key"]: i for i, m in enumerate(plan["members"])}
     with tempfile.TemporaryDirectory(prefix="stbn-scene-") as tmp:
         def values_of(member):
             folder = pathlib.Path(tmp) / member["key"]
+            progress = _naming(bar, member, members, args.quiet)
             try:
-                generate(member["spec"], member["key"], folder, device=args.device, progress=bar)
+                generate(member["spec"], member["key"], folder, device=args.device, progress=progress)
             except SpecError as e:            # e.g. a filter the engines cannot adapt to yet
                 raise scene.SceneError(f"pass {member['readers'][0]}: {e.field}", str(e).split(": ", 1)[1]) from None
             return member_values(folder, member)
@@ -91,11 +103,13 @@ def _cmd_request(client, args):
             raise remote.JobEnded("timeout: the service stayed busy (raise --timeout)")
         time.sleep(remote._retry_after(response))
     bar = ProgressBar(enabled=not args.quiet)
+    members = {m["key"]: i for i, m in enumerate(body["plan"]["members"])}
     with tempfile.TemporaryDirectory(prefix="stbn-scene-") as tmp:
         def values_of(member):
             key = member["key"]
+            progress = _naming(bar, member, members, args.quiet)
             try:
-                resource = remote._wait(client, lambda: client.get(f"/masks/{key}"), deadline, bar)
+                resource = remote._wait(client, lambda: client.get(f"/masks/{key}"), deadline, progress)
             except remote.JobEnded as e:
                 raise remote.JobEnded(f"pass {member['readers'][0]}: {e}") from None
             remote.download(client, resource, pathlib.Path(tmp) / key)
@@ -106,8 +120,9 @@ def _cmd_request(client, args):
             bar.close()
     print(f"wrote {sum(len(t['files']) for t in record['textures'])} file(s) and scene.json to "
           f"{args.output}", file=sys.stderr)
-    for m in body["members"]:
-        print(m["key"])
+    print(f"scene {body['key']}")                       # the keys, each with what it is
+    for m in body["plan"]["members"]:
+        print(f"mask  {m['key']}  {', '.join(m['readers'])}")
     return 0
 
 

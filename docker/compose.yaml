@@ -48,6 +48,9 @@ services:
     restart: unless-stopped
 
   worker:
+    build:                   # as the api's: older compose versions would pull stbn:latest
+      context: ..
+      dockerfile: docker/Dockerfile
     image: stbn:latest
     # Writes to the shared cache volume directly; scale with --scale worker=N.
     command: ["worker", "--cache", "/cache"]

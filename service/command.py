@@ -14,7 +14,8 @@ def register(sub):
     srv.add_argument("--port", type=int, default=d.port, help=f"port (default {d.port})")
     srv.add_argument("--cache", default=None, help="cache folder (default: the user cache folder)")
     srv.add_argument("--workers", type=int, default=d.workers, help=f"worker processes (default {d.workers})")
-    srv.add_argument("--cache-max-bytes", type=int, default=None, help="evict least recently used masks above this")
+    srv.add_argument("--cache-max-bytes", type=config.parse_bytes, default=None, metavar="BYTES",
+                     help="evict least recently used masks above this many bytes (K/M/G/T suffixes: 1G)")
     srv.add_argument("--token-file", default=None, help="accepted bearer tokens, one per line (also $STBN_TOKENS)")
     srv.add_argument("--insecure", action="store_true", help="allow a non-loopback address without tokens")
     srv.add_argument("--lease-seconds", type=float, default=d.lease_s,
@@ -50,7 +51,8 @@ def register(sub):
                      help=f"as the service's (default {d.lease_s:g})")
     wrk.add_argument("--visibility-timeout", type=float, default=d.visibility_timeout,
                      help=f"as the service's (default {d.visibility_timeout:g})")
-    wrk.add_argument("--cache-max-bytes", type=int, default=None, help="with --cache: as the service's")
+    wrk.add_argument("--cache-max-bytes", type=config.parse_bytes, default=None, metavar="BYTES",
+                     help="with --cache: as the service's")
     wrk.add_argument("--image-dir", default=None, help="as the service's: envmap images are read from here")
     wrk.set_defaults(func=_cmd_worker)
 

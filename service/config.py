@@ -134,3 +134,23 @@ def load_tokens(token_file=None):
 def default_cache_dir():
     import platformdirs
     return pathlib.Path(platformdirs.user_cache_dir("stbn")) / "service"
+
+
+BYTE_SUFFIXES = {"": 1, "K": 1 << 10, "M": 1 << 20, "G": 1 << 30, "T": 1 << 40}
+
+
+def parse_bytes(text):
+    """--cache-max-bytes: an integer of bytes, or with a K/M/G/T suffix (powers of 1024:
+    1G = 2^30), optionally followed by B or iB."""
+    import argparse
+    t = str(text).strip().upper().removesuffix("IB").removesuffix("B")
+    number, suffix = (t[:-1], t[-1]) if t[-1:] in ("K", "M", "G", "T") else (t, "")
+    try:
+        value = float(number) * BYTE_SUFFIXES[suffix]
+    except ValueError:
+        value = -1.0
+    if not (number.isascii() and value >= 0 and value == value and value < 2 ** 63):
+        raise argparse.ArgumentTypeError(f"must be bytes (an integer >= 0) or a number with K, M, G "
+                                         f"or T (powers of 1024), got {text!r}")
+    return int(value)
+

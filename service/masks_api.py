@@ -16,7 +16,7 @@ from starlette.concurrency import run_in_threadpool
 
 import stbn
 from stbn import spec as specs
-from stbn.fields import FORMATS, LAYOUTS, MAX_AXIS
+from stbn.fields import FORMATS, LAYOUTS, MAX_AXIS, SIZE_TEXT
 from stbn.kinds import KINDS
 from stbn.service.cache import RECORD, Corrupt
 from stbn.service.deps import Context, context, json_body, require_token
@@ -40,8 +40,12 @@ def spec_schema():
     for alias in specs.ALIASES:
         props.setdefault(alias, {"type": "number"})
     # The common fields' ranges are public in stbn.spec; a kind's own checks are not.
-    props["size"] = {"type": "array", "items": {"type": "integer", "minimum": 1, "maximum": MAX_AXIS},
-                     "minItems": 3, "maxItems": 4}
+    # size: one rule with the CLI's (fields.check_size): [W, H], [W, H, D], [W, H, D, T]
+    # or the text "WxHxD"; W*H*D*T is bounded too (a 422 names it).
+    props["size"] = {"oneOf": [
+        {"type": "array", "items": {"type": "integer", "minimum": 1, "maximum": MAX_AXIS},
+         "minItems": 2, "maxItems": 4},
+        {"type": "string", "pattern": SIZE_TEXT}]}
     props["format"] = {"type": "string", "enum": list(FORMATS)}
     props["layout"] = {"type": "string", "enum": list(LAYOUTS)}
     props["seed"] = {"type": "integer", "minimum": 0, "maximum": 2**63 - 1}

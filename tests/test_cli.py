@@ -50,20 +50,23 @@ def test_report_and_record(tmp_path, cli):
 
 
 @pytest.mark.parametrize("args,field", [
-    (["--size", "0x4x4"], "size"),
-    (["--size=-4x4x4"], "size"),
-    (["--size", "4x4xq"], "size"),
-    (["--sigma", "0"], "sigma"),
-    (["--sigma", "nan"], "sigma"),
-    (["--sigma-xy", "inf"], "sigma_xy"),
-    (["--sigma-z", "-2"], "sigma_z"),
-    (["--density", "0"], "density"),
-    (["--density", "0.6"], "density"),
-    (["--format", "gif"], "format"),
-    (["--layout", "grid"], "layout"),
-    (["--layout", "stack", "--format", "png16"], "layout"),
-    (["--seed", "x"], "seed"),
-    (["--device", "no-such-device"], "device"),
+    (["--size", "0x4x4"], "--size"),
+    (["--size=-4x4x4"], "--size"),
+    (["--size", "4x4xq"], "--size"),
+    (["--sigma", "0"], "--sigma"),
+    (["--sigma", "nan"], "--sigma"),
+    (["--sigma-xy", "inf"], "--sigma-xy"),
+    (["--sigma-z", "-2"], "--sigma-z"),
+    (["--density", "0"], "--density"),
+    (["--density", "0.6"], "--density"),
+    (["--format", "gif"], "--format"),
+    (["--layout", "grid"], "--layout"),
+    (["--layout", "stack", "--format", "png16"], "--layout"),
+    (["--seed", "x"], "--seed"),
+    (["--device", "no-such-device"], "--device"),
+    (["--iterations", "5"], "--iterations"),          # fields named as the flags typed
+    (["--time-budget", "-1"], "--time-budget"),
+    (["--filter-xy", "ema:0.1"], "--filter-xy"),
 ])
 def test_bad_input_exit_2_one_line_nothing_written(tmp_path, cli, args, field):
     out = tmp_path / "out"
@@ -79,7 +82,7 @@ def test_output_that_is_a_file_is_a_usage_error(cli, tmp_path):
     target = tmp_path / "taken"
     target.write_text("not a folder")
     r = cli("generate", "scalar", "--size", "8x8x2", "-o", target)
-    assert r.returncode == 2 and r.stderr.strip() == f"stbn: error: output: {target} exists and is not a folder"
+    assert r.returncode == 2 and r.stderr.strip() == f"stbn: error: --output: {target} exists and is not a folder"
     assert target.read_text() == "not a folder" and sorted(p.name for p in tmp_path.iterdir()) == ["taken"]
 
 

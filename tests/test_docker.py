@@ -27,6 +27,7 @@ def test_compose_file_has_the_studio_topology():
     assert "--appendonly yes" in " ".join(redis["command"]) and "redis-data:/data" in redis["volumes"]
     assert "healthcheck" in api and "/healthz" in " ".join(api["healthcheck"]["test"])
     assert api["image"] == worker["image"]                     # one image for both
+    assert api["build"] == worker["build"]                     # built by either (older compose)
     assert "cache:/cache" in api["volumes"] and "cache:/cache" in worker["volumes"]
     # --scale worker=N: no fixed name or published port
     assert "container_name" not in worker and "ports" not in worker

@@ -66,8 +66,9 @@ def _rows(stdout, camera):
 
 
 def test_evaluate_dither_stbn_below_white(cli, tmp_path):
-    r = cli("evaluate", "dither", "--size", "32x32x16", "--frames", "32", "--plot", tmp_path / "p")
+    r = cli("evaluate", "dither", "--quick", "--plot", tmp_path / "p")    # 32x32x16, 32 frames
     assert r.returncode == 0, r.stderr
+    assert "mask 32x32x16" in r.stderr and "32 frames" in r.stdout.splitlines()[0]
     assert "skipped" not in r.stderr, r.stderr
     for camera in ("still camera", "moving camera"):
         rows = _rows(r.stdout, camera)
@@ -82,12 +83,24 @@ def test_evaluate_ao_stbn_below_white(cli):
     rows = _rows(r.stdout, "still camera")
     assert rows["stbn cosine"][-1] < 0.8 * rows["white"][-1]
     assert "stbn cosine filter-adapted" in rows and "skipped" not in r.stderr, r.stderr
+    # what it will take up front, then each mask and curve as it goes
+    lines = r.stderr.splitlines()
+    assert any(line.startswith("making 9 masks: about ") for line in lines)
+    assert "  mask 9/9 stbn cosine filter-adapted (about" in r.stderr
+    assert any(line.startswith("  curve 12/12 stbn cosine filter-adapted, moving: ") and
+               line.endswith("about 0 s left") for line in lines)
 
 
 def test_evaluate_bad_input_is_one_line(cli, tmp_path):
     for args, text in (((tmp_path / "none.png",), "is not a file"),
-                       (("--size", "0x4x4"), "size: must be an integer"),
-                       (("--frames", "0"), "--frames: must be")):
+                       (("--size", "0x4x4"), "--size: must be an integer"),
+                       (("--size", "8x8x4x2"), "--size: must be WxHxD (a 3-D mask), got 8x8x4x2"),
+                       (("--size", "8x8x"), "--size: must be WxHxD"),
+                       (("--frames", "0"), "--frames: must be"),
+                       (("--quick", "--size", "8x8x4"), "--quick: sets --size 32x32x16 and --frames 32; "
+                                                        "give it or --size, not both"),
+                       (("--quick", "--frames", "8"), "give it or --frames, not both"),
+                       (("--quick=1",), "--quick: ignored explicit argument")):
         r = cli("evaluate", "dither", *args)
         assert r.returncode == 2 and r.stderr.count("\n") == 1 and text in r.stderr, r.stderr
     r = cli("evaluate", "dither", "--size", "1024x1024x1")

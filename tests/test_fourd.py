@@ -126,7 +126,7 @@ def test_spec_refuses_impossible_combinations(raw, line):
 
 def test_cli_bad_combination_is_one_line_exit_2(tmp_path):
     r = run_cli("generate", "scalar", "--size", "8x8x4", "--axes", "2x2", "-o", tmp_path / "m")
-    assert r.returncode == 2 and r.stderr.strip() == "stbn: error: axes: needs a 4-D size WxHxDxT with T > 1, got 8x8x4"
+    assert r.returncode == 2 and r.stderr.strip() == "stbn: error: --axes: needs a 4-D size WxHxDxT with T > 1, got 8x8x4"
     assert not (tmp_path / "m").exists()
 
 

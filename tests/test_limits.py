@@ -35,7 +35,7 @@ def test_cli_names_sigma_when_sigma_was_typed(tmp_path, capsys):
     out = tmp_path / "o"
     assert cli.main(["generate", "scalar", "--sigma", "0.05", "-q", "-o", str(out)]) == 2
     err = capsys.readouterr().err.strip()
-    assert err.startswith("stbn: error: sigma: must be in [0.7, 6]") and len(err.splitlines()) == 1
+    assert err.startswith("stbn: error: --sigma: must be in [0.7, 6]") and len(err.splitlines()) == 1
     assert not out.exists()
 
 

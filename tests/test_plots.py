@@ -86,3 +86,61 @@ def test_a_foreign_npy_mask_plots_without_mask_json(cli, tmp_path):
     assert r.returncode == 0, r.stderr
     names = sorted(p.name for p in (tmp_path / "fig").iterdir())
     assert names == ["mask_c0.png", "mask_c1.png", "temporal_error.png"]
+
+
+def _capture(monkeypatch):
+    """The figures plots.save writes (it still writes them)."""
+    figs = []
+    save = plots.save
+    monkeypatch.setattr(plots, "save", lambda fig, path: figs.append(fig) or save(fig, path))
+    return figs
+
+
+def test_threshold_panel_draws_one_pixel_per_point(tmp_path, monkeypatch):
+    pytest.importorskip("matplotlib")
+    from stbn import analysis
+    figs = _capture(monkeypatch)
+    volume = analysis.white_noise((128, 128, 2), seed=1)
+    plots.mask_figure(volume, "t", tmp_path / "mask.png")
+    panel = figs[0].axes[1].get_images()[0].get_array()
+    assert panel.shape == (128, 128) and int((panel == 0).sum()) == round(0.1 * 128 * 128)
+    ys, xs = plots.threshold_points(volume[0])
+    assert (panel[ys, xs] == 0).all()
+    # the radial spectrum and the histogram panels
+    titles = [a.get_title() for a in figs[0].axes]
+    assert any("radial" in t for t in titles) and any("histogram" in t for t in titles)
+
+
+def test_radial_spectrum_of_white_is_flat_and_of_blue_rises(tmp_path):
+    from stbn import analysis
+    from stbn.generate import generate
+    from stbn.spec import request
+    f, ring = plots.radial_spectrum(analysis.white_noise((64, 64, 16), seed=2))
+    assert f[0] > 0 and abs(ring.mean() - 1) < 0.1 and 0.6 < ring[len(ring) // 4] < 1.4
+    generate(*request({"size": [32, 32, 4], "format": "npy"}), tmp_path / "b")
+    f, ring = plots.radial_spectrum(np.load(tmp_path / "b" / "mask.npy"))
+    assert ring[f < 0.1].mean() < 0.2 < 1 < ring[(f > 0.3) & (f < 0.5)].mean()
+
+
+def test_log_axes_label_values_below_two_hundredths(tmp_path, monkeypatch):
+    pytest.importorskip("matplotlib")
+    figs = _capture(monkeypatch)
+    curve = np.geomspace(8e-2, 1.2e-2, 64)
+    plots.curves_figure({"a": curve}, tmp_path / "c.png", "t")
+    ax = figs[0].axes[0]
+    figs[0].canvas.draw()
+    assert ax.get_ylim()[0] <= 1e-2
+    labelled = [t.get_loc() for t in ax.yaxis.get_major_ticks() + ax.yaxis.get_minor_ticks()
+                if t.label1.get_text() and ax.get_ylim()[0] <= t.get_loc() <= ax.get_ylim()[1]]
+    assert min(labelled) <= 1.2e-2 and len(labelled) >= 3
+
+
+def test_error_against_time_axes_have_no_offset(tmp_path, monkeypatch):
+    pytest.importorskip("matplotlib")
+    figs = _capture(monkeypatch)
+    points = [{"seconds": 0.1 * i, "energy": 0.6614660 + 1e-8 * i, "fast_error_last": 0.6614660 + 1e-8 * i}
+              for i in range(5)]
+    plots.checkpoints_figure(points, 0.0, tmp_path / "e.png", "t")
+    figs[0].canvas.draw()
+    for ax in figs[0].axes:
+        assert ax.yaxis.get_major_formatter().get_offset() == ""

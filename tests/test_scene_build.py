@@ -301,3 +301,20 @@ def test_one_pixel_tiles(tmp_path, tile):
     # every frame of the scalar mask is still a permutation of its n values
     n = tile[0] * tile[1]
     assert all(sorted(np.round(f.ravel() * n).astype(int)) == list(range(n)) for f in d)
+
+
+def test_build_progress_names_the_member_being_made(tmp_path, capsys, monkeypatch):
+    """Each member's mask gets a line naming the passes that read it, and its progress
+    phases carry that name (here as the log lines of a non-terminal stderr)."""
+    from stbn.client import cli, common
+    monkeypatch.setattr(common, "PROGRESS_SECONDS", 0.0)
+    path = tmp_path / "s.toml"
+    path.write_text('tile = [8, 8]\n[[pass]]\nname = "grain"\nsampling = "scalar"\ndepth = 2\n'
+                    '[[pass]]\nname = "ao"\nsampling = "cosine"\ndepth = 2\n')
+    assert cli.main(["scene", "build", str(path), "-o", str(tmp_path / "out")]) == 0
+    err = capsys.readouterr().err.splitlines()
+    assert "stbn: mask 1/2 for grain" in err and "stbn: mask 2/2 for ao" in err
+    assert any(line.startswith("stbn: grain: voids ") for line in err)
+    assert any(line.startswith("stbn: ao: optimise ") for line in err)
+    assert cli.main(["scene", "build", str(path), "-o", str(tmp_path / "out"), "-q"]) == 0
+    assert "stbn: mask" not in capsys.readouterr().err

@@ -1,5 +1,6 @@
 """POST /scenes and `stbn scene request` against a real `stbn serve` on 127.0.0.1."""
 import json
+import re
 
 import pytest
 
@@ -153,6 +154,9 @@ def test_a_filtered_scene_builds_through_the_service(svc, tmp_path):
             "--timeout", "60")
     assert r.returncode == 0, r.stderr
     assert json.loads((tmp_path / "out" / "scene.json").read_text())["passes"][0]["layers"] == 8
+    scene_line, mask_line = r.stdout.splitlines()         # each key labelled with what it is
+    assert re.fullmatch(r"scene [0-9a-f]{64}", scene_line)
+    assert re.fullmatch(r"mask  [0-9a-f]{64}  taa", mask_line)
 
 
 def test_4d_and_stratified_passes_through_the_service(svc, tmp_path):

@@ -330,7 +330,9 @@ def test_openapi_property_run_finds_no_server_error(tmp_path):
         r = subprocess.run([str(schemathesis), "--config-file", str(config), "run",
                             f"{s.url}/openapi.json", "--checks",
                             "not_a_server_error", "--max-examples", "40", "--phases",
-                            "examples,coverage,fuzzing,stateful", "--seed", "1"],
+                            "examples,coverage,fuzzing,stateful", "--seed", "1",
+                            # within the subprocess bound below on a loaded 2-core machine
+                            "--max-time", "110", "--request-timeout", "20"],
                            capture_output=True, text=True, timeout=170, cwd=tmp_path)
         assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-2000:]
         assert s.http.get("/healthz").status_code == 200
@@ -360,3 +362,22 @@ def test_envmap_images_only_from_the_image_dir(svc, tmp_path):
         assert second.status_code in (200, 202) and second.json()["key"] != first.json()["key"]
     finally:
         s.stop()
+
+
+def test_size_has_one_rule_for_the_cli_and_the_api_and_the_schema_says_it(svc):
+    """[W, H] (the CLI's WxH), [W, H, D], [W, H, D, T] and the text form, all one key per
+    mask; the schema says so, and time_budget is a number there."""
+    schema = svc.http.get("/openapi.json").json()["paths"]["/masks"]["post"]
+    props = schema["requestBody"]["content"]["application/json"]["schema"]["properties"]
+    array, text = props["size"]["oneOf"]
+    assert (array["minItems"], array["maxItems"], text["type"]) == (2, 4, "string")
+    assert props["time_budget"] == {"type": "number"} and props["iterations"] == {"type": "integer"}
+    keys = set()
+    for size in ([6, 5], [6, 5, 1], "6x5", "6x5x1", [6, 5, 1, 1], "6X5x1x1"):
+        r = svc.http.post("/masks", json={"size": size, "format": "npy"})
+        assert r.status_code in (200, 202), (size, r.text)
+        keys.add(r.json()["key"])
+    assert keys == {spec_key({"size": [6, 5, 1], "format": "npy"})}
+    for size in ([6], [6, 5, 1, 1, 1], "6x5x", "6 x5", "\u0666x5", [6, 0], "6", True):
+        r = svc.http.post("/masks", json={"size": size, "format": "npy"})
+        assert r.status_code == 422 and r.json()["detail"].startswith("size: must be"), (size, r.text)

@@ -27,7 +27,7 @@ def test_key_changes_with_any_field():
     ({"size": [0, 4, 4]}, "size"),
     ({"size": [-3, 4, 4]}, "size"),
     ({"size": "4x4x"}, "size"),
-    ({"size": [4, 4]}, "size"),
+    ({"size": [4]}, "size"),                                # [W, H] is WxH: D = 1
     ({"size": [1 << 14, 1 << 14, 1]}, "size"),
     ({"sigma": 0}, "sigma"),
     ({"sigma": -1}, "sigma"),

@@ -2,6 +2,7 @@
 fields every kind shares (COMMON), the optimiser's schedule and the renderer's filters.
 Kinds combine them in stbn.kinds; stbn.spec normalises a request with them."""
 import math
+import re
 from dataclasses import dataclass
 from typing import Any, Callable
 
@@ -72,24 +73,25 @@ def choice(field, value, allowed):
     return value
 
 
+SIZE_TEXT = r"^[0-9]+([xX][0-9]+){1,3}$"    # the CLI's form, also accepted by the API
+
+
 def parse_size(text):
     """'WxHxD' (or 'WxH', D = 1; or 'WxHxDxT', a 4-D mask) as a list of ints."""
-    parts = str(text).lower().split("x")
-    try:
-        size = [int(p) for p in parts]
-    except ValueError:
-        size = None
-    if size is None or len(size) not in (2, 3, 4):
+    if not re.fullmatch(SIZE_TEXT, str(text)):
         raise SpecError("size", f"must be WxHxD or WxHxDxT with integers, got {text!r}")
-    return size + [1] * (3 - len(size))
+    return [int(p) for p in str(text).lower().split("x")]
 
 
 def check_size(value):
-    """[W, H, D] or [W, H, D, T]; T = 1 is the 3-D mask (the same spec, key and bytes)."""
+    """[W, H], [W, H, D] or [W, H, D, T], or that as text (parse_size), for the CLI and
+    the API alike: D = 1 and T = 1 are the 2-D and 3-D masks (the same spec, key and
+    bytes)."""
     if isinstance(value, str):
         value = parse_size(value)
-    if not isinstance(value, (list, tuple)) or len(value) not in (3, 4):
-        raise SpecError("size", f"must be [W, H, D] or [W, H, D, T], got {value!r}")
+    if not isinstance(value, (list, tuple)) or len(value) not in (2, 3, 4):
+        raise SpecError("size", f"must be [W, H], [W, H, D] or [W, H, D, T], got {value!r}")
+    value = list(value) + [1] * (3 - len(value))
     size = [integer("size", v, 1, MAX_AXIS) for v in value]
     if size[3:] == [1]:
         size = size[:3]
@@ -113,7 +115,8 @@ class Field:
 
 
 COMMON = [
-    Field("size", [64, 64, 16], check_size, "mask size, D frames (WxH: D = 1)", "WxHxD"),
+    Field("size", [64, 64, 16], check_size, "mask size, D frames (WxH: D = 1; WxHxDxT: a 4-D "
+          "scalar mask: T samples of each frame)", "WxHxD[xT]"),
     Field("seed", 0, lambda v: integer("seed", v, 0, 2**63 - 1), "random seed", "N"),
     Field("format", "png16", lambda v: choice("format", v, FORMATS), "output file format",
           "{" + ",".join(FORMATS) + "}"),
@@ -128,7 +131,7 @@ def schedule(iterations):
     return [
         Field("iterations", iterations, lambda v: integer("iterations", v, 0, 10**7),
               "optimisation steps (part of the mask's identity)", "N"),
-        Field("time_budget", 0, lambda v: number("time_budget", v, 0, 86400, lo_open=False),
+        Field("time_budget", 0.0, lambda v: number("time_budget", v, 0, 86400, lo_open=False),
               "stop after this many seconds (0: no limit); the result then depends on speed",
               "SECONDS"),
     ]

@@ -38,7 +38,7 @@ SCALAR = [
           optional=True, json_type="number"),
     Field("time", None, lambda v: None if v in (None, "blue") else choice("time", v, TIMES),
           "blue: void and cluster over space and time; stratified: every pixel's D values "
-          "fall one in each of D strata of [0, 1), every frame blue", "{blue,stratified}",
+          "fall one in each of D strata of [0, 1), every frame blue (default blue)", "{blue,stratified}",
           optional=True),
 ]
 TIMES = ("blue", "stratified")
@@ -116,7 +116,7 @@ def swap_fields(sigma_i=1.9, sigma_s=1.0, exponent="auto", tap_cut=None):
               "position sigma of the energy (px)", "S"),
         Field("tap_cut", tap_cut, lambda v: v if v is None else number("tap_cut", v, 0, 0.5),
               "position taps below this share of the largest are left out"
-              + ("" if tap_cut else " (None: 0.02)"), "C", optional=True, json_type="number"),
+              + ("" if tap_cut else " (default 0.02)"), "C", optional=True, json_type="number"),
         Field("sigma_s", sigma_s, lambda v: number("sigma_s", v, 0, 64),
               "value sigma of the energy", "S"),
         Field("exponent", exponent, _exponent, "value distance exponent, auto = components / 3",
@@ -311,6 +311,25 @@ KINDS = {k.name: k for k in [
     # blue noises take the scalar engine's sigma_xy and density.
     _baseline("white", []), _baseline("bn2d", BN2D), _baseline("bn2d-golden", BN2D)]}
 VECTOR_KINDS = tuple(k for k in KINDS if KINDS[k].vector)
+BASELINES = ("white", "bn2d", "bn2d-golden")     # not optimised: no filter to adapt to
+# What each kind is for (the CLI's help of generate / request KIND).
+PURPOSES = {
+    "scalar": "one value in [0, 1) per pixel and frame: thresholds, dithering, stochastic "
+              "transparency, 1-D sampling (a 4-D size WxHxDxT: two sample indices)",
+    "vector": "dim values per texel in [0, 1)^dim or [-1, 1]^dim: 2-D to 4-D sample points "
+              "(subpixel jitter, lens / area-light samples)",
+    "unitvec": "unit vectors (dim 1: +-1, 2: circle, 3: sphere): random rotations and "
+               "directions over the whole sphere",
+    "hemisphere": "uniform directions over the +z hemisphere, pdf in alpha",
+    "cosine": "cosine-weighted directions over the +z hemisphere (diffuse, ambient "
+              "occlusion rays), pdf in alpha",
+    "envmap": "directions importance-sampled from a lat-long environment map (--image), "
+              "pdf in alpha: environment lighting",
+    "white": "baseline: white noise, each frame a random permutation (for comparisons)",
+    "bn2d": "baseline: an independent 2-D blue-noise mask per frame (blue in space, white "
+            "in time)",
+    "bn2d-golden": "baseline: one 2-D blue-noise mask, offset by the golden ratio each frame",
+}
 
 
 def estimated_seconds(spec):

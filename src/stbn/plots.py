@@ -1,9 +1,10 @@
 """PNG figures of masks and error curves (matplotlib, the optional extra stbn[plot]).
 
 What a rendering engineer looks at: one frame, the pixels below a 10% threshold (a
-point set that should look evenly spread), the XY power spectrum (a dark centre:
-little low-frequency power), a ZY slice through time and its spectrum; and error
-curves against frames or run time. Every PNG is written atomically.
+point set that should look evenly spread, one pixel per point), the XY power spectrum
+(a dark centre: little low-frequency power), a ZY slice through time and its spectrum,
+the radially averaged XY spectrum beside white noise's and the histogram of values;
+and error curves against frames or run time. Every PNG is written atomically.
 """
 import os
 import pathlib
@@ -62,18 +63,35 @@ def threshold_points(frame, share=0.1):
     return np.unravel_index(idx, frame.shape)
 
 
+def radial_spectrum(images):
+    """(frequencies in cycles/px, mean power per ring) of the XY power spectrum of
+    images (..., A, B), DC left out, as a share of the mean: white noise is flat at 1."""
+    a = np.asarray(images, dtype=np.float64)
+    a = a - a.mean(axis=(-2, -1), keepdims=True)
+    power = (np.abs(np.fft.fft2(a)) ** 2).reshape((-1,) + a.shape[-2:]).mean(axis=0)
+    fy, fx = np.meshgrid(np.fft.fftfreq(a.shape[-2]), np.fft.fftfreq(a.shape[-1]), indexing="ij")
+    radius = np.hypot(fy, fx).ravel()
+    step = 1.0 / max(a.shape[-2:])
+    ring = np.rint(radius / step).astype(int)
+    keep = ring > 0
+    sums = np.bincount(ring[keep], power.ravel()[keep])
+    counts = np.bincount(ring[keep])
+    used = counts > 0
+    mean = power.ravel()[keep].mean()
+    return np.flatnonzero(used) * step, sums[used] / counts[used] / (mean if mean > 0 else 1.0)
+
+
 def mask_figure(volume, title, path):
-    """Five panels of one scalar volume (D, H, W)."""
+    """Seven panels of one scalar volume (D, H, W)."""
     plt = pyplot()
     h, w = volume.shape[1:]
-    fig, ax = plt.subplots(1, 5, figsize=(17, 3.8))
+    fig, ax = plt.subplots(1, 7, figsize=(24, 3.8))
     ax[0].imshow(volume[0], cmap="gray", interpolation="nearest")
     ax[0].set_title("frame 0")
     ys, xs = threshold_points(volume[0])
-    ax[1].scatter(xs, ys, s=max(0.5, 2000 / (w * h) ** 0.5), c="k", marker="s", linewidths=0)
-    ax[1].set_xlim(-0.5, w - 0.5)
-    ax[1].set_ylim(h - 0.5, -0.5)
-    ax[1].set_aspect("equal")
+    on = np.ones((h, w))
+    on[ys, xs] = 0.0                                 # one black pixel per point
+    ax[1].imshow(on, cmap="gray", vmin=0, vmax=1, interpolation="nearest")
     ax[1].set_title(f"10% threshold ({len(xs)} points)")
     ax[2].imshow(log_spectrum(volume), cmap="magma", interpolation="nearest")
     ax[2].set_title("DFT(XY) log power, mean of frames")
@@ -84,9 +102,20 @@ def mask_figure(volume, title, path):
     ax[4].imshow(log_spectrum(np.moveaxis(volume, 2, 0)), cmap="magma",
                  interpolation="nearest", aspect="auto")
     ax[4].set_title("DFT(ZY) log power, mean of x")
-    for a in ax:
+    for a in ax[:5]:
         a.set_xticks([])
         a.set_yticks([])
+    f, ring = radial_spectrum(volume)
+    ax[5].plot(f, ring, color="C0", label="this mask")
+    ax[5].axhline(1.0, color="0.5", linestyle="--", label="white noise")
+    ax[5].set_xlabel("cycles / px")
+    ax[5].set_title("XY power, radial mean (mean = 1)")
+    ax[5].legend(fontsize=8)
+    ax[6].hist(np.ravel(volume), bins=64, range=(0.0, 1.0) if 0 <= volume.min() and volume.max() <= 1 else None,
+               color="C0")
+    ax[6].axhline(volume.size / 64, color="0.5", linestyle="--", label="flat")
+    ax[6].set_title("histogram of values (64 bins)")
+    ax[6].legend(fontsize=8)
     fig.suptitle(title)
     fig.tight_layout()
     return save(fig, path)
@@ -101,7 +130,7 @@ def curves_figure(curves, path, title, xlabel="frame", ylabel="error", log=True)
         if len(y):
             ax.plot(x, y, label=name, marker="." if len(y) < 40 else None)
     if log:
-        ax.set_yscale("log")
+        _log_axis(ax)
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     ax.set_title(title)
@@ -109,6 +138,18 @@ def curves_figure(curves, path, title, xlabel="frame", ylabel="error", log=True)
     ax.legend()
     fig.tight_layout()
     return save(fig, path)
+
+
+def _log_axis(ax):
+    """A log y axis that labels its minor ticks where it spans under two decades (an
+    error curve from 8e-2 to 1.2e-2 had no label below 2e-2) and starts at a power of
+    ten, so the lowest values have a label to read them by."""
+    from matplotlib.ticker import LogFormatterSciNotation
+    ax.set_yscale("log")
+    low, high = ax.get_ylim()
+    if low > 0:
+        ax.set_ylim(10.0 ** np.floor(np.log10(low)), high)
+    ax.yaxis.set_minor_formatter(LogFormatterSciNotation(labelOnlyBase=False, minor_thresholds=(2, 0.5)))
 
 
 def checkpoints_figure(checkpoints, offset, path, title):
@@ -119,12 +160,14 @@ def checkpoints_figure(checkpoints, offset, path, title):
     ax.plot(t, [c["energy"] for c in checkpoints], marker=".", color="C0", label="energy")
     ax.set_xlabel("run time (s)")
     ax.set_ylabel("normalised energy", color="C0")
+    ax.ticklabel_format(axis="y", useOffset=False)
     err = [c.get("fast_error_last") for c in checkpoints]
     if any(e is not None for e in err):
         ax2 = ax.twinx()
         ax2.plot([x for x, e in zip(t, err) if e is not None], [e for e in err if e is not None],
                  marker=".", color="C1", label="temporal error @ last frame")
         ax2.set_ylabel("temporal error @ last frame", color="C1")
+        ax2.ticklabel_format(axis="y", useOffset=False)   # not 1e-7+6.61466e-1
     ax.set_title(title)
     ax.grid(True, alpha=0.3)
     fig.tight_layout()
