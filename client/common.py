@@ -69,7 +69,8 @@ PROGRESS_SECONDS = 5.0      # between progress lines when stderr is not a termin
 
 class ProgressBar:
     """One tqdm bar on stderr per phase; where stderr is not a terminal (a log, a CI
-    job), a plain line every PROGRESS_SECONDS instead."""
+    job), a plain line every PROGRESS_SECONDS instead. A total of 0: not known yet
+    (a counter)."""
 
     def __init__(self, enabled=True):
         self.enabled, self.bar, self.phase = enabled, None, None
@@ -82,8 +83,8 @@ class ProgressBar:
             now = time.monotonic()
             if now - self.last_line >= PROGRESS_SECONDS:
                 self.last_line = now
-                share = f" ({100 * done / total:.0f}%)" if total else ""
-                print(f"stbn: {phase} {done}/{total}{share}", file=sys.stderr, flush=True)
+                count = f"{done}/{total} ({100 * done / total:.0f}%)" if total else str(done)
+                print(f"stbn: {phase} {count}", file=sys.stderr, flush=True)
             return
         from tqdm import tqdm
         if phase != self.phase:
@@ -92,7 +93,7 @@ class ProgressBar:
             self.bar = tqdm(total=total, desc=f"{phase:>10}", file=sys.stderr, unit="",
                             unit_scale=True, mininterval=0.25, leave=False,
                             disable=None)   # None: only on a terminal
-        self.bar.total = max(total, done)
+        self.bar.total = max(total, done) if total else None     # 0: a counter, no total yet
         self.bar.n = done
         self.bar.refresh()
 

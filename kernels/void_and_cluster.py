@@ -193,7 +193,9 @@ def void_and_cluster_ranks(size, sigma_xy=1.9, sigma_z=1.9, density=0.1, seed=0,
                 state_b, np.int32(batch), scratch)
         cl.enqueue_copy(queue, state, state_b)
         moves = int(state[1])
-        progress("reorganise", moves, moves if state[0] else moves + 1)
+        # Its length is not known until it ends: total 0 (a counter) until then, not a
+        # total that grows with every launch and keeps the bar at 100%.
+        progress("reorganise", moves, moves if state[0] else 0)
         if state[0]:
             break
     timings["reorganise"] = time.perf_counter() - t0

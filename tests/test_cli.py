@@ -191,3 +191,22 @@ def test_a_standard_stream_closed_by_the_shell(tmp_path, closed, size, code):
     assert r.returncode == code, r.stderr
     assert "Traceback" not in r.stderr
     assert (tmp_path / "m" / "mask.json").exists() == (code == 0)
+
+
+def test_reorganise_progress_has_no_growing_total(tmp_path, capsys, monkeypatch):
+    """Phase 0's length is known only at its end: a counter (total 0) until then, then
+    done of done; never a total one above done that keeps a bar at 100%."""
+    from stbn.client import common
+    from stbn.generate import generate
+    from stbn.spec import request
+    calls = []
+    generate(*request({"size": [32, 32, 8], "format": "npy"}), tmp_path / "m",
+             progress=lambda phase, done, total: calls.append((phase, done, total)))
+    reorganise = [(done, total) for phase, done, total in calls if phase == "reorganise"]
+    assert reorganise and reorganise[-1][0] == reorganise[-1][1] > 0
+    assert all(total in (0, done) for done, total in reorganise)
+    monkeypatch.setattr(common, "PROGRESS_SECONDS", 0.0)
+    bar = common.ProgressBar()
+    bar("reorganise", 12, 0)
+    bar("voids", 3, 4)
+    assert capsys.readouterr().err.splitlines() == ["stbn: reorganise 12", "stbn: voids 3/4 (75%)"]
