@@ -238,7 +238,8 @@ def _cmd_analyze(args):
         for line in [f"wrote {p}" for p in paths] + plot_notes:
             print(line, file=sys.stderr)
     if args.json:
-        json.dump(_json_ready(record), sys.stdout, indent=2)
+        from stbn.masks import json_ready
+        json.dump(json_ready(record), sys.stdout, indent=2, allow_nan=False)
         print()
     else:
         print(f"shape     {tuple(record['shape'])}")
@@ -246,17 +247,6 @@ def _cmd_analyze(args):
             print(f"note      {line}")
         print_report(dict(record, engine=engine) if engine else record)
     return 0
-
-
-def _json_ready(value):
-    """NaN and inf as null: what --json prints is valid JSON, and n/a in tables."""
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {k: _json_ready(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json_ready(v) for v in value]
-    return value
 
 
 def _cmd_points(args):

@@ -276,3 +276,14 @@ def test_generate_counts_files_as_fetch_does(tmp_path, capsys):
     err = capsys.readouterr().err
     listed = len(json.loads((tmp_path / "m" / "mask.json").read_text())["files"])
     assert err.startswith(f"wrote {listed + 1} file(s)") and listed + 1 == len(list((tmp_path / "m").iterdir()))
+
+
+def test_mask_json_holds_no_nan(tmp_path, capsys):
+    """A one-frame vector mask's checkpoints have no lf_z: null in mask.json (strict
+    JSON, which the service can serve), n/a in the report."""
+    assert cli.main(["generate", "unitvec", "--size", "8x8x1", "--iterations", "64", "--format",
+                     "npy", "-o", str(tmp_path / "v"), "--report", "-q"]) == 0
+    capsys.readouterr()
+    text = (tmp_path / "v" / "mask.json").read_text()
+    record = json.loads(text, parse_constant=lambda name: pytest.fail(f"{name} in mask.json"))
+    assert record["engine"]["checkpoints"][0]["lf_z"] is None

@@ -8,6 +8,7 @@ values in [0, 1) are kept below 1 in the file's precision (below_one) and exr-ha
 clamps to its largest finite value (HALF_MAX).
 """
 import json
+import math
 import os
 import pathlib
 import re
@@ -118,8 +119,21 @@ def save_npy(path, values):
             np.ascontiguousarray(part, dtype=np.float32).tofile(f)
 
 
+def json_ready(value):
+    """value with NaN and inf as None: strict JSON (no NaN token), and n/a in tables
+    (e.g. lf_z of one frame at a vector mask's checkpoints)."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: json_ready(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_ready(v) for v in value]
+    return value
+
+
 def write_json(path, record):
-    pathlib.Path(path).write_text(json.dumps(record, indent=2, sort_keys=True) + "\n")
+    text = json.dumps(json_ready(record), indent=2, sort_keys=True, allow_nan=False)
+    pathlib.Path(path).write_text(text + "\n")
 
 
 def staging_dir(out_dir):
