@@ -91,7 +91,7 @@ def test_a_vector_mask_is_analysed_once_and_under_the_flags(tmp_path, capsys, mo
     monkeypatch.setattr(analysis, "quality", lambda m: calls.append(m.shape) or real(m))
     assert main(["analyze", str(out), "--json", "--filter-xy", "binomial:3", "--filter-z", "box:3"]) == 0
     shown = json.loads(capsys.readouterr().out)
-    assert calls == [(3, 6, 8, 3)] and shown["shape"] == [3, 6, 8, 3]
+    assert calls == [(3, 6, 8, 3)] * 2 and shown["shape"] == [3, 6, 8, 3]   # the mask, then white
     f = shown["filtered_error"]
     assert (f["filter_xy"], f["filter_z"]) == ("binomial:3", "box:3") and len(f["error"]) == 3
 

@@ -93,7 +93,9 @@ def test_cli_generates_and_analyses_a_baseline(cli, tmp_path):
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["spec"]["kind"] == "bn2d-golden"
     r = cli("generate", "white", "--filter-xy", "box:3", "-o", tmp_path / "w")
-    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "filter_xy: must be none" in r.stderr
+    # no such flag for a baseline (--help lists none); the API names the field instead
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "unrecognized arguments: --filter-xy" in r.stderr
+    assert not (tmp_path / "w").exists()
 
 
 def test_service_makes_a_baseline_and_refuses_a_filtered_one(tmp_path):
