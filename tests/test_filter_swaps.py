@@ -172,11 +172,11 @@ def test_report_shows_error_against_time(tmp_path, cli):
 
 
 @pytest.mark.parametrize("flag,value,words", [
-    ("--filter-xy", "box:4", "filter_xy: box:N needs N odd"),
-    ("--filter-xy", "ema:0.1", "filter_xy: must be one of"),
-    ("--filter-z", "ema:2", "filter_z: ema:ALPHA needs ALPHA in (0, 1]"),
-    ("--filter-z", "gauss:-1", "filter_z: gauss:SIGMA needs SIGMA"),
-    ("--combine", "separate:1.5", "combine: must be product or separate:W"),
+    ("--filter-xy", "box:4", "--filter-xy: box:N needs N odd"),
+    ("--filter-xy", "ema:0.1", "--filter-xy: must be one of"),
+    ("--filter-z", "ema:2", "--filter-z: ema:ALPHA needs ALPHA in (0, 1]"),
+    ("--filter-z", "gauss:-1", "--filter-z: gauss:SIGMA needs SIGMA"),
+    ("--combine", "separate:1.5", "--combine: must be product or separate:W"),
 ])
 def test_bad_filter_flags_exit_2_with_one_line(tmp_path, cli, flag, value, words):
     for kind in ("scalar", "cosine"):

@@ -219,7 +219,9 @@ def test_post_scenes_resolves_images_in_the_image_dir(svc, tmp_path):
         (folder / "scene.toml").write_text(toml_of(manifest()))
     r = run("scene", "request", tmp_path / "scene.toml", "-o", tmp_path / "remote", "--server", s.url, "-q")
     assert r.returncode == 0, r.stderr
-    assert r.stdout.split() == [m["key"] for m in plan["members"]]
+    lines = r.stdout.splitlines()               # scene KEY, then mask  KEY  PASSES per member
+    assert lines[0].startswith("scene ") and [line.split()[1] for line in lines[1:]] == [
+        m["key"] for m in plan["members"]]
     r = run("scene", "build", local / "scene.toml", "-o", tmp_path / "built", "-q")
     assert r.returncode == 0, r.stderr
     remote = json.loads((tmp_path / "remote" / "scene.json").read_text())

@@ -106,7 +106,8 @@ def test_limits_and_bad_bodies(svc):
     assert svc.http.get("/masks", params={"limit": 0}).status_code == 422
     # The CLI shows the same lines and exits 2: checked locally, or by the server's limits.
     bad = cli("request", "scalar", "--sigma", "99", "--server", svc.url, "-o", "unused")
-    assert bad.returncode == 2 and bad.stderr.strip() == f"stbn: error: {svc.http.post('/masks', json={'sigma': 99}).json()['detail']}"
+    # the API's text, its field named as the flag typed
+    assert bad.returncode == 2 and bad.stderr.strip() == f"stbn: error: --{svc.http.post('/masks', json={'sigma': 99}).json()['detail']}"
     big = cli("request", "scalar", "--size", "4096x4096x1", "--server", svc.url, "-o", "unused")
     assert big.returncode == 2 and "size: W*H*D must be at most" in big.stderr
 
