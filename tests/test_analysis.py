@@ -112,6 +112,7 @@ def test_no_low_frequency_bins_means_no_figure():
     assert not np.isnan(analysis.lf_z(analysis.white_noise((8, 8, 9))))
 
 
+@pytest.mark.slow
 def test_bands_give_the_same_curve_and_too_wide_frames_no_figure(monkeypatch):
     from stbn.kernels import temporal_error
     mask = analysis.white_noise((20, 29, 5), seed=2)

@@ -14,6 +14,7 @@ def white(tmp_path):
     return path
 
 
+@pytest.mark.slow
 def test_analyze_under_the_users_filters(white, cli):
     r = cli("analyze", white, "--filter-xy", "box:3", "--filter-z", "gauss:1", "--json")
     assert r.returncode == 0, r.stderr
@@ -55,6 +56,7 @@ def test_analyze_a_tall_narrow_npy(tmp_path, cli):
         analysis.temporal_error(mask)[-1], rel=1e-12)
 
 
+@pytest.mark.slow
 def test_an_adapted_mask_is_scored_under_its_own_filters(tmp_path, cli):
     """Without flags, a mask whose mask.json names the filters it was adapted to also
     gets the curve under those; flags take precedence."""

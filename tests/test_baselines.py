@@ -98,6 +98,7 @@ def test_cli_generates_and_analyses_a_baseline(cli, tmp_path):
     assert not (tmp_path / "w").exists()
 
 
+@pytest.mark.slow
 def test_service_makes_a_baseline_and_refuses_a_filtered_one(tmp_path):
     """A real `stbn serve` on 127.0.0.1: the kinds need nothing in the service."""
     from conftest import Service

@@ -110,6 +110,7 @@ def _running(svc, key, timeout=60):
         time.sleep(0.05)
 
 
+@pytest.mark.slow
 def test_fifty_posts_over_two_replicas_make_one_generation(farm):
     a, b = farm.api(), farm.api()
     farm.worker()
@@ -128,6 +129,7 @@ def test_fifty_posts_over_two_replicas_make_one_generation(farm):
         assert health["workers"] == 1 and health["jobs"]["ready"] == 1
 
 
+@pytest.mark.slow
 def test_a_worker_killed_mid_job_is_delivered_again_with_the_same_bytes(farm, tmp_path):
     a = farm.api()
     first = farm.worker()
@@ -152,6 +154,7 @@ def test_a_worker_killed_mid_job_is_delivered_again_with_the_same_bytes(farm, tm
     assert not list((farm.cache / "entries").glob(f".{key}.*"))      # the killed one's staging is gone
 
 
+@pytest.mark.slow
 def test_a_worker_stopped_with_sigterm_gives_its_job_back(farm):
     a = farm.api()
     first = farm.worker()
@@ -167,6 +170,7 @@ def test_a_worker_stopped_with_sigterm_gives_its_job_back(farm):
     assert farm.redis.store.get(key)["attempts"] == 1     # a job given back is not a death
 
 
+@pytest.mark.slow
 def test_a_redis_restart_loses_no_accepted_job(farm):
     a = farm.api()
     farm.worker()
@@ -184,6 +188,7 @@ def test_a_redis_restart_loses_no_accepted_job(farm):
     assert a.http.get("/healthz").json()["jobs"]["ready"] == 3
 
 
+@pytest.mark.slow
 def test_a_job_whose_task_was_lost_is_sent_again(farm):
     a = farm.api()
     spec = {**TINY, "seed": 60}
@@ -196,6 +201,7 @@ def test_a_job_whose_task_was_lost_is_sent_again(farm):
     check_files(a, a.wait(spec_key(spec), timeout=30))       # sent again after a visibility timeout
 
 
+@pytest.mark.slow
 def test_one_replica_killed_the_other_keeps_serving(farm):
     a, b = farm.api(), farm.api()
     farm.worker()
@@ -207,6 +213,7 @@ def test_one_replica_killed_the_other_keeps_serving(farm):
     check_files(b, b.wait(other.json()["key"], timeout=60))
 
 
+@pytest.mark.slow
 def test_a_scene_posted_to_one_replica_is_seen_by_the_other(farm):
     a, b = farm.api(), farm.api()
     farm.worker()
@@ -221,6 +228,7 @@ def test_a_scene_posted_to_one_replica_is_seen_by_the_other(farm):
     assert f"/gallery/scenes/{posted['key']}" in b.http.get("/").text
 
 
+@pytest.mark.slow
 def test_a_remote_worker_uploads_and_every_replica_sees_progress_cancel_and_evict(farm):
     env = {"STBN_TOKENS": "farm-token"}
     auth = {"Authorization": "Bearer farm-token"}
@@ -243,6 +251,7 @@ def test_a_remote_worker_uploads_and_every_replica_sees_progress_cancel_and_evic
     assert not (farm.cache / "entries" / small).exists()
 
 
+@pytest.mark.slow
 def test_an_answer_kept_by_one_replica_is_not_served_after_an_evict_on_the_other(farm):
     a, b = farm.api(), farm.api()
     farm.worker()
@@ -271,6 +280,7 @@ def _tar(files):
     return buf.getvalue()
 
 
+@pytest.mark.slow
 def test_an_upload_is_checked_file_by_file_and_published_whole(farm, tmp_path):
     env = {"STBN_TOKENS": "farm-token"}
     auth = {"Authorization": "Bearer farm-token"}
@@ -308,6 +318,7 @@ def test_an_upload_is_checked_file_by_file_and_published_whole(farm, tmp_path):
     assert put(_tar(files)).status_code == 409                      # done: no second publish
 
 
+@pytest.mark.slow
 def test_broker_flags_are_checked(tmp_path):
     for flags, field in ((["--broker", "http://x"], "--broker"), (["--broker", "redis://h:99999/0"], "--broker"),
                          (["--broker", "redis://h:1/0", "--visibility-timeout", "1"], "--visibility-timeout")):

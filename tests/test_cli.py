@@ -18,6 +18,7 @@ def _digests(folder):
             for p in sorted(folder.iterdir()) if p.name != "mask.json"}
 
 
+@pytest.mark.slow
 def test_same_bytes_for_any_thread_count_and_equal_to_reference(tmp_path, cli):
     runs = {}
     for threads in ("1", "2"):
@@ -94,6 +95,7 @@ def test_usage_errors_are_one_line(cli, tmp_path):
         assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, (args, r.stderr)
 
 
+@pytest.mark.slow
 def test_analyze_our_output_and_json(tmp_path, cli):
     out = tmp_path / "m"
     assert cli("generate", "scalar", "--size", "32x32x12", "--format", "png8", "-o", out).returncode == 0

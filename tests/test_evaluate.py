@@ -65,6 +65,7 @@ def _rows(stdout, camera):
     return rows
 
 
+@pytest.mark.slow
 def test_evaluate_dither_stbn_below_white(cli, tmp_path):
     r = cli("evaluate", "dither", "--quick", "--plot", tmp_path / "p")    # 32x32x16, 32 frames
     assert r.returncode == 0, r.stderr
@@ -77,6 +78,7 @@ def test_evaluate_dither_stbn_below_white(cli, tmp_path):
     assert sorted(p.name for p in (tmp_path / "p").iterdir()) == ["dither_moving.png", "dither_still.png"]
 
 
+@pytest.mark.slow
 def test_evaluate_ao_stbn_below_white(cli):
     r = cli("evaluate", "ao", "--size", "16x16x8", "--frames", "24", "--time-budget", "0.5")
     assert r.returncode == 0, r.stderr
@@ -91,6 +93,7 @@ def test_evaluate_ao_stbn_below_white(cli):
                line.endswith("about 0 s left") for line in lines)
 
 
+@pytest.mark.slow
 def test_evaluate_bad_input_is_one_line(cli, tmp_path):
     for args, text in (((tmp_path / "none.png",), "is not a file"),
                        (("--size", "0x4x4"), "--size: must be an integer"),

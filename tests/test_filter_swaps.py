@@ -146,6 +146,7 @@ def _digests(folder):
     ("unitvec", "--dim", "3", "--size", "17x13x5", "--filter-xy", "box:3", "--filter-z",
      "box:3", "--combine", "separate:0.5", "--iterations", "150", "--format", "png16"),
 ])
+@pytest.mark.slow
 def test_same_bytes_for_one_and_two_threads(tmp_path, cli, flags):
     runs = {}
     for threads in ("1", "2"):
@@ -191,6 +192,7 @@ def test_bad_filter_flags_exit_2_with_one_line(tmp_path, cli, flag, value, words
     ("cosine", ("--filter-xy", "gauss:1", "--filter-z", "ema:0.1", "--combine", "separate:0.0",
                 "--iterations", "50")),                  # a column term on D = 1: no pair
 ])
+@pytest.mark.slow
 def test_filters_that_weigh_no_pair_give_todays_mask(tmp_path, cli, kind, flags):
     # Every arrangement is then as good: the kind's own engine runs, not a tie-broken
     # gradient.

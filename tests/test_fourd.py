@@ -152,6 +152,7 @@ def test_4d_files_frame_order_and_slice_permutations(tmp_path, axes):
     assert vol["quality"]["histogram_deviation"] is not None
 
 
+@pytest.mark.slow
 def test_4d_quality_beats_white_noise_on_each_axis(tmp_path):
     record = generate(*request({"size": [16, 16, 16, 16], "axes": "2x1x1", "format": "npy"}), tmp_path / "a")
     q, white = record["quality"], analysis.quality_4d(analysis.white_noise((16, 16, 16, 16)))
@@ -168,6 +169,7 @@ def test_4d_quality_beats_white_noise_on_each_axis(tmp_path):
         "stbn: error: --filter-xy: applies to 3-D masks; this one is 4-D [16, 16, 16, 16]"
 
 
+@pytest.mark.slow
 def test_4d_and_stratified_bytes_do_not_depend_on_threads(tmp_path):
     out = {}
     for threads in ("1", "2"):
@@ -269,6 +271,7 @@ def test_points_figures_are_blue_against_white(mask_dir):
     assert q["points"] == int(on.sum()) and white["nn_min"] >= 1
 
 
+@pytest.mark.slow
 def test_nearest_distances_both_ways_agree():
     rng = np.random.default_rng(0)
     for shape, p in (((13, 7), 0.3), ((40, 40), 0.5), ((1, 1), 1.0), ((5, 1), 0.9), ((9, 9), 0.02)):
@@ -312,6 +315,7 @@ def test_points_bad_input_exit_2_one_line(mask_dir, args, line):
     assert not (mask_dir / "never.csv").exists()
 
 
+@pytest.mark.slow
 def test_points_bad_paths(tmp_path, mask_dir):
     r = run_cli("points", tmp_path / "missing", "--density", "0.1")
     assert r.returncode == 2 and r.stderr.strip() == f"stbn: error: path: {tmp_path / 'missing'} does not exist"

@@ -39,6 +39,7 @@ def server(tmp_path_factory):
         svc.stop()
 
 
+@pytest.mark.slow
 def test_index_and_mask_pages(server, tmp_path):
     page = server.get("/")
     assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")

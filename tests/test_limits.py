@@ -51,6 +51,7 @@ def test_boundary_sigmas_beat_white_noise(tmp_path, sigma, density):
     assert q["lf_xy"] < analysis.lf_xy(white) / 3 and q["lf_z"] < analysis.lf_z(white) / 3, q
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sigma_i", [1.0, pytest.param(8.4, marks=pytest.mark.slow)])
 def test_boundary_sigma_i_beats_white_noise(tmp_path, sigma_i):
     # Measured (unitvec --dim 2, 32x32x16, curve start, 4000 steps): sigma_i 1.0 lf_xy

@@ -22,6 +22,7 @@ def check_png(path, min_size=(300, 300)):
     assert img.std() > 10          # drawn, not blank
 
 
+@pytest.mark.slow
 def test_scalar_mask_figures(cli, tmp_path):
     mask = tmp_path / "m"
     assert cli("generate", "scalar", "--size", "24x16x8", "--format", "npy", "-o", mask, "-q").returncode == 0
@@ -34,6 +35,7 @@ def test_scalar_mask_figures(cli, tmp_path):
     assert "no checkpoints" in r.stderr
 
 
+@pytest.mark.slow
 def test_vector_mask_figures_per_component_and_against_time(cli, tmp_path):
     mask = tmp_path / "v"
     r = cli("generate", "unitvec", "--dim", "2", "--size", "16x16x4", "--iterations", "40",
@@ -59,6 +61,7 @@ def test_missing_matplotlib_is_one_line_exit_2(cli, tmp_path):
     assert not (tmp_path / "fig").exists()
 
 
+@pytest.mark.slow
 def test_plot_dir_that_is_a_file_is_refused(cli, tmp_path):
     (tmp_path / "f").write_text("x")
     mask = tmp_path / "m"
@@ -80,6 +83,7 @@ def test_threshold_points_take_the_lowest_tenth():
     assert sorted(frame[ys, xs]) == list(range(10))
 
 
+@pytest.mark.slow
 def test_a_foreign_npy_mask_plots_without_mask_json(cli, tmp_path):
     np.save(tmp_path / "v.npy", np.random.default_rng(2).random((4, 8, 8, 2)))
     r = cli("analyze", tmp_path / "v.npy", "--plot", tmp_path / "fig")

@@ -215,6 +215,7 @@ def test_a_failed_build_leaves_nothing(made, tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.slow
 def test_cli_build_is_the_same_bytes(made, tmp_path, cli):
     plan, values = made
     path = tmp_path / "scene.json.manifest.json"

@@ -169,6 +169,7 @@ BAD = [
 @pytest.mark.parametrize("fields,line", BAD + [
     ({"sampling": "envmap", "image": "sky.exr", "layout": "stack-png"}, "pass env: sampling: envmap stores"),
 ])
+@pytest.mark.slow
 def test_bad_envmap_passes_exit_2_nothing_written(tmp_path, fields, line):
     write_exr(tmp_path / "sky.exr", 1.0)
     (tmp_path / "notes.exr").write_text("not an image\n")
@@ -201,6 +202,7 @@ def svc(tmp_path_factory):
     s.stop()
 
 
+@pytest.mark.slow
 def test_post_scenes_resolves_images_in_the_image_dir(svc, tmp_path):
     s, _ = svc
     r = s.http.post("/scenes", json=manifest())

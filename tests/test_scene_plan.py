@@ -242,6 +242,7 @@ def test_hostile_json_values(raw, line):
         scene.plan(scene.parse(raw))
 
 
+@pytest.mark.slow
 def test_plan_command(tmp_path, cli):
     path = tmp_path / "s.toml"
     path.write_text('tile = [8, 8]\n[[pass]]\nname = "ao"\nsampling = "cosine"\nfilter_z = "ema:0.1"\n'

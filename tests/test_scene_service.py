@@ -23,6 +23,7 @@ def svc(tmp_path_factory):
     s.stop()
 
 
+@pytest.mark.slow
 def test_post_scenes_answers_with_the_plan_and_member_keys(svc):
     r = svc.http.post("/scenes", json=MANIFEST)
     assert r.status_code in (200, 202), r.text
@@ -53,6 +54,7 @@ def test_members_are_shared_with_plain_requests_and_other_scenes(svc):
     assert svc.generations(first["key"]) == 1
 
 
+@pytest.mark.slow
 def test_request_writes_the_same_files_as_a_local_build(svc, tmp_path):
     path = tmp_path / "scene.toml"
     path.write_text('tile = [12, 10]\n'
@@ -159,6 +161,7 @@ def test_a_filtered_scene_builds_through_the_service(svc, tmp_path):
     assert re.fullmatch(r"mask  [0-9a-f]{64}  taa", mask_line)
 
 
+@pytest.mark.slow
 def test_4d_and_stratified_passes_through_the_service(svc, tmp_path):
     """spp_axis = "w" (one 4-D member) and time = "stratified" reach the service's
     schema and engines; `scene request` writes the bytes of a local build."""

@@ -40,6 +40,7 @@ def svc(tmp_path_factory):
     s.stop()
 
 
+@pytest.mark.slow
 def test_post_poll_and_file_semantics(svc):
     spec = {**TINY, "seed": 1, "format": "png16"}
     key = spec_key(spec)
@@ -161,6 +162,7 @@ def test_fifty_identical_posts_make_one_generation(svc):
     assert svc.generations(key) == 1
 
 
+@pytest.mark.slow
 def test_cli_request_status_fetch_cancel(svc, tmp_path):
     out = tmp_path / "a"
     r = cli("request", "scalar", "--size", "16x16x4", "--seed", "2", "--format", "npy",
@@ -223,6 +225,7 @@ def test_corrupt_file_is_never_served(svc):
     assert svc.generations(key) == 2
 
 
+@pytest.mark.slow
 def test_queue_full_cancel_and_tokens(tmp_path):
     (tmp_path / "tokens").write_text("# service tokens\ns3cret\n")
     s = Service(tmp_path / "cache", "--workers", "0", "--max-queue", "2", "--token-file",
@@ -257,6 +260,7 @@ def test_queue_full_cancel_and_tokens(tmp_path):
     assert refused.returncode == 2 and "--insecure" in refused.stderr
 
 
+@pytest.mark.slow
 def test_kill_during_job_then_restart_completes(tmp_path):
     spec = SLOW
     key = spec_key(spec)
@@ -282,6 +286,7 @@ def test_kill_during_job_then_restart_completes(tmp_path):
         second.stop()
 
 
+@pytest.mark.slow
 def test_two_services_on_one_cache_generate_each_key_once(tmp_path):
     a = Service(tmp_path / "cache", "--workers", "1")
     b = Service(tmp_path / "cache", "--workers", "1")
@@ -300,6 +305,7 @@ def test_two_services_on_one_cache_generate_each_key_once(tmp_path):
         b.stop()
 
 
+@pytest.mark.slow
 def test_lru_eviction_keeps_recently_used(tmp_path):
     s = Service(tmp_path / "cache", "--workers", "1", "--lease-seconds", "3", "--cache-max-bytes", "12000")
     try:
@@ -319,6 +325,7 @@ def test_lru_eviction_keeps_recently_used(tmp_path):
         s.stop()
 
 
+@pytest.mark.slow
 def test_openapi_property_run_finds_no_server_error(tmp_path):
     s = Service(tmp_path / "cache", "--workers", "1", "--max-voxels", "1024", "--max-sigma", "3",
                 "--max-queue", "100000")
@@ -341,6 +348,7 @@ def test_openapi_property_run_finds_no_server_error(tmp_path):
         s.stop()
 
 
+@pytest.mark.slow
 def test_envmap_images_only_from_the_image_dir(svc, tmp_path):
     env = {"kind": "envmap", "size": [8, 8, 2], "iterations": 10, "format": "npy"}
     r = svc.http.post("/masks", json={**env, "image": "/etc/passwd"})

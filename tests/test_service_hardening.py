@@ -47,6 +47,7 @@ def _until(predicate, timeout=60, what="condition"):
     raise AssertionError(f"timed out waiting for {what}")
 
 
+@pytest.mark.slow
 def test_a_worker_killed_while_idle_does_not_wedge_the_api(tmp_path):
     s = Service(tmp_path / "cache", "--workers", "1")
     try:
@@ -212,6 +213,7 @@ def tight(tmp_path_factory):
     s.stop()
 
 
+@pytest.mark.slow
 def test_idle_and_trickling_clients_are_cut_off(tight):
     idle = _connect(tight)
     took, answer = _cut_off_after(idle)
@@ -303,6 +305,7 @@ def test_huge_integers_in_float_fields_are_422(svc):
         assert " must be in " in r.json()["detail"]
 
 
+@pytest.mark.slow
 def test_bad_server_flags_refuse_to_start(tmp_path):
     for flags, line in ((["--lease-seconds", "nan"], "--lease-seconds: must be in [1, 86400], got nan"),
                         (["--lease-seconds", "inf"], "--lease-seconds: must be in [1, 86400], got inf"),
@@ -318,6 +321,7 @@ def test_bad_server_flags_refuse_to_start(tmp_path):
         assert (r.returncode, r.stderr) == (2, f"stbn: error: {line}\n"), flags
 
 
+@pytest.mark.slow
 def test_a_bad_server_url_is_a_usage_error(tmp_path):
     for url in ("http://[::1", "ftp://127.0.0.1/", "file:///etc/passwd", "not-a-url", "http://"):
         for args in (["status", "ab" * 32], ["fetch", "ab" * 32, "-o", str(tmp_path / "o")],
@@ -388,6 +392,7 @@ def test_a_bit_flip_in_mask_json_is_never_adopted(svc):
     assert svc.generations(key) == 2                                  # made again, not adopted
 
 
+@pytest.mark.slow
 def test_a_file_changed_while_it_streams_never_comes_back_whole(svc):
     spec = {"kind": "vector", "dim": 4, "size": [256, 128, 16], "iterations": 0, "start": "random",
             "format": "npy", "seed": 8}
@@ -434,6 +439,7 @@ def _write_half_lit_exr(path, left):
     out.close()
 
 
+@pytest.mark.slow
 def test_an_image_replaced_with_the_same_size_and_mtime_is_read_anew(tmp_path):
     images = tmp_path / "images"
     images.mkdir()
@@ -468,6 +474,7 @@ def _on_disk(cache):
     return sum(p.stat().st_size for p in (cache / "entries").rglob("*") if p.is_file())
 
 
+@pytest.mark.slow
 def test_a_lost_or_broken_queue_file_is_rebuilt_from_the_entries(tmp_path):
     cache = tmp_path / "cache"
     specs = [{**TINY, "seed": 120 + n} for n in range(2)]
@@ -503,6 +510,7 @@ def test_a_lost_or_broken_queue_file_is_rebuilt_from_the_entries(tmp_path):
             b.stop()
 
 
+@pytest.mark.slow
 def test_a_worker_killed_while_writing_then_deleted_leaves_no_staging(tmp_path):
     s = Service(tmp_path / "cache", "--workers", "1", "--lease-seconds", "1")
     try:
@@ -546,6 +554,7 @@ def _fill(disk):
                 pass
 
 
+@pytest.mark.slow
 def test_a_full_disk_still_serves_and_workers_back_off(small_disk):
     s = Service(small_disk / "cache", "--workers", "1", "--lease-seconds", "1")
     try:
@@ -589,6 +598,7 @@ def test_a_scene_on_a_full_disk_is_refused_and_queues_nothing(small_disk):
         s.stop()
 
 
+@pytest.mark.slow
 def test_a_failed_job_has_one_line_in_its_row_and_a_traceback_in_the_log(tmp_path):
     images = tmp_path / "images"
     images.mkdir()

@@ -4,6 +4,8 @@ evict on another service that shares the cache."""
 import asyncio
 import time
 
+import pytest
+
 from conftest import Service
 from test_service import TINY, check_files
 
@@ -76,6 +78,7 @@ def test_kept_answers_are_bounded_and_dropped_oldest_first():
     assert hits.answer("b") is None and hits.size == 30
 
 
+@pytest.mark.slow
 def test_kept_answers_equal_the_full_path_and_follow_an_evict_elsewhere(tmp_path):
     a = Service(tmp_path / "cache", "--workers", "1")
     b = Service(tmp_path / "cache", "--workers", "0")      # SQLite state shared through the folder
@@ -105,6 +108,7 @@ def test_kept_answers_equal_the_full_path_and_follow_an_evict_elsewhere(tmp_path
         b.stop()
 
 
+@pytest.mark.slow
 def test_a_file_changed_behind_the_stores_back_is_noticed_on_the_next_check(tmp_path):
     s = Service(tmp_path / "cache", "--workers", "1")
     try:

@@ -40,6 +40,7 @@ def test_ks_helper_rejects_a_wrong_distribution():
     assert _ks_p(z, lambda t: t) > 0.5 and _ks_p(z, lambda t: t * t) < 1e-6
 
 
+@pytest.mark.slow
 def test_cosine_z_follows_pdf_z(tmp_path):
     out, _ = _make(tmp_path, "cos", kind="cosine", size=[64, 64, 16], format="npy", iterations=8)
     v = np.load(out / "mask.npy")
@@ -204,6 +205,7 @@ def test_cosine_energy_defaults_bring_its_z_column_down():
     assert lf["cosine"] < 0.75 * lf["old"]
 
 
+@pytest.mark.slow
 def test_unitvec_energy_defaults_widen_the_gaussian_over_the_same_taps():
     """unitvec's own position term (kinds.UNITVEC_ENERGY): sigma_i 2.1 cut at 4% keeps
     exactly the offsets of sigma_i 1.9 cut at 2% (a step costs the same), with flatter

@@ -81,6 +81,7 @@ def _generate(tmp_path, name, threads, *flags):
     ("vector", "--dim", "2", "--range", "signed", "--size", "17x13x5", "--iterations", "300",
      "--distance", "l1", "--format", "png16"),
 ])
+@pytest.mark.slow
 def test_same_bytes_for_one_and_two_threads(tmp_path, flags):
     one = _generate(tmp_path, "one", 1, *flags)
     two = _generate(tmp_path, "two", 2, *flags)
