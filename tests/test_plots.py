@@ -1,5 +1,7 @@
 """`stbn analyze --plot DIR`: the PNGs exist, are real images with content, nothing
 temporary is left, and a missing matplotlib is one line with exit code 2."""
+import warnings
+
 import numpy as np
 import OpenImageIO as oiio
 import pytest
@@ -121,6 +123,9 @@ def test_radial_spectrum_of_white_is_flat_and_of_blue_rises(tmp_path):
     from stbn.spec import request
     f, ring = plots.radial_spectrum(analysis.white_noise((64, 64, 16), seed=2))
     assert f[0] > 0 and abs(ring.mean() - 1) < 0.1 and 0.6 < ring[len(ring) // 4] < 1.4
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert [len(x) for x in plots.radial_spectrum(np.zeros((3, 1, 1)))] == [0, 0]   # DC only
     generate(*request({"size": [32, 32, 4], "format": "npy"}), tmp_path / "b")
     f, ring = plots.radial_spectrum(np.load(tmp_path / "b" / "mask.npy"))
     assert ring[f < 0.1].mean() < 0.2 < 1 < ring[(f > 0.3) & (f < 0.5)].mean()

@@ -74,6 +74,8 @@ def radial_spectrum(images):
     step = 1.0 / max(a.shape[-2:])
     ring = np.rint(radius / step).astype(int)
     keep = ring > 0
+    if not keep.any():                               # 1x1 frames: DC only, no ring
+        return np.array([]), np.array([])
     sums = np.bincount(ring[keep], power.ravel()[keep])
     counts = np.bincount(ring[keep])
     used = counts > 0
