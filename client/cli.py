@@ -215,20 +215,21 @@ def _cmd_analyze(args):
                             ("--plot", args.plot)):
             if value is not None:
                 raise UsageError(f"{flag}: applies to 3-D masks; this one is 4-D {list(mask.shape[::-1])}")
+    spec = record.get("spec") or {}
+    pair = (spec.get("filter_xy", "none"), spec.get("filter_z", "none"))   # adapted to these
+    try:                                       # before any work: only a hand-edited mask.json
+        analysis.as_filters(*pair)
+    except filters.FilterError as e:
+        raise UsageError(f"{meta}: filter: {e}") from None
     record.update(quality=analysis.quality_4d(mask) if four_d else analysis.quality(mask),
                   shape=list(mask.shape))
     if notes:
         record["notes"] = notes
-    spec = record.get("spec") or {}
-    pair = (spec.get("filter_xy", "none"), spec.get("filter_z", "none"))   # adapted to these
     asked = args.filter_xy is not None or args.filter_z is not None      # the user's filters
     if asked:
         pair = (args.filter_xy or FILTER_XY, args.filter_z or FILTER_Z)
     if asked or pair != ("none", "none"):
-        try:
-            record["filtered_error"] = analysis.filtered_error(mask, *pair)
-        except filters.FilterError as e:       # only a hand-edited mask.json gets here
-            raise UsageError(f"{meta}: filter: {e}") from None
+        record["filtered_error"] = analysis.filtered_error(mask, *pair)
     record["white"] = _white(mask, four_d, record)
     if args.plot:
         from stbn import plots
