@@ -35,13 +35,18 @@ def _flag(name):
 
 
 def add_spec_flags(parser, kind):
-    """One flag per spec field of `kind` (plus aliases such as --sigma)."""
-    fields = specs.fields_of(kind)
+    """One flag per spec field of `kind` (plus aliases such as --sigma), but no filter
+    flags for the baselines, which refuse any filter. A field whose default is None
+    (filled in from others) says its default in its own help."""
+    from stbn.fields import FILTER
+    from stbn.kinds import BASELINES
+    skipped = {f.name for f in FILTER} if kind in BASELINES else set()
+    fields = [f for f in specs.fields_of(kind) if f.name not in skipped]
     names = {f.name for f in fields}
     for f in fields:
         shown = "x".join(map(str, f.default)) if isinstance(f.default, list) else f.default
         parser.add_argument(_flag(f.name), dest=f.name, default=None, metavar=f.metavar,
-                            help=f"{f.help} (default {shown})")
+                            help=f.help if f.default is None else f"{f.help} (default {shown})")
     for alias, targets in specs.ALIASES.items():
         if all(t in names for t in targets):
             parser.add_argument(_flag(alias), dest=alias, default=None, metavar="S",
@@ -64,7 +69,8 @@ PROGRESS_SECONDS = 5.0      # between progress lines when stderr is not a termin
 
 class ProgressBar:
     """One tqdm bar on stderr per phase; where stderr is not a terminal (a log, a CI
-    job), a plain line every PROGRESS_SECONDS instead."""
+    job), a plain line every PROGRESS_SECONDS instead. A total of 0: not known yet
+    (a counter)."""
 
     def __init__(self, enabled=True):
         self.enabled, self.bar, self.phase = enabled, None, None
@@ -77,8 +83,8 @@ class ProgressBar:
             now = time.monotonic()
             if now - self.last_line >= PROGRESS_SECONDS:
                 self.last_line = now
-                share = f" ({100 * done / total:.0f}%)" if total else ""
-                print(f"stbn: {phase} {done}/{total}{share}", file=sys.stderr, flush=True)
+                count = f"{done}/{total} ({100 * done / total:.0f}%)" if total else str(done)
+                print(f"stbn: {phase} {count}", file=sys.stderr, flush=True)
             return
         from tqdm import tqdm
         if phase != self.phase:
@@ -87,7 +93,7 @@ class ProgressBar:
             self.bar = tqdm(total=total, desc=f"{phase:>10}", file=sys.stderr, unit="",
                             unit_scale=True, mininterval=0.25, leave=False,
                             disable=None)   # None: only on a terminal
-        self.bar.total = max(total, done)
+        self.bar.total = max(total, done) if total else None     # 0: a counter, no total yet
         self.bar.n = done
         self.bar.refresh()
 
@@ -97,8 +103,15 @@ class ProgressBar:
             self.bar = None
 
 
-def check_output(path):
-    """-o must be a folder or not exist yet (checked before any work)."""
+def check_output(path, flag="--output"):
+    """-o (or flag) must be a folder or not exist yet (checked before any work)."""
     path = pathlib.Path(path)
     if path.exists() and not path.is_dir():
-        raise UsageError(f"output: {path} exists and is not a folder")
+        raise UsageError(f"{flag}: {path} exists and is not a folder")
+
+
+def flag_error(error, kind):
+    """A SpecError of a spec given by flags, as the CLI shows it: its field as the flag
+    typed (--time-budget, not time_budget); other errors as they are."""
+    names = {f.name for f in specs.fields_of(kind)} | set(specs.ALIASES)
+    return UsageError(f"{_flag(error.field)}: {error.message}") if error.field in names else error

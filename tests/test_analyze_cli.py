@@ -14,6 +14,7 @@ def white(tmp_path):
     return path
 
 
+@pytest.mark.slow
 def test_analyze_under_the_users_filters(white, cli):
     r = cli("analyze", white, "--filter-xy", "box:3", "--filter-z", "gauss:1", "--json")
     assert r.returncode == 0, r.stderr
@@ -55,6 +56,7 @@ def test_analyze_a_tall_narrow_npy(tmp_path, cli):
         analysis.temporal_error(mask)[-1], rel=1e-12)
 
 
+@pytest.mark.slow
 def test_an_adapted_mask_is_scored_under_its_own_filters(tmp_path, cli):
     """Without flags, a mask whose mask.json names the filters it was adapted to also
     gets the curve under those; flags take precedence."""
@@ -91,7 +93,7 @@ def test_a_vector_mask_is_analysed_once_and_under_the_flags(tmp_path, capsys, mo
     monkeypatch.setattr(analysis, "quality", lambda m: calls.append(m.shape) or real(m))
     assert main(["analyze", str(out), "--json", "--filter-xy", "binomial:3", "--filter-z", "box:3"]) == 0
     shown = json.loads(capsys.readouterr().out)
-    assert calls == [(3, 6, 8, 3)] and shown["shape"] == [3, 6, 8, 3]
+    assert calls == [(3, 6, 8, 3)] * 2 and shown["shape"] == [3, 6, 8, 3]   # the mask, then white
     f = shown["filtered_error"]
     assert (f["filter_xy"], f["filter_z"]) == ("binomial:3", "box:3") and len(f["error"]) == 3
 

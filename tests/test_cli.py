@@ -18,6 +18,7 @@ def _digests(folder):
             for p in sorted(folder.iterdir()) if p.name != "mask.json"}
 
 
+@pytest.mark.slow
 def test_same_bytes_for_any_thread_count_and_equal_to_reference(tmp_path, cli):
     runs = {}
     for threads in ("1", "2"):
@@ -50,20 +51,23 @@ def test_report_and_record(tmp_path, cli):
 
 
 @pytest.mark.parametrize("args,field", [
-    (["--size", "0x4x4"], "size"),
-    (["--size=-4x4x4"], "size"),
-    (["--size", "4x4xq"], "size"),
-    (["--sigma", "0"], "sigma"),
-    (["--sigma", "nan"], "sigma"),
-    (["--sigma-xy", "inf"], "sigma_xy"),
-    (["--sigma-z", "-2"], "sigma_z"),
-    (["--density", "0"], "density"),
-    (["--density", "0.6"], "density"),
-    (["--format", "gif"], "format"),
-    (["--layout", "grid"], "layout"),
-    (["--layout", "stack", "--format", "png16"], "layout"),
-    (["--seed", "x"], "seed"),
-    (["--device", "no-such-device"], "device"),
+    (["--size", "0x4x4"], "--size"),
+    (["--size=-4x4x4"], "--size"),
+    (["--size", "4x4xq"], "--size"),
+    (["--sigma", "0"], "--sigma"),
+    (["--sigma", "nan"], "--sigma"),
+    (["--sigma-xy", "inf"], "--sigma-xy"),
+    (["--sigma-z", "-2"], "--sigma-z"),
+    (["--density", "0"], "--density"),
+    (["--density", "0.6"], "--density"),
+    (["--format", "gif"], "--format"),
+    (["--layout", "grid"], "--layout"),
+    (["--layout", "stack", "--format", "png16"], "--layout"),
+    (["--seed", "x"], "--seed"),
+    (["--device", "no-such-device"], "--device"),
+    (["--iterations", "5"], "--iterations"),          # fields named as the flags typed
+    (["--time-budget", "-1"], "--time-budget"),
+    (["--filter-xy", "ema:0.1"], "--filter-xy"),
 ])
 def test_bad_input_exit_2_one_line_nothing_written(tmp_path, cli, args, field):
     out = tmp_path / "out"
@@ -79,7 +83,7 @@ def test_output_that_is_a_file_is_a_usage_error(cli, tmp_path):
     target = tmp_path / "taken"
     target.write_text("not a folder")
     r = cli("generate", "scalar", "--size", "8x8x2", "-o", target)
-    assert r.returncode == 2 and r.stderr.strip() == f"stbn: error: output: {target} exists and is not a folder"
+    assert r.returncode == 2 and r.stderr.strip() == f"stbn: error: --output: {target} exists and is not a folder"
     assert target.read_text() == "not a folder" and sorted(p.name for p in tmp_path.iterdir()) == ["taken"]
 
 
@@ -91,6 +95,7 @@ def test_usage_errors_are_one_line(cli, tmp_path):
         assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, (args, r.stderr)
 
 
+@pytest.mark.slow
 def test_analyze_our_output_and_json(tmp_path, cli):
     out = tmp_path / "m"
     assert cli("generate", "scalar", "--size", "32x32x12", "--format", "png8", "-o", out).returncode == 0
@@ -122,10 +127,10 @@ def test_devices_lists_pocl(cli):
 
 def test_quick_exit_leaves_nothing_unwritten(tmp_path):
     """The console script leaves generate with os._exit: its piped report must still
-    come out whole (the lines of the report of the mask.json it wrote, whose timings are
-    in key order) and exit 0."""
+    come out whole (the lines of the report of the mask.json it wrote, with white noise's
+    figures beside) and exit 0."""
     import io
-    from stbn.client.cli import print_report
+    from stbn.client.cli import _read_mask, _white, print_report
     script = pathlib.Path(sys.executable).with_name("stbn")
     out = tmp_path / "m"
     env = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}   # pipes buffer
@@ -134,10 +139,12 @@ def test_quick_exit_leaves_nothing_unwritten(tmp_path):
                        env=env, timeout=600)
     assert r.returncode == 0, r.stderr
     want = io.StringIO()
-    print_report(json.loads((out / "mask.json").read_text()), out=want)
+    record = json.loads((out / "mask.json").read_text())
+    mask, four_d = _read_mask(out)[:2]
+    print_report(dict(record, white=_white(mask, four_d, record)), out=want)
     lines = want.getvalue().splitlines()
-    assert sorted(r.stdout.splitlines()) == sorted(lines) and r.stdout.endswith(lines[-1] + "\n")
-    assert r.stderr.startswith("wrote 1 file(s)")
+    assert r.stdout.splitlines() == lines
+    assert r.stderr.splitlines()[-1].startswith("wrote 2 file(s)")   # mask.npy and mask.json
 
 
 def test_every_command_parses_with_its_own_part_of_the_parser():
@@ -186,3 +193,22 @@ def test_a_standard_stream_closed_by_the_shell(tmp_path, closed, size, code):
     assert r.returncode == code, r.stderr
     assert "Traceback" not in r.stderr
     assert (tmp_path / "m" / "mask.json").exists() == (code == 0)
+
+
+def test_reorganise_progress_has_no_growing_total(tmp_path, capsys, monkeypatch):
+    """Phase 0's length is known only at its end: a counter (total 0) until then, then
+    done of done; never a total one above done that keeps a bar at 100%."""
+    from stbn.client import common
+    from stbn.generate import generate
+    from stbn.spec import request
+    calls = []
+    generate(*request({"size": [32, 32, 8], "format": "npy"}), tmp_path / "m",
+             progress=lambda phase, done, total: calls.append((phase, done, total)))
+    reorganise = [(done, total) for phase, done, total in calls if phase == "reorganise"]
+    assert reorganise and reorganise[-1][0] == reorganise[-1][1] > 0
+    assert all(total in (0, done) for done, total in reorganise)
+    monkeypatch.setattr(common, "PROGRESS_SECONDS", 0.0)
+    bar = common.ProgressBar()
+    bar("reorganise", 12, 0)
+    bar("voids", 3, 4)
+    assert capsys.readouterr().err.splitlines() == ["stbn: reorganise 12", "stbn: voids 3/4 (75%)"]

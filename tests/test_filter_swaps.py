@@ -146,6 +146,7 @@ def _digests(folder):
     ("unitvec", "--dim", "3", "--size", "17x13x5", "--filter-xy", "box:3", "--filter-z",
      "box:3", "--combine", "separate:0.5", "--iterations", "150", "--format", "png16"),
 ])
+@pytest.mark.slow
 def test_same_bytes_for_one_and_two_threads(tmp_path, cli, flags):
     runs = {}
     for threads in ("1", "2"):
@@ -172,11 +173,11 @@ def test_report_shows_error_against_time(tmp_path, cli):
 
 
 @pytest.mark.parametrize("flag,value,words", [
-    ("--filter-xy", "box:4", "filter_xy: box:N needs N odd"),
-    ("--filter-xy", "ema:0.1", "filter_xy: must be one of"),
-    ("--filter-z", "ema:2", "filter_z: ema:ALPHA needs ALPHA in (0, 1]"),
-    ("--filter-z", "gauss:-1", "filter_z: gauss:SIGMA needs SIGMA"),
-    ("--combine", "separate:1.5", "combine: must be product or separate:W"),
+    ("--filter-xy", "box:4", "--filter-xy: box:N needs N odd"),
+    ("--filter-xy", "ema:0.1", "--filter-xy: must be one of"),
+    ("--filter-z", "ema:2", "--filter-z: ema:ALPHA needs ALPHA in (0, 1]"),
+    ("--filter-z", "gauss:-1", "--filter-z: gauss:SIGMA needs SIGMA"),
+    ("--combine", "separate:1.5", "--combine: must be product or separate:W"),
 ])
 def test_bad_filter_flags_exit_2_with_one_line(tmp_path, cli, flag, value, words):
     for kind in ("scalar", "cosine"):
@@ -191,6 +192,7 @@ def test_bad_filter_flags_exit_2_with_one_line(tmp_path, cli, flag, value, words
     ("cosine", ("--filter-xy", "gauss:1", "--filter-z", "ema:0.1", "--combine", "separate:0.0",
                 "--iterations", "50")),                  # a column term on D = 1: no pair
 ])
+@pytest.mark.slow
 def test_filters_that_weigh_no_pair_give_todays_mask(tmp_path, cli, kind, flags):
     # Every arrangement is then as good: the kind's own engine runs, not a tie-broken
     # gradient.

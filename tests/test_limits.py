@@ -35,7 +35,7 @@ def test_cli_names_sigma_when_sigma_was_typed(tmp_path, capsys):
     out = tmp_path / "o"
     assert cli.main(["generate", "scalar", "--sigma", "0.05", "-q", "-o", str(out)]) == 2
     err = capsys.readouterr().err.strip()
-    assert err.startswith("stbn: error: sigma: must be in [0.7, 6]") and len(err.splitlines()) == 1
+    assert err.startswith("stbn: error: --sigma: must be in [0.7, 6]") and len(err.splitlines()) == 1
     assert not out.exists()
 
 
@@ -51,6 +51,7 @@ def test_boundary_sigmas_beat_white_noise(tmp_path, sigma, density):
     assert q["lf_xy"] < analysis.lf_xy(white) / 3 and q["lf_z"] < analysis.lf_z(white) / 3, q
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sigma_i", [1.0, pytest.param(8.4, marks=pytest.mark.slow)])
 def test_boundary_sigma_i_beats_white_noise(tmp_path, sigma_i):
     # Measured (unitvec --dim 2, 32x32x16, curve start, 4000 steps): sigma_i 1.0 lf_xy
@@ -111,5 +112,5 @@ def test_analyze_computes_the_figures_once(tmp_path, capsys, monkeypatch):
     quality = analysis.quality
     monkeypatch.setattr(analysis, "quality", lambda m: calls.append(m.shape) or quality(m))
     assert cli.main(["analyze", str(tmp_path / "v"), "--json"]) == 0
-    assert calls == [(4, 16, 16, 2)]
+    assert calls == [(4, 16, 16, 2)] * 2          # the mask, then white noise beside it
     assert json.loads(capsys.readouterr().out)["shape"] == [4, 16, 16, 2]

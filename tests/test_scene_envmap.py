@@ -170,6 +170,7 @@ BAD = [
 @pytest.mark.parametrize("fields,line", BAD + [
     ({"sampling": "envmap", "image": "sky.exr", "layout": "stack-png"}, "pass env: sampling: envmap stores"),
 ])
+@pytest.mark.slow
 def test_bad_envmap_passes_exit_2_nothing_written(tmp_path, fields, line):
     write_exr(tmp_path / "sky.exr", 1.0)
     (tmp_path / "notes.exr").write_text("not an image\n")
@@ -202,6 +203,7 @@ def svc(tmp_path_factory):
     s.stop()
 
 
+@pytest.mark.slow
 def test_post_scenes_resolves_images_in_the_image_dir(svc, tmp_path):
     s, _ = svc
     r = s.http.post("/scenes", json=manifest())
@@ -220,7 +222,9 @@ def test_post_scenes_resolves_images_in_the_image_dir(svc, tmp_path):
         (folder / "scene.toml").write_text(toml_of(manifest()))
     r = run("scene", "request", tmp_path / "scene.toml", "-o", tmp_path / "remote", "--server", s.url, "-q")
     assert r.returncode == 0, r.stderr
-    assert r.stdout.split() == [m["key"] for m in plan["members"]]
+    lines = r.stdout.splitlines()               # scene KEY, then mask  KEY  PASSES per member
+    assert lines[0].startswith("scene ") and [line.split()[1] for line in lines[1:]] == [
+        m["key"] for m in plan["members"]]
     r = run("scene", "build", local / "scene.toml", "-o", tmp_path / "built", "-q")
     assert r.returncode == 0, r.stderr
     remote = json.loads((tmp_path / "remote" / "scene.json").read_text())

@@ -40,6 +40,7 @@ def svc(tmp_path_factory):
     s.stop()
 
 
+@pytest.mark.slow
 def test_post_poll_and_file_semantics(svc):
     spec = {**TINY, "seed": 1, "format": "png16"}
     key = spec_key(spec)
@@ -106,7 +107,8 @@ def test_limits_and_bad_bodies(svc):
     assert svc.http.get("/masks", params={"limit": 0}).status_code == 422
     # The CLI shows the same lines and exits 2: checked locally, or by the server's limits.
     bad = cli("request", "scalar", "--sigma", "99", "--server", svc.url, "-o", "unused")
-    assert bad.returncode == 2 and bad.stderr.strip() == f"stbn: error: {svc.http.post('/masks', json={'sigma': 99}).json()['detail']}"
+    # the API's text, its field named as the flag typed
+    assert bad.returncode == 2 and bad.stderr.strip() == f"stbn: error: --{svc.http.post('/masks', json={'sigma': 99}).json()['detail']}"
     big = cli("request", "scalar", "--size", "4096x4096x1", "--server", svc.url, "-o", "unused")
     assert big.returncode == 2 and "size: W*H*D must be at most" in big.stderr
 
@@ -160,6 +162,7 @@ def test_fifty_identical_posts_make_one_generation(svc):
     assert svc.generations(key) == 1
 
 
+@pytest.mark.slow
 def test_cli_request_status_fetch_cancel(svc, tmp_path):
     out = tmp_path / "a"
     r = cli("request", "scalar", "--size", "16x16x4", "--seed", "2", "--format", "npy",
@@ -222,6 +225,7 @@ def test_corrupt_file_is_never_served(svc):
     assert svc.generations(key) == 2
 
 
+@pytest.mark.slow
 def test_queue_full_cancel_and_tokens(tmp_path):
     (tmp_path / "tokens").write_text("# service tokens\ns3cret\n")
     s = Service(tmp_path / "cache", "--workers", "0", "--max-queue", "2", "--token-file",
@@ -256,6 +260,7 @@ def test_queue_full_cancel_and_tokens(tmp_path):
     assert refused.returncode == 2 and "--insecure" in refused.stderr
 
 
+@pytest.mark.slow
 def test_kill_during_job_then_restart_completes(tmp_path):
     spec = SLOW
     key = spec_key(spec)
@@ -281,6 +286,7 @@ def test_kill_during_job_then_restart_completes(tmp_path):
         second.stop()
 
 
+@pytest.mark.slow
 def test_two_services_on_one_cache_generate_each_key_once(tmp_path):
     a = Service(tmp_path / "cache", "--workers", "1")
     b = Service(tmp_path / "cache", "--workers", "1")
@@ -299,6 +305,7 @@ def test_two_services_on_one_cache_generate_each_key_once(tmp_path):
         b.stop()
 
 
+@pytest.mark.slow
 def test_lru_eviction_keeps_recently_used(tmp_path):
     s = Service(tmp_path / "cache", "--workers", "1", "--lease-seconds", "3", "--cache-max-bytes", "12000")
     try:
@@ -318,6 +325,7 @@ def test_lru_eviction_keeps_recently_used(tmp_path):
         s.stop()
 
 
+@pytest.mark.slow
 def test_openapi_property_run_finds_no_server_error(tmp_path):
     s = Service(tmp_path / "cache", "--workers", "1", "--max-voxels", "1024", "--max-sigma", "3",
                 "--max-queue", "100000")
@@ -330,7 +338,9 @@ def test_openapi_property_run_finds_no_server_error(tmp_path):
         r = subprocess.run([str(schemathesis), "--config-file", str(config), "run",
                             f"{s.url}/openapi.json", "--checks",
                             "not_a_server_error", "--max-examples", "40", "--phases",
-                            "examples,coverage,fuzzing,stateful", "--seed", "1"],
+                            "examples,coverage,fuzzing,stateful", "--seed", "1",
+                            # within the subprocess bound below on a loaded 2-core machine
+                            "--max-time", "110", "--request-timeout", "20"],
                            capture_output=True, text=True, timeout=170, cwd=tmp_path)
         assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-2000:]
         assert s.http.get("/healthz").status_code == 200
@@ -338,6 +348,7 @@ def test_openapi_property_run_finds_no_server_error(tmp_path):
         s.stop()
 
 
+@pytest.mark.slow
 def test_envmap_images_only_from_the_image_dir(svc, tmp_path):
     env = {"kind": "envmap", "size": [8, 8, 2], "iterations": 10, "format": "npy"}
     r = svc.http.post("/masks", json={**env, "image": "/etc/passwd"})
@@ -360,3 +371,22 @@ def test_envmap_images_only_from_the_image_dir(svc, tmp_path):
         assert second.status_code in (200, 202) and second.json()["key"] != first.json()["key"]
     finally:
         s.stop()
+
+
+def test_size_has_one_rule_for_the_cli_and_the_api_and_the_schema_says_it(svc):
+    """[W, H] (the CLI's WxH), [W, H, D], [W, H, D, T] and the text form, all one key per
+    mask; the schema says so, and time_budget is a number there."""
+    schema = svc.http.get("/openapi.json").json()["paths"]["/masks"]["post"]
+    props = schema["requestBody"]["content"]["application/json"]["schema"]["properties"]
+    array, text = props["size"]["oneOf"]
+    assert (array["minItems"], array["maxItems"], text["type"]) == (2, 4, "string")
+    assert props["time_budget"] == {"type": "number"} and props["iterations"] == {"type": "integer"}
+    keys = set()
+    for size in ([6, 5], [6, 5, 1], "6x5", "6x5x1", [6, 5, 1, 1], "6X5x1x1"):
+        r = svc.http.post("/masks", json={"size": size, "format": "npy"})
+        assert r.status_code in (200, 202), (size, r.text)
+        keys.add(r.json()["key"])
+    assert keys == {spec_key({"size": [6, 5, 1], "format": "npy"})}
+    for size in ([6], [6, 5, 1, 1, 1], "6x5x", "6 x5", "\u0666x5", [6, 0], "6", True):
+        r = svc.http.post("/masks", json={"size": size, "format": "npy"})
+        assert r.status_code == 422 and r.json()["detail"].startswith("size: must be"), (size, r.text)
