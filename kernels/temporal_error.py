@@ -1,10 +1,8 @@
 """Host side of temporal_error.cl: the temporal error curve of a mask under a filter pair."""
-from decimal import localcontext
 
 import numpy as np
 import pyopencl as cl
 
-from stbn.filters import PRECISION
 from stbn.kernels.device import DeviceError, context_for, find_device, kernels
 
 
@@ -30,11 +28,7 @@ def time_weights(filter_z, z):
     """
     if filter_z.name == "ema":
         return np.ones(1, np.float32), 1 if z == 0 else 2
-    with localcontext() as ctx:
-        ctx.prec = PRECISION
-        h = filter_z.causal_weights()[:z + 1]
-        total = sum(h)
-        return np.array([float(v / total) for v in h], np.float32), 0
+    return np.array([float(v) for v in filter_z.causal_weights(z + 1)], np.float32), 0
 
 
 def analysis_device():

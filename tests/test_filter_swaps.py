@@ -244,3 +244,24 @@ def test_generated_scalar_mask_equals_the_numpy_pipeline(tmp_path):
     want = (ids.reshape(3, 7, 9) / 63.0).astype(np.float32)
     np.testing.assert_array_equal(got, want)
     assert not np.array_equal(ids, ranks.reshape(-1))           # the swaps did something
+
+
+@pytest.mark.parametrize("filter_z", ["ema:1e-41", "ema:5e-324", "gauss:0.0004", "gauss:1e-300"])
+def test_tiny_temporal_widths_generate_and_analyze(tmp_path, cli, filter_z):
+    # Issue 21: DivisionByZero / InvalidOperation (exit 1) before.
+    out = tmp_path / "m"
+    r = cli("generate", "scalar", "--size", "8x8x4", "--filter-z", filter_z, "--format", "npy",
+            "-q", "-o", out)
+    assert r.returncode == 0, r.stderr
+    record = json.loads((out / "mask.json").read_text())
+    assert record["filtered_error"]["error_last"] > 0
+    r = cli("analyze", out, "--filter-z", filter_z)
+    assert r.returncode == 0 and "error_last" in r.stdout, r.stderr
+
+
+@pytest.mark.parametrize("flag,field", [("--filter-z", "filter_z"), ("--filter-xy", "filter_xy")])
+def test_4d_size_names_the_filter_given(tmp_path, cli, flag, field):
+    value = "ema:0.1" if field == "filter_z" else "box:3"
+    r = cli("generate", "scalar", "--size", "8x8x4x4", flag, value, "-o", tmp_path / "m")
+    assert r.returncode == 2 and r.stderr.strip() == (
+        f"stbn: error: {field}: filter-adapted masks need a 3-D size WxHxD, got 8x8x4x4"), r.stderr

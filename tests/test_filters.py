@@ -68,3 +68,29 @@ def test_binomial_and_causal_windows():
     assert [float(t) for t in filters.parse_xy("binomial:3").taps()] == [0.25, 0.5, 0.25]
     assert filters.parse_xy("binomial:1").taps() == [1]
     assert len(filters.parse_z("gauss:1").causal_weights()) == 9
+
+
+# Tiny valid widths (issue 21): the weights stay defined where Decimal's precision or
+# range would run out.
+@pytest.mark.parametrize("alpha", [1e-17, 1e-41, 1e-300, 5e-324])
+def test_tiny_ema_autocorrelation_is_the_flat_limit(alpha):
+    # 1 - alpha must not round to 1 (40 digits): the limit of a very long EMA wrapped on
+    # the ring is the mean of all frames, R = 1 / n everywhere.
+    got = np.array([float(v) for v in filters.parse_z(f"ema:{alpha!r}").autocorrelation(16)])
+    assert np.isfinite(got).all() and np.allclose(got, 1 / 16, rtol=1e-12, atol=0)
+
+
+@pytest.mark.parametrize("sigma", ["0.0004", "1e-300", "5e-324"])
+def test_tiny_temporal_gauss_renormalises_what_exists(sigma):
+    # exp(-1 / 2 sigma^2) is below Decimal's range: the early frames' weights were 0 / 0.
+    f = filters.parse_z(f"gauss:{sigma}")
+    assert [float(v) for v in f.causal_weights(1)] == [1.0]
+    assert [float(v) for v in f.causal_weights(3)] == [0.0, 1.0, 0.0]
+
+
+def test_causal_weights_of_a_prefix_are_the_taps_renormalised():
+    f = filters.parse_z("gauss:2")
+    taps = [float(v) for v in f.causal_weights()]
+    for count in (1, 3, 9, 17):
+        want = np.array(taps[:count]) / sum(taps[:count])
+        assert np.allclose([float(v) for v in f.causal_weights(count)], want, rtol=1e-14)

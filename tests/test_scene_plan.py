@@ -267,3 +267,33 @@ def test_the_example_scene():
     ao = next(m for m in plan["members"] if m["sampling"] == "cosine")
     assert (ao["spec"]["filter_xy"], ao["spec"]["filter_z"]) == ("gauss:1.3435", "ema:0.1")
     assert plan["bytes"] == 3 * 64 * 64 * 32 * 4
+
+
+@pytest.mark.parametrize("alpha", ["ema:1e-17", "ema:5e-324", "ema:1e-300"])
+def test_tiny_ema_looks_past_max_depth(alpha, tmp_path, cli):
+    # log(1 - ALPHA) was 0 (ZeroDivisionError, exit 1).
+    depth, why = scene.depth_rule(alpha, 64)
+    assert depth == 64 and "more than 1024 frames" in why and "capped at max_depth 64" in why
+    path = tmp_path / "s.toml"
+    path.write_text(f'tile = [8, 8]\nmax_depth = 4\n[[pass]]\nname = "a"\nsampling = "scalar"\n'
+                    f'filter_z = "{alpha}"\n')
+    r = cli("scene", "plan", path)
+    assert r.returncode == 0 and "scalar 8x8x4" in r.stdout, r.stderr
+
+
+WORK_BOUND = ('tile = [1024, 1024]\n[[pass]]\nname = "ao"\nsampling = "cosine"\n'
+              'filter_xy = "gauss:1.3435"\nfilter_z = "ema:0.1"\n')
+
+
+def test_work_bound_names_the_manifest_fields(tmp_path, cli):
+    # The spec's remedy (iterations, sigma_i, time_budget) names nothing a manifest has.
+    path = tmp_path / "s.toml"
+    path.write_text(WORK_BOUND)
+    r = cli("scene", "plan", path)
+    err = r.stderr.strip()
+    assert r.returncode == 2 and "\n" not in err, err
+    assert err.startswith("stbn: error: pass ao: tile: a cosine mask of 1024x1024x32 would take about")
+    assert err.endswith("(at most 20 min): lower tile or depth, or set filter_xy and filter_z to none")
+    path.write_text(WORK_BOUND.replace('filter_xy = "gauss:1.3435"\nfilter_z = "ema:0.1"\n', "depth = 16\n"))
+    r = cli("scene", "plan", path)
+    assert r.returncode == 2 and r.stderr.strip().endswith(": lower tile or depth"), r.stderr

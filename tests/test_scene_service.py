@@ -101,6 +101,8 @@ def test_unknown_or_hostile_scene_keys_are_404(svc, path):
     (b'{"pass": [{"name": "a", "sampling": "scalar", "spp": 1e400}]}', 422, "pass a: spp: must be an integer"),
     (b'[' * 5000, 422, "manifest: not valid JSON"),
     (b'\x00{}', 422, "manifest: contains a NUL byte"),
+    (b'{"tile": [1024, 1024], "pass": [{"name": "ao", "sampling": "cosine", "filter_xy": "gauss:1.3435", '
+     b'"filter_z": "ema:0.1"}]}', 422, "pass ao: tile: a cosine mask of 1024x1024x32 would take about"),
     (b'{"tile": [2048, 2048], "pass": [{"name": "a", "sampling": "scalar", "depth": 2}]}', 413,
      "pass a: size: W*H*D must be at most"),
     (b'{"pass": [' + b'{"name": "a", "sampling": "scalar"},' * 1000 + b'{}]}', 413, "body: must be at most"),
@@ -112,6 +114,18 @@ def test_bad_scenes_are_refused_with_one_line(svc, body, status, line):
     assert line in r.json()["detail"] and "\n" not in r.json()["detail"]
     after = svc.http.get("/masks").json()["total"], svc.http.get("/scenes").json()["total"]
     assert after == before                                 # nothing queued or recorded
+
+
+@pytest.mark.parametrize("alpha", ["ema:1e-17", "ema:5e-324", "ema:1e-300"])
+def test_a_tiny_ema_pass_is_planned_and_built(svc, alpha):
+    # 500 (ZeroDivisionError in the depth rule) before.
+    manifest = {"tile": [8, 8], "max_depth": 4,
+                "pass": [{"name": "d", "sampling": "scalar", "filter_z": alpha}]}
+    r = svc.http.post("/scenes", json=manifest)
+    assert r.status_code in (200, 202), r.text
+    (member,) = r.json()["members"]
+    assert r.json()["plan"]["members"][0]["spec"]["size"] == [8, 8, 4]
+    assert svc.wait(member["key"])["status"] == "ready"
 
 
 def test_request_of_a_bad_manifest_exits_2_before_any_io(tmp_path):

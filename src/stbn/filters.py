@@ -75,10 +75,26 @@ class Filter:
             total = sum(raw)
             return [v / total for v in raw]
 
-    def causal_weights(self):
+    def causal_weights(self, count=None):
         """Temporal filters as weights h_k of frame t-k, k = 0, 1, ... (EMA excluded:
-        its weights never end; see ema_weight)."""
-        return list(reversed(self.taps()))
+        its weights never end; see ema_weight). count: only the first `count`, and
+        renormalised to sum to 1 (the frames that exist at the start of a sequence).
+        A gauss's weights are then taken relative to the largest kept one, so that a
+        SIGMA so small that the others fall below Decimal's range (exp(-1 / 2 SIGMA^2),
+        SIGMA < ~5e-4) still leaves weights that sum to 1, not 0 / 0."""
+        taps = self.taps()
+        h = list(reversed(taps))
+        if count is None:
+            return h
+        h = h[:count]
+        with localcontext() as ctx:
+            ctx.prec = PRECISION
+            if self.name == "gauss":
+                r, s = len(taps) // 2, Decimal(repr(self.param))
+                near = min(abs(k - r) for k in range(len(h)))
+                h = [(-Decimal((k - r) ** 2 - near * near) / (2 * s * s)).exp() for k in range(len(h))]
+            total = sum(h)
+            return [v / total for v in h]
 
     def ema_weight(self, k):
         """alpha (1 - alpha)^k: the EMA's weight of frame t-k in its steady state."""
@@ -98,6 +114,9 @@ class Filter:
                 # Steady state, closed form: sum_k h_k h_(k+d) = a^2 b^d / (1 - b^2), b = 1 - a,
                 # then summed over the images d + m n of the ring.
                 a = Decimal(repr(self.param))
+                # 1 - a must not round to 1: an ALPHA below 10^-PRECISION (down to
+                # 5e-324) needs as many more digits.
+                ctx.prec = PRECISION + max(0, -a.adjusted() - PRECISION // 2)
                 b = 1 - a
                 if b == 0:
                     return [Decimal(1)] + [Decimal(0)] * (n - 1)

@@ -62,8 +62,9 @@ def _scalar_check(spec):
         spec["sigma_w"] = spec["sigma_z"] if spec["sigma_w"] is None else spec["sigma_w"]
         if spec["time"] is not None:
             raise SpecError("time", f"stratified needs a 3-D size WxHxD, got {shown}")
-        if (spec["filter_xy"], spec["filter_z"]) != ("none", "none"):
-            raise SpecError("filter_xy", f"filter-adapted masks need a 3-D size WxHxD, got {shown}")
+        for name in ("filter_xy", "filter_z"):          # the one given
+            if spec[name] != "none":
+                raise SpecError(name, f"filter-adapted masks need a 3-D size WxHxD, got {shown}")
     else:
         for name in ("axes", "sigma_w"):
             if spec[name] is not None:
@@ -204,9 +205,11 @@ def _optimised_seconds(spec):
 def _swap_check(spec):
     seconds = _optimised_seconds(spec)
     if seconds > MAX_SECONDS:
-        raise SpecError("iterations", f"this spec would take about {seconds / 60:.0f} min on a "
-                        f"2-core CPU (at most {MAX_SECONDS // 60} min): lower iterations, "
-                        "sigma_i or the size, or set time_budget")
+        e = SpecError("iterations", f"this spec would take about {seconds / 60:.0f} min on a "
+                      f"2-core CPU (at most {MAX_SECONDS // 60} min): lower iterations, "
+                      "sigma_i or the size, or set time_budget")
+        e.minutes = round(seconds / 60)     # for callers with other fields (scene manifests)
+        raise e
 
 
 def _envmap_check(spec):

@@ -39,7 +39,7 @@ import sys
 
 from stbn import ENGINE_VERSION, filters
 from stbn import spec as specs
-from stbn.kinds import TIMES
+from stbn.kinds import MAX_SECONDS, TIMES
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -311,8 +311,12 @@ def depth_rule(text, max_depth):
         return 1, "no temporal filter (a still image): 1 frame"
     if f.name == "ema":
         a = f.param
-        window = 1 if a == 1 else max(1, math.ceil(math.log(1 - WINDOW_SHARE) / math.log(1 - a) - 1e-9))
-        why = f"{f} puts {WINDOW_SHARE:.0%} of its weight on the last {window} frame(s)"
+        # log1p: 1 - a rounds to 1 below ALPHA ~1e-16; an ALPHA that small looks past
+        # any max_depth (the window is capped before it could overflow math.ceil).
+        frames = math.log(1 - WINDOW_SHARE) / math.log1p(-a) if a < 1 else 1
+        window = max(1, math.ceil(min(frames, 2 * MAX_DEPTH) - 1e-9))
+        last = f"more than {MAX_DEPTH} frames" if frames > MAX_DEPTH else f"the last {window} frame(s)"
+        why = f"{f} puts {WINDOW_SHARE:.0%} of its weight on {last}"
     else:
         window = len(f.taps())
         why = f"{f} sees {window} frame(s)"
@@ -367,6 +371,11 @@ def _member_spec(where, p, size, depth, seed, image_spec):
     except SceneError:
         raise
     except specs.SpecError as e:
+        if hasattr(e, "minutes"):      # the work bound: a manifest has no iterations field
+            remedy = ", or set filter_xy and filter_z to none" if _adapted_vector(p) else ""
+            raise SceneError(where + "tile", f"a {raw['kind']} mask of {size[0]}x{size[1]}x{depth} "
+                             f"would take about {e.minutes} min on a 2-core CPU (at most "
+                             f"{MAX_SECONDS // 60} min): lower tile or depth{remedy}") from None
         raise SceneError(where + e.field, str(e).split(": ", 1)[1]) from None
 
 
