@@ -1,7 +1,13 @@
 """Filter-adapted masks bench: `stbn generate KIND --filter-xy F --filter-z G` against
-today's masks of the same kind and white noise, scored under the filters (issue 7).
+today's masks of the same kind and white noise, scored under the filters (issues 7, 21).
 
-    python bench/filters.py [--quick]
+    python bench/filters.py [--quick] [--targets]
+
+--targets: only the targets table (its own section of RESULTS.md).
+
+The targets table (issue 21): size, filter pair, ours (default schedule), plain STBN,
+white noise, time; every pair of the README's vocabulary at 64x64x32; vector kinds
+with a temporal filter alone. `uptime`'s load is printed and written with the figures.
 
 Every generated row is a fresh CLI process timed from outside: wall time of the whole
 command and its CPU time (user + system, all threads: the machine is shared, so CPU
@@ -12,6 +18,7 @@ come from separate --report runs (their checkpoint times leave out the figures' 
 time). Writes the "filters" section of bench/RESULTS.md.
 """
 import os
+import subprocess
 import sys
 
 import numpy as np
@@ -23,6 +30,10 @@ from stbn import analysis, filters  # noqa: E402
 
 GAUSS, EMA = "gauss:1.3435", "ema:0.1"
 SCALAR_BUDGET = 30          # seconds of start + swaps for the anytime rows (whole command < 60 s)
+GRID_XY = ("box:3", GAUSS, "binomial:3", "none")
+GRID_Z = (EMA, "box:8", "gauss:2", "none")
+TARGET_HEADERS = ["size", "filter pair", "ours", "plain STBN", "white", "ours / plain",
+                  "lf_xy ours / white", "wall s (CPU s)", "steps", "start", "target met"]
 VECTOR_STEPS = 512          # swap steps of the adapted vector rows (fixed: same bytes everywhere)
 HEADERS = ["case", "wall s (whole command)", "CPU s", "steps", "swaps",
            f"error @last ({GAUSS} + {EMA})", "steady state", "lf_xy", "lf_z",
@@ -72,12 +83,55 @@ def row(label, values, wall="", cpu="", rec=None, targets=""):
             targets]
 
 
+def target_row(kind, size, fxy, fz, plain, target, *extra):
+    """One row of the targets table: kind at size adapted to (fxy, fz) against plain
+    (the kind's mask without filters, already made) and white noise. target(ours,
+    plain, seconds) -> text."""
+    w, h, d = (int(v) for v in size.split("x"))
+    white = analysis.white_noise((w, h, d), seed=1)
+    if fxy == fz == "none":
+        ours, wall, cpu, rec = plain, None, None, None      # no filter: plain STBN itself
+    else:
+        wall, cpu, rec, ours = run(kind, size, *extra, *filters_flags(fxy, fz))
+    e, p, wn = (error(m, fxy, fz) for m in (ours, plain, white))
+    lf, lw = analysis.lf_xy(ours), analysis.lf_xy(white)
+    eng = rec["engine"] if rec else {}
+    return [f"{kind} {size}", f"{fxy} + {fz}", f"{e:.3e}", f"{p:.3e}", f"{wn:.3e}", f"{e / p:.3f}",
+            f"{lf:.4f} / {lw:.4f}", "" if wall is None else f"{wall:.1f} ({cpu:.1f})",
+            eng.get("steps", ""), eng.get("start", "plain (no filter)"),
+            target(e, p, wall) + ("" if lf <= lw else "; lf_xy above white: NO")]
+
+
+def target_rows(quick):
+    yes = lambda ok: "yes" if ok else "NO"  # noqa: E731
+    rows = []
+    for size, target in (("32x32x16", lambda e, p, t: f"<= 5.0e-3 (FAST's program 5.38e-3): {yes(e <= 5.0e-3)}; "
+                                                        f"<= 60 s: {yes(t <= 60)}"),
+                         ("64x64x16", lambda e, p, t: f"<= 0.90x plain: {yes(e <= 0.9 * p)}"),
+                         (None if quick else "128x128x64",
+                          lambda e, p, t: f"<= 2.9e-3: {yes(e <= 2.9e-3)}; <= 60 s: {yes(t <= 60)}")):
+        if size:
+            _, _, _, plain = run("scalar", size)
+            rows.append(show([target_row("scalar", size, GAUSS, EMA, plain, target)])[0])
+    size = "32x32x32" if quick else "64x64x32"
+    _, _, _, plain = run("scalar", size)
+    for fxy in GRID_XY:
+        for fz in GRID_Z:
+            rows.append(show([target_row("scalar", size, fxy, fz, plain, lambda e, p, t: (
+                "none x none: plain STBN" if fxy == fz == "none" else f"<= 0.95x plain: {yes(e <= 0.95 * p)}"))])[0])
+    for kind, extra in (("unitvec", ["--dim", "3"]), ("cosine", [])):
+        _, _, _, plain = run(kind, size, *extra)
+        rows.append(show([target_row(kind, size, "none", EMA, plain,
+                                     lambda e, p, t: f"<= plain: {yes(e <= p)}", *extra)])[0])
+    return rows
+
+
 def scalar_rows(size):
     w, h, d = (int(v) for v in size.split("x"))
     rows = [row(f"scalar {size} white", analysis.white_noise((w, h, d), seed=1))]
     wall, cpu, rec, today = run("scalar", size)
     rows.append(row(f"scalar {size} today (no filters)", today, wall, cpu, rec))
-    for label, extra in (("adapted", []),
+    for label, extra in (("adapted (default schedule)", []),
                          (f"adapted + swaps ({SCALAR_BUDGET} s budget)",
                           ["--iterations", "100000", "--time-budget", str(SCALAR_BUDGET)])):
         wall, cpu, rec, v = run("scalar", size, *filters_flags(GAUSS, EMA), *extra)
@@ -138,6 +192,19 @@ def show(rows):
 def main():
     quick = "--quick" in sys.argv
     big = "64x64x32" if quick else "128x128x64"
+    load = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
+    print("load:", load, flush=True)
+    targets = target_rows(quick)
+    load_end = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
+    write_section("filter-targets", "Filter-adapted masks: targets (issue 21)", "\n\n".join([
+        "Error at the last frame under each row's own filter pair (`stbn analyze`); ours = "
+        "`stbn generate KIND --filter-xy F --filter-z G` with the default schedule, plain "
+        "STBN = the same command without filters, white = white noise; wall and CPU "
+        "seconds of the whole command (2 shared cores: wall times are noisy). `uptime` "
+        f"at the start: `{load}`; at the end: `{load_end}`.",
+        table(TARGET_HEADERS, targets)]))
+    if "--targets" in sys.argv:
+        return
     rows = show(scalar_rows(big))
     vectors = (("unitvec", ["--dim", "3"]), ("cosine", []))
     bases = {}
@@ -163,7 +230,8 @@ def main():
         "today = `stbn generate KIND` without filters (scalar: void and cluster with the "
         "STBN Gaussians; vectors: curve start + 4000 swap steps). adapted = the same "
         "command with `--filter-xy gauss:1.3435 --filter-z ema:0.1` (scalar: void and "
-        "cluster with the loss's energy, no swaps by default; vectors: curve start, then "
+        "cluster with the loss's energy or plain STBN, whichever has the lower loss, then "
+        "swaps on the loss (default: as many steps as ~20 s allow, at most 1024); vectors: curve start, then "
         f"{VECTOR_STEPS} steps of the product loss's swaps). error @last: `stbn analyze` "
         "under that filter pair (FAST's script; FAST published 3.80e-3 for its product "
         "filter at 128x128x64, STBN 5.08e-3); vectors are binarised with the same 256 "

@@ -25,11 +25,18 @@ import numpy as np
 
 from stbn import filters
 from stbn.kernels.taps import ENERGY_BUDGET, Taps, cached
+from stbn.kernels.taps import energy_taps as stbn_taps
 from stbn.kernels.swap_optimizer_reference import (
     INDEX_BITS, PROPOSER_SHARE, VALUE_SCALE, Problem, table_layout)
 
-REACH_XY = 3             # taper half-widths of W: 7 x 7 x 17 = 833 taps at most; wider
-REACH_Z = 8              # (5, 16: 3993 taps) gained 3% error at 4x the start's time
+CUT = 1e-4               # spatial taps: where the autocorrelation is at least CUT of its
+CUT_REACH = 8            # peak, if within CUT_REACH (gauss:1.3435: 17 x 17 px), and if
+VOXEL_TAPS = 1 << 30     # voxels x taps stays within VOXEL_TAPS (void and cluster's cost:
+REACH_XY = 3             # 4 s at 2^30); else tapered to REACH_XY (128x128x64: 833 taps)
+REACH_Z = 8              # frames: the whole ring where it is at most 2 REACH_Z + 1 long,
+                         # else tapered to REACH_Z (wider, 5 x 16: 3% error at 4x the time)
+SPACE_SHARE = 0.1        # of a W that does not see space (energy_taps): 64x64x16 ema:0.1,
+                         # start 0.94x plain STBN at 0.05, 0.94x at 0.15, 0.95x at 0.3
 CHECK_TAPS = 64          # accepted swaps leave no claimed pixel on their largest taps
 WEIGHT_ONE = 1 << 20     # the largest tap
 TABLE_TOP = (1 << 16) - 1
@@ -40,15 +47,24 @@ RADIUS = 10              # y: under EMA the error is mostly the low frequencies 
 # same cost; 8 partners 0.75 at 1.6x; REACH_Z 15 0.77 at 1.8x; unitvec: a 3x slice worse)
 
 
-def _axis(f, n, reach):
-    """float64 autocorrelation of filter f on a ring of n times the triangle
-    1 - d / (reach + 1) of the ring distance d, as (offsets, values), values > 0.
-    The reach is at most (n - 1) / 2 so that the triangle does not overlap itself on
-    the ring (then it is positive definite there too)."""
+def _axis(f, n, reach, cut=None):
+    """float64 autocorrelation of filter f on a ring of n, as (offsets, values), values
+    > 0. Where the ring is at most 2 reach + 1 long it is exact (positive
+    semi-definite: it is an autocorrelation). Else, with `cut`, the offsets where it is
+    at least cut of its peak, if those lie within reach (a Gaussian's autocorrelation
+    left out below 1e-3 of its peak leaves W nearly positive semi-definite: 32x32x16,
+    gauss:1.3435 + ema:0.1, start 5.34e-3 cut at 1e-3, 8.35e-3 cut at 0.1); else times
+    the triangle 1 - d / (reach + 1) of the ring distance d, which is positive definite,
+    so the product stays positive semi-definite (taper to 3 px: 5.89e-3)."""
     r = np.array([float(v) for v in f.autocorrelation(n)])
-    reach = min(reach, (n - 1) // 2)
     d = np.arange(n)
-    r = r * np.maximum(0.0, 1 - np.minimum(d, n - d) / (reach + 1))
+    ring = np.minimum(d, n - d)
+    if n > 2 * reach + 1:
+        kept = r >= cut * r.max() if cut else np.zeros(n, dtype=bool)
+        if kept.any() and ring[kept].max() <= reach:
+            r = np.where(kept, r, 0.0)
+        else:
+            r = r * np.maximum(0.0, 1 - ring / (reach + 1))
     (off,) = np.nonzero(r > 0)
     return off, r[off]
 
@@ -57,14 +73,15 @@ def _axis(f, n, reach):
 def _weights(size, filter_xy, filter_z, combine):
     """float64 W as (dx, dy, dz, weight) with weight > 0, the voxel itself included.
 
-    Each axis's autocorrelation is tapered by a triangle (REACH_XY, REACH_Z): a
-    triangle is positive definite, so the tapered W stays positive semi-definite (a
-    plain cut at a weight level is not, and measured worse than the start)."""
+    Each axis's autocorrelation is exact on a short ring, cut (spatial axes, CUT) or
+    tapered by a triangle (REACH_XY, REACH_Z; see _axis)."""
     w, h, d = size
     fxy, fz = filters.parse_xy(filter_xy), filters.parse_z(filter_z)
     mode, share = filters.parse_combine(combine)
-    (ox, rx), (oy, ry), (oz, rz) = (_axis(fxy, w, REACH_XY), _axis(fxy, h, REACH_XY),
-                                    _axis(fz, d, REACH_Z))
+    oz, rz = _axis(fz, d, REACH_Z)
+    (ox, rx), (oy, ry) = _axis(fxy, w, CUT_REACH, CUT), _axis(fxy, h, CUT_REACH, CUT)
+    if w * h * d * len(ox) * len(oy) * (len(oz) if mode == "product" else 1) > VOXEL_TAPS:
+        (ox, rx), (oy, ry) = _axis(fxy, w, REACH_XY), _axis(fxy, h, REACH_XY)
     py, px = (a.ravel() for a in np.meshgrid(oy, ox, indexing="ij"))
     pv = np.outer(ry, rx).ravel()
     if mode == "product":
@@ -102,11 +119,26 @@ def loss_taps(size, filter_xy, filter_z, combine):
     return _quantised(dx, dy, dz, weight, WEIGHT_ONE / weight.max())
 
 
-def energy_taps(size, filter_xy, filter_z, combine):
+def energy_taps(size, filter_xy, filter_z, combine, sigma_xy=1.9):
     """W as void-and-cluster taps (taps.Taps, the voxel itself included, the total
     within taps.ENERGY_BUDGET): the start of scalar masks, whose energy is then the
-    loss's binary energy at every threshold (void and cluster minimises it greedily)."""
+    loss's binary energy at every threshold (void and cluster minimises it greedily).
+
+    A W that weighs no two pixels of a frame (filter_xy none, separate:0) cannot tell a
+    blue frame from a ramp, and void and cluster broke its spatial ties by index
+    (64x64x16 ema:0.1: lf_xy 0.139, white noise 0.047): such a W gets STBN's spatial
+    Gaussian (sigma_xy) as SPACE_SHARE of the energy, so the frames are blue."""
     dx, dy, dz, weight = _weights(size, filter_xy, filter_z, combine)
+    if not ((dx != 0) | (dy != 0)).any():
+        t = stbn_taps(size, sigma_xy, sigma_xy)
+        frame = (t.dz == 0) & (t.dt == 0)
+        w, h, d = size
+        dx, dy, dz = (np.concatenate([a, b[frame]]) for a, b in ((dx, t.dx), (dy, t.dy), (dz, t.dz)))
+        weight = np.concatenate([(1 - SPACE_SHARE) * weight / weight.sum(),
+                                 SPACE_SHARE * t.weight[frame] / t.weight[frame].sum()])
+        cells, index = np.unique((dz * h + dy) * w + dx, return_inverse=True)   # merge repeats
+        weight = np.bincount(index.ravel(), weight)
+        dx, dy, dz = cells % w, (cells // w) % h, cells // (w * h)
     dx, dy, dz, q = _quantised(dx, dy, dz, weight, ENERGY_BUDGET / weight.sum())
     return Taps(dx=dx, dy=dy, dz=dz, weight=q)
 

@@ -122,6 +122,12 @@ class SwapOptimizer:
         return fixed.astype(np.int32), ids
 
 
+def start_energy(problem, fixed, device=None):
+    """The problem's exact energy (an int) of the values `fixed`."""
+    opt = SwapOptimizer(problem, fixed, np.zeros(problem.n, dtype=np.int32), device)
+    return opt.energy()
+
+
 def optimise(problem, fixed, ids, seed, iterations, time_budget=0.0, device=None,
              progress=None, figures=None):
     """Run up to `iterations` steps; returns (fixed, ids, facts).

@@ -232,7 +232,13 @@ def test_generated_scalar_mask_equals_the_numpy_pipeline(tmp_path):
     got = np.load(tmp_path / "m" / "mask.npy")
     ranks = slice_ranks(void_and_cluster_ranks((9, 7, 3), seed=4, taps=energy_taps(
         (9, 7, 3), "binomial:3", "ema:0.2", "product")))
+    plain = slice_ranks(void_and_cluster_ranks((9, 7, 3), seed=4))
     problem = scalar_problem(spec, 62)
+    # The start: the lower loss of the two (the loss's own on a tie).
+    if problem.energy(plain.reshape(-1, 1)) < problem.energy(ranks.reshape(-1, 1)):
+        ranks = plain
+    assert json.loads((tmp_path / "m" / "mask.json").read_text())["engine"]["start"] == (
+        "plain STBN" if ranks is plain else "filter energy")
     fixed, ids = ranks.reshape(-1, 1) >> problem.shift, ranks.reshape(-1).copy()
     window = 0
     for step in range(70):
@@ -265,3 +271,75 @@ def test_4d_size_names_the_filter_given(tmp_path, cli, flag, field):
     r = cli("generate", "scalar", "--size", "8x8x4x4", flag, value, "-o", tmp_path / "m")
     assert r.returncode == 2 and r.stderr.strip() == (
         f"stbn: error: {field}: filter-adapted masks need a 3-D size WxHxD, got 8x8x4x4"), r.stderr
+
+
+def _plain_and_adapted(size, filter_xy, filter_z, combine, **extra):
+    from stbn.engines import scalar_engine
+    from stbn.spec import normalize
+    base = {"size": list(size), "format": "npy", "seed": 3}
+    plain = scalar_engine(normalize(base))["values"]
+    adapted = scalar_engine(normalize({**base, "filter_xy": filter_xy, "filter_z": filter_z,
+                                       "combine": combine, **extra}))
+    return plain, adapted
+
+
+@pytest.mark.parametrize("filter_xy,filter_z,combine", [
+    ("none", "ema:0.1", "product"), ("none", "gauss:1", "product"), ("none", "box:8", "product"),
+    ("gauss:1.3435", "ema:0.1", "separate:0.0"), ("box:3", "none", "product"),
+    ("gauss:1.3435", "ema:0.1", "product"), ("binomial:3", "gauss:2", "product"),
+])
+def test_adapted_scalar_is_never_worse_than_plain_under_its_own_filters(filter_xy, filter_z, combine):
+    # Issue 21: a loss that does not see space (filter_xy none, separate:0) gave ordered
+    # ramps (lf_xy 3x white noise's) and 2.35x plain STBN's error under its own pair.
+    from stbn import analysis
+    from stbn.kernels.filter_loss import scalar_problem
+    from stbn.spec import normalize
+    size = (24, 24, 16)
+    plain, adapted = _plain_and_adapted(size, filter_xy, filter_z, combine)
+    values = adapted["values"]
+    own = "none" if combine == "separate:0.0" else filter_xy      # separate:0: the temporal term alone
+    error = lambda m: float(analysis.temporal_error(m, own, filter_z)[-1])  # noqa: E731
+    assert error(values) <= error(plain), (adapted["start"], error(values), error(plain))
+    assert analysis.lf_xy(values) <= analysis.lf_xy(analysis.white_noise(size, seed=1))
+    # By construction: the loss of the result is at most plain STBN's.
+    problem = scalar_problem(normalize({"size": list(size), "filter_xy": filter_xy,
+                                        "filter_z": filter_z, "combine": combine}), 575)
+    as_ranks = lambda m: np.rint(m * 576).astype(np.int32).reshape(-1, 1)  # noqa: E731
+    assert problem.energy(as_ranks(values)) <= problem.energy(as_ranks(plain))
+    if filter_xy == "none" or combine == "separate:0.0":
+        ranks = np.rint(values * 576).astype(int)
+        ramps = np.mean(np.abs(np.diff(ranks, axis=2)) == 1)
+        assert ramps < 0.05            # neighbours with consecutive ranks: 1/3 before
+
+
+def test_scalar_default_steps_and_checkpoints():
+    # Filters give a default swap schedule (from the loss's size), reported at checkpoints.
+    from stbn.spec import normalize
+    assert normalize({})["iterations"] == 0
+    assert normalize({"size": [64, 64, 16], "filter_z": "ema:0.1"})["iterations"] == 1024
+    assert 0 < normalize({"size": [128, 128, 64], "filter_xy": "gauss:1.3435",
+                          "filter_z": "ema:0.1"})["iterations"] < 1024
+    assert normalize({"filter_xy": "box:1"})["iterations"] == 0           # weighs no pair
+    assert normalize({"filter_z": "ema:0.1", "iterations": 0})["iterations"] == 0
+    _, adapted = _plain_and_adapted((16, 16, 4), "none", "ema:0.1", "product")
+    points = adapted["checkpoints"]
+    steps = [c["steps"] for c in points]
+    assert steps[:2] == [0, 32] and steps == sorted(set(steps)) and steps[-1] == adapted["steps"]
+    assert all(b["energy"] <= a["energy"] for a, b in zip(points, points[1:]))
+
+
+@pytest.mark.parametrize("kind,extra", [("unitvec", {"dim": 3}), ("cosine", {})])
+def test_vector_kinds_with_a_temporal_filter_alone_start_from_plain(kind, extra):
+    # A loss that does not see space starts from the kind's own STBN swaps (its frames
+    # blue), then lowers the loss: never worse than plain STBN under its own pair.
+    from stbn import analysis
+    from stbn.engines import vector_engine
+    from stbn.spec import normalize
+    base = {"kind": kind, "size": [16, 16, 16], "format": "npy", "iterations": 300, **extra}
+    plain = vector_engine(normalize(base))["values"]
+    adapted = vector_engine(normalize({**base, "filter_z": "ema:0.1"}))
+    error = lambda m: float(analysis.temporal_error(m, "none", "ema:0.1")[-1])  # noqa: E731
+    assert adapted["start"] == "plain STBN" and adapted["plain"]["steps"] > 0
+    assert error(adapted["values"]) < error(plain)
+    white = analysis.lf_xy(vector_engine(normalize({**base, "iterations": 0, "start": "random"}))["values"])
+    assert analysis.lf_xy(adapted["values"]) < white

@@ -94,3 +94,13 @@ def test_causal_weights_of_a_prefix_are_the_taps_renormalised():
     for count in (1, 3, 9, 17):
         want = np.array(taps[:count]) / sum(taps[:count])
         assert np.allclose([float(v) for v in f.causal_weights(count)], want, rtol=1e-14)
+
+
+def test_temporal_box_takes_any_width():
+    # Causal: the last N frames (box:8 is TAA over 8 frames); a spatial box stays odd.
+    assert [float(v) for v in filters.parse_z("box:8").causal_weights()] == [0.125] * 8
+    for text in ("box:0", "box:256", "box:8.0", "box:-8"):
+        with pytest.raises(filters.FilterError, match=r"box:N needs N in \[1, 255\]"):
+            filters.parse_z(text)
+    with pytest.raises(filters.FilterError, match="odd"):
+        filters.parse_xy("box:8")

@@ -34,20 +34,23 @@ def scalar_engine(spec, device=None, progress=None, report=False):
     else:
         ranks, facts = void_and_cluster_ranks(
             spec["size"], spec["sigma_xy"], spec["sigma_z"], spec["density"], spec["seed"],
-            device=device, progress=progress, taps=filter_energy(spec) if filtered else None,
+            device=device, progress=progress,
+            taps=filter_energy(spec) if filtered else None,
             sigma_w=spec.get("sigma_w"), axes=spec.get("axes"))
     h, w = ranks.shape[-2:]
     count = h * w if spec["ranks"] == "slice" else ranks.size
     if spec["ranks"] == "slice":       # every XY slice, also of a 4-D mask
         ranks = slice_ranks(ranks.reshape(-1, h, w)).reshape(ranks.shape)
     if filtered:
-        t_start = time.perf_counter() - t0
         start_facts = {k: v for k, v in facts.items() if k != "device"}
+        ranks, chosen = _filter_start(spec, ranks, device, progress)
+        t_start = time.perf_counter() - t0
         ranks, facts = filter_swaps(spec, ranks.reshape(-1, 1), ranks.reshape(-1), count - 1,
                                     t_start, device, progress,
                                     lambda ids: ids.reshape(ranks.shape) / float(count), report)
         ranks = ranks.reshape(spec["size"][::-1])
         facts["void_and_cluster"] = start_facts
+        facts["start"] = chosen
     values = ranks / float(count)
     values = masks.below_one(values, spec["format"], out=values)   # exr-half would round to 1.0
     return {"values": values, **facts}
@@ -71,12 +74,45 @@ def loss_weighs_pairs(spec):
     return has_filters(spec) and len(taps[3]) > 0
 
 
+def loss_sees_space(spec):
+    """Whether the filter loss weighs any pair of pixels of one frame at different
+    places. One that does not (filter_xy none, separate:0) cannot tell a blue frame
+    from a ramp (64x64x16 ema:0.1 gave lf_xy 0.139, white noise 0.047, and 2.35x plain
+    STBN's error under that very pair): scalar starts then add STBN's spatial energy
+    (filter_loss.energy_taps), vector kinds start from their plain STBN swaps."""
+    from stbn.kernels import filter_loss
+    dx, dy, _, _ = filter_loss.loss_taps(spec["size"], spec["filter_xy"], spec["filter_z"], spec["combine"])
+    return bool((dx != 0).any() or (dy != 0).any())
+
+
+def _filter_start(spec, ranks, device, progress):
+    """The swaps' start of a filter-adapted scalar mask: of the void-and-cluster ranks
+    made with the loss's energy and those of plain STBN (same seed, same ranking), the
+    one with the lower loss (exact integers; the loss's own start on a tie). Swaps
+    only lower the loss (filter_swaps), so the mask is never worse than plain STBN
+    under its own filters' loss. Returns (ranks, "filter energy" or "plain STBN")."""
+    from stbn.kernels import filter_loss
+    from stbn.kernels.swap_optimizer import start_energy
+    from stbn.kernels.void_and_cluster import void_and_cluster_ranks
+    plain, _ = void_and_cluster_ranks(spec["size"], spec["sigma_xy"], spec["sigma_z"],
+                                      spec["density"], spec["seed"], device=device,
+                                      progress=progress)
+    if spec["ranks"] == "slice":
+        plain = slice_ranks(plain)
+    top = (ranks.shape[-1] * ranks.shape[-2] if spec["ranks"] == "slice" else ranks.size) - 1
+    problem = filter_loss.scalar_problem(spec, top)
+    own, other = (start_energy(problem, r.reshape(-1, 1) >> problem.shift, device)
+                  for r in (ranks, plain))
+    return (ranks, "filter energy") if own <= other else (plain, "plain STBN")
+
+
 def filter_energy(spec):
     """Void-and-cluster taps of the spec's filter loss, or None (the STBN Gaussians)."""
     from stbn.kernels import filter_loss
     if not loss_weighs_pairs(spec):
         return None
-    return filter_loss.energy_taps(spec["size"], spec["filter_xy"], spec["filter_z"], spec["combine"])
+    return filter_loss.energy_taps(spec["size"], spec["filter_xy"], spec["filter_z"], spec["combine"],
+                                   spec["sigma_xy"])
 
 
 def filter_swaps(spec, values, ids, top, t_start, device, progress, mask_of, report):
@@ -104,15 +140,20 @@ def filter_swaps(spec, values, ids, top, t_start, device, progress, mask_of, rep
 
     budget = max(spec["time_budget"] - t_start, 1e-9) if spec["time_budget"] else 0.0
     spent = spec["time_budget"] and t_start >= spec["time_budget"]    # by the start alone
-    _, ids, facts = optimise(problem, np.ascontiguousarray(values, dtype=np.int32),
-                             np.ascontiguousarray(ids, dtype=np.int32), spec["seed"],
-                             0 if spent else spec["iterations"], budget, device, progress,
-                             figures if report else None)
+    start = np.ascontiguousarray(ids, dtype=np.int32)
+    _, ids, facts = optimise(problem, np.ascontiguousarray(values, dtype=np.int32), start,
+                             spec["seed"], 0 if spent else spec["iterations"], budget, device,
+                             progress, figures if report else None)
+    if facts["energy"] > facts["checkpoints"][0]["energy"]:
+        # Swaps accepted together may interact through the taps that accept leaves
+        # unchecked (CHECK_TAPS): never end above the start.
+        ids, facts["kept_start"] = start, True
     if spent:
         facts["stopped"] = "time_budget"
     facts["timings"]["start"] = t_start
     facts["loss"] = {"filter_xy": spec["filter_xy"], "filter_z": spec["filter_z"],
-                     "combine": spec["combine"], "reach_xy": filter_loss.REACH_XY,
+                     "combine": spec["combine"], "cut_xy": filter_loss.CUT, "cut_reach_xy": filter_loss.CUT_REACH,
+                     "reach_xy": filter_loss.REACH_XY,
                      "reach_z": filter_loss.REACH_Z, "check_taps": problem.check}
     facts["identity"] = IDENTITY
     return ids, facts
@@ -162,15 +203,26 @@ def vector_engine(spec, device=None, progress=None, report=False):
         return {"fast_error_last": float(analysis.fast_temporal_error(v)[-1]),
                 "lf_xy": analysis.lf_xy(v), "lf_z": analysis.lf_z(v)}
 
-    if loss_weighs_pairs(spec):
-        ids, facts = filter_swaps(spec, to_fixed(start.reshape(-1, c)), order.reshape(-1), None,
-                                  t_start, device, progress, samples, report)
-    else:
-        # The time budget covers the start as well as the swaps.
+    filtered = loss_weighs_pairs(spec)
+    plain_facts = None
+    if not filtered or not loss_sees_space(spec):
+        # The kind's own STBN swaps: the mask, or the start of a loss that does not see
+        # space (a temporal filter alone), which would otherwise leave the curve
+        # start's blue frames to erode. The time budget covers the start as well.
         budget = max(spec["time_budget"] - t_start, 1e-9) if spec["time_budget"] else 0.0
-        _, ids, facts = optimise(problem, to_fixed(start.reshape(-1, c)), order.reshape(-1),
-                                 spec["seed"], spec["iterations"], budget, device,
-                                 progress, figures if report else None)
+        fixed, ids, facts = optimise(problem, to_fixed(start.reshape(-1, c)), order.reshape(-1),
+                                     spec["seed"], spec["iterations"], budget, device,
+                                     progress, figures if report else None)
+        start, order, plain_facts = fixed, ids, facts
+        t_start = time.perf_counter() - t0 - t_draw
+    else:
+        start = to_fixed(start.reshape(-1, c))
+    if filtered:
+        ids, facts = filter_swaps(spec, start, order.reshape(-1), None, t_start, device,
+                                  progress, samples, report)
+        if plain_facts is not None:
+            facts["start"] = "plain STBN"
+            facts["plain"] = {k: v for k, v in plain_facts.items() if k not in ("device", "checkpoints")}
     values = samples(ids)
     if not KINDS[spec["kind"]].signed(spec):    # [0, 1) also after float32 / half rounding
         values = masks.below_one(values, spec["format"])

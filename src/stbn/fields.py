@@ -124,10 +124,16 @@ COMMON = [
 
 def schedule(iterations):
     """The swap optimiser's schedule fields, with the kind's default step count (vector
-    kinds; scalar masks with filters, whose void-and-cluster start does most of it)."""
+    kinds), or None: the kind's check sets it (scalar masks: 0 without filters, else
+    a count from the loss's size, kinds.filter_steps)."""
+    steps = lambda v: integer("iterations", v, 0, 10**7)  # noqa: E731
     return [
-        Field("iterations", iterations, lambda v: integer("iterations", v, 0, 10**7),
-              "optimisation steps (part of the mask's identity)", "N"),
+        Field("iterations", iterations, steps if iterations is not None else
+              (lambda v: v if v is None else steps(v)),
+              "optimisation steps (part of the mask's identity)"
+              + ("" if iterations is not None else "; default: 0 without filters, else "
+                 "as many as about 10 s of a 2-core CPU allow (at most 1024)"), "N",
+              optional=iterations is None, json_type="integer"),
         Field("time_budget", 0, lambda v: number("time_budget", v, 0, 86400, lo_open=False),
               "stop after this many seconds (0: no limit); the result then depends on speed",
               "SECONDS"),

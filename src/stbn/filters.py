@@ -9,12 +9,12 @@ means the same thing everywhere:
 
 - gauss:SIGMA: taps exp(-d^2 / 2 SIGMA^2) for |d| <= round(4 SIGMA) (at least 1),
   normalised; SIGMA in (0, 64].
-- box:N: N equal taps, N odd in [1, 255].
+- box:N: N equal taps, N in [1, 255], odd for the spatial filter.
 - binomial:N: N taps C(N-1, k) / 2^(N-1) (binomial:3 = [1, 2, 1] / 4; FAST's
   "binomial 2" is our binomial:3), N odd in [1, 255].
 - ema:ALPHA: y_t = ALPHA x_t + (1 - ALPHA) y_(t-1), y_0 = x_0 (TAA), ALPHA in (0, 1].
-- Temporal box:N and gauss:SIGMA are the same symmetric windows applied causally: frame
-  t sees frames t-N+1 .. t (the window centred N // 2 frames back).
+- Temporal box:N and gauss:SIGMA are the same windows applied causally: frame t sees
+  frames t-N+1 .. t (box:8: the last 8 frames).
 - none: the identity (a still image, or no denoiser).
 
 Wrap rule: masks tile the screen and repeat in time, so every filter wraps around the
@@ -150,8 +150,10 @@ def _parse(text, allowed):
     if name == "none":
         return Filter("none", None)
     if name in ("box", "binomial"):
-        if not arg.isdigit() or int(arg) % 2 == 0 or not 1 <= int(arg) <= MAX_TAPS:
-            raise FilterError(f"{name}:N needs N odd in [1, {MAX_TAPS}], got {arg!r}")
+        # A temporal box is causal (the last N frames): any N. Spatial windows are centred.
+        odd = name == "binomial" or allowed != TEMPORAL
+        if not arg.isdigit() or (odd and int(arg) % 2 == 0) or not 1 <= int(arg) <= MAX_TAPS:
+            raise FilterError(f"{name}:N needs N {'odd ' if odd else ''}in [1, {MAX_TAPS}], got {arg!r}")
         return Filter(name, int(arg))
     try:
         value = float(arg)

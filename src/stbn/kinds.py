@@ -91,13 +91,33 @@ def _scalar_check(spec):
             if spec[name]:
                 raise SpecError(name, "applies to scalar masks only with filter_xy or filter_z, "
                                       f"got {spec[name]!r} with both none")
-    elif spec["iterations"]:
-        _swap_check(spec)                              # the filter loss's swaps
+        spec["iterations"] = 0
+    else:
+        if spec["iterations"] is None:
+            spec["iterations"] = filter_steps(spec)
+        if spec["iterations"]:
+            _swap_check(spec)                          # the filter loss's swaps
     w, h = size[:2]
     levels = w * h * (math.prod(size[2:]) if spec["ranks"] == "volume" else 1)
     if spec["format"] in ("npy", "exr-float") and levels > MAX_FLOAT_LEVELS:
         raise SpecError("size", f"{levels} ranks do not fit float32 exactly in {spec['format']} "
                                 f"(at most {MAX_FLOAT_LEVELS}); use png16 or tiff16, or fewer pixels")
+
+
+# Default swap steps of a filter-adapted scalar mask: as many as FILTER_SECONDS of the
+# 2-core CI machine allow (SWAP_RATE), at most FILTER_STEPS; the count depends only on
+# the spec. Swaps gain most where the start cannot see the loss (a temporal filter
+# alone starts from plain STBN: 64x64x16 ema:0.1 0.95x plain in 2048 steps, 6 s).
+FILTER_SECONDS = 10
+FILTER_STEPS = 1024
+
+
+def filter_steps(spec):
+    from stbn.kernels.swap_optimizer_reference import step_visits
+    taps = _loss_taps(spec)
+    if not taps:
+        return 0
+    return max(1, min(FILTER_STEPS, int(FILTER_SECONDS * SWAP_RATE / step_visits(spec["size"], taps))))
 
 
 def _exponent(value):
@@ -306,7 +326,7 @@ def _baseline(name, fields):
 
 
 KINDS = {k.name: k for k in [
-    Kind("scalar", SCALAR + FILTER + schedule(0), _scalar_check, _optimised_seconds,
+    Kind("scalar", SCALAR + FILTER + schedule(None), _scalar_check, _optimised_seconds,
          "stbn.engines:scalar_engine"),
     _vector("vector", VECTOR), _vector("unitvec", UNITVEC, energy=UNITVEC_ENERGY), _vector("hemisphere", []),
     _vector("cosine", [], energy=COSINE_ENERGY), _vector("envmap", ENVMAP, _envmap_check),
