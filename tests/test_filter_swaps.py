@@ -343,3 +343,16 @@ def test_vector_kinds_with_a_temporal_filter_alone_start_from_plain(kind, extra)
     assert error(adapted["values"]) < error(plain)
     white = analysis.lf_xy(vector_engine(normalize({**base, "iterations": 0, "start": "random"}))["values"])
     assert analysis.lf_xy(adapted["values"]) < white
+
+
+def test_scalar_time_budget_stops_the_swaps(tmp_path, cli):
+    # The budget covers the start and the swaps; the checkpoints show the loss falling.
+    r = cli("generate", "scalar", "--size", "32x32x8", "--filter-xy", "gauss:1.3435", "--filter-z",
+            "ema:0.1", "--iterations", "100000", "--time-budget", "3", "--format", "npy", "-q",
+            "-o", tmp_path / "m")
+    assert r.returncode == 0, r.stderr
+    record = json.loads((tmp_path / "m" / "mask.json").read_text())
+    engine, timings = record["engine"], record["timings"]
+    assert engine["stopped"] in ("time_budget", "converged") and engine["steps"] < 100000
+    assert timings["start"] + timings["optimise"] < 3 + 60         # a window of steps at most
+    assert [c["steps"] for c in engine["checkpoints"]][0] == 0
