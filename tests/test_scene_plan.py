@@ -52,7 +52,8 @@ def test_filtered_vector_members_get_fewer_swap_steps():
                  {"name": "sh", "sampling": "unitvec2"},
                  {"name": "d", "sampling": "scalar", "filter_z": "ema:0.1"}])
     steps = {m["readers"][0]: m["spec"]["iterations"] for m in p["members"]}
-    assert steps == {"ao": scene.FILTERED_VECTOR_STEPS, "sh": 4000, "d": 0}   # unfiltered: the default
+    scalar = normalize({"size": [16, 16, 32], "filter_z": "ema:0.1"})["iterations"]
+    assert steps == {"ao": scene.FILTERED_VECTOR_STEPS, "sh": 4000, "d": scalar} and scalar > 0
     assert f"pass ao: filter-adapted cosine mask with {scene.FILTERED_VECTOR_STEPS} swap steps" in \
         "\n".join(p["notes"])
     assert not any(n.startswith("pass sh: filter-adapted") for n in p["notes"])
