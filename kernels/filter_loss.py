@@ -132,7 +132,7 @@ def energy_taps(size, filter_xy, filter_z, combine, sigma_xy=1.9):
     if not ((dx != 0) | (dy != 0)).any():
         t = stbn_taps(size, sigma_xy, sigma_xy)
         frame = (t.dz == 0) & (t.dt == 0)
-        w, h, d = size
+        w, h = size[:2]
         dx, dy, dz = (np.concatenate([a, b[frame]]) for a, b in ((dx, t.dx), (dy, t.dy), (dz, t.dz)))
         weight = np.concatenate([(1 - SPACE_SHARE) * weight / weight.sum(),
                                  SPACE_SHARE * t.weight[frame] / t.weight[frame].sum()])

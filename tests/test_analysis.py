@@ -272,7 +272,7 @@ def test_filters_as_objects_and_bad_filters():
         analysis.temporal_error(mask, "box:3", "gauss:1.0"))
     for fxy, fz in (("ema:0.1", "ema:0.1"), ("box:4", "ema:0.1"), ("gauss:0", "none"),
                     ("gauss:1", "binomial:3"), ("gauss:1", "ema:1.5"), (None, "ema:0.1"),
-                    (filters.Filter("ema", 0.1), "none"), ("gauss:1", filters.Filter("box", 2))):
+                    (filters.Filter("ema", 0.1), "none"), ("gauss:1", filters.Filter("box", 256))):
         with pytest.raises(filters.FilterError):
             analysis.temporal_error(mask, fxy, fz)
     record = analysis.filtered_error(mask, "BOX:3", " gauss:1 ")
