@@ -70,7 +70,7 @@ def _axis(f, n, reach, cut=None):
 
 
 @cached
-def _weights(size, filter_xy, filter_z, combine):
+def _weights(size, filter_xy, filter_z, combine, cut=True):
     """float64 W as (dx, dy, dz, weight) with weight > 0, the voxel itself included.
 
     Each axis's autocorrelation is exact on a short ring, cut (spatial axes, CUT) or
@@ -80,7 +80,9 @@ def _weights(size, filter_xy, filter_z, combine):
     mode, share = filters.parse_combine(combine)
     oz, rz = _axis(fz, d, REACH_Z)
     (ox, rx), (oy, ry) = _axis(fxy, w, CUT_REACH, CUT), _axis(fxy, h, CUT_REACH, CUT)
-    if w * h * d * len(ox) * len(oy) * (len(oz) if mode == "product" else 1) > VOXEL_TAPS:
+    # Vector kinds (cut False) pay for every tap in each of their thousands of swap
+    # steps: they keep the 3-px taper (cosine 64x64x32: 833 taps, not 4913).
+    if not cut or w * h * d * len(ox) * len(oy) * (len(oz) if mode == "product" else 1) > VOXEL_TAPS:
         (ox, rx), (oy, ry) = _axis(fxy, w, REACH_XY), _axis(fxy, h, REACH_XY)
     py, px = (a.ravel() for a in np.meshgrid(oy, ox, indexing="ij"))
     pv = np.outer(ry, rx).ravel()
@@ -107,11 +109,11 @@ def _quantised(dx, dy, dz, weight, scale):
     return tuple(a[order].astype(np.int32) for a in (dx, dy, dz, q))
 
 
-def loss_taps(size, filter_xy, filter_z, combine):
+def loss_taps(size, filter_xy, filter_z, combine, cut=True):
     """(dx, dy, dz, weight) int32 arrays of W without the voxel itself (a swap never
     changes its pairs with itself), largest first, the largest WEIGHT_ONE.
-    filter_xy, filter_z, combine: canonical spec texts."""
-    dx, dy, dz, weight = _weights(size, filter_xy, filter_z, combine)
+    filter_xy, filter_z, combine: canonical spec texts; cut: see _weights."""
+    dx, dy, dz, weight = _weights(size, filter_xy, filter_z, combine, cut)
     own = (dx == 0) & (dy == 0) & (dz == 0)
     dx, dy, dz, weight = dx[~own], dy[~own], dz[~own], weight[~own]
     if len(weight) == 0:
@@ -211,6 +213,6 @@ def vector_problem(spec, components):
     unit = spec["kind"] != "vector"
     metric = "l2" if unit else spec["distance"]
     shift, table = vector_table(components, metric, angle=unit and components > 1)
-    taps = loss_taps(spec["size"], spec["filter_xy"], spec["filter_z"], spec["combine"])
+    taps = loss_taps(spec["size"], spec["filter_xy"], spec["filter_z"], spec["combine"], cut=False)
     return FilterProblem(spec["size"], components, taps, table, shift, metric)
 

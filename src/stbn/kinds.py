@@ -186,7 +186,8 @@ def _loss_taps(spec):
     if spec["filter_xy"] == spec["filter_z"] == "none":
         return 0
     from stbn.kernels.filter_loss import loss_taps   # NumPy only
-    return len(loss_taps(spec["size"], spec["filter_xy"], spec["filter_z"], spec["combine"])[3])
+    return len(loss_taps(spec["size"], spec["filter_xy"], spec["filter_z"], spec["combine"],
+                         cut=spec["kind"] == "scalar")[3])
 
 
 def _optimised_seconds(spec):
