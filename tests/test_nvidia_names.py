@@ -105,9 +105,9 @@ def test_cli_names(tmp_path, cli):
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "n" / "stbn_scalar_2Dx1Dx1D_8x8x2x1_1.png").exists()
     assert json.loads((tmp_path / "n" / "mask.json").read_text())["spec"]["names"] == "nvidia"
-    for args, words in ((["--names", "nvidia", "--format", "png16"], "stbn: error: format: names nvidia"),
-                        (["--names", "pack"], "stbn: error: names: must be one of stbn, nvidia, got 'pack'"),
-                        (["--names", "../../x"], "stbn: error: names: must be one of")):
+    for args, words in ((["--names", "nvidia", "--format", "png16"], "stbn: error: --format: names nvidia"),
+                        (["--names", "pack"], "stbn: error: --names: must be one of stbn, nvidia, got 'pack'"),
+                        (["--names", "../../x"], "stbn: error: --names: must be one of")):
         r = cli("generate", "scalar", "--size", "8x8x2", *args, "-o", tmp_path / "bad", "-q")
         assert r.returncode == 2 and r.stderr.startswith(words) and len(r.stderr.splitlines()) == 1, r.stderr
         assert not (tmp_path / "bad").exists()

@@ -9,12 +9,12 @@ means the same thing everywhere:
 
 - gauss:SIGMA: taps exp(-d^2 / 2 SIGMA^2) for |d| <= round(4 SIGMA) (at least 1),
   normalised; SIGMA in (0, 64].
-- box:N: N equal taps, N odd in [1, 255].
+- box:N: N equal taps, N in [1, 255], odd for the spatial filter.
 - binomial:N: N taps C(N-1, k) / 2^(N-1) (binomial:3 = [1, 2, 1] / 4; FAST's
   "binomial 2" is our binomial:3), N odd in [1, 255].
 - ema:ALPHA: y_t = ALPHA x_t + (1 - ALPHA) y_(t-1), y_0 = x_0 (TAA), ALPHA in (0, 1].
-- Temporal box:N and gauss:SIGMA are the same symmetric windows applied causally: frame
-  t sees frames t-N+1 .. t (the window centred N // 2 frames back).
+- Temporal box:N and gauss:SIGMA are the same windows applied causally: frame t sees
+  frames t-N+1 .. t (box:8: the last 8 frames).
 - none: the identity (a still image, or no denoiser).
 
 Wrap rule: masks tile the screen and repeat in time, so every filter wraps around the
@@ -75,10 +75,26 @@ class Filter:
             total = sum(raw)
             return [v / total for v in raw]
 
-    def causal_weights(self):
+    def causal_weights(self, count=None):
         """Temporal filters as weights h_k of frame t-k, k = 0, 1, ... (EMA excluded:
-        its weights never end; see ema_weight)."""
-        return list(reversed(self.taps()))
+        its weights never end; see ema_weight). count: only the first `count`, and
+        renormalised to sum to 1 (the frames that exist at the start of a sequence).
+        A gauss's weights are then taken relative to the largest kept one, so that a
+        SIGMA so small that the others fall below Decimal's range (exp(-1 / 2 SIGMA^2),
+        SIGMA < ~5e-4) still leaves weights that sum to 1, not 0 / 0."""
+        taps = self.taps()
+        h = list(reversed(taps))
+        if count is None:
+            return h
+        h = h[:count]
+        with localcontext() as ctx:
+            ctx.prec = PRECISION
+            if self.name == "gauss":
+                r, s = len(taps) // 2, Decimal(repr(self.param))
+                near = min(abs(k - r) for k in range(len(h)))
+                h = [(-Decimal((k - r) ** 2 - near * near) / (2 * s * s)).exp() for k in range(len(h))]
+            total = sum(h)
+            return [v / total for v in h]
 
     def ema_weight(self, k):
         """alpha (1 - alpha)^k: the EMA's weight of frame t-k in its steady state."""
@@ -98,6 +114,9 @@ class Filter:
                 # Steady state, closed form: sum_k h_k h_(k+d) = a^2 b^d / (1 - b^2), b = 1 - a,
                 # then summed over the images d + m n of the ring.
                 a = Decimal(repr(self.param))
+                # 1 - a must not round to 1: an ALPHA below 10^-PRECISION (down to
+                # 5e-324) needs as many more digits.
+                ctx.prec = PRECISION + max(0, -a.adjusted() - PRECISION // 2)
                 b = 1 - a
                 if b == 0:
                     return [Decimal(1)] + [Decimal(0)] * (n - 1)
@@ -131,8 +150,10 @@ def _parse(text, allowed):
     if name == "none":
         return Filter("none", None)
     if name in ("box", "binomial"):
-        if not arg.isdigit() or int(arg) % 2 == 0 or not 1 <= int(arg) <= MAX_TAPS:
-            raise FilterError(f"{name}:N needs N odd in [1, {MAX_TAPS}], got {arg!r}")
+        # A temporal box is causal (the last N frames): any N. Spatial windows are centred.
+        odd = name == "binomial" or allowed != TEMPORAL
+        if not arg.isdigit() or (odd and int(arg) % 2 == 0) or not 1 <= int(arg) <= MAX_TAPS:
+            raise FilterError(f"{name}:N needs N {'odd ' if odd else ''}in [1, {MAX_TAPS}], got {arg!r}")
         return Filter(name, int(arg))
     try:
         value = float(arg)

@@ -62,8 +62,9 @@ def _scalar_check(spec):
         spec["sigma_w"] = spec["sigma_z"] if spec["sigma_w"] is None else spec["sigma_w"]
         if spec["time"] is not None:
             raise SpecError("time", f"stratified needs a 3-D size WxHxD, got {shown}")
-        if (spec["filter_xy"], spec["filter_z"]) != ("none", "none"):
-            raise SpecError("filter_xy", f"filter-adapted masks need a 3-D size WxHxD, got {shown}")
+        for name in ("filter_xy", "filter_z"):          # the one given
+            if spec[name] != "none":
+                raise SpecError(name, f"filter-adapted masks need a 3-D size WxHxD, got {shown}")
     else:
         for name in ("axes", "sigma_w"):
             if spec[name] is not None:
@@ -90,13 +91,33 @@ def _scalar_check(spec):
             if spec[name]:
                 raise SpecError(name, "applies to scalar masks only with filter_xy or filter_z, "
                                       f"got {spec[name]!r} with both none")
-    elif spec["iterations"]:
-        _swap_check(spec)                              # the filter loss's swaps
+        spec["iterations"] = 0
+    else:
+        if spec["iterations"] is None:
+            spec["iterations"] = filter_steps(spec)
+        if spec["iterations"]:
+            _swap_check(spec)                          # the filter loss's swaps
     w, h = size[:2]
     levels = w * h * (math.prod(size[2:]) if spec["ranks"] == "volume" else 1)
     if spec["format"] in ("npy", "exr-float") and levels > MAX_FLOAT_LEVELS:
         raise SpecError("size", f"{levels} ranks do not fit float32 exactly in {spec['format']} "
                                 f"(at most {MAX_FLOAT_LEVELS}); use png16 or tiff16, or fewer pixels")
+
+
+# Default swap steps of a filter-adapted scalar mask: as many as FILTER_SECONDS of the
+# 2-core CI machine allow (SWAP_RATE), at most FILTER_STEPS; the count depends only on
+# the spec. Swaps gain most where the start cannot see the loss (a temporal filter
+# alone starts from plain STBN: 64x64x16 ema:0.1 0.95x plain in 2048 steps, 6 s).
+FILTER_SECONDS = 10
+FILTER_STEPS = 1024
+
+
+def filter_steps(spec):
+    from stbn.kernels.swap_optimizer_reference import step_visits
+    taps = _loss_taps(spec)
+    if not taps:
+        return 0
+    return max(1, min(FILTER_STEPS, int(FILTER_SECONDS * SWAP_RATE / step_visits(spec["size"], taps))))
 
 
 def _exponent(value):
@@ -165,7 +186,8 @@ def _loss_taps(spec):
     if spec["filter_xy"] == spec["filter_z"] == "none":
         return 0
     from stbn.kernels.filter_loss import loss_taps   # NumPy only
-    return len(loss_taps(spec["size"], spec["filter_xy"], spec["filter_z"], spec["combine"])[3])
+    return len(loss_taps(spec["size"], spec["filter_xy"], spec["filter_z"], spec["combine"],
+                         cut=spec["kind"] == "scalar")[3])
 
 
 def _optimised_seconds(spec):
@@ -204,9 +226,11 @@ def _optimised_seconds(spec):
 def _swap_check(spec):
     seconds = _optimised_seconds(spec)
     if seconds > MAX_SECONDS:
-        raise SpecError("iterations", f"this spec would take about {seconds / 60:.0f} min on a "
-                        f"2-core CPU (at most {MAX_SECONDS // 60} min): lower iterations, "
-                        "sigma_i or the size, or set time_budget")
+        e = SpecError("iterations", f"this spec would take about {seconds / 60:.0f} min on a "
+                      f"2-core CPU (at most {MAX_SECONDS // 60} min): lower iterations, "
+                      "sigma_i or the size, or set time_budget")
+        e.minutes = round(seconds / 60)     # for callers with other fields (scene manifests)
+        raise e
 
 
 def _envmap_check(spec):
@@ -303,7 +327,7 @@ def _baseline(name, fields):
 
 
 KINDS = {k.name: k for k in [
-    Kind("scalar", SCALAR + FILTER + schedule(0), _scalar_check, _optimised_seconds,
+    Kind("scalar", SCALAR + FILTER + schedule(None), _scalar_check, _optimised_seconds,
          "stbn.engines:scalar_engine"),
     _vector("vector", VECTOR), _vector("unitvec", UNITVEC, energy=UNITVEC_ENERGY), _vector("hemisphere", []),
     _vector("cosine", [], energy=COSINE_ENERGY), _vector("envmap", ENVMAP, _envmap_check),
