@@ -9,9 +9,13 @@ __version__ = "0.1.0"
 
 # Bumped whenever an engine's output bytes change for the same request: it is part of
 # every cache key, so old cached masks are never served for a new engine.
-ENGINE_VERSION = "vc-3"   # vc-2: [0, 1) values stay below 1 in float files, half clamps at
+ENGINE_VERSION = "vc-4"   # vc-2: [0, 1) values stay below 1 in float files, half clamps at
 # 65504, EXR/TIFF files carry a fixed DateTime; vc-3: stratified masks by stratum-wise void
 # filling (stbn.stratified), vector swaps draw proposers per stratum, partners within 16 px
 # and drop taps below 2% of the largest, the vector temporal error keeps the same
 # half-spaces in every frame (mask.json figures), filter-adapted swaps search partners
-# within 10 px
+# within 10 px; vc-4: PNGs carry no sRGB/gAMA/cHRM chunks, half floats round down to
+# their grid (exr-half), filter-adapted scalars start from the better of the filter's
+# void and cluster and plain STBN and take swap steps by default, filter losses keep
+# up to 17 frames exact, vector losses that do not see space start from plain STBN
+# swaps
