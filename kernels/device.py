@@ -3,11 +3,39 @@ import functools
 import mmap
 import os
 import pathlib
+from importlib import metadata
 
 import numpy as np
 import pyopencl as cl
 
 KERNEL_DIR = pathlib.Path(__file__).resolve().parent
+
+
+def _name_intel_runtime():
+    """Intel's CPU runtime from PyPI (intel-opencl-rt, in the devices extra) ships an ICD
+    file holding a conda placeholder path that pip never fills in, so the ICD loader
+    cannot find it: name its library in OCL_ICD_FILENAMES, which pyopencl's loader reads
+    at its first call, besides its vendor folders (PoCL's and Oclgrind's wheels put their
+    ICD files in pyopencl's own). Left alone where the user set either variable."""
+    if "OCL_ICD_FILENAMES" in os.environ or "OCL_ICD_VENDORS" in os.environ:
+        return
+    try:
+        files = metadata.distribution("intel-opencl-rt").files or []
+    except metadata.PackageNotFoundError:
+        return
+    libs = [p.locate() for p in files if p.name == "libintelocl.so"]
+    libs = [str(pathlib.Path(lib).resolve()) for lib in libs if pathlib.Path(lib).exists()]
+    if libs:
+        os.environ["OCL_ICD_FILENAMES"] = libs[0]
+
+
+_name_intel_runtime()
+# Implementations the devices extra brings to check the kernels: Oclgrind (a simulator,
+# orders of magnitude slower) and Intel's CPU runtime (the engines are tuned on PoCL).
+# They come after every other device for the default and for 'cpu'; 'cpu' and 'gpu'
+# never pick the simulator (it calls itself both); a name or an index picks either.
+SIMULATOR = "Oclgrind"
+CHECKERS = (SIMULATOR, "Intel(R) OpenCL")
 
 
 class DeviceError(ValueError):
@@ -22,6 +50,21 @@ def _all_devices():
     return found
 
 
+def simulated(dev):
+    return dev.platform.name.strip() == SIMULATOR
+
+
+def checker(dev):
+    """One of the CHECKERS' devices (not picked by default)."""
+    return dev.platform.name.strip() in CHECKERS
+
+
+def _by_preference(devices):
+    """(spec, device) pairs, the CHECKERS' devices last (a stable sort: the loader's
+    order otherwise)."""
+    return sorted(devices, key=lambda d: checker(d[1]))
+
+
 def describe(dev):
     return f"{dev.name.strip()} ({dev.platform.name.strip()}, {dev.version.strip()})"
 
@@ -33,10 +76,12 @@ def list_devices():
 def find_device(spec=None):
     """A device by spec: 'P:D' indices, 'cpu', 'gpu', or part of its name.
 
-    Without a spec, PYOPENCL_CTX (as pyopencl reads it) or else the first device.
+    Without a spec, PYOPENCL_CTX (as pyopencl reads it) or else the first device, where
+    the CHECKERS' come last; 'cpu', 'gpu' and names pick in that order too.
     """
     spec = spec if spec is not None else os.environ.get("PYOPENCL_CTX") or None
-    devices = _all_devices()
+    found = _all_devices()
+    devices = _by_preference(found)
     if not devices:
         raise DeviceError("device: no OpenCL device found (pip install pocl-binary-distribution)")
     if spec is None:
@@ -46,10 +91,10 @@ def find_device(spec=None):
         s = f"{s}:0"
     types = {"cpu": cl.device_type.CPU, "gpu": cl.device_type.GPU}
     for index, dev in devices:
-        if (s == index or (s in types and dev.type & types[s])
+        if (s == index or (s in types and dev.type & types[s] and not simulated(dev))
                 or (s not in types and s in describe(dev).lower())):
             return dev
-    names = ", ".join(f"{i} {describe(d)}" for i, d in devices)
+    names = ", ".join(f"{i} {describe(d)}" for i, d in found)
     raise DeviceError(f"device: no OpenCL device matches {spec!r} (available: {names})")
 
 
@@ -73,11 +118,24 @@ def program(ctx, name, defines=()):
         return cl.Program(ctx, source).build(options=options)
 
 
+class _Kernels(dict):
+    """Kernel objects of a program, each made at its first use: Oclgrind cannot make
+    rank_batches (an always_inline function with restrict pointers leaves an LLVM
+    intrinsic it does not know), which it never runs (one compute unit)."""
+
+    def __init__(self, prg):
+        super().__init__()
+        self.prg = prg
+
+    def __missing__(self, name):
+        self[name] = cl.Kernel(self.prg, name)
+        return self[name]
+
+
 @functools.lru_cache(maxsize=None)
 def kernels(ctx, name, defines=()):
     """Kernel objects by name: fetching one per call costs ~120 us on PoCL."""
-    prg = program(ctx, name, defines)
-    return {k.function_name: k for k in prg.all_kernels()}
+    return _Kernels(program(ctx, name, defines))
 
 
 # Buffers from this size on get huge pages on a CPU device: a void-and-cluster step

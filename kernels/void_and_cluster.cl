@@ -172,6 +172,9 @@ uint pop_min(__global const uint *restrict scores, int set, __global ulong *rest
         top = children_min(scores, set, tree, lay, base, levels + 1, 0, scratch);
         stale = pack(score_of(scores[(uint)top], set), (uint)top) != top;
     }
+    // Every item has read the key of top before any returns: the caller's first item
+    // then changes it (Oclgrind found items that saw the new key loop on alone).
+    BARRIER(CLK_GLOBAL_MEM_FENCE);
     return (uint)top;
 }
 
