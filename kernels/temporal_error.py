@@ -114,7 +114,8 @@ def _scalar_sums(ctx, queue, k, values, spaces, row_taps, col_taps, taps, alpha,
     pw = w + int(row_off.max()) + 8        # source rows wrapped on: taps and 8 lanes read on
     source = cl.Buffer(ctx, mf.READ_WRITE, 2 * d * src_max * pw)
     m1, m2 = (np.empty((band, d, tp)) for _ in range(2))
-    m1_b, m2_b = (cl.Buffer(ctx, mf.WRITE_ONLY, m1.nbytes) for _ in range(2))
+    # READ_WRITE: scalar_filter adds into them (a kernel may not read a WRITE_ONLY one)
+    m1_b, m2_b = (cl.Buffer(ctx, mf.READ_WRITE, m1.nbytes) for _ in range(2))
     for y0 in range(0, h, band):
         n_rows = min(band, h - y0)
         if n_rows + above + below >= h:      # the whole frame, wrapped

@@ -40,14 +40,17 @@ def write_exr(path, pixels):
 
 
 def _device_ids():
+    """(devices for the whole suite, the devices extra's: Intel's CPU runtime and Oclgrind,
+    which test_implementations.py checks on a compact set) as 'P:D' specs."""
     try:
-        from stbn.kernels.device import list_devices
-        return [index for index, _ in list_devices()]
+        from stbn.kernels.device import checker, find_device, list_devices
+        specs = [(index, checker(find_device(index))) for index, _ in list_devices()]
+        return [i for i, c in specs if not c], [i for i, c in specs if c]
     except Exception:        # no OpenCL at all: the device tests are reported as skipped
-        return []
+        return [], []
 
 
-DEVICES = _device_ids()
+DEVICES, CHECKERS = _device_ids()
 
 
 @pytest.fixture(params=DEVICES or [pytest.param(None, marks=pytest.mark.skip("no OpenCL device"))])

@@ -1,0 +1,82 @@
+"""The other OpenCL implementations of the devices extra (pip install '.[test]' brings
+them): Intel's CPU runtime gives the same bytes as the default device (PoCL) for a
+compact set of requests, and Oclgrind, a simulator, runs every kernel on the smallest
+of them, GPU-shaped work-groups included, with its checks on: any report fails.
+The whole per-device suite runs on the default device (conftest.DEVICES)."""
+import os
+import pathlib
+import subprocess
+import sys
+
+import pytest
+from conftest import CHECKERS, DEVICES
+
+import implementation_cases as cases
+
+HERE = pathlib.Path(__file__).resolve().parent
+SMALL = list(cases.SPECS) + list(cases.GROUPS) + ["temporal-scalar", "temporal-vector"]
+
+
+def _describe(spec):
+    from stbn.kernels.device import describe, find_device
+    return describe(find_device(spec))
+
+
+def _run(device, names, env=None, timeout=600):
+    """{case: sha256} from implementation_cases.py on device, and its stderr."""
+    r = subprocess.run([sys.executable, str(HERE / "implementation_cases.py"), device, *names],
+                       capture_output=True, text=True, timeout=timeout, cwd=HERE,
+                       env={**os.environ, **(env or {})})
+    assert r.returncode == 0, r.stderr[-3000:]
+    return dict(line.split() for line in r.stdout.splitlines()), r.stderr
+
+
+@pytest.fixture(scope="module")
+def reference():
+    """The cases' sha256 on the default device (PoCL where the package's wheel is)."""
+    return _run(DEFAULT, SMALL + list(cases.LARGE))[0]
+
+
+DEFAULT = DEVICES[0] if DEVICES else None
+CPU_RUNTIMES = [d for d in CHECKERS if "Oclgrind" not in _describe(d)]
+SIMULATORS = [d for d in CHECKERS if "Oclgrind" in _describe(d)]
+
+
+def _params(found, what):
+    return found or [pytest.param(None, marks=pytest.mark.skip(f"{what} not installed "
+                                                               "(pip install '.[devices]')"))]
+
+
+@pytest.mark.skipif(DEFAULT is None, reason="no default OpenCL device")
+@pytest.mark.parametrize("device", _params(CPU_RUNTIMES, "Intel's CPU OpenCL runtime"))
+def test_cpu_runtime_gives_the_same_bytes(device, reference):
+    got, stderr = _run(device, SMALL + list(cases.LARGE))
+    assert got == reference, f"{_describe(device)}: {[k for k in got if got[k] != reference[k]]}"
+
+
+# Oclgrind's checks, as its own command line sets them: the OpenCL API calls, data races
+# (global and local memory), and always on, out-of-bounds accesses and barrier divergence.
+# Not OCLGRIND_UNINITIALIZED: its plugin stops at LLVM's `freeze` instruction ("Unsupported
+# instruction: freeze", Oclgrind 21.10) and reports every later load as uninitialised.
+CHECKS = {"OCLGRIND_CHECK_API": "1", "OCLGRIND_DATA_RACES": "1"}
+# pyopencl asks each device for CL_DEVICE_COMPUTE_CAPABILITY_MAJOR_NV (0x4000) when it
+# makes a kernel; Oclgrind's API check reports that query, not one of the package's.
+PROBE = ("Oclgrind - OpenCL runtime error detected\n\tFunction: clGetDeviceInfo\n"
+         "\tError:    CL_INVALID_VALUE\n\tFor argument 'param_name'\n")
+GPU_SHAPED = "GPU-shaped barrier loops: Oclgrind reports barrier divergence in reorganise"
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(DEFAULT is None, reason="no default OpenCL device")
+@pytest.mark.parametrize("device", _params(SIMULATORS, "Oclgrind"))
+@pytest.mark.parametrize("case", [pytest.param(c, marks=pytest.mark.xfail(
+    strict=True, reason=GPU_SHAPED)) if c in cases.GROUPS else c for c in SMALL] + [
+    pytest.param("two-cores", marks=pytest.mark.skip(
+        "rank_batches: Oclgrind 21.10 cannot make the kernel (llvm.experimental.noalias."
+        "scope.decl) and has one compute unit, so the engine never runs it there"))])
+def test_oclgrind_reports_nothing(device, case, reference, tmp_path):
+    log = tmp_path / "oclgrind.log"
+    got, stderr = _run(device, [case], env={**CHECKS, "OCLGRIND_LOG": str(log)})
+    report = (log.read_text() if log.exists() else "").replace(PROBE, "").strip()
+    assert not report and not stderr.replace(PROBE, "").strip(), (report + stderr)[:4000]
+    assert got[case] == reference[case]
