@@ -96,3 +96,23 @@ def test_oclgrind_reports_nothing(device, case, reference, tmp_path):
     report = (log.read_text() if log.exists() else "").replace(PROBE, "").strip()
     assert not report and not stderr.replace(PROBE, "").strip(), (report + stderr)[:4000]
     assert got[case] == reference[case]
+
+
+@pytest.mark.skipif(not CHECKERS, reason="the devices extra is not installed (pip install '.[devices]')")
+def test_devices_lists_them_and_device_picks_them_by_name(cli, tmp_path):
+    from stbn.kernels.device import checker, find_device, simulated
+    listed = cli("devices").stdout
+    for name in ("Intel(R) OpenCL", "Oclgrind"):
+        assert name in listed
+    assert "Intel" in _describe("intel") and "Oclgrind" in _describe("oclgrind")
+    assert not checker(find_device()) and not simulated(find_device("cpu"))
+    try:                                       # Oclgrind calls itself a GPU too
+        assert not simulated(find_device("gpu"))
+    except ValueError as e:                    # no GPU here
+        assert "device: no OpenCL device matches 'gpu'" in str(e)
+    r = cli("generate", "scalar", "--size", "4x4x2", "--format", "npy", "--device", "oclgrind",
+            "-o", tmp_path / "m", "-q")
+    assert r.returncode == 0, r.stderr
+    # A search the user set is left as it is: no Intel runtime where it names none.
+    r = cli("devices", env={"OCL_ICD_FILENAMES": str(tmp_path / "none.so")})
+    assert r.returncode == 0 and "Intel(R) OpenCL" not in r.stdout
