@@ -92,7 +92,9 @@ GPU_SHAPED = "Oclgrind: barrier divergence in reorganise at 32 and 64 items (to 
         "scope.decl) and has one compute unit, so the engine never runs it there"))])
 def test_oclgrind_reports_nothing(device, case, reference, tmp_path):
     log = tmp_path / "oclgrind.log"
-    got, stderr = _run(device, [case], env={**CHECKS, "OCLGRIND_LOG": str(log)})
+    # pyopencl's CompilerWarning (non-empty build logs) is not Oclgrind's: kept out.
+    got, stderr = _run(device, [case], env={**CHECKS, "OCLGRIND_LOG": str(log),
+                                            "PYTHONWARNINGS": "ignore:Non-empty compiler output"})
     report = (log.read_text() if log.exists() else "").replace(PROBE, "").strip()
     assert not report and not stderr.replace(PROBE, "").strip(), (report + stderr)[:4000]
     assert got[case] == reference[case]
