@@ -334,6 +334,9 @@ __kernel void rank_steps(plan_t plan, __global uint *restrict scores,
 }
 
 // ---- The rank phases on two cores, step for step the same as rank_steps ----
+// Built for work-groups of one item only, where the host can run it (a CPU): a
+// GPU-shaped build would spend minutes compiling a kernel it never launches.
+#if GROUP == 1
 //
 // The voxels are split into two parts along the slowest axis, [0, S) and [S, N); each
 // part has its own tree, and one work-group (one core on a CPU) owns it: it alone
@@ -578,3 +581,4 @@ __kernel void rank_batches(plan_t plan, __global uint *restrict scores,
         lower_path(trees, lay, lo, v, held[i]);
     }
 }
+#endif  // GROUP == 1
