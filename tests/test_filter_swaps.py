@@ -272,7 +272,7 @@ def test_4d_size_names_the_filter_given(tmp_path, cli, flag, field):
     value = "ema:0.1" if field == "filter_z" else "box:3"
     r = cli("generate", "scalar", "--size", "8x8x4x4", flag, value, "-o", tmp_path / "m")
     assert r.returncode == 2 and r.stderr.strip() == (
-        f"stbn: error: {field}: filter-adapted masks need a 3-D size WxHxD, got 8x8x4x4"), r.stderr
+        f"stbn: error: {flag}: filter-adapted masks need a 3-D size WxHxD, got 8x8x4x4"), r.stderr
 
 
 def _plain_and_adapted(size, filter_xy, filter_z, combine, **extra):

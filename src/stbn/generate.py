@@ -2,7 +2,6 @@
 mask.json. The CLI and the service both come through generate(), so a mask made either
 way has the same files, the same bytes and the same record.
 """
-import concurrent.futures
 import hashlib
 import shutil
 import time
@@ -38,31 +37,30 @@ def generate(spec, key, out_dir, device=None, progress=None, report=False):
     timings = dict(result.pop("timings"))
     timings["engine_wall"] = time.perf_counter() - t0
 
-    # The files are written on a thread while the figures are worked out: neither needs
-    # the other, and both spend most of their time outside the GIL (PNG/EXR encoding,
-    # OpenCL, FFTs).
+    progress("analysis", 0, 1)
+    t1 = time.perf_counter()
     values = result["values"]
+    quality = analysis.quality_4d(values) if len(spec["size"]) == 4 else analysis.quality(values)
+    filtered = None
+    if has_filters(spec):          # the error under the filters the mask was made for
+        if (spec["filter_xy"], spec["filter_z"]) == (analysis.FILTER_XY, analysis.FILTER_Z):
+            filtered = {"filter_xy": spec["filter_xy"], "filter_z": spec["filter_z"],
+                        "error_last": quality["fast_error_last"], "error": quality["fast_error"]}
+        else:
+            filtered = analysis.filtered_error(values, spec["filter_xy"], spec["filter_z"])
+    timings["analysis"] = time.perf_counter() - t1
+    progress("analysis", 1, 1)
+
+    progress("writing", 0, 1)
+    t2 = time.perf_counter()
+    encoded = kind.encode(spec, result)
+    for name in ("values", "pdf", "pdf_max"):      # in the files, not the record
+        result.pop(name, None)
     staging = masks.staging_dir(out_dir)
     try:
-        with concurrent.futures.ThreadPoolExecutor(1) as pool:
-            encoded = kind.encode(spec, result)
-            writing = pool.submit(_write, staging, encoded.pop("channels"), spec, values)
-            progress("analysis", 0, 1)
-            t1 = time.perf_counter()
-            quality = analysis.quality_4d(values) if len(spec["size"]) == 4 else analysis.quality(values)
-            filtered = None
-            if has_filters(spec):          # the error under the filters the mask was made for
-                if (spec["filter_xy"], spec["filter_z"]) == (analysis.FILTER_XY, analysis.FILTER_Z):
-                    filtered = {"filter_xy": spec["filter_xy"], "filter_z": spec["filter_z"],
-                                "error_last": quality["fast_error_last"], "error": quality["fast_error"]}
-                else:
-                    filtered = analysis.filtered_error(values, spec["filter_xy"], spec["filter_z"])
-            timings["analysis"] = time.perf_counter() - t1
-            progress("analysis", 1, 1)
-            progress("writing", 0, 1)
-            names, timings["writing"] = writing.result()
-        for name in ("values", "pdf", "pdf_max"):      # in the files, not the record
-            result.pop(name, None)
+        names = masks.write_files(staging, encoded.pop("channels"), spec["format"], spec["layout"],
+                                  npy_values=values, stem=spec.get("names") and masks.nvidia_stem(spec))
+        timings["writing"] = time.perf_counter() - t2
         record = _record(spec, key, encoded, result, timings, quality, staging, names)
         if filtered:
             record["filtered_error"] = filtered
@@ -73,14 +71,6 @@ def generate(spec, key, out_dir, device=None, progress=None, report=False):
         raise
     progress("writing", 1, 1)
     return record
-
-
-def _write(staging, channels, spec, values):
-    """The mask's files in staging: their names and the seconds it took."""
-    t = time.perf_counter()
-    names = masks.write_files(staging, channels, spec["format"], spec["layout"], npy_values=values,
-                              stem=spec.get("names") and masks.nvidia_stem(spec))
-    return names, time.perf_counter() - t
 
 
 def _record(spec, key, encoded, result, timings, quality, folder, names):
