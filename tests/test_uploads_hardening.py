@@ -328,11 +328,14 @@ def _worker_pid(svc):
     raise AssertionError("no worker process")
 
 
+@pytest.mark.slow
 def test_a_killed_workers_staging_is_gone_once_its_job_is_cancelled_and_the_service_restarts(tmp_path):
-    svc = Service(tmp_path / "cache", "--workers", "1")          # default lease: 15 s
+    # The default lease (15 s): the phase reaches the store with a heartbeat, every 3 s,
+    # so the files take longer than that to write (1024^2 16-bit noise frames).
+    svc = Service(tmp_path / "cache", "--workers", "1", "--max-voxels", str(1 << 25))
     try:
-        key = svc.http.post("/masks", json={"kind": "white", "size": [256, 256, 64], "format": "png16"}).json()["key"]
-        deadline = time.monotonic() + 60
+        key = svc.http.post("/masks", json={"kind": "white", "size": [1024, 1024, 32], "format": "png16"}).json()["key"]
+        deadline = time.monotonic() + 120
         while not (svc.http.get(f"/masks/{key}").json()["phase"] == "writing"
                    and list((svc.cache / "entries").glob(".*/*"))):
             assert time.monotonic() < deadline
