@@ -34,7 +34,8 @@ NEAR_LIMIT = 1 << 22  # largest tap-weight-by-offset table rank_batches may use
 # slice) made them 4x slower than one core; the idle test keeps a busy machine from
 # paying for a trial at all.
 PACE_STEPS = 4096     # a phase's first launch, on one core (4% of 128x128x64's clusters)
-TRIAL_STEPS = 4096    # a first launch on two cores
+TRIAL_STEPS = STEPS_PER_LAUNCH  # a first launch on two cores (4096 lost to one core in 2 of 3
+                      # quiet 128x128x64 runs: a launch's start costs the two cores a meeting)
 GAIN = 1.1            # two cores are kept while this much faster per step than one
 FREE_CPU = 0.7        # idle CPUs during the one-core time before a trial (/proc/stat)
 RETRY = 4 * STEPS_PER_LAUNCH   # one-core steps before the next trial, doubled each loss
