@@ -59,6 +59,17 @@ def device(request):
     return request.param
 
 
+def until(predicate, timeout=60, what="condition"):
+    """predicate()'s first true value, polled every 50 ms; fails after timeout s."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
 STBN = [str(pathlib.Path(sys.executable).with_name("stbn"))]   # the installed command
 
 

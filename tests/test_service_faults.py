@@ -10,7 +10,7 @@ import sys
 import time
 
 import pytest
-from conftest import request_and_build_agree
+from conftest import request_and_build_agree, until
 
 from stbn import scene
 from stbn.spec import spec_key
@@ -22,16 +22,6 @@ AUTH = {"Authorization": "Bearer s3cret"}
 
 def _manifest(seed, depth=2):
     return {"tile": [8, 8], "seed": seed, "pass": [{"name": "a", "sampling": "scalar", "depth": depth}]}
-
-
-def _until(predicate, timeout=60, what="condition"):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 # -- 3: scene records -------------------------------------------------------------------
@@ -275,7 +265,7 @@ def test_cancelling_a_job_on_a_remote_worker_ends_its_task(farm):
     key = a.http.post("/masks", json=SLOW).json()["key"]
     _running(a, key)
     assert a.http.delete(f"/masks/{key}").json()["status"] == "cancelled"
-    _until(lambda: "succeeded" in worker.output(), 30, "the task to end")
+    until(lambda: "succeeded" in worker.output(), 30, "the task to end")
     time.sleep(1)
     out = worker.output()
     assert "NoneType" not in out and "sending it again" not in out and "retry" not in out.lower(), out
@@ -293,7 +283,7 @@ def test_a_remote_worker_killed_mid_job_costs_about_one_lease(farm, tmp_path):
     owner = farm.redis.store.get(key)["owner"]
     next(w for w in workers if w.proc.pid == int(owner.split(":")[1])).kill9()
     killed = time.monotonic()
-    _until(lambda: farm.redis.store.get(key)["owner"] not in (None, owner), 4 * lease, "another owner")
+    until(lambda: farm.redis.store.get(key)["owner"] not in (None, owner), 4 * lease, "another owner")
     assert time.monotonic() - killed <= 2 * lease       # was: the visibility timeout, an hour
     body = a.wait(key, timeout=120)
     local = cli("generate", "scalar", "--size", "256x256x32", "--format", "npy", "-o", tmp_path / "local", "-q")

@@ -21,7 +21,7 @@ import pytest
 from stbn.service.hits import CHECK_S
 from stbn.spec import spec_key
 from test_service import SLOW, STBN, TINY, Service, _free_port, check_files, cli, svc  # noqa: F401 (svc: the shared fixture)
-from conftest import write_exr
+from conftest import until, write_exr
 
 
 def _worker_pids(svc):
@@ -37,24 +37,14 @@ def _worker_pids(svc):
     return pids
 
 
-def _until(predicate, timeout=60, what="condition"):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
-
-
 @pytest.mark.slow
 def test_a_worker_killed_while_idle_does_not_wedge_the_api(tmp_path):
     s = Service(tmp_path / "cache", "--workers", "1")
     try:
-        [pid] = _until(lambda: _worker_pids(s), what="a worker")
+        [pid] = until(lambda: _worker_pids(s), what="a worker")
         time.sleep(1.5)                    # idle: asleep, waiting for a wake-up
         os.kill(pid, signal.SIGKILL)       # as the OOM killer would
-        _until(lambda: [p for p in _worker_pids(s) if p != pid], what="the replacement worker")
+        until(lambda: [p for p in _worker_pids(s) if p != pid], what="the replacement worker")
         spec = {**TINY, "seed": 31}
         r = s.http.post("/masks", json=spec, timeout=10)
         assert r.status_code in (200, 202), r.text
@@ -517,14 +507,14 @@ def test_a_worker_killed_while_writing_then_deleted_leaves_no_staging(tmp_path):
         spec = {**SLOW, "seed": 130}
         key = spec_key(spec)
         s.http.post("/masks", json=spec)
-        _until(lambda: s.http.get(f"/masks/{key}").json()["phase"], what="the job to run")
+        until(lambda: s.http.get(f"/masks/{key}").json()["phase"], what="the job to run")
         staging = s.cache / "entries" / f".{key}.abc123"       # what it leaves when killed writing
         staging.mkdir()
         (staging / "mask.npy").write_bytes(b"\0" * 1000)
         for pid in _worker_pids(s):
             os.kill(pid, signal.SIGKILL)
         assert s.http.delete(f"/masks/{key}").json()["status"] == "cancelled"
-        _until(lambda: not staging.exists(), timeout=10, what="the staging folder to go")
+        until(lambda: not staging.exists(), timeout=10, what="the staging folder to go")
         assert not list((s.cache / "entries").glob(f"*{key}*"))
     finally:
         s.stop()
@@ -612,10 +602,10 @@ def test_a_failed_job_has_one_line_in_its_row_and_a_traceback_in_the_log(tmp_pat
     _write_half_lit_exr(images / "sky.exr", left=False)             # not the image of that key now
     b = Service(tmp_path / "cache", "--workers", "1", "--image-dir", str(images))
     try:
-        body = _until(lambda: (lambda r: r if r["status"] == "failed" else None)(
+        body = until(lambda: (lambda r: r if r["status"] == "failed" else None)(
             b.http.get(f"/masks/{key}").json()), what="the job to fail")
         assert body["error"].startswith("SpecError: image_sha256: ") and "\n" not in body["error"]
-        log = _until(lambda: "Traceback" in b.output() and b.output(), timeout=10, what="the traceback")
+        log = until(lambda: "Traceback" in b.output() and b.output(), timeout=10, what="the traceback")
         assert f"job {key} failed" in log
     finally:
         b.stop()

@@ -17,7 +17,7 @@ import time
 import numpy as np
 import pytest
 from conftest import STBN, Service, run_cli
-from test_celery import REDIS, Redis, Worker, _running
+from test_celery import REDIS, Redis, Worker, _running, farm  # noqa: F401 (farm: the fixture)
 from test_service import SLOW, TINY, check_files
 
 TOKEN = "upload-token"
@@ -25,29 +25,9 @@ AUTH = {"Authorization": f"Bearer {TOKEN}"}
 needs_redis = pytest.mark.skipif(REDIS is None, reason="redis-server is not installed")
 
 
-@pytest.fixture
-def farm(tmp_path):
-    """redis-server, replicas (api) and workers on one cache folder; stopped after."""
-    class Farm:
-        redis = Redis(tmp_path / "redis")
-        cache = tmp_path / "cache"
-        started = []
-
-        def api(self, *flags):
-            s = Service(self.cache, "--broker", self.redis.url, "--lease-seconds", "2",
-                        "--visibility-timeout", "4", *flags, env={"STBN_TOKENS": TOKEN})
-            self.started.append(s)
-            return s
-
-        def worker(self, *flags, env=None):
-            w = Worker(self.redis, *flags, env=env)
-            self.started.append(w)
-            return w
-    f = Farm()
-    yield f
-    for p in reversed(f.started):
-        p.stop()
-    f.redis.stop()
+def _api(farm, *flags):
+    """A replica of test_celery's farm that takes TOKEN."""
+    return farm.api(*flags, env={"STBN_TOKENS": TOKEN})
 
 
 def _made(tmp_path, raw):
@@ -114,7 +94,7 @@ def _upload(svc, key, files):
 
 @needs_redis
 def test_special_and_sparse_members_are_refused_and_nothing_is_written(farm, tmp_path):
-    svc = farm.api("--max-voxels", "1024")            # uploads up to 1024 * 64 B + 1 MiB
+    svc = _api(farm, "--max-voxels", "1024")            # uploads up to 1024 * 64 B + 1 MiB
     raw = {**TINY, "seed": 81}
     _, key, files = _made(tmp_path, raw)
     _job(svc, farm, raw)
@@ -150,7 +130,7 @@ def test_special_and_sparse_members_are_refused_and_nothing_is_written(farm, tmp
 
 @needs_redis
 def test_uploaded_bytes_must_be_what_the_spec_gives_and_records_well_formed(farm, tmp_path):
-    svc = farm.api()
+    svc = _api(farm)
     raw = {**TINY, "seed": 82}
     _, key, files = _made(tmp_path, raw)
     _job(svc, farm, raw)
@@ -209,7 +189,7 @@ def test_uploaded_bytes_must_be_what_the_spec_gives_and_records_well_formed(farm
 
 @needs_redis
 def test_verify_uploads_makes_the_mask_again_and_refuses_other_bytes(farm, tmp_path):
-    svc = farm.api("--verify-uploads", "1")
+    svc = _api(farm, "--verify-uploads", "1")
     raw = {**TINY, "seed": 86, "format": "png8"}
     _, key, files = _made(tmp_path, raw)
     _job(svc, farm, raw)
@@ -234,7 +214,7 @@ def test_verify_uploads_makes_the_mask_again_and_refuses_other_bytes(farm, tmp_p
 
 @needs_redis
 def test_of_two_overlapping_uploads_of_a_job_the_one_answered_200_is_published(farm, tmp_path):
-    svc = farm.api()
+    svc = _api(farm)
     jobs = []
     for seed in range(87, 93):
         raw = {**TINY, "size": [32, 32, 8], "seed": seed}
@@ -265,7 +245,7 @@ def test_of_two_overlapping_uploads_of_a_job_the_one_answered_200_is_published(f
 
 @needs_redis
 def test_an_upload_body_cut_off_by_a_kill_is_removed_at_restart(farm, tmp_path):
-    svc = farm.api()
+    svc = _api(farm)
     raw = {**TINY, "seed": 93}
     key = svc.http.post("/masks", json=raw, headers=AUTH).json()["key"]
     assert farm.redis.store.claim_key(key, "tester", 2)[0] == "claimed"
@@ -284,7 +264,7 @@ def test_an_upload_body_cut_off_by_a_kill_is_removed_at_restart(farm, tmp_path):
     svc.kill9()
     time.sleep(2.5)                    # the job's lease (2 s) runs out: nobody owns the body
     for _ in range(2):
-        farm.api().stop()
+        _api(farm).stop()
     assert not list((farm.cache / "entries").glob(".*"))
     assert not list((farm.cache / "trash").iterdir())
 
@@ -298,7 +278,7 @@ def _swallow(call):
 
 @needs_redis
 def test_a_server_worker_killed_mid_job_leaves_no_job_folder_after_the_next_start(farm, tmp_path):
-    svc = farm.api()
+    svc = _api(farm)
     tmp = tmp_path / "tmpdir"
     tmp.mkdir()
     env = {"TMPDIR": str(tmp)}
