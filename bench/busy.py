@@ -13,6 +13,7 @@ Usage: python bench/busy.py [--sizes 128x128x64,256x256x64] [--repeats 3]
 import hashlib
 import json
 import os
+import pathlib
 import statistics
 import subprocess
 import sys
@@ -55,9 +56,8 @@ def timed(size, threads, together):
             if p.wait() != 0:
                 raise SystemExit(p.stderr.read().decode())
         wall = time.perf_counter() - t
-        hashes = {hashlib.sha256(open(os.path.join(o, "mask.npy"), "rb").read()).hexdigest()
-                  for o in outs}
-        record = json.load(open(os.path.join(outs[0], "mask.json")))
+        hashes = {hashlib.sha256(pathlib.Path(o, "mask.npy").read_bytes()).hexdigest() for o in outs}
+        record = json.loads(pathlib.Path(outs[0], "mask.json").read_text())
         return wall, hashes, record["engine"].get("core_switches", [])
 
 
