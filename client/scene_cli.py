@@ -7,6 +7,7 @@ bad manifest (one line naming the pass and the field, nothing written).
 """
 import argparse
 import json
+import os
 import pathlib
 import sys
 import tempfile
@@ -14,7 +15,7 @@ import time
 
 from stbn import scene
 from stbn.spec import SpecError
-from stbn.client.common import ProgressBar, check_output
+from stbn.client.common import ProgressBar, UsageError, check_output
 
 
 def _fields_help():
@@ -58,30 +59,97 @@ def _naming(bar, member, members, quiet):
     return lambda phase, done, total: bar(f"{label}: {phase}", done, total)
 
 
+CACHE_ENV = "STBN_CACHE_DIR"
+CACHE_MAX_BYTES = "1G"          # --cache-max-bytes's default
+STALE_SECONDS = 3600            # a staging folder not written for this long was left by a crash
+
+
+def member_cache(args):
+    """The Cache that `scene build` keeps its members in (None with --no-cache): --cache,
+    else $STBN_CACHE_DIR, else the user cache folder's masks/. Its entries are the
+    service's (stbn.service.cache): one folder per mask key, published by one rename,
+    each file's sha256 in its mask.json."""
+    from stbn.service.cache import Cache
+    from stbn.service.config import default_cache_dir
+    if args.no_cache:
+        return None
+    if args.cache is not None:
+        source, path = "--cache", args.cache
+    elif os.environ.get(CACHE_ENV):           # empty: unset, as for the XDG variables
+        source, path = CACHE_ENV, os.environ[CACHE_ENV]
+    else:
+        source, path = "the user cache folder", default_cache_dir("masks")
+    if str(path) == "":
+        raise UsageError(f"{source}: must name a folder, got ''")
+    path = pathlib.Path(path).absolute()
+    try:
+        cache = Cache(path)
+        if not os.access(cache.entries, os.W_OK | os.X_OK):
+            raise PermissionError(13, "Permission denied")
+    except OSError as e:
+        raise UsageError(f"{source}: cannot keep masks in {path}: {e.strerror or e} "
+                         "(--cache DIR another folder, or --no-cache)") from None
+    return cache
+
+
+def _cached(cache, member, note):
+    """The member's folder in the cache if it holds it whole and checked, else None
+    (a damaged entry is thrown away, to be made again)."""
+    key = member["key"]
+    if not cache.entry(key).exists():
+        return None
+    if cache.sealed(key, member["spec"]) is None:
+        note(f"stbn: the cached mask {key[:12]} failed its check (sha256 or record): making it again")
+        cache.discard(key)
+        return None
+    os.utime(cache.entry(key))              # its last use, for trim()
+    return cache.entry(key)
+
+
 def _cmd_build(args):
     from stbn.generate import generate
     from stbn.scene_output import build, member_values
+    from stbn.service.config import parse_bytes
     plan = _plan(args.file)                 # fails before any work or file
     check_output(args.output)
+    try:
+        max_bytes = parse_bytes(args.cache_max_bytes)
+    except argparse.ArgumentTypeError as e:
+        raise UsageError(f"--cache-max-bytes: {e}") from None
+    cache = member_cache(args)
     bar = ProgressBar(enabled=not args.quiet)
     t0 = time.perf_counter()
     members = {m["key"]: i for i, m in enumerate(plan["members"])}
+    made, reused = [], []
+    note = lambda line: print(line, file=sys.stderr, flush=True)  # noqa: E731
     with tempfile.TemporaryDirectory(prefix="stbn-scene-") as tmp:
         def values_of(member):
-            folder = pathlib.Path(tmp) / member["key"]
+            folder = cache and _cached(cache, member, note)
+            if folder:
+                reused.append(member["key"])
+                if not args.quiet:
+                    note(f"stbn: mask {members[member['key']] + 1}/{len(members)} for "
+                         f"{', '.join(member['readers'])}: from the cache")
+                return member_values(folder, member)
+            folder = cache.entry(member["key"]) if cache else pathlib.Path(tmp) / member["key"]
             progress = _naming(bar, member, members, args.quiet)
             try:
                 generate(member["spec"], member["key"], folder, device=args.device, progress=progress)
             except SpecError as e:            # e.g. a filter the engines cannot adapt to yet
                 raise scene.SceneError(f"pass {member['readers'][0]}: {e.field}", str(e).split(": ", 1)[1]) from None
+            made.append(member["key"])
             return member_values(folder, member)
         try:
             record = build(plan, args.output, values_of)
         finally:
             bar.close()
+            if cache:
+                cache.trim(max_bytes, keep=set(members), stale_before=time.time() - STALE_SECONDS)
+    kept = f" (cache {cache.root})" if cache else " (no cache)"
     print(f"wrote {sum(len(t['files']) for t in record['textures'])} texture file(s), "
           f"{len(record['shaders'])} shader files and scene.json to {args.output} "
-          f"in {time.perf_counter() - t0:.2f} s", file=sys.stderr)
+          f"in {time.perf_counter() - t0:.2f} s; masks: {len(made)} made, {len(reused)} from "
+          f"the cache{kept}", file=sys.stderr)
     return 0
 
 
@@ -151,6 +219,16 @@ def register(sub):
         p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
         if name == "build":
             p.add_argument("--device", default=None, help="OpenCL device (as for generate)")
+            where = p.add_mutually_exclusive_group()
+            where.add_argument("--cache", default=None, metavar="DIR",
+                               help=f"folder keeping the masks made, by key, for the next build "
+                                    f"(default ${CACHE_ENV}, else $XDG_CACHE_HOME/stbn/masks or "
+                                    f"~/.cache/stbn/masks)")
+            where.add_argument("--no-cache", action="store_true",
+                               help="make every mask, keep none")
+            p.add_argument("--cache-max-bytes", default=CACHE_MAX_BYTES, metavar="BYTES",
+                           help=f"least recently used masks go beyond this (K/M/G/T: powers of "
+                                f"1024; default {CACHE_MAX_BYTES})")
             p.set_defaults(func=_cmd_build)
         else:
             remote._client_flags(p)

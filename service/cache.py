@@ -255,6 +255,30 @@ class Cache:
             if sealed is None or not store.adopt(key, spec, *sealed):
                 self.discard(key)
 
+    def trim(self, max_bytes, keep=(), stale_before=0.0):
+        """Without a job store (`stbn scene build`'s member cache): drop the least
+        recently used entries (a folder's mtime: its making or last use) until the
+        entries fit max_bytes, never those in keep; and staging folders not written
+        since stale_before (a build killed while writing leaves one)."""
+        found = []
+        for folder in self.entries.iterdir():
+            try:
+                mtime = folder.stat().st_mtime
+                if not KEY_RE.fullmatch(folder.name):
+                    if mtime < stale_before:
+                        self._remove(folder)
+                    continue
+                found.append((mtime, sum(p.stat().st_size for p in folder.iterdir()), folder.name))
+            except FileNotFoundError:      # removed meanwhile by another build
+                continue
+        total = sum(size for _, size, _ in found)
+        for _, size, key in sorted(found):
+            if total <= max_bytes:
+                break
+            if key not in keep:
+                self.discard(key)
+                total -= size
+
     def evict(self, store, max_bytes, idle_since):
         """Drop least recently used ready entries and scene records until the cache
         fits max_bytes (a scene's last use is its last POST).

@@ -135,9 +135,14 @@ def load_tokens(token_file=None):
     return frozenset(tokens)
 
 
-def default_cache_dir():
+def default_cache_dir(part="service"):
+    """The user cache folder's part: $XDG_CACHE_HOME/stbn/PART or ~/.cache/stbn/PART on
+    Linux (a relative XDG_CACHE_HOME is ignored, as the XDG spec says)."""
     import platformdirs
-    return pathlib.Path(platformdirs.user_cache_dir("stbn")) / "service"
+    base = pathlib.Path(platformdirs.user_cache_dir("stbn"))
+    if not base.is_absolute():
+        base = pathlib.Path.home() / ".cache" / "stbn"
+    return base / part
 
 
 BYTE_SUFFIXES = {"": 1, "K": 1 << 10, "M": 1 << 20, "G": 1 << 30, "T": 1 << 40}

@@ -26,6 +26,16 @@ def cli():
     return run_cli
 
 
+@pytest.fixture(autouse=True)
+def own_member_cache(tmp_path_factory, monkeypatch):
+    """Each test's `stbn scene build` keeps its masks in a cache of its own (in this
+    process and the CLI subprocesses it starts), not in the user's: a test that builds
+    a scene makes its masks. (Not XDG_CACHE_HOME: PoCL keeps its kernel cache there.)"""
+    path = tmp_path_factory.mktemp("member-cache")
+    monkeypatch.setenv("STBN_CACHE_DIR", str(path))
+    return path
+
+
 def write_exr(path, pixels):
     """Write (H, W, C) float pixels (or a number: an 8x4 RGB image of it) as a float EXR."""
     import OpenImageIO as oiio
