@@ -1,6 +1,7 @@
 """`stbn evaluate dither [IMAGE]` and `stbn evaluate ao`: rendered error per frame of
 the baselines and STBN (stbn.evaluate), printed and, with --plot, drawn."""
 import pathlib
+import re
 import sys
 import tempfile
 import time
@@ -57,8 +58,8 @@ def _dither_runs(args, note):
                    + [("stbn", {"kind": "scalar", "size": size}),
                       ("stbn filter-adapted", {"kind": "scalar", "size": size, **FILTERED})],
                    args.seed, args.device, note)
-    return {name: (lambda moving, m=m: ev.dither_curve(photo, m, args.frames, moving, args.blur,
-                                                       args.alpha))
+    return {name: (lambda moving, images=None, m=m: ev.dither_curve(photo, m, args.frames, moving,
+                                                                    args.blur, args.alpha, images))
             for name, m in masks.items()}
 
 
@@ -82,8 +83,8 @@ def _ao_runs(args, note):
                      ("scalar", "stbn scalar (2 masks)")):
         dirs[label] = ev.cosine_directions(masks.pop(f"{k}0"), masks.pop(f"{k}1"))
     dirs.update(masks)
-    return {name: (lambda moving, d=d: ev.ao_curve(hf, reference, d, args.frames, moving,
-                                                   args.blur, args.alpha))
+    return {name: (lambda moving, images=None, d=d: ev.ao_curve(hf, reference, d, args.frames, moving,
+                                                                args.blur, args.alpha, images))
             for name, d in dirs.items()}
 
 
@@ -134,9 +135,12 @@ def _cmd_evaluate(args):
           f"EMA (alpha {args.alpha:g}), {args.frames} frames")
     done, total, t0 = 0, 2 * len(runs), time.monotonic()
     for moving in (False, True):
-        curves = {}
+        curves, written = {}, []
         for name, run in runs.items():       # the curves: an estimate from those done
-            curves[name] = run(moving)
+            images = {} if args.plot else None
+            curves[name] = run(moving, images)
+            if args.plot:
+                written += _write_images(args, name, moving, images, first=not written and not moving)
             done += 1
             spent = time.monotonic() - t0
             note(f"  curve {done}/{total} {name}, {'moving' if moving else 'still'}: "
@@ -149,8 +153,31 @@ def _cmd_evaluate(args):
             path = plots.curves_figure(curves, pathlib.Path(args.plot) /
                                        f"{args.scene}_{'moving' if moving else 'still'}.png",
                                        f"{args.scene}, {camera}", ylabel="RMSE")
-            note(f"wrote {path}")
+            note(f"wrote {path} (the curves) and in {args.plot}: {', '.join(written)}")
     return 0
+
+
+def _slug(name):
+    return re.sub(r"[^a-z0-9]+", "-", name.lower()).strip("-")
+
+
+def _write_images(args, name, moving, images, first):
+    """The images a curve compares, as linear 8-bit PNGs in the --plot folder: the
+    reference (once), frame 1's unfiltered estimate (still camera only: frame 1 is the
+    same on both) and the filtered image after the last frame, whose RMSE ends the
+    curve. Returns the names written."""
+    from stbn.masks import write_image
+    folder, scene = pathlib.Path(args.plot), args.scene
+    shown = [] if not first else [(f"{scene}_reference.png", images["target"])]
+    if not moving:
+        shown.append((f"{scene}_{_slug(name)}_frame1.png", images["first"]))
+    shown.append((f"{scene}_{_slug(name)}_{'moving' if moving else 'still'}_frame{args.frames}.png",
+                  images["last"]))
+    folder.mkdir(parents=True, exist_ok=True)
+    for file, image in shown:
+        image = np.clip(image, 0.0, 1.0)
+        write_image(folder / file, image if image.ndim == 3 else image[..., None])
+    return [file for file, _ in shown]
 
 
 def register(sub):

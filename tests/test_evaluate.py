@@ -75,13 +75,18 @@ def test_evaluate_dither_stbn_below_white(cli, tmp_path):
         rows = _rows(r.stdout, camera)
         assert set(rows) >= {"white", "bn2d", "bn2d-golden", "stbn", "stbn filter-adapted"}
         assert rows["stbn"][-1] < 0.5 * rows["white"][-1]
-    assert sorted(p.name for p in (tmp_path / "p").iterdir()) == ["dither_moving.png", "dither_still.png"]
+    assert {"dither_moving.png", "dither_still.png", "dither_reference.png",
+            "dither_stbn_frame1.png", "dither_stbn_moving_frame32.png"} <= {p.name for p in (tmp_path / "p").iterdir()}
 
 
 @pytest.mark.slow
-def test_evaluate_ao_stbn_below_white(cli):
-    r = cli("evaluate", "ao", "--size", "16x16x8", "--frames", "24", "--time-budget", "0.5")
+def test_evaluate_ao_stbn_below_white(cli, tmp_path):
+    r = cli("evaluate", "ao", "--size", "16x16x8", "--frames", "24", "--time-budget", "0.5",
+            "--plot", tmp_path / "p")
     assert r.returncode == 0, r.stderr
+    names = ["white", "bn2d-2-masks", "bn2d-golden-2-masks", "stbn-scalar-2-masks", "stbn-cosine",
+             "stbn-cosine-filter-adapted"]
+    check_images(tmp_path / "p", r.stderr, "ao", names, 24, (64, 64), "L")
     rows = _rows(r.stdout, "still camera")
     assert rows["stbn cosine"][-1] < 0.8 * rows["white"][-1]
     assert "stbn cosine filter-adapted" in rows and "skipped" not in r.stderr, r.stderr
@@ -118,7 +123,33 @@ def test_evaluate_dither_takes_an_image_file(cli, tmp_path):
     out.open(str(tmp_path / "ramp.png"), oiio.ImageSpec(48, 40, 3, "uint8"))
     out.write_image((img * 255).astype(np.uint8))
     out.close()
-    r = cli("evaluate", "dither", tmp_path / "ramp.png", "--size", "8x8x4", "--frames", "6")
+    r = cli("evaluate", "dither", tmp_path / "ramp.png", "--size", "8x8x4", "--frames", "6",
+            "--plot", tmp_path / "p")
     assert r.returncode == 0, r.stderr
     assert "24x16 px" in r.stderr            # halved, cropped to whole mask tiles
     assert set(_rows(r.stdout, "moving camera")) >= {"white", "bn2d", "bn2d-golden", "stbn"}
+    check_images(tmp_path / "p", r.stderr, "dither", ["white", "bn2d", "bn2d-golden", "stbn",
+                                                      "stbn-filter-adapted"], 6, (24, 16), "RGB")
+
+
+def check_images(folder, stderr, scene, names, frames, size, mode):
+    """--plot also wrote the images its curves compare, named on stderr: the reference,
+    each mask's frame 1 and its filtered last frame on both cameras; linear 8-bit PNGs
+    of the scene's size that Pillow reads, with no colour chunks, and no temporary
+    file left."""
+    from PIL import Image
+    images = [f"{scene}_reference.png"] + [f"{scene}_{n}_{what}.png" for n in names for what in
+                                           ("frame1", f"still_frame{frames}", f"moving_frame{frames}")]
+    assert sorted(p.name for p in folder.iterdir()) == sorted(images + [f"{scene}_still.png",
+                                                                        f"{scene}_moving.png"])
+    told = [line for line in stderr.splitlines() if line.startswith("wrote ")]
+    assert len(told) == 2 and sorted(n for line in told for n in line.split(": ", 1)[1].split(", ")) == sorted(images)
+    for name in images:
+        with Image.open(folder / name) as im:
+            assert (im.format, im.size, im.mode) == ("PNG", size, mode), name
+            assert not {"srgb", "gamma", "chromaticity", "icc_profile"} & set(im.info), name
+            pixels = np.asarray(im)
+        if name.endswith("frame1.png"):          # one sample a pixel: on or off
+            assert set(np.unique(pixels)) <= {0, 255}, name
+    with Image.open(folder / f"{scene}_reference.png") as im:
+        assert np.ptp(np.asarray(im)) > 0

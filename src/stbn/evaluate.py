@@ -49,15 +49,22 @@ def mask_in_scene(mask, shape, t, moving):
     return mask[t % d][np.ix_(ys, xs)]
 
 
-def error_curve(estimate, reference, mask, frames, moving, sigma=BLUR_SIGMA, alpha=ALPHA):
+def error_curve(estimate, reference, mask, frames, moving, sigma=BLUR_SIGMA, alpha=ALPHA, images=None):
     """RMSE per frame of the blurred EMA of estimate(mask_frame) against the blurred
-    reference; mask_frame is mask_in_scene of frame t."""
+    reference; mask_frame is mask_in_scene of frame t. images (a dict) receives what is
+    compared: "first" (frame 1's estimate, unfiltered), "last" (the filtered history
+    after the last frame) and "target" (the blurred reference)."""
     target = gaussian_blur(reference, sigma)
     history, errors = None, []
     for t in range(frames):
-        sample = gaussian_blur(estimate(mask_in_scene(mask, reference.shape[:2], t, moving)), sigma)
+        raw = estimate(mask_in_scene(mask, reference.shape[:2], t, moving))
+        sample = gaussian_blur(raw, sigma)
         history = sample if history is None else alpha * sample + (1 - alpha) * history
         errors.append(float(np.sqrt(np.mean((history - target) ** 2))))
+        if images is not None and t == 0:
+            images["first"] = raw
+    if images is not None:
+        images.update(last=history, target=target)
     return np.array(errors)
 
 
@@ -98,11 +105,11 @@ def load_photo(name_or_path, mask_size, downsample=2):
     return np.clip(img[:h, :w], 0.0, 1.0)
 
 
-def dither_curve(photo, mask, frames, moving, sigma=BLUR_SIGMA, alpha=ALPHA):
+def dither_curve(photo, mask, frames, moving, sigma=BLUR_SIGMA, alpha=ALPHA, images=None):
     """1 bit per channel: a pixel's channel is on where it exceeds the mask value
     (one scalar mask for all three channels); unbiased for a uniform mask."""
     return error_curve(lambda m: (photo > m[..., None]).astype(np.float64), photo, mask,
-                       frames, moving, sigma, alpha)
+                       frames, moving, sigma, alpha, images)
 
 
 # Ambient occlusion ----------------------------------------------------------------
@@ -195,8 +202,8 @@ def ao_reference(hf, strata=AO_STRATA, seed=0):
     return total / strata ** 2
 
 
-def ao_curve(hf, reference, directions, frames, moving, sigma=BLUR_SIGMA, alpha=ALPHA):
+def ao_curve(hf, reference, directions, frames, moving, sigma=BLUR_SIGMA, alpha=ALPHA, images=None):
     """directions: (D, h, w, 3) cosine directions (z up), one per pixel and frame."""
     points, frame = surface(hf)
     return error_curve(lambda local: visibility(hf, points, frame, local), reference,
-                       directions, frames, moving, sigma, alpha)
+                       directions, frames, moving, sigma, alpha, images)

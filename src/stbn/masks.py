@@ -100,6 +100,11 @@ def nvidia_stem(spec):
                      + (f" dim {spec['dim']} range {spec['range']}" if kind == "vector" else ""))
 
 
+# OpenImageIO stamps EXR and TIFF files with the current time unless told a date: a
+# fixed one keeps the bytes (and sha256, ETag) of one spec the same on every run.
+FILE_ATTRIBUTES = {"Software": "stbn", "DateTime": "1970:01:01 00:00:00"}
+
+
 def _write_image(path, frames, fmt, attributes):
     """frames: list of (H, W, C) arrays; more than one becomes subimages."""
     import OpenImageIO as oiio      # ~35 ms: not for npy masks
@@ -139,17 +144,30 @@ def write_files(folder, channels, fmt, layout, npy_values, stem=None):
         save_npy(folder / "mask.npy", npy_values)
         return ["mask.npy"]
     channels = np.asarray(channels)
-    # OpenImageIO stamps EXR and TIFF files with the current time unless told a date:
-    # a fixed one keeps the bytes (and sha256, ETag) of one spec the same on every run.
-    attrs = {"Software": "stbn", "DateTime": "1970:01:01 00:00:00"}
     if layout == "stack":
         name = f"mask.{EXTENSIONS[fmt]}"
-        _write_image(folder / name, list(channels), fmt, attrs)
+        _write_image(folder / name, list(channels), fmt, FILE_ATTRIBUTES)
         return [name]
     names = frame_names(len(channels), fmt, stem)
     for name, frame in zip(names, channels):
-        _write_image(folder / name, [frame], fmt, attrs)
+        _write_image(folder / name, [frame], fmt, FILE_ATTRIBUTES)
     return names
+
+
+def write_image(path, frame, fmt="png8"):
+    """One (H, W, C) frame of values in [0, 1] as an image file at path, written as
+    mask files are (linear: a PNG has no colour chunks) and atomically (a temporary
+    file beside it, renamed into place)."""
+    path = pathlib.Path(path)
+    fd, tmp = temp_file(path.parent, f".{path.name}.", path.suffix)
+    os.close(fd)
+    try:
+        _write_image(tmp, [np.asarray(frame)], fmt, FILE_ATTRIBUTES)
+        os.replace(tmp, path)
+    except BaseException:
+        os.unlink(tmp)
+        raise
+    return path
 
 
 def save_npy(path, values):
