@@ -8,7 +8,9 @@ downloads keep reading their (unlinked) files.
 
 Scenes are small JSON records under scenes/KEY.json (KEY: the sha256 of the canonical
 plan), beside the entries, so every replica that shares the cache folder sees them,
-whichever job store (SQLite or Redis) it runs on.
+whichever job store (SQLite or Redis) it runs on. A scene's textures, once asked for,
+are built from its members into builds/KEY (published whole, as entries are); they
+count toward the scene's bytes and go with its record.
 """
 import contextlib
 import fcntl
@@ -19,6 +21,7 @@ import os
 import pathlib
 import re
 import shutil
+import time
 import uuid
 
 KEY_RE = re.compile(r"[0-9a-f]{64}")
@@ -49,9 +52,10 @@ class Cache:
         self.entries = self.root / "entries"
         self.trash = self.root / "trash"
         self.scenes = self.root / "scenes"
+        self.builds = self.root / "builds"
         self.entries.mkdir(parents=True, exist_ok=True)
-        self.trash.mkdir(exist_ok=True)
-        self.scenes.mkdir(exist_ok=True)
+        for folder in (self.trash, self.scenes, self.builds):
+            folder.mkdir(exist_ok=True)
         self._verified = {}   # path -> signature of the bytes whose sha256 matched
         self._records = {}    # key -> (signature, parsed mask.json)
 
@@ -90,14 +94,15 @@ class Cache:
         sig = _signature(st)
         return sig == f.checked or (st.st_nlink == 0 and sig[:4] == f.checked[:4])
 
-    def record(self, key, record_sha256):
-        """The checked mask.json of a ready entry, its files checked too; raises Corrupt."""
+    def record(self, key, record_sha256, files=True):
+        """The checked mask.json of a ready entry, its files checked too (files=False:
+        not them, for a listing: each is checked when served); raises Corrupt."""
         with self.open_file(key, RECORD, record_sha256) as f:
             sig = _signature(os.fstat(f.fileno()))
             cached = self._records.get(key)
             record = cached[1] if cached and cached[0] == sig else json.loads(f.read())
             self._records[key] = (sig, record)
-        for entry in record["files"]:
+        for entry in record["files"] if files else ():
             path = self.entry(key) / entry["name"]
             try:
                 known = self._verified.get(path) == _signature(os.stat(path))
@@ -126,12 +131,24 @@ class Cache:
         return key, queued
 
     def delete_scene(self, key):
-        """Remove a scene's record (not its masks); False if there was none."""
+        """Remove a scene's record and its built textures (not its masks); False if
+        there was no record."""
+        self.discard_build(key)
         try:
             (self.scenes / f"{key}.json").unlink()
             return True
         except FileNotFoundError:
             return False
+
+    def discard_build(self, key):
+        """Remove a scene's built textures (built again when next asked for)."""
+        self._remove(self.builds / key)
+
+    def _build_bytes(self, key):
+        try:
+            return sum(p.stat().st_size for p in (self.builds / key).iterdir())
+        except FileNotFoundError:
+            return 0
 
     def _scene_files(self):
         """[(mtime, bytes, key)] of the recorded scenes."""
@@ -142,11 +159,12 @@ class Cache:
             except FileNotFoundError:
                 continue
             if KEY_RE.fullmatch(path.stem):
-                found.append((st.st_mtime, st.st_size, path.stem))
+                found.append((st.st_mtime, st.st_size + self._build_bytes(path.stem), path.stem))
         return found
 
     def scene_bytes(self):
-        """Bytes of the scene records, which count toward the cache's size."""
+        """Bytes of the scene records and their built textures, which count toward the
+        cache's size."""
         return sum(size for _, size, _ in self._scene_files())
 
     def scene(self, key):
@@ -222,6 +240,12 @@ class Cache:
             try:
                 if path.stat().st_mtime < idle_since:
                     path.unlink()
+            except FileNotFoundError:
+                pass
+        for path in self.builds.glob(".*"):        # a scene build cut short (no lease: an hour)
+            try:
+                if path.stat().st_mtime < min(idle_since, time.time() - 3600):
+                    self._remove(path)
             except FileNotFoundError:
                 pass
         live = store.live_keys()

@@ -15,6 +15,7 @@ import json
 import pathlib
 import struct
 import zlib
+from urllib.parse import quote
 
 import numpy as np
 from fastapi import APIRouter, Depends, HTTPException, Request
@@ -23,7 +24,7 @@ from fastapi.responses import FileResponse, HTMLResponse, Response
 
 from stbn.service.cache import KEY_RE, Corrupt
 from stbn.service.deps import Context, context
-from stbn.service.scenes_api import lookup_scene, member_status
+from stbn.service.scenes_api import lookup_scene, member_status, scene_files
 
 INDEX_LIMIT = 500        # cards on the index page (newest first)
 ASSETS = ("swagger-ui-bundle.js", "swagger-ui.css", "favicon.png")
@@ -160,7 +161,8 @@ def index(ctx: Context = Depends(context)):
         cards.append(f'<div class="card"><a href="/gallery/{key}"><img src="/gallery/{key}/thumb.png" '
                      f'width="{THUMB_MIN}" alt="frame 0 of {html.escape(_label(spec))}"></a><br>'
                      f'<a href="/gallery/{key}">{html.escape(_label(spec))}</a><br>'
-                     f'<code>{key[:16]}</code></div>')
+                     f'<code>{key[:16]}</code><br>{html.escape(_stored(spec))}'
+                     f'{_file_links(ctx, row)}</div>')
     shown = f" (the newest {len(rows)} shown)" if total > len(rows) else ""
     scenes = ctx.cache.scene_keys()
     scene_cards = []
@@ -169,7 +171,7 @@ def index(ctx: Context = Depends(context)):
         if plan is not None:
             scene_cards.append(f'<div class="card"><a href="/gallery/scenes/{key}">scene '
                                f'<code>{key[:16]}</code></a><br>{_passes_line(plan)}'
-                               f'{_members(ctx, plan, THUMB_MIN // 2)}</div>')
+                               f'{_members(ctx, plan, THUMB_MIN // 2)}{_scene_links(ctx, key, plan)}</div>')
     body = (f"<h1>stbn masks</h1><p>{total} ready mask(s) in this cache{shown}. "
             f'API: <a href="/docs">/docs</a>, <a href="/masks">/masks</a>, '
             f'<a href="/scenes">/scenes</a>.</p>'
@@ -177,6 +179,47 @@ def index(ctx: Context = Depends(context)):
             f'<h2 id="scenes">Scenes</h2><p>{len(scenes)} scene(s) recorded.</p>'
             f'<div class="grid">{"".join(scene_cards)}</div>')
     return _page("stbn masks", body)
+
+
+FORMATS = {"png8": "8-bit unorm PNG", "png16": "16-bit unorm PNG", "tiff16": "16-bit unorm TIFF",
+           "exr-half": "half-float EXR", "exr-float": "32-bit float EXR", "npy": "float32 npy"}
+CARD_FILES = 6           # more files than this on a card fold into a <details>
+
+
+def _stored(spec):
+    """Seed and file format of a mask, as its card says them."""
+    fmt = str(spec.get("format"))
+    layout = "" if fmt == "npy" else f", {spec.get('layout')}"
+    return f"seed {spec.get('seed')}, {fmt} ({FORMATS.get(fmt, 'unknown format')}){layout}"
+
+
+def _links(pairs):
+    """(href, text) pairs as links, folded into a <details> beyond CARD_FILES."""
+    links = " ".join(f'<a href="{html.escape(href)}">{html.escape(text)}</a>' for href, text in pairs)
+    if len(pairs) > CARD_FILES:
+        return f'<details><summary>{len(pairs)} files</summary>{links}</details>'
+    return f"<div>{links}</div>"
+
+
+def _file_links(ctx, row):
+    """Links to each file of a ready mask: its mask.json is checked, the files are
+    checked when they are served."""
+    key = row["key"]
+    try:
+        record = ctx.cache.record(key, row["record_sha256"], files=False)
+    except (Corrupt, OSError, ValueError):
+        return "<div>files: the record does not check out</div>"
+    names = [f["name"] for f in record["files"]] + ["mask.json"]
+    return _links([(f"/masks/{key}/files/{quote(n)}", n) for n in names])
+
+
+def _scene_links(ctx, key, plan):
+    """Links to each texture file, shader file and scene.json of a scene (built from
+    its members on first download), or why there are none yet."""
+    waiting = [m for m in plan["members"] if member_status(ctx, m["key"]) != "ready"]
+    if waiting:
+        return f"<div>files once every mask is ready ({len(waiting)} not yet)</div>"
+    return _links([(f"/scenes/{key}/files/{quote(n)}", n) for _, n in scene_files(plan)])
 
 
 def _passes_line(plan):
@@ -204,8 +247,18 @@ def scene_page(key: str, ctx: Context = Depends(context)):
         f"<td>{p['size'][0]}x{p['size'][1]}x{p['depth']}</td><td>{p['storage']}</td>"
         f"<td>{html.escape(', '.join(sorted({s['texture'] for s in p['samples']})))}</td></tr>"
         for p in plan["passes"])
-    textures = "".join(f"<li>{html.escape(t['name'])}: {html.escape(t['format'])}, {t['bytes']} B</li>"
+    files = scene_files(plan)
+    ready = all(member_status(ctx, m["key"]) == "ready" for m in plan["members"])
+
+    def linked(names):
+        return ", ".join(f'<a href="/scenes/{key}/files/{html.escape(quote(n))}">{html.escape(n)}</a>'
+                         if ready else html.escape(n) for n in names)
+    textures = "".join(f"<li>{html.escape(t['name'])}: {html.escape(t['format'])}, {t['bytes']} B: "
+                       f"{linked([n for name, n in files if name == t['name']])}</li>"
                        for t in plan["textures"])
+    textures += f"<li>{linked([n for name, n in files if name is None])}</li>"
+    if not ready:
+        textures += "<li>files to download once every mask is ready</li>"
     notes = "".join(f"<li>{html.escape(n)}</li>" for n in plan["notes"])
     body = (f'<p><a href="/">all masks</a> | <a href="/#scenes">all scenes</a></p>'
             f'<h1>scene</h1><code>{key}</code> (<a href="/scenes/{key}">JSON</a>)'
@@ -214,7 +267,7 @@ def scene_page(key: str, ctx: Context = Depends(context)):
             f"<h2>Passes</h2><table><tr><th>pass</th><th>sampling</th><th>spp</th><th>W x H x D</th>"
             f"<th>storage</th><th>texture</th></tr>{passes}</table>"
             f"<h2>Members</h2>{_members(ctx, plan, THUMB_MIN)}"
-            f"<h2>Textures</h2><ul>{textures}</ul><h2>Notes</h2><ul>{notes}</ul>")
+            f"<h2>Files</h2><ul>{textures}</ul><h2>Notes</h2><ul>{notes}</ul>")
     return _page(f"scene {key[:16]}", body)
 
 

@@ -6,14 +6,17 @@ client downloads the members from /masks/{key} and writes the engine textures it
 The plan itself is recorded in the cache folder under its scene key (Cache.put_scene),
 for GET /scenes and the gallery.
 """
+import json
 import logging
+import os
+import threading
 import time
 
 import anyio
 import anyio.to_thread
 
 from fastapi import APIRouter, Depends, HTTPException, Query
-from fastapi.responses import JSONResponse, Response
+from fastapi.responses import FileResponse, JSONResponse, Response
 
 from stbn import scene
 from stbn import spec as specs
@@ -21,6 +24,7 @@ from stbn.fields import SIGMA_RANGE
 from stbn.kernels.taps import AXES
 from stbn.kinds import TIMES
 from stbn.service.deps import Context, context, json_body, require_token
+from stbn.service.cache import Corrupt, sha256_of
 from stbn.service.masks_api import parse_image_spec, check_limits
 from stbn.service.store import QueueFull
 
@@ -165,6 +169,80 @@ def get_scene(key: str, ctx: Context = Depends(context)):
     return {"key": key, "url": f"/scenes/{key}", "plan": plan, "members": members,
             "status": "ready" if now == {"ready"} else "waiting" if now & {"queued", "running"}
             else "incomplete"}
+
+
+BUILDER = threading.Lock()       # one scene build at a time in a process
+
+
+def built_scene(ctx, key, plan):
+    """scene.json of the scene's textures, built from its members into the cache's
+    builds/KEY on first use (scene_output.build, as `stbn scene request` writes them);
+    409 while a member is not ready."""
+    from stbn.scene_output import RECORD, build, member_values
+    folder = ctx.cache.builds / key
+    with BUILDER:
+        try:
+            return json.loads((folder / RECORD).read_bytes())
+        except (FileNotFoundError, ValueError):
+            pass
+
+        def values_of(member):
+            row = ctx.store.get(member["key"])
+            status = "absent" if row is None else row["status"]
+            try:
+                if status == "ready":
+                    ctx.cache.record(member["key"], row["record_sha256"])     # its files checked
+                    return member_values(ctx.cache.entry(member["key"]), member)
+            except Corrupt as e:
+                ctx.regenerate(member["key"], e)
+                status = "being made again"
+            raise HTTPException(409, f"key: the mask of {', '.join(member['readers'])} is {status}; "
+                                     "the scene's files are built once every mask is ready "
+                                     f"(POST /scenes makes them)")
+        ctx.cache.discard_build(key)       # a build whose record did not read back
+        record = build(plan, folder, values_of)
+        try:                               # in use: not the next scene evicted
+            os.utime(ctx.cache.scenes / f"{key}.json")
+        except FileNotFoundError:
+            pass
+    if ctx.cfg.max_bytes is not None:      # built textures count toward the cache
+        ctx.cache.evict(ctx.store, ctx.cfg.max_bytes, time.time() - ctx.cfg.lease_s)
+    return record
+
+
+def scene_files(plan):
+    """(texture name or None, file name) of every file of a built scene."""
+    from stbn.shaders import FILES
+    from stbn.textures import file_names
+    return ([(t["name"], n) for t in plan["textures"]
+             for n in file_names(t["name"], plan["layout"], t["layers"])]
+            + [(None, n) for n in FILES.values()] + [(None, "scene.json")])
+
+
+@router.get("/scenes/{key}/files/{name}", summary="A file of a scene: its textures, shader files "
+            "and scene.json, built from its members once all are ready (409 before)",
+            operation_id="get_scene_file")
+def get_scene_file(key: str, name: str, ctx: Context = Depends(context)):
+    plan = lookup_scene(ctx, key)
+    if name not in [n for _, n in scene_files(plan)]:      # before any build
+        raise HTTPException(404, f"name: scene {key} has no file {name!r}")
+    record = built_scene(ctx, key, plan)
+    digests = {f["name"]: f["sha256"] for t in record["textures"] for f in t["files"]}
+    digests.update((f["name"], f["sha256"]) for f in record["shaders"])
+    path = ctx.cache.builds / key / name
+    if name in digests:
+        try:
+            with open(path, "rb") as f:
+                ok = sha256_of(f) == digests[name]
+        except FileNotFoundError:
+            ok = False
+        if not ok:                         # built again on the next request
+            ctx.cache.discard_build(key)
+            raise HTTPException(409, f"name: {name} of scene {key} failed its sha256 check; "
+                                     "it is built again on the next request")
+    media = "application/json" if name.endswith(".json") else \
+        "text/plain; charset=utf-8" if name.startswith("stbn_scene.") else "application/octet-stream"
+    return FileResponse(path, media_type=media, headers={"Cache-Control": "no-cache"})
 
 
 @router.delete("/scenes/{key}", summary="Remove a recorded scene (its masks stay)",

@@ -2,14 +2,17 @@
 over HTTP and in real headless Chromium (the Debian package, driven by Playwright):
 pages load, images render, no console errors, no request leaves 127.0.0.1, and a
 screenshot is kept in $STBN_TEST_ARTEFACTS (default test-artefacts/ in the checkout)."""
+import hashlib
+import json
 import os
 import pathlib
+import re
 import shutil
 
 import numpy as np
 import OpenImageIO as oiio
 import pytest
-from conftest import Service
+from conftest import Service, until
 
 from stbn.spec import spec_key
 
@@ -31,7 +34,7 @@ def server(tmp_path_factory):
             assert http.post("/masks", json=spec).status_code in (200, 202)
         scene = http.post("/scenes", json=SCENE)
         assert scene.status_code in (200, 202), scene.text
-        http.scene = scene.json()
+        http.scene, http.cache = scene.json(), svc.cache
         for key in [spec_key(s) for s in SPECS] + [m["key"] for m in http.scene["members"]]:
             svc.wait(key, timeout=180)
         yield http
@@ -74,6 +77,75 @@ def test_scenes_are_listed_with_their_members(server):
     for bad in ["0" * 64, "..%2Fqueue.sqlite3", key.upper(), key + ".json", "%3Cscript%3E"]:
         r = server.get(f"/gallery/scenes/{bad}")
         assert r.status_code == 404 and r.headers["content-type"] == "application/json", bad
+
+
+def _hrefs(page):
+    return set(re.findall(r'href="([^"]+)"', page))
+
+
+def test_mask_cards_show_seed_and_format_and_link_each_file(server):
+    page = server.get("/").text
+    shown = {"png16": "seed 0, png16 (16-bit unorm PNG), slices", "npy": "seed 0, npy (float32 npy)",
+             "exr-half": "seed 0, exr-half (half-float EXR), slices"}
+    for spec in SPECS:
+        key = spec_key(spec)
+        card = page.split(f'<a href="/gallery/{key}"><img', 1)[1].split('<div class="card">', 1)[0]
+        assert shown[spec["format"]] in card
+        files = server.get(f"/masks/{key}").json()["files"]
+        assert {f["url"] for f in files} == {h for h in _hrefs(card) if "/files/" in h}
+        for f in files:
+            r = server.get(f["url"])
+            assert r.status_code == 200 and hashlib.sha256(r.content).hexdigest() == f["sha256"]
+
+
+def test_scene_cards_link_each_texture_and_file(server, cli, tmp_path):
+    """The links of a scene's card and page give its textures, shader files and
+    scene.json, built on the server from its members: the bytes `stbn scene request`
+    writes from the same members."""
+    key = server.scene["key"]
+    manifest = tmp_path / "s.json"
+    manifest.write_text(json.dumps(SCENE))
+    r = cli("scene", "request", manifest, "-o", tmp_path / "local", "-q", "--server", str(server.base_url))
+    assert r.returncode == 0, r.stderr
+    local = sorted(p.name for p in (tmp_path / "local").iterdir())
+    card = server.get("/").text.split(f'href="/gallery/scenes/{key}"', 1)[1].split('<div class="card">', 1)[0]
+    links = sorted(h for h in _hrefs(card) if "/files/" in h)
+    assert links == sorted(f"/scenes/{key}/files/{n}" for n in local)
+    assert set(links) <= _hrefs(server.get(f"/gallery/scenes/{key}").text)
+    for link in links:
+        r = server.get(link)
+        assert r.status_code == 200 and r.content == (tmp_path / "local" / link.rsplit("/", 1)[1]).read_bytes(), link
+    texture = next(n for n in local if n.endswith(".ktx2"))
+    built = server.cache / "builds" / key / texture          # damaged: refused, then built again
+    data = bytearray(built.read_bytes())
+    data[-1] ^= 1
+    built.write_bytes(data)
+    r = server.get(f"/scenes/{key}/files/{texture}")
+    assert r.status_code == 409 and "failed its sha256 check" in r.json()["detail"]
+    assert server.get(f"/scenes/{key}/files/{texture}").content == (tmp_path / "local" / texture).read_bytes()
+    for bad in ["..%2Fscene.json", "scene.json.tmp", "mask.npy", "%3Cscript%3E.ktx2", texture.upper()]:
+        r = server.get(f"/scenes/{key}/files/{bad}")
+        assert r.status_code == 404 and r.headers["content-type"] == "application/json", bad
+    assert server.get(f"/scenes/{'0' * 64}/files/scene.json").status_code == 404
+
+
+def test_scene_files_wait_for_every_member(server):
+    """A scene with a member gone: no links on its card, 409 for a file (nothing built),
+    until it is posted again and made."""
+    other = {**SCENE, "seed": 3}
+    body = server.post("/scenes", json=other).json()
+    key, member = body["key"], body["members"][0]["key"]
+    until(lambda: server.get(f"/scenes/{key}").json()["status"] == "ready", 120, "the scene's masks")
+    assert server.delete(f"/masks/{member}").status_code in (200, 204)
+    r = server.get(f"/scenes/{key}/files/scene.json")
+    assert r.status_code == 409 and "is absent" in r.json()["detail"], r.text
+    assert not (server.cache / "builds" / key).exists()
+    card = server.get("/").text.split(f'href="/gallery/scenes/{key}"', 1)[1].split('<div class="card">', 1)[0]
+    assert "files once every mask is ready (1 not yet)" in card and f"/scenes/{key}/files/" not in card
+    assert server.post("/scenes", json=other).status_code in (200, 202)
+    until(lambda: server.get(f"/scenes/{key}").json()["status"] == "ready", 120, "the member made again")
+    r = server.get(f"/scenes/{key}/files/scene.json")
+    assert r.status_code == 200 and r.json()["masks"][0]["key"] == member
 
 
 def test_docs_need_no_cdn(server):

@@ -122,7 +122,8 @@ def test_every_get_route_answers_head(tmp_path):
         assert len(paths) >= 13, paths
         for path in paths:
             here = {**values, "key": posted["key"] if "/scenes/" in path else mask,
-                    **({"name": sorted(ASSETS)[0]} if path.startswith("/static/") else {})}
+                    **({"name": sorted(ASSETS)[0]} if path.startswith("/static/") else {}),
+                    **({"name": "scene.json"} if path.startswith("/scenes/") else {})}
             url = re.sub(r"{(\w+)}", lambda m: here[m[1]], path)
             got, head = s.http.get(url), s.http.head(url)
             assert got.status_code == 200, (url, got.text)

@@ -133,17 +133,24 @@ def dds_bytes(texels, fmt):
 
 
 def png_images(texels, stack):
-    """(name suffix, (H, W, C) array) per PNG: one vertical stack (frame z at rows z*H ..
-    z*H + H - 1) or one image per frame. PNG keeps 1 (grey), 2 (grey + alpha), 3 or 4
-    channels of 8 or 16 bits, so nothing is padded."""
+    """(H, W, C) array per PNG: one vertical stack (frame z at rows z*H .. z*H + H - 1)
+    or one image per frame. PNG keeps 1 (grey), 2 (grey + alpha), 3 or 4 channels of 8
+    or 16 bits, so nothing is padded."""
     texels = np.asarray(texels)
     if texels.dtype.kind == "f":
         raise ValueError("PNG stores 8- or 16-bit integers, not floats")
     d, h, w, c = texels.shape
-    if stack:
-        return [("", texels.reshape(d * h, w, c))]
-    digits = max(4, len(str(d - 1)))
-    return [(f"_{z:0{digits}d}", texels[z]) for z in range(d)]
+    return [texels.reshape(d * h, w, c)] if stack else list(texels)
+
+
+def file_names(stem, layout, layers):
+    """The files of one texture of `layers` layers in the layout (what write() writes)."""
+    if layout in ("ktx2", "dds"):
+        return [f"{stem}.{layout}"]
+    if layout == "stack-png":
+        return [f"{stem}.png"]
+    digits = max(4, len(str(layers - 1)))
+    return [f"{stem}_{z:0{digits}d}.png" for z in range(layers)]
 
 
 def write_png(path, image):
@@ -167,12 +174,10 @@ def write_png(path, image):
 def write(folder, stem, texels, fmt, layout):
     """Write one texture into folder in the layout; returns the file names."""
     folder = pathlib.Path(folder)
+    names = file_names(stem, layout, len(texels))
     if layout in ("ktx2", "dds"):
-        name = f"{stem}.{layout}"
-        (folder / name).write_bytes(ktx2_bytes(texels, fmt) if layout == "ktx2" else dds_bytes(texels, fmt))
-        return [name]
-    names = []
-    for suffix, image in png_images(texels, stack=layout == "stack-png"):
-        names.append(f"{stem}{suffix}.png")
-        write_png(folder / names[-1], image)
+        (folder / names[0]).write_bytes(ktx2_bytes(texels, fmt) if layout == "ktx2" else dds_bytes(texels, fmt))
+        return names
+    for name, image in zip(names, png_images(texels, stack=layout == "stack-png")):
+        write_png(folder / name, image)
     return names
