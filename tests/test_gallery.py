@@ -144,8 +144,13 @@ def test_scene_files_wait_for_every_member(server):
     assert "files once every mask is ready (1 not yet)" in card and f"/scenes/{key}/files/" not in card
     assert server.post("/scenes", json=other).status_code in (200, 202)
     until(lambda: server.get(f"/scenes/{key}").json()["status"] == "ready", 120, "the member made again")
+    before = server.get("/healthz").json()["cache_bytes"]
     r = server.get(f"/scenes/{key}/files/scene.json")
     assert r.status_code == 200 and r.json()["masks"][0]["key"] == member
+    built = sum(p.stat().st_size for p in (server.cache / "builds" / key).iterdir())
+    assert server.get("/healthz").json()["cache_bytes"] == before + built     # counted
+    assert server.delete(f"/scenes/{key}").status_code == 204
+    assert not (server.cache / "builds" / key).exists()                        # and gone with it
 
 
 def test_docs_need_no_cdn(server):
