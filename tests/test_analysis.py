@@ -65,6 +65,7 @@ def _split(text):
     return name, (None if not arg else int(arg) if name in ("box", "binomial") else float(arg))
 
 
+@pytest.mark.slow
 def test_fast_error_kernel_matches_definition():
     mask = analysis.white_noise((24, 20, 6), seed=3)
     np.testing.assert_allclose(analysis.fast_temporal_error(mask), _direct_error(mask), rtol=1e-4)
@@ -321,6 +322,7 @@ def test_tall_narrow_frames(size):
     assert np.all(np.isfinite(analysis.temporal_error(vectors, "box:3", "none")))
 
 
+@pytest.mark.slow
 def test_curves_do_not_depend_on_the_thread_count():
     code = ("import json, numpy as np; from stbn import analysis; "
             "m = analysis.white_noise((21, 17, 6), seed=9); "

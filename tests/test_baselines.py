@@ -86,6 +86,7 @@ def test_bn2d_refuses_a_sigma_too_large_and_unknown_fields():
         normalize({"kind": "bn2d", "sigma_z": 1.0})
 
 
+@pytest.mark.slow
 def test_cli_generates_and_analyses_a_baseline(cli, tmp_path):
     r = cli("generate", "bn2d-golden", "--size", "16x16x4", "--format", "npy", "-o", tmp_path / "m", "-q")
     assert r.returncode == 0, r.stderr

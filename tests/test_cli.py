@@ -87,6 +87,7 @@ def test_output_that_is_a_file_is_a_usage_error(cli, tmp_path):
     assert target.read_text() == "not a folder" and sorted(p.name for p in tmp_path.iterdir()) == ["taken"]
 
 
+@pytest.mark.slow
 def test_usage_errors_are_one_line(cli, tmp_path):
     for args in (["generate"], ["generate", "scalar"], ["frobnicate"],
                  ["generate", "scalar", "-o", tmp_path / "x", "--bogus", "1"],

@@ -51,7 +51,8 @@ PROGRESS = re.compile(r"stbn: [a-z_ ]+ \d+/\d+ \(\d+%\)")
 
 
 @pytest.mark.parametrize("args", [["scalar", "--size", "16x16x4"],
-                                  ["unitvec", "--dim", "3", "--size", "8x8x4", "--iterations", "8"]])
+                                  pytest.param(["unitvec", "--dim", "3", "--size", "8x8x4", "--iterations", "8"],
+                                               marks=pytest.mark.slow)])
 def test_generate_prints_only_its_own_lines(device, tmp_path, args):
     """Whatever the compiler says, even with pyopencl told to show it all: -q leaves the
     closing line alone on stderr, and without it only progress lines come before it."""

@@ -33,6 +33,7 @@ def test_compose_file_has_the_studio_topology():
     assert "container_name" not in worker and "ports" not in worker
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(_compose_command() is None, reason="neither `docker compose` nor docker-compose is installed")
 def test_docker_compose_config_accepts_the_file():
     cmd = _compose_command() + ["-f", str(COMPOSE)]

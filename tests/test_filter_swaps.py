@@ -62,9 +62,11 @@ def test_loss_is_fast_loss_over_all_pairs(loss):
 
 
 @pytest.mark.parametrize("make", [
-    lambda: _scalar((7, 5, 3)), lambda: _scalar((13, 11, 4), ("box:255", "ema:0.01", "product")),
+    lambda: _scalar((7, 5, 3)),
+    pytest.param(lambda: _scalar((13, 11, 4), ("box:255", "ema:0.01", "product")), marks=pytest.mark.slow),
     lambda: _scalar((16, 16, 1), ("gauss:64", "none", "product")),
-    lambda: _vector((9, 7, 4), 3), lambda: _vector((8, 8, 3), 2, ("box:5", "box:3", "separate:0.5"), "l1"),
+    pytest.param(lambda: _vector((9, 7, 4), 3), marks=pytest.mark.slow),
+    lambda: _vector((8, 8, 3), 2, ("box:5", "box:3", "separate:0.5"), "l1"),
 ])
 def test_swap_delta_equals_full_loss_difference(make):
     problem, fixed, _ = make()
@@ -125,6 +127,7 @@ def test_void_and_cluster_start_matches_reference(size, loss):
     np.testing.assert_array_equal(got, want)
 
 
+@pytest.mark.slow
 def test_optimisation_keeps_every_frame_and_lowers_the_loss():
     from stbn.kernels.swap_optimizer import optimise
     problem, fixed, ids = _scalar((24, 20, 8))
@@ -254,7 +257,8 @@ def test_generated_scalar_mask_equals_the_numpy_pipeline(tmp_path):
     assert not np.array_equal(ids, ranks.reshape(-1))           # the swaps did something
 
 
-@pytest.mark.parametrize("filter_z", ["ema:1e-41", "ema:5e-324", "gauss:0.0004", "gauss:1e-300"])
+@pytest.mark.parametrize("filter_z", [pytest.param(z, marks=pytest.mark.slow) for z in ("ema:1e-41", "ema:5e-324", "gauss:0.0004")]
+                         + ["gauss:1e-300"])
 def test_tiny_temporal_widths_generate_and_analyze(tmp_path, cli, filter_z):
     # Issue 21: DivisionByZero / InvalidOperation (exit 1) before.
     out = tmp_path / "m"
@@ -288,7 +292,8 @@ def _plain_and_adapted(size, filter_xy, filter_z, combine, **extra):
 @pytest.mark.parametrize("filter_xy,filter_z,combine", [
     ("none", "ema:0.1", "product"), ("none", "gauss:1", "product"), ("none", "box:8", "product"),
     ("gauss:1.3435", "ema:0.1", "separate:0.0"), ("box:3", "none", "product"),
-    ("gauss:1.3435", "ema:0.1", "product"), ("binomial:3", "gauss:2", "product"),
+    pytest.param("gauss:1.3435", "ema:0.1", "product", marks=pytest.mark.slow),
+    pytest.param("binomial:3", "gauss:2", "product", marks=pytest.mark.slow),
 ])
 def test_adapted_scalar_is_never_worse_than_plain_under_its_own_filters(filter_xy, filter_z, combine):
     # Issue 21: a loss that does not see space (filter_xy none, separate:0) gave ordered
@@ -347,6 +352,7 @@ def test_vector_kinds_with_a_temporal_filter_alone_start_from_plain(kind, extra)
     assert analysis.lf_xy(adapted["values"]) < white
 
 
+@pytest.mark.slow
 def test_scalar_time_budget_stops_the_swaps(tmp_path, cli):
     # The budget covers the start and the swaps; the checkpoints show the loss falling.
     r = cli("generate", "scalar", "--size", "32x32x8", "--filter-xy", "gauss:1.3435", "--filter-z",

@@ -26,7 +26,7 @@ CASES = [
     ((7, 4, 3, 2), "2x2", 1.9, 1.9, 1.9, 0.1, 1),
     ((1, 17, 1, 5), "2x1x1", 1.9, 1.9, 1.9, 0.1, 2),     # one pixel wide, D = 1
     ((13, 7, 3, 5), "2x2", 1.5, 2.5, 0.7, 0.25, 3),      # primes, tiny sigma_w
-    ((16, 16, 4, 3), "2x1x1", 0.7, 6.0, 6.0, 0.5, 4),    # sigma bounds
+    pytest.param((16, 16, 4, 3), "2x1x1", 0.7, 6.0, 6.0, 0.5, 4, marks=pytest.mark.slow),    # sigma bounds
     ((8, 8, 16, 2), "2x2", 1.9, 1.9, 1.9, 0.1, 5),       # ZW longer than the kernel
 ]
 
@@ -289,6 +289,7 @@ def test_nearest_distances_both_ways_agree():
             points.PAIRWISE = saved
 
 
+@pytest.mark.slow
 def test_points_of_4d_and_tiny_masks(tmp_path):
     generate(*request({"size": [6, 4, 3, 2], "axes": "2x2", "format": "png16"}), tmp_path / "f")
     r = run_cli("points", tmp_path / "f", "--density", "0.5", "--format", "npy")

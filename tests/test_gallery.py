@@ -13,6 +13,8 @@ from conftest import Service
 
 from stbn.spec import spec_key
 
+pytestmark = pytest.mark.slow     # every test shares a server that makes masks and a scene first
+
 ARTEFACTS = pathlib.Path(os.environ.get("STBN_TEST_ARTEFACTS",
                                         pathlib.Path(__file__).resolve().parents[1] / "test-artefacts"))
 SPECS = [{"kind": "scalar", "size": [16, 16, 4], "format": "png16"},
@@ -39,7 +41,6 @@ def server(tmp_path_factory):
         svc.stop()
 
 
-@pytest.mark.slow
 def test_index_and_mask_pages(server, tmp_path):
     page = server.get("/")
     assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")

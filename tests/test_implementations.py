@@ -57,6 +57,7 @@ def test_cpu_runtime_gpu_shaped(device, group, reference):
     assert got[group] == reference[group]
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(DEFAULT is None, reason="no default OpenCL device")
 @pytest.mark.parametrize("device", _params(CPU_RUNTIMES, "Intel's CPU OpenCL runtime"))
 def test_cpu_runtime_gives_the_same_bytes(device, reference):

@@ -113,6 +113,7 @@ def test_cli_names(tmp_path, cli):
         assert not (tmp_path / "bad").exists()
 
 
+@pytest.mark.slow
 def test_service_serves_the_pack_names(tmp_path, cli):
     from conftest import Service
     svc = Service(tmp_path / "cache")

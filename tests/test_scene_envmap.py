@@ -261,6 +261,7 @@ def test_request_of_a_bad_image_name_exits_2_nothing_written(svc, tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["scene.toml"]
 
 
+@pytest.mark.slow
 def test_a_server_without_an_image_dir_reads_no_scene_images(tmp_path):
     s = Service(tmp_path / "cache", "--workers", "0")
     try:

@@ -39,6 +39,7 @@ def test_post_scenes_answers_with_the_plan_and_member_keys(svc):
     assert again.status_code == 200 and again.json()["status"] == "ready"
 
 
+@pytest.mark.slow
 def test_members_are_shared_with_plain_requests_and_other_scenes(svc):
     plan = scene.plan(scene.parse(MANIFEST))
     first = plan["members"][0]
@@ -147,6 +148,7 @@ def test_request_without_a_server_exits_3(tmp_path):
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.slow
 def test_post_scenes_needs_a_token_where_the_server_has_them(tmp_path):
     s = Service(tmp_path / "cache", "--workers", "0", env={"STBN_TOKENS": "s3cret"})
     try:
@@ -162,6 +164,7 @@ def test_post_scenes_needs_a_token_where_the_server_has_them(tmp_path):
         s.stop()
 
 
+@pytest.mark.slow
 def test_a_filtered_scene_builds_through_the_service(svc, tmp_path):
     """A filtered member is made on the server by the filter-adapted engine."""
     path = tmp_path / "taa.toml"

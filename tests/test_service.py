@@ -94,6 +94,7 @@ def test_bad_spec_is_422_with_the_cli_line(svc, raw):
     assert r.status_code == 422 and r.json() == {"detail": str(err.value)}
 
 
+@pytest.mark.slow
 def test_limits_and_bad_bodies(svc):
     r = svc.http.post("/masks", json={"size": [4096, 4096, 1]})
     assert r.status_code == 413 and r.json()["detail"].startswith("size: W*H*D must be at most")

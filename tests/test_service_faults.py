@@ -26,6 +26,7 @@ def _manifest(seed, depth=2):
 
 # -- 3: scene records -------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_a_scene_refused_for_a_full_queue_leaves_no_record(tmp_path):
     s = Service(tmp_path / "cache", "--workers", "1", "--max-queue", "1")
     try:
@@ -40,6 +41,7 @@ def test_a_scene_refused_for_a_full_queue_leaves_no_record(tmp_path):
         s.stop()
 
 
+@pytest.mark.slow
 def test_scene_records_count_in_the_cache_are_evicted_and_can_be_deleted(tmp_path):
     s = Service(tmp_path / "cache", "--workers", "1", "--lease-seconds", "2", "--cache-max-bytes", "1",
                 env={"STBN_TOKENS": "s3cret"})
@@ -64,6 +66,7 @@ def test_scene_records_count_in_the_cache_are_evicted_and_can_be_deleted(tmp_pat
         s.stop()
 
 
+@pytest.mark.slow
 def test_hostile_scene_and_short_keys_are_404_and_touch_nothing(tmp_path):
     s = Service(tmp_path / "cache", "--workers", "1")
     try:
@@ -86,6 +89,7 @@ def test_hostile_scene_and_short_keys_are_404_and_touch_nothing(tmp_path):
 
 # -- 4: a member evicted while `stbn scene request` waits ------------------------------
 
+@pytest.mark.slow
 def test_scene_request_makes_a_member_evicted_meanwhile_again(tmp_path):
     s = Service(tmp_path / "cache", "--workers", "1", "--lease-seconds", "1", "--cache-max-bytes", "1")
     try:
@@ -106,6 +110,7 @@ def test_scene_request_makes_a_member_evicted_meanwhile_again(tmp_path):
 
 # -- 10: HEAD ---------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_every_get_route_answers_head(tmp_path):
     from stbn.service.api import ROUTERS, create_app
     from stbn.service.config import Config
@@ -137,6 +142,7 @@ def test_every_get_route_answers_head(tmp_path):
 
 # -- 12: the size of a scene ------------------------------------------------------------
 
+@pytest.mark.slow
 def test_a_scene_of_too_many_masks_is_422_before_it_is_planned(tmp_path):
     from stbn.service.scenes_api import MAX_MEMBERS
     s = Service(tmp_path / "cache", "--workers", "1")
@@ -157,6 +163,7 @@ def test_a_scene_of_too_many_masks_is_422_before_it_is_planned(tmp_path):
 
 # -- 11 and 13: the client's keys, timeouts, retries and URLs ---------------------------
 
+@pytest.mark.slow
 def test_status_and_fetch_take_the_short_key_and_status_is_a_summary(tmp_path):
     s = Service(tmp_path / "cache", "--workers", "1")
     try:
@@ -186,6 +193,7 @@ def test_status_and_fetch_take_the_short_key_and_status_is_a_summary(tmp_path):
         s.stop()
 
 
+@pytest.mark.slow
 def test_request_timeout_prints_the_key_for_fetch(tmp_path):
     s = Service(tmp_path / "cache", "--workers", "1")
     try:
@@ -201,6 +209,7 @@ def test_request_timeout_prints_the_key_for_fetch(tmp_path):
         s.stop()
 
 
+@pytest.mark.slow
 def test_fetch_of_a_file_found_corrupt_waits_and_gets_the_mask_made_again(tmp_path):
     s = Service(tmp_path / "cache", "--workers", "1")
     try:
@@ -220,6 +229,7 @@ def test_fetch_of_a_file_found_corrupt_waits_and_gets_the_mask_made_again(tmp_pa
         s.stop()
 
 
+@pytest.mark.slow
 def test_a_port_out_of_range_is_a_malformed_url(tmp_path):
     for url in ("http://127.0.0.1:99999", "http://127.0.0.1:0", "https://h:65536/"):
         for args in (["status", "ab" * 32], ["fetch", "ab" * 32, "-o", str(tmp_path / "o")],
@@ -246,6 +256,7 @@ def test_broker_without_the_celery_extra_is_one_line_naming_the_extra(tmp_path):
                                                "pip install 'stbn[celery]'\n"), r.stderr
 
 
+@pytest.mark.slow
 def test_an_unreachable_broker_names_its_url_and_exits_3(tmp_path):
     url = f"redis://:hidden@127.0.0.1:{_free_port()}/0"
     r = subprocess.run([str(pathlib.Path(sys.executable).with_name("stbn")), "serve", "--port",
@@ -259,6 +270,7 @@ def test_an_unreachable_broker_names_its_url_and_exits_3(tmp_path):
 
 # -- 8 and 14: remote workers -----------------------------------------------------------
 
+@pytest.mark.slow
 def test_cancelling_a_job_on_a_remote_worker_ends_its_task(farm):
     a = farm.api()
     worker = farm.worker("--server", a.url)

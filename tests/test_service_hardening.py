@@ -62,6 +62,7 @@ def test_envmap_kind_spelled_with_an_escape_still_gets_the_image_checks(svc, tmp
     assert r.json()["detail"] == "image: this server reads no images (start it with --image-dir DIR)"
 
 
+@pytest.mark.slow
 def test_image_errors_reveal_no_path_existence_or_content(tmp_path):
     images = tmp_path / "images"
     images.mkdir()
@@ -147,6 +148,7 @@ class _Recorder(http.server.ThreadingHTTPServer):
         threading.Thread(target=self.serve_forever, daemon=True).start()
 
 
+@pytest.mark.slow
 def test_the_client_sends_its_token_to_the_server_origin_only(tmp_path):
     data = b"bytes of a file listed on another origin"
     other = _Recorder({"/loot": data})
@@ -234,6 +236,7 @@ def test_huge_request_heads_are_refused(tight):
     assert r.status_code == 200
 
 
+@pytest.mark.slow
 def test_a_flood_of_held_sockets_gets_503_not_500_and_passes(tight):
     spec = {**TINY, "seed": 61}
     tight.http.post("/masks", json=spec)
@@ -254,6 +257,7 @@ def test_a_flood_of_held_sockets_gets_503_not_500_and_passes(tight):
             s.close()
 
 
+@pytest.mark.slow
 def test_a_regenerated_exr_or_tiff_has_the_same_bytes_and_etag(svc):
     for fmt in ("exr-half", "tiff16"):
         spec = {**TINY, "seed": 71, "format": fmt, "layout": "stack"}
@@ -348,6 +352,7 @@ def test_head_ranges_and_if_range(svc):
         assert r.status_code == 200 and r.content == data, other
 
 
+@pytest.mark.slow
 def test_a_server_error_is_one_json_line_and_closes_the_connection(tmp_path):
     s = Service(tmp_path / "cache", "--workers", "0")
     try:
@@ -572,6 +577,7 @@ def test_a_full_disk_still_serves_and_workers_back_off(small_disk):
         s.stop()
 
 
+@pytest.mark.slow
 def test_a_scene_on_a_full_disk_is_refused_and_queues_nothing(small_disk):
     s = Service(small_disk / "cache", "--workers", "0")
     try:

@@ -206,6 +206,7 @@ def test_an_existing_output_folder_keeps_its_mode(tmp_path, umask, mode, full):
     assert (out / "notes.txt").exists() == full
 
 
+@pytest.mark.slow
 def test_cli_outputs_honour_the_umask(tmp_path):
     """The commands themselves, under umask 027: generate, scene build, analyze --plot."""
     manifest = tmp_path / "s.json"

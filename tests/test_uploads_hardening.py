@@ -92,6 +92,7 @@ def _upload(svc, key, files):
     return _put(svc, key, _tar(files), files["mask.json"])
 
 
+@pytest.mark.slow
 @needs_redis
 def test_special_and_sparse_members_are_refused_and_nothing_is_written(farm, tmp_path):
     svc = _api(farm, "--max-voxels", "1024")            # uploads up to 1024 * 64 B + 1 MiB
@@ -128,6 +129,7 @@ def test_special_and_sparse_members_are_refused_and_nothing_is_written(farm, tmp
     assert _upload(svc, key, files).status_code == 200
 
 
+@pytest.mark.slow
 @needs_redis
 def test_uploaded_bytes_must_be_what_the_spec_gives_and_records_well_formed(farm, tmp_path):
     svc = _api(farm)
@@ -187,6 +189,7 @@ def test_uploaded_bytes_must_be_what_the_spec_gives_and_records_well_formed(farm
     assert _upload(svc, key, files).status_code == 200
 
 
+@pytest.mark.slow
 @needs_redis
 def test_verify_uploads_makes_the_mask_again_and_refuses_other_bytes(farm, tmp_path):
     svc = _api(farm, "--verify-uploads", "1")
@@ -212,6 +215,7 @@ def test_verify_uploads_makes_the_mask_again_and_refuses_other_bytes(farm, tmp_p
         assert r.returncode == 2 and r.stderr.count("\n") == 1 and "--verify-uploads" in r.stderr, r.stderr
 
 
+@pytest.mark.slow
 @needs_redis
 def test_of_two_overlapping_uploads_of_a_job_the_one_answered_200_is_published(farm, tmp_path):
     svc = _api(farm)
@@ -243,6 +247,7 @@ def test_of_two_overlapping_uploads_of_a_job_the_one_answered_200_is_published(f
         check_files(svc, body)
 
 
+@pytest.mark.slow
 @needs_redis
 def test_an_upload_body_cut_off_by_a_kill_is_removed_at_restart(farm, tmp_path):
     svc = _api(farm)
@@ -276,6 +281,7 @@ def _swallow(call):
         pass
 
 
+@pytest.mark.slow
 @needs_redis
 def test_a_server_worker_killed_mid_job_leaves_no_job_folder_after_the_next_start(farm, tmp_path):
     svc = _api(farm)
@@ -352,6 +358,7 @@ def _fetch_paused(svc, key, out, meanwhile):
     return proc.returncode, stderr
 
 
+@pytest.mark.slow
 def test_a_download_of_an_evicted_file_ends_whole_and_a_cut_off_one_fails_clearly(tmp_path):
     svc = Service(tmp_path / "cache", "--workers", "1")
     try:

@@ -189,6 +189,7 @@ def test_time_budget_is_recorded(tmp_path):
     assert rec["spec"]["iterations"] == 10**6 and rec["spec"]["time_budget"] == 0.3
 
 
+@pytest.mark.slow
 def test_cosine_energy_defaults_bring_its_z_column_down():
     """cosine's own value term (kinds.COSINE_ENERGY) against the other kinds' default, at
     equal steps: the temporal low frequencies (lf_z) fall; the other kinds keep sigma_s 1

@@ -24,7 +24,7 @@ CASES = [
     ((16, 16, 4), 0.2, 0.2, 0.1, 0),    # tiny sigma: all energies tie
     ((16, 16, 4), 40.0, 40.0, 0.1, 0),  # huge sigma: kernel folded many times
     ((11, 16, 8), 1.9, 1.9, 0.5, 2),
-    ((40, 24, 16), 1.9, 1.9, 0.1, 5),   # rows inside, rows cut by one edge, wrapped rows
+    pytest.param((40, 24, 16), 1.9, 1.9, 0.1, 5, marks=pytest.mark.slow),   # rows inside, rows cut by one edge, wrapped rows
 ]
 
 
@@ -162,6 +162,7 @@ def test_idle_cpus_where_proc_stat_cannot_be_read(monkeypatch):
     assert vac.IdleCpus().average() == float("inf")
 
 
+@pytest.mark.slow
 def test_two_cores_by_default_from_parallel_min_voxels(device, monkeypatch):
     from stbn.kernels import void_and_cluster as vac
     from stbn.kernels.device import find_device
@@ -175,6 +176,7 @@ def test_two_cores_by_default_from_parallel_min_voxels(device, monkeypatch):
         np.testing.assert_array_equal(got, reference_ranks(size, seed=5))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("parallel", [False, True])
 def test_host_memory_buffers_change_no_rank(parallel, device, monkeypatch):
     """On a CPU the large buffers are host memory with huge pages (device.buffer):
