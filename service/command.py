@@ -13,7 +13,9 @@ def register(sub):
     srv.add_argument("--host", default=d.host, help=f"address to bind (default {d.host})")
     srv.add_argument("--port", type=int, default=d.port, help=f"port (default {d.port})")
     srv.add_argument("--cache", default=None, help="cache folder (default: the user cache folder)")
-    srv.add_argument("--workers", type=int, default=d.workers, help=f"worker processes (default {d.workers})")
+    srv.add_argument("--workers", type=int, default=None, help=f"worker processes (default {d.workers})")
+    srv.add_argument("--api-only", action="store_true",
+                     help="run no workers here: another `stbn serve` on the same --cache runs the jobs")
     srv.add_argument("--cache-max-bytes", type=config.parse_bytes, default=None, metavar="BYTES",
                      help="evict least recently used masks above this many bytes (K/M/G/T suffixes: 1G)")
     srv.add_argument("--token-file", default=None, help="accepted bearer tokens, one per line (also $STBN_TOKENS)")
@@ -74,7 +76,8 @@ def _cmd_serve(args):
         _celery_installed()
     cfg = config.Config(
         cache_dir=(pathlib.Path(args.cache) if args.cache else config.default_cache_dir()).absolute(),
-        host=args.host, port=args.port, workers=args.workers, max_bytes=args.cache_max_bytes,
+        host=args.host, port=args.port, max_bytes=args.cache_max_bytes, api_only=args.api_only,
+        workers=args.workers if args.workers is not None else 0 if args.api_only else config.Config.workers,
         tokens=config.load_tokens(args.token_file), insecure=args.insecure,
         lease_s=args.lease_seconds, max_voxels=args.max_voxels, max_sigma=args.max_sigma,
         max_iterations=args.max_iterations, max_queue=args.max_queue,

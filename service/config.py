@@ -36,10 +36,19 @@ class Config:
     broker: str | None = None         # redis://HOST:PORT/DB: Celery jobs, state in Redis
     visibility_timeout: float = 3600.0   # a task unacknowledged this long is delivered again
     verify_uploads: int = 0           # make 1 in N uploaded masks again and compare; 0: never
+    api_only: bool = False            # no workers here: another `stbn serve` on the cache runs the jobs
 
     def check(self):
         if self.workers < 0:
             raise ConfigError(f"--workers: must be >= 0, got {self.workers}")
+        if self.api_only and self.broker:
+            raise ConfigError("--api-only: with --broker no workers run here anyway (`stbn worker` runs the jobs)")
+        if self.api_only and self.workers:
+            raise ConfigError(f"--api-only: runs no workers here, so --workers must be 0 or left out, "
+                              f"got {self.workers}")
+        if self.workers == 0 and not self.api_only and not self.broker:    # its jobs would wait forever
+            raise ConfigError("--workers: 0 runs no jobs; pass --api-only if another `stbn serve` "
+                              "on the same --cache runs them")
         if not 0 <= self.port <= 65535:
             raise ConfigError(f"--port: must be in [0, 65535], got {self.port}")
         if self.max_bytes is not None and self.max_bytes < 0:

@@ -62,6 +62,20 @@ class Context:
             except sqlite3.Error as e:      # serving must not depend on writing (full disk)
                 log.warning("could not record the use of %s: %s", key, e)
 
+    def check_workers(self):
+        """503 before a new job is queued where no worker will run it: this process has
+        none up and no `stbn serve` on this cache has said within a lease that its
+        workers are (Store.worker_seen). With --broker a task waits in Redis for any
+        `stbn worker` started later, on any machine, so jobs are queued regardless."""
+        if self.cfg.broker or self.runner.alive():
+            return
+        seen = self.store.last_worker_seen()
+        ago = None if seen is None else time.time() - seen
+        if ago is None or ago > self.cfg.lease_s:
+            since = "yet" if ago is None else f"for {ago:.0f} s"
+            raise HTTPException(503, f"workers: no worker has been seen {since}: start "
+                                "`stbn serve --workers N` on this cache", {"Retry-After": "5"})
+
     def regenerate(self, key, why):
         """A ready entry is corrupt: make it again. The entry goes first, so that no
         worker can adopt it as a finished one; then the row is queued again."""

@@ -8,6 +8,7 @@ row, and hand everything else to a thread.
 """
 import json
 import math
+import time
 from typing import Literal
 
 from fastapi import APIRouter, Depends, HTTPException, Query
@@ -188,6 +189,7 @@ def _post(ctx, body, parsed):
         spec, key = parsed
     row = store.get(key)
     if row is None or row["status"] in ("failed", "cancelled"):
+        ctx.check_workers()
         try:
             row = store.submit(key, spec, cfg.max_queue)
         except QueueFull:
@@ -238,6 +240,8 @@ def list_masks(offset: int = Query(0, ge=0, le=2**31), limit: int = Query(50, ge
 @router.get("/healthz", summary="Liveness, queue depth and cache size")
 def healthz(ctx: Context = Depends(context)):
     jobs, cache_bytes = ctx.store.counts()
+    seen = ctx.store.last_worker_seen()
     return {"ok": True, "engine_version": stbn.ENGINE_VERSION, "jobs": jobs,
             "cache_bytes": cache_bytes + ctx.cache.scene_bytes(), "cache_max_bytes": ctx.cfg.max_bytes,
-            "workers": ctx.runner.alive()}
+            "workers": ctx.runner.alive(),
+            "worker_seen_s": None if seen is None else round(max(0.0, time.time() - seen), 3)}

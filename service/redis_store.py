@@ -332,6 +332,11 @@ class RedisStore:
     def worker_seen(self, name):
         self.r.zadd(f"{self.prefix}workers", {name: time.time()})
 
+    def last_worker_seen(self):
+        """store.Store.last_worker_seen: when a `stbn worker` last announced itself, or None."""
+        latest = self.r.zrevrange(f"{self.prefix}workers", 0, 0, withscores=True)
+        return latest[0][1] if latest else None
+
     def workers_alive(self):
         now = time.time()
         self.r.zremrangebyscore(f"{self.prefix}workers", "-inf", now - 60 * WORKER_TTL_S)

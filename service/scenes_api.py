@@ -99,6 +99,7 @@ def _post_scene(body, ctx):
         for m in plan["members"]:
             row = store.get(m["key"])
             if row is None or row["status"] in ("failed", "cancelled"):
+                ctx.check_workers()   # 503 at the first new member: none queued before it
                 try:
                     row = store.submit(m["key"], m["spec"], cfg.max_queue)
                 except QueueFull:    # the members queued so far stay queued; sending again is safe

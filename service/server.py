@@ -45,7 +45,7 @@ def run(cfg):
         runner = CeleryRunner(cfg.broker, cfg.visibility_timeout, store)
     else:
         store = repair(cache, cfg.lease_s)
-        runner = LocalRunner(cache.root, cfg.workers, cfg.lease_s, cfg.max_bytes)
+        runner = LocalRunner(cache.root, cfg.workers, cfg.lease_s, cfg.max_bytes, store)
     if cfg.max_bytes is not None:                 # a smaller limit than last time
         cache.evict(store, cfg.max_bytes, time.time() - cfg.lease_s)
     # uvicorn re-raises the SIGTERM it caught once it has shut down; exit through
@@ -64,7 +64,8 @@ def run(cfg):
         gc.collect()
         gc.freeze()
         print(f"stbn serve: http://{cfg.host}:{cfg.port}  cache {cache.root}  "
-              + (f"broker {_redacted(cfg.broker)}" if cfg.broker else f"workers {cfg.workers}"),
+              + (f"broker {_redacted(cfg.broker)}" if cfg.broker else
+                 "no workers (--api-only)" if cfg.api_only else f"workers {cfg.workers}"),
               file=sys.stderr, flush=True)
         uvicorn.run(app, host=cfg.host, port=cfg.port, log_level="warning", access_log=False,
                     http=guarded_protocol(cfg.client_timeout, MAX_HEAD, max_connections()),

@@ -34,7 +34,9 @@ CREATE TABLE IF NOT EXISTS generations (
     id INTEGER PRIMARY KEY, key TEXT NOT NULL, owner TEXT NOT NULL,
     started REAL NOT NULL, finished REAL, outcome TEXT
 );
+CREATE TABLE IF NOT EXISTS workers (name TEXT PRIMARY KEY, seen REAL NOT NULL);
 """
+WORKERS_KEPT_S = 86400.0   # rows of workers silent this long are dropped
 
 
 def storage_full(e):
@@ -230,6 +232,19 @@ class Store:
     def end_generation(self, gen_id, outcome):
         self._db().execute("UPDATE generations SET finished = ?, outcome = ? WHERE id = ?",
                            (time.time(), outcome, gen_id))
+
+    # -- workers -------------------------------------------------------------------
+
+    def worker_seen(self, name):
+        """name (a `stbn serve` with live worker processes) runs jobs on this cache now."""
+        now = time.time()
+        with self._tx() as db:
+            db.execute("INSERT OR REPLACE INTO workers (name, seen) VALUES (?, ?)", (name, now))
+            db.execute("DELETE FROM workers WHERE seen < ?", (now - WORKERS_KEPT_S,))
+
+    def last_worker_seen(self):
+        """When any worker on this cache last said it runs jobs (time.time()), or None."""
+        return self._db().execute("SELECT MAX(seen) FROM workers").fetchone()[0]
 
     def drop_idle(self, key, idle_since):
         """Drop a ready row not used since idle_since (eviction); True if dropped."""

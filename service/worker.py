@@ -8,9 +8,10 @@ A runner is what the API talks to; it has four methods:
     alive()       how many executors are up (shown by /healthz)
 
 LocalRunner is the embedded default: worker processes on this machine that poll the
-SQLite store. The distributed runner (stbn.service.tasks.CeleryRunner) sends a Celery
-task in submit() whose worker (`stbn worker`) calls run_job() with the Redis store, so
-the API stays the same.
+SQLite store. While they are up it also records so in the store (Store.worker_seen),
+for replicas that run none (`stbn serve --api-only`). The distributed runner
+(stbn.service.tasks.CeleryRunner) sends a Celery task in submit() whose worker
+(`stbn worker`) calls run_job() with the Redis store, so the API stays the same.
 """
 import logging
 import multiprocessing
@@ -195,6 +196,7 @@ def _worker_main(cache_dir, lease_s, max_bytes, parent_pid, wake):
     store = Store(cache.root / "queue.sqlite3")
     owner = f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
     import stbn.generate  # noqa: F401 -- load the engine before the first job
+    log.info("worker %d: ready", os.getpid())
     wake.settimeout(POLL_S)
     pause = 0.0                      # back-off while the disk is full (or SQLite fails)
     while not stopping.is_set() and os.getppid() == parent_pid:
@@ -227,12 +229,14 @@ class LocalRunner:
     and one killed while asleep never does).
     """
 
-    def __init__(self, cache_dir, workers, lease_s, max_bytes=None):
+    def __init__(self, cache_dir, workers, lease_s, max_bytes=None, store=None):
         self.args = (str(pathlib.Path(cache_dir).resolve()), lease_s, max_bytes, os.getpid())
-        self.count = workers
+        self.count, self.lease_s, self.store = workers, lease_s, store
+        self.name = f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
         self.ctx = multiprocessing.get_context("spawn")   # no OpenCL or threads inherited
         self.workers, self.stopping = [], threading.Event()   # [(process, our socket end)]
         self.watcher = threading.Thread(target=self._watch, daemon=True)
+        self.announcer = threading.Thread(target=self._announce, daemon=True)
 
     def _spawn(self):
         ours, theirs = socket.socketpair()
@@ -262,9 +266,28 @@ class LocalRunner:
                     self.workers[i] = self._spawn()
                     born[i] = time.monotonic()
 
+    def _announce(self):
+        # Every lease / 5 while a worker process is up, the shared store hears that jobs
+        # queued on this cache will run: a replica without workers (--api-only) queues
+        # new jobs only while some `stbn serve` with workers says so (deps.Context).
+        failing = False
+        while True:
+            try:
+                if self.alive():
+                    self.store.worker_seen(self.name)
+                failing = False
+            except Exception as e:   # full disk, a locked file: said again next time
+                if not failing:
+                    log.warning("could not record that this service's workers are up: %s", e)
+                failing = True
+            if self.stopping.wait(max(0.2, self.lease_s / 5)):
+                return
+
     def start(self):
         self.workers = [self._spawn() for _ in range(self.count)]
         self.watcher.start()
+        if self.store is not None and self.count:
+            self.announcer.start()
 
     def submit(self, key):
         for _, ours in list(self.workers):
@@ -280,6 +303,8 @@ class LocalRunner:
         self.stopping.set()
         if self.watcher.is_alive():
             self.watcher.join()
+        if self.announcer.is_alive():
+            self.announcer.join()
         workers, self.workers = self.workers, []
         for p, _ in workers:
             p.terminate()            # SIGTERM: give the job back at its next progress call

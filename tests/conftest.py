@@ -126,9 +126,37 @@ class Service(Child):
                 time.sleep(0.1)
         raise AssertionError(f"stbn serve did not come up: {self.output()}")
 
+    held = ()
+
     def stop(self):
         self.http.close()
+        for pid in self.held:          # idle when held: nothing of theirs to give back
+            os.kill(pid, signal.SIGKILL)
         super().stop()
+
+    def worker_pids(self):
+        """The service's worker processes (spawned children; not its resource tracker)."""
+        pids = []
+        for children in pathlib.Path(f"/proc/{self.proc.pid}/task").glob("*/children"):
+            for pid in children.read_text().split():
+                try:
+                    if b"spawn_main" in pathlib.Path(f"/proc/{pid}/cmdline").read_bytes():
+                        pids.append(int(pid))
+                except FileNotFoundError:
+                    pass
+        return pids
+
+    def hold_workers(self, count=1):
+        """SIGSTOP the service's worker processes once they are ready (idle, before any
+        job): they stay up, so the service and its replicas take new jobs, which stay
+        queued until stop()."""
+        pids = until(lambda: (lambda p: len(p) == count and all(
+            f"worker {pid}: ready" in self.output() for pid in p) and p)(self.worker_pids()),
+                     what="the workers to be ready")
+        for pid in pids:
+            os.kill(pid, signal.SIGSTOP)
+        self.held = pids
+        return pids
 
     def generations(self, key):
         with sqlite3.connect(self.cache / "queue.sqlite3") as db:

@@ -262,7 +262,7 @@ def test_request_of_a_bad_image_name_exits_2_nothing_written(svc, tmp_path):
 
 
 def test_a_server_without_an_image_dir_reads_no_scene_images(tmp_path):
-    s = Service(tmp_path / "cache", "--workers", "0")
+    s = Service(tmp_path / "cache", "--api-only")
     try:
         r = s.http.post("/scenes", json=manifest())
         assert r.status_code == 422

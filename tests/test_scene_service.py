@@ -148,8 +148,9 @@ def test_request_without_a_server_exits_3(tmp_path):
 
 
 def test_post_scenes_needs_a_token_where_the_server_has_them(tmp_path):
-    s = Service(tmp_path / "cache", "--workers", "0", env={"STBN_TOKENS": "s3cret"})
+    s = Service(tmp_path / "cache", env={"STBN_TOKENS": "s3cret"})
     try:
+        s.hold_workers()                   # the members stay queued
         assert s.http.post("/scenes", json=MANIFEST).status_code == 401
         assert s.http.post("/scenes", json=MANIFEST, headers={"Authorization": "Bearer no"}).status_code == 403
         r = s.http.post("/scenes", json=MANIFEST, headers={"Authorization": "Bearer s3cret"})

@@ -228,9 +228,10 @@ def test_corrupt_file_is_never_served(svc):
 @pytest.mark.slow
 def test_queue_full_cancel_and_tokens(tmp_path):
     (tmp_path / "tokens").write_text("# service tokens\ns3cret\n")
-    s = Service(tmp_path / "cache", "--workers", "0", "--max-queue", "2", "--token-file",
+    s = Service(tmp_path / "cache", "--max-queue", "2", "--token-file",
                 str(tmp_path / "tokens"), env={"STBN_TOKENS": "other"})
     try:
+        s.hold_workers()                     # jobs stay queued
         a, b, c = ({**TINY, "seed": n} for n in (11, 12, 13))
         r = s.http.post("/masks", json=a)
         assert r.status_code == 401 and r.headers["www-authenticate"] == "Bearer"

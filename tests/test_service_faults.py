@@ -257,6 +257,60 @@ def test_an_unreachable_broker_names_its_url_and_exits_3(tmp_path):
     assert "hidden" not in r.stderr and "Traceback" not in r.stderr
 
 
+def test_workers_0_is_refused_unless_api_only_and_hostile_combinations_are_one_line(tmp_path):
+    port = str(_free_port())
+    for flags, line in (
+            (["--workers", "0"], "--workers: 0 runs no jobs; pass --api-only if another `stbn serve` on "
+                                 "the same --cache runs them"),
+            (["--api-only", "--workers", "2"], "--api-only: runs no workers here, so --workers must be 0 or "
+                                               "left out, got 2"),
+            (["--api-only", "--broker", "redis://127.0.0.1:1/0"],
+             "--api-only: with --broker no workers run here anyway (`stbn worker` runs the jobs)"),
+            (["--workers", "-1", "--api-only"], "--workers: must be >= 0, got -1")):
+        r = cli("serve", "--port", port, "--cache", str(tmp_path / "c"), *flags)
+        assert (r.returncode, r.stderr) == (2, f"stbn: error: {line}\n"), (flags, r.stderr)
+    r = cli("serve", "--api-only=yes", "--cache", str(tmp_path / "c"))
+    assert r.returncode == 2 and "--api-only" in r.stderr.splitlines()[-1]
+    assert "another `stbn serve` on the same --cache runs the jobs" in " ".join(cli("serve", "--help").stdout.split())
+
+
+def test_an_api_only_replica_refuses_new_jobs_until_a_worker_runs_on_its_cache(tmp_path):
+    lease = ("--lease-seconds", "2")
+    api = Service(tmp_path / "cache", "--api-only", *lease)
+    worker = None
+    try:
+        spec = {**TINY, "seed": 150}
+        for path, body in (("/masks", spec), ("/scenes", _manifest(150))):
+            r = api.http.post(path, json=body)
+            assert r.status_code == 503 and int(r.headers["retry-after"]) > 0, r.text
+            assert r.json()["detail"] == ("workers: no worker has been seen yet: start "
+                                          "`stbn serve --workers N` on this cache")
+        assert api.http.get("/masks").json()["total"] == 0 and api.http.get("/scenes").json()["total"] == 0
+        assert api.http.get("/healthz").json()["worker_seen_s"] is None
+
+        worker = Service(tmp_path / "cache", "--workers", "1", *lease)
+        assert 0 <= api.http.get("/healthz").json()["worker_seen_s"] < 2
+        r = api.http.post("/masks", json=spec)
+        assert r.status_code == 202, r.text
+        check_files(api, api.wait(spec_key(spec)))
+        assert api.http.post("/masks", json=spec).status_code == 200
+        assert api.http.post("/scenes", json=_manifest(150)).status_code in (200, 202)
+
+        worker.stop()
+        worker = None
+        time.sleep(2.5)                     # a lease without a word from any worker
+        r = api.http.post("/masks", json={**TINY, "seed": 151})
+        detail = r.json()["detail"]
+        assert r.status_code == 503 and re.fullmatch(r"workers: no worker has been seen for [2-9] s: "
+                                                     r"start `stbn serve --workers N` on this cache", detail)
+        assert api.http.post("/masks", json=spec).status_code == 200     # ready masks are still served
+        assert api.http.get(f"/masks/{spec_key({**TINY, 'seed': 151})}").status_code == 404
+    finally:
+        api.stop()
+        if worker is not None:
+            worker.stop()
+
+
 # -- 8 and 14: remote workers -----------------------------------------------------------
 
 def test_cancelling_a_job_on_a_remote_worker_ends_its_task(farm):

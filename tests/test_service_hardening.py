@@ -24,27 +24,14 @@ from test_service import SLOW, STBN, TINY, Service, _free_port, check_files, cli
 from conftest import until, write_exr
 
 
-def _worker_pids(svc):
-    """The service's worker processes (spawned children; not its resource tracker)."""
-    pids = []
-    for children in pathlib.Path(f"/proc/{svc.proc.pid}/task").glob("*/children"):
-        for pid in children.read_text().split():
-            try:
-                if b"spawn_main" in pathlib.Path(f"/proc/{pid}/cmdline").read_bytes():
-                    pids.append(int(pid))
-            except FileNotFoundError:
-                pass
-    return pids
-
-
 @pytest.mark.slow
 def test_a_worker_killed_while_idle_does_not_wedge_the_api(tmp_path):
     s = Service(tmp_path / "cache", "--workers", "1")
     try:
-        [pid] = until(lambda: _worker_pids(s), what="a worker")
+        [pid] = until(lambda: s.worker_pids(), what="a worker")
         time.sleep(1.5)                    # idle: asleep, waiting for a wake-up
         os.kill(pid, signal.SIGKILL)       # as the OOM killer would
-        until(lambda: [p for p in _worker_pids(s) if p != pid], what="the replacement worker")
+        until(lambda: [p for p in s.worker_pids() if p != pid], what="the replacement worker")
         spec = {**TINY, "seed": 31}
         r = s.http.post("/masks", json=spec, timeout=10)
         assert r.status_code in (200, 202), r.text
@@ -70,8 +57,9 @@ def test_image_errors_reveal_no_path_existence_or_content(tmp_path):
     write_exr(tmp_path / "outside.exr", 1.0)
     (images / "link.exr").symlink_to(tmp_path / "outside.exr")
     env = {"kind": "envmap", "size": [8, 8, 2], "iterations": 10, "format": "npy"}
-    s = Service(tmp_path / "cache", "--workers", "0", "--image-dir", str(images))
+    s = Service(tmp_path / "cache", "--image-dir", str(images))
     try:
+        s.hold_workers()                   # the accepted job stays queued
         answers = {}
         for name in ("missing.exr", "notes.exr", "../outside.exr", "link.exr", str(images / "sky.exr"),
                      "sky.exr\0", "\ud800.exr", "."):
@@ -349,7 +337,7 @@ def test_head_ranges_and_if_range(svc):
 
 
 def test_a_server_error_is_one_json_line_and_closes_the_connection(tmp_path):
-    s = Service(tmp_path / "cache", "--workers", "0")
+    s = Service(tmp_path / "cache", "--api-only")
     try:
         with sqlite3.connect(s.cache / "queue.sqlite3") as db:
             db.execute("DROP TABLE masks")            # a broken database under a live service
@@ -511,7 +499,7 @@ def test_a_worker_killed_while_writing_then_deleted_leaves_no_staging(tmp_path):
         staging = s.cache / "entries" / f".{key}.abc123"       # what it leaves when killed writing
         staging.mkdir()
         (staging / "mask.npy").write_bytes(b"\0" * 1000)
-        for pid in _worker_pids(s):
+        for pid in s.worker_pids():
             os.kill(pid, signal.SIGKILL)
         assert s.http.delete(f"/masks/{key}").json()["status"] == "cancelled"
         until(lambda: not staging.exists(), timeout=10, what="the staging folder to go")
@@ -552,7 +540,7 @@ def test_a_full_disk_still_serves_and_workers_back_off(small_disk):
         key = spec_key(spec)
         s.http.post("/masks", json=spec)
         body = s.wait(key)
-        [worker] = _worker_pids(s)
+        [worker] = s.worker_pids()
         waiting = s.http.post("/masks", json={**TINY, "seed": 141, "size": [64, 64, 16]}).json()["key"]
         _fill(small_disk)
         seen = set()
@@ -560,7 +548,7 @@ def test_a_full_disk_still_serves_and_workers_back_off(small_disk):
             time.sleep(0.25)               # quietly, not the GET
             check_files(s, s.http.get(f"/masks/{key}").json())
             assert s.http.head(body["files"][0]["url"]).status_code == 200
-            seen.update(_worker_pids(s))
+            seen.update(s.worker_pids())
         assert seen == {worker}                           # no crash loop: it waits, longer each time
         assert "disk is full; trying again in 2 s" in s.output()
         r = s.http.post("/masks", json={**TINY, "seed": 143})
@@ -573,8 +561,9 @@ def test_a_full_disk_still_serves_and_workers_back_off(small_disk):
 
 
 def test_a_scene_on_a_full_disk_is_refused_and_queues_nothing(small_disk):
-    s = Service(small_disk / "cache", "--workers", "0")
+    s = Service(small_disk / "cache")
     try:
+        s.hold_workers()
         _fill(small_disk)
         manifest = {"tile": [8, 8], "pass": [{"name": "a", "sampling": "scalar", "depth": 2}]}
         r = s.http.post("/scenes", json=manifest)
@@ -594,8 +583,9 @@ def test_a_failed_job_has_one_line_in_its_row_and_a_traceback_in_the_log(tmp_pat
     images.mkdir()
     _write_half_lit_exr(images / "sky.exr", left=True)
     env = {"kind": "envmap", "size": [8, 8, 2], "iterations": 10, "format": "npy", "image": "sky.exr"}
-    a = Service(tmp_path / "cache", "--workers", "0", "--image-dir", str(images))
+    a = Service(tmp_path / "cache", "--image-dir", str(images))
     try:
+        a.hold_workers()
         key = a.http.post("/masks", json=env).json()["key"]         # queued; nobody runs it yet
     finally:
         a.stop()

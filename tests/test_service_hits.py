@@ -81,7 +81,7 @@ def test_kept_answers_are_bounded_and_dropped_oldest_first():
 @pytest.mark.slow
 def test_kept_answers_equal_the_full_path_and_follow_an_evict_elsewhere(tmp_path):
     a = Service(tmp_path / "cache", "--workers", "1")
-    b = Service(tmp_path / "cache", "--workers", "0")      # SQLite state shared through the folder
+    b = Service(tmp_path / "cache", "--api-only")        # SQLite state shared through the folder
     try:
         spec = {**TINY, "seed": 61}
         key = spec_key(spec)
