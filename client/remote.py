@@ -32,6 +32,10 @@ class Busy(JobEnded):
         self.retry_after = retry_after
 
 
+class Evicted(JobEnded):
+    """A file of a mask listed as ready was gone when asked for (evicted meanwhile)."""
+
+
 class TimedOut(JobEnded):
     """--timeout ran out while the job of key (None before the first answer) went on."""
 
@@ -128,6 +132,8 @@ def download(client, resource, out_dir):
             with client.stream("GET", f["url"]) as r, open(staging / _safe_name(f["name"]), "wb") as out:
                 if r.status_code != 200:
                     r.read()
+                    if r.status_code == 404:
+                        raise Evicted(f"{f['name']}: no longer on the server (evicted meanwhile)")
                     _check(r)
                     raise JobEnded(f"server: {r.status_code} for {f['name']}")
                 try:
@@ -148,24 +154,35 @@ def download(client, resource, out_dir):
     return len(resource["files"])
 
 
+def fetch(client, send, deadline, bar, out_dir):
+    """(the resource, files written): wait for the mask (send() asks first) and download
+    it into out_dir, before the deadline. A 503 on a file (found corrupt there, being
+    made again) is waited out and the mask asked for again; a mask evicted between two
+    of its files is asked for again with a POST of its spec, which makes it anew. A
+    download cut short writes nothing (download)."""
+    while True:
+        resource = _wait(client, send, deadline, bar)
+        try:
+            return resource, download(client, resource, out_dir)
+        except Busy as e:
+            pause = e.retry_after
+            send = lambda: client.get(f"/masks/{resource['key']}")  # noqa: E731
+        except Evicted:
+            pause = 0.5             # a server that lists files it then denies is not polled hot
+            send = lambda: client.post("/masks", json=resource["spec"])  # noqa: E731
+        if time.monotonic() + pause > deadline:
+            raise TimedOut(resource["key"]) from None
+        time.sleep(pause)
+
+
 def _get(client, args, send):
-    """Wait for the mask (send() asks first) and download it into args.output. A 503
-    on a file (found corrupt there, being made again) is waited out and the mask asked
-    for again, within --timeout; on a timeout the key is printed for `stbn fetch`."""
+    """fetch() into args.output within --timeout; on a timeout the key is printed for
+    `stbn fetch`."""
     check_output(args.output)
     bar = ProgressBar(enabled=not args.quiet)
     deadline = time.monotonic() + args.timeout
     try:
-        while True:
-            resource = _wait(client, send, deadline, bar)
-            try:
-                n = download(client, resource, args.output)
-                break
-            except Busy as e:
-                if time.monotonic() + e.retry_after > deadline:
-                    raise TimedOut(resource["key"]) from None
-                time.sleep(e.retry_after)
-                send = lambda: client.get(f"/masks/{resource['key']}")  # noqa: E731
+        resource, n = fetch(client, send, deadline, bar, args.output)
     except TimedOut as e:
         if e.key:
             print(e.key)

@@ -112,11 +112,10 @@ def _cmd_request(client, args):
             try:
                 # Asked for again rather than looked up: a member evicted since the scene
                 # was posted (an older mask on a small cache) is made again.
-                resource = remote._wait(client, lambda: client.post("/masks", json=member["spec"]),
-                                        deadline, progress)
+                remote.fetch(client, lambda: client.post("/masks", json=member["spec"]),
+                             deadline, progress, pathlib.Path(tmp) / key)
             except remote.JobEnded as e:
                 raise remote.JobEnded(f"pass {member['readers'][0]}: {e}") from None
-            remote.download(client, resource, pathlib.Path(tmp) / key)
             return member_values(pathlib.Path(tmp) / key, member)
         try:
             record = build(body["plan"], args.output, values_of)

@@ -220,6 +220,42 @@ def test_fetch_of_a_file_found_corrupt_waits_and_gets_the_mask_made_again(tmp_pa
         s.stop()
 
 
+def test_fetch_of_a_mask_evicted_between_two_of_its_files_asks_for_it_again(tmp_path):
+    """`stbn fetch` (run here, to act between its requests) of a mask that another mask
+    evicts from a tiny cache after its first file: the spec is posted again, the mask
+    made again and fetched whole; no part of the first try is left."""
+    import argparse
+    import hashlib
+    from stbn.client import remote
+    s = Service(tmp_path / "cache", "--workers", "1", "--lease-seconds", "1", "--cache-max-bytes", "1")
+    try:
+        spec = {**TINY, "seed": 160}
+        key = s.http.post("/masks", json=spec).json()["key"]
+        first, second = (f["name"] for f in s.wait(key)["files"])       # mask.npy, mask.json
+        listed = {f["name"]: f["sha256"] for f in s.http.get(f"/masks/{key}").json()["files"]}
+        evicted = []
+
+        def evict_before_the_second_file(request):
+            if request.url.path.endswith(f"/files/{second}") and not evicted:
+                time.sleep(1.3)             # idle for a lease: the next mask made evicts it
+                other = s.http.post("/masks", json={**TINY, "seed": 161}).json()["key"]
+                s.wait(other)
+                assert s.http.get(f"/masks/{key}").status_code == 404
+                evicted.append(other)
+        out = tmp_path / "out" / "o"
+        args = argparse.Namespace(server=s.url, token=None, output=str(out), timeout=60.0, quiet=True, key=key)
+        with remote._client(args) as client:
+            client.event_hooks["request"].append(evict_before_the_second_file)
+            assert remote._cmd_fetch(client, args) == 0
+        assert evicted and s.generations(key) == 2
+        assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["o"]     # no staging left
+        assert sorted(p.name for p in out.iterdir()) == sorted([first, second])
+        assert hashlib.sha256((out / first).read_bytes()).hexdigest() == listed[first]   # the same bytes
+        assert json.loads((out / second).read_bytes())["key"] == key
+    finally:
+        s.stop()
+
+
 def test_a_port_out_of_range_is_a_malformed_url(tmp_path):
     for url in ("http://127.0.0.1:99999", "http://127.0.0.1:0", "https://h:65536/"):
         for args in (["status", "ab" * 32], ["fetch", "ab" * 32, "-o", str(tmp_path / "o")],
