@@ -2,7 +2,8 @@
 names generate() writes for the spec, each file's format, shape and pixel type, and
 values that the spec's kind and encoding can give. Scalar masks are checked exactly:
 every frame (with ranks=slice) or the volume holds each level rank / count once, as
-the format stores it. Vector masks: value ranges, unit length of directions, the
+the format stores it. Vector masks: value ranges, unit length of directions, each
+frame's values distributed as the kind draws them (_spread; envmap excepted), the
 unused channels and the pdf channel as the encoding writes them.
 
 `stbn serve --verify-uploads N` also makes 1 in N uploaded masks again here and
@@ -161,6 +162,7 @@ def _vector(spec, kind, data, name):
                           f"{np.abs(length - 1).max():.3g})")
         if spec["kind"] in UPPER and comps[..., 2].min() < -tol:
             raise Refused(f"{name}: directions must point into the upper hemisphere (z >= 0)")
+    _spread(spec, comps, name, tol)
     if fmt == "npy" or c == 4:
         return
     unused = data[..., c:3]         # an unused component reads as 0
@@ -179,6 +181,47 @@ def _vector(spec, kind, data, name):
             raise Refused(f"{name}: channel A must hold the cosine pdf of each direction")
     elif alpha.min() < 0:
         raise Refused(f"{name}: channel A (the pdf) must not be negative")
+
+
+def _uniform_coordinates(kind, spec, v):
+    """(frames, n, k) coordinates of each frame's samples v (frames, n, C) that are
+    uniform on [0, 1) where v is drawn as stbn.distributions draws the kind: a
+    component; the height (1 - z, (1 - z) / 2, or 1 - z^2 for cosine weights) and the
+    azimuth of a direction."""
+    if kind == "vector":
+        return v if spec["range"] == "unit" else (v + 1) / 2
+    azimuth = np.mod(np.arctan2(v[..., 1], v[..., 0]) / (2 * np.pi), 1.0)[..., None]
+    if v.shape[-1] == 2:
+        return azimuth
+    z = v[..., 2:3]
+    height = {"unitvec": (1 - z) / 2, "hemisphere": 1 - z, "cosine": 1 - z * z}[kind]
+    return np.concatenate([height, azimuth], axis=-1)
+
+
+def _spread(spec, comps, name, tol):
+    """Each frame holds a stratified draw of the kind's distribution, only permuted
+    (stbn.distributions): each of its uniform coordinates must be within a
+    Kolmogorov-Smirnov distance of 2 / sqrt(n) plus the file's precision of the uniform
+    law (honest draws stay below 1.1 / sqrt(n): 12 seeds of each kind, n = 4 .. 16384),
+    and unitvec dim 1 must hold +1 in half of each frame as nearly. A constant or
+    biased field is far off. Envmap: its image gives the law, not checked here."""
+    kind = spec["kind"]
+    if kind == "envmap":
+        return
+    frames, n = comps.shape[0], comps.shape[1] * comps.shape[2]
+    v = comps.reshape(frames, n, -1)
+    if v.shape[-1] == 1 and kind == "unitvec":
+        off = np.abs((v[..., 0] > 0).mean(axis=1) - 0.5)
+    else:
+        s = np.sort(_uniform_coordinates(kind, spec, v), axis=1)
+        i = np.arange(n)[None, :, None]
+        off = np.maximum((i + 1) / n - s, s - i / n).max(axis=(1, 2))
+    limit = 2 / math.sqrt(n) + 4 * tol
+    bad = np.flatnonzero(off > limit)
+    if bad.size:
+        where = f"frame {bad[0]}" if frames > 1 else "the frame"
+        raise Refused(f"{name}: {where} is not distributed as kind {kind} draws it (Kolmogorov-Smirnov "
+                      f"distance {off[bad[0]]:.3g} from its law, at most {limit:.3g})")
 
 
 def same_as_local(spec, key, listed):

@@ -187,6 +187,37 @@ def test_uploaded_bytes_must_be_what_the_spec_gives_and_records_well_formed(farm
     assert _upload(svc, key, files).status_code == 200
 
 
+def _half_duplicated(data):
+    """Each frame's texels with the larger half of component 1 replaced by those with
+    the smaller half: every texel as the encoding writes one, the field biased."""
+    flat = data.reshape(len(data), -1, data.shape[-1]).copy()
+    for frame in flat:
+        order = np.argsort(frame[:, 0], kind="stable")
+        frame[order[len(order) // 2:]] = frame[order[:len(order) // 2]]
+    return flat.reshape(data.shape)
+
+
+@needs_redis
+def test_a_forged_vector_field_of_the_wrong_distribution_is_refused(farm, tmp_path):
+    svc = _api(farm)
+    raw = {"kind": "unitvec", "size": [16, 16, 2], "format": "npy", "iterations": 10, "seed": 87}
+    _, key, files = _made(tmp_path, raw)
+    _job(svc, farm, raw)
+    vectors = np.load(io.BytesIO(files["mask.npy"]))
+    buf = io.BytesIO()
+    np.save(buf, np.broadcast_to(vectors[:, :1, :1], vectors.shape).copy())   # one direction everywhere
+    constant = buf.getvalue()
+    buf = io.BytesIO()
+    np.save(buf, np.abs(vectors))           # unit vectors, all in one octant
+    biased = buf.getvalue()
+    for content in (constant, biased):
+        line = _refused(_upload(svc, key, _resealed({**files, "mask.npy": content})))
+        assert line.startswith("mask.npy: frame 0 is not distributed as kind unitvec draws it "
+                               "(Kolmogorov-Smirnov distance "), line
+    _nothing_written(farm.cache, key)
+    assert _upload(svc, key, files).status_code == 200
+
+
 @needs_redis
 def test_verify_uploads_makes_the_mask_again_and_refuses_other_bytes(farm, tmp_path):
     svc = _api(farm, "--verify-uploads", "1")
@@ -430,3 +461,36 @@ def test_honest_masks_pass_the_upload_checks_and_tampered_ones_do_not(raw, tmp_p
     args = (spec, kind, tampered, name) if kind.vector else (spec, tampered, name)
     with pytest.raises(upload_check.Refused, match=name):
         check(*args)
+
+
+SPREAD = [
+    {"kind": "unitvec", "size": [16, 16, 2], "format": "npy", "iterations": 10},
+    {"kind": "unitvec", "dim": 1, "size": [16, 16, 2], "format": "npy", "iterations": 10},
+    {"kind": "unitvec", "dim": 2, "size": [16, 16, 2], "format": "exr-half", "iterations": 10},
+    {"kind": "hemisphere", "size": [16, 16, 2], "format": "png16", "iterations": 10},
+    {"kind": "cosine", "size": [16, 16, 2], "format": "tiff16", "layout": "stack", "iterations": 10},
+    {"kind": "vector", "dim": 3, "range": "signed", "size": [16, 16, 2], "format": "tiff16", "iterations": 10},
+    {"kind": "vector", "dim": 4, "size": [16, 16, 2], "format": "exr-float", "iterations": 10},
+    {"kind": "cosine", "size": [128, 128, 2], "format": "png8", "iterations": 0},
+]
+
+
+@pytest.mark.parametrize("raw", SPREAD, ids=lambda r: f"{r['kind']}{r.get('dim', '')}-{r['format']}-{r['size'][0]}")
+def test_vector_masks_must_hold_their_kinds_distribution(raw, tmp_path):
+    """Honest masks pass; a constant field and one biased to half of each frame's
+    values, every texel valid on its own, are refused."""
+    from stbn.kinds import KINDS
+    from stbn.service import upload_check
+    spec, key, files = _made(tmp_path, raw)
+    folder = tmp_path / "made" / key
+    upload_check.check_files(spec, folder)
+    kind, (w, h, frames), name = KINDS[spec["kind"]], spec["size"], upload_check.file_names(spec)[0]
+    if spec["format"] == "npy":
+        data = upload_check._npy(folder / name, (frames, h, w, kind.components(spec))).reshape(frames, h, w, -1)
+    else:
+        data = upload_check._image(folder / name, w, h, 4, spec["format"], frames if spec["layout"] == "stack" else 1)
+    constant = np.broadcast_to(data[:, :1, :1], data.shape).copy()
+    for forged in (constant, _half_duplicated(data)):
+        with pytest.raises(upload_check.Refused, match=rf"^{name}: (the frame|frame 0) is not distributed as "
+                                                       rf"kind {spec['kind']} draws it"):
+            upload_check._vector(spec, kind, forged, name)
