@@ -63,18 +63,20 @@ class Context:
                 log.warning("could not record the use of %s: %s", key, e)
 
     def check_workers(self):
-        """503 before a new job is queued where no worker will run it: this process has
-        none up and no `stbn serve` on this cache has said within a lease that its
-        workers are (Store.worker_seen). With --broker a task waits in Redis for any
-        `stbn worker` started later, on any machine, so jobs are queued regardless."""
-        if self.cfg.broker or self.runner.alive():
+        """503 before a new job is queued where no worker would run it. The runner's
+        alive(): this process's workers, or with --broker the `stbn worker`s heard
+        from within redis_store.WORKER_TTL_S. Else, without --broker, a `stbn serve`
+        with workers on this cache that said so within a lease (Store.worker_seen)."""
+        if self.runner.alive():
             return
         seen = self.store.last_worker_seen()
         ago = None if seen is None else time.time() - seen
-        if ago is None or ago > self.cfg.lease_s:
-            since = "yet" if ago is None else f"for {ago:.0f} s"
-            raise HTTPException(503, f"workers: no worker has been seen {since}: start "
-                                "`stbn serve --workers N` on this cache", {"Retry-After": "5"})
+        if self.cfg.broker or ago is None or ago > self.cfg.lease_s:
+            start = ("`stbn worker` with this service's --broker" if self.cfg.broker else
+                     "`stbn serve --workers N` on this cache")
+            raise HTTPException(503, f"workers: no worker has been seen"
+                                f"{'' if ago is None else f' for {ago:.0f} s'}: start {start}",
+                                {"Retry-After": "5"})
 
     def regenerate(self, key, why):
         """A ready entry is corrupt: make it again. The entry goes first, so that no

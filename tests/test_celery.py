@@ -286,8 +286,9 @@ def test_an_upload_is_checked_file_by_file_and_published_whole(farm, tmp_path):
     auth = {"Authorization": "Bearer farm-token"}
     a = farm.api("--max-voxels", "1024", env=env)     # uploads up to 1024 * 64 B + 1 MiB
     spec = {**TINY, "seed": 50}
+    farm.redis.store.worker_seen("tester")                             # we play the worker
     key = a.http.post("/masks", json=spec, headers=auth).json()["key"]
-    outcome, normal = farm.redis.store.claim_key(key, "tester", 60)    # we play the worker
+    outcome, normal = farm.redis.store.claim_key(key, "tester", 60)
     assert outcome == "claimed"
     made = run_cli("generate", "scalar", "--size", "16x16x4", "--seed", "50", "--format", "npy",
                    "-o", tmp_path / "made", "-q", timeout=120)

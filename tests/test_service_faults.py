@@ -319,7 +319,7 @@ def test_an_api_only_replica_refuses_new_jobs_until_a_worker_runs_on_its_cache(t
         for path, body in (("/masks", spec), ("/scenes", _manifest(150))):
             r = api.http.post(path, json=body)
             assert r.status_code == 503 and int(r.headers["retry-after"]) > 0, r.text
-            assert r.json()["detail"] == ("workers: no worker has been seen yet: start "
+            assert r.json()["detail"] == ("workers: no worker has been seen: start "
                                           "`stbn serve --workers N` on this cache")
         assert api.http.get("/masks").json()["total"] == 0 and api.http.get("/scenes").json()["total"] == 0
         assert api.http.get("/healthz").json()["worker_seen_s"] is None
@@ -345,6 +345,19 @@ def test_an_api_only_replica_refuses_new_jobs_until_a_worker_runs_on_its_cache(t
         api.stop()
         if worker is not None:
             worker.stop()
+
+
+def test_with_a_broker_new_jobs_are_refused_until_a_stbn_worker_is_up(farm):
+    a = farm.api()
+    spec = {**TINY, "seed": 152}
+    r = a.http.post("/masks", json=spec)
+    assert r.status_code == 503 and int(r.headers["retry-after"]) > 0, r.text
+    assert r.json()["detail"] == "workers: no worker has been seen: start `stbn worker` with this service's --broker"
+    assert a.http.get(f"/masks/{spec_key(spec)}").status_code == 404
+    farm.worker()
+    assert a.http.post("/masks", json=spec).status_code == 202
+    check_files(a, a.wait(spec_key(spec), timeout=60))
+    assert a.http.post("/masks", json=spec).status_code == 200
 
 
 # -- 8 and 14: remote workers -----------------------------------------------------------

@@ -62,7 +62,9 @@ def _tar(files, extra=()):
 
 
 def _job(svc, farm, raw):
-    """POST raw and claim its job as owner 'tester' (we play the worker)."""
+    """POST raw and claim its job as owner 'tester' (we play the worker, and say so as
+    `stbn worker` does: the service queues no job that no worker would run)."""
+    farm.redis.store.worker_seen("tester")
     key = svc.http.post("/masks", json=raw, headers=AUTH).json()["key"]
     outcome, _ = farm.redis.store.claim_key(key, "tester", 60)
     assert outcome == "claimed"
@@ -278,6 +280,7 @@ def test_of_two_overlapping_uploads_of_a_job_the_one_answered_200_is_published(f
 def test_an_upload_body_cut_off_by_a_kill_is_removed_at_restart(farm, tmp_path):
     svc = _api(farm)
     raw = {**TINY, "seed": 93}
+    farm.redis.store.worker_seen("tester")            # we play the worker
     key = svc.http.post("/masks", json=raw, headers=AUTH).json()["key"]
     assert farm.redis.store.claim_key(key, "tester", 2)[0] == "claimed"
 
