@@ -236,7 +236,7 @@ class LocalRunner:
         self.ctx = multiprocessing.get_context("spawn")   # no OpenCL or threads inherited
         self.workers, self.stopping = [], threading.Event()   # [(process, our socket end)]
         self.watcher = threading.Thread(target=self._watch, daemon=True)
-        self.announcer = threading.Thread(target=self._announce, daemon=True)
+        self.announcer = None
 
     def _spawn(self):
         ours, theirs = socket.socketpair()
@@ -266,27 +266,29 @@ class LocalRunner:
                     self.workers[i] = self._spawn()
                     born[i] = time.monotonic()
 
-    def _announce(self):
-        # Every lease / 5 while a worker process is up, the shared store hears that jobs
-        # queued on this cache will run: a replica without workers (--api-only) queues
-        # new jobs only while some `stbn serve` with workers says so (deps.Context).
-        failing = False
-        while True:
-            try:
-                if self.alive():
-                    self.store.worker_seen(self.name)
-                failing = False
-            except Exception as e:   # full disk, a locked file: said again next time
-                if not failing:
-                    log.warning("could not record that this service's workers are up: %s", e)
-                failing = True
-            if self.stopping.wait(max(0.2, self.lease_s / 5)):
-                return
+    def _say_up(self, failing):
+        """Tell the shared store that jobs queued on this cache will run, while a worker
+        process is up: a replica without workers (--api-only) queues new jobs only while
+        some `stbn serve` with workers says so (deps.Context). Whether it failed."""
+        try:
+            if self.alive():
+                self.store.worker_seen(self.name)
+            return False
+        except Exception as e:       # full disk, a locked file: said again next time
+            if not failing:
+                log.warning("could not record that this service's workers are up: %s", e)
+            return True
+
+    def _announce(self, failing):
+        while not self.stopping.wait(max(0.2, self.lease_s / 5)):
+            failing = self._say_up(failing)
 
     def start(self):
         self.workers = [self._spawn() for _ in range(self.count)]
         self.watcher.start()
         if self.store is not None and self.count:
+            # Once before the API answers (a replica may ask at once), then every lease / 5.
+            self.announcer = threading.Thread(target=self._announce, args=(self._say_up(False),), daemon=True)
             self.announcer.start()
 
     def submit(self, key):
@@ -303,7 +305,7 @@ class LocalRunner:
         self.stopping.set()
         if self.watcher.is_alive():
             self.watcher.join()
-        if self.announcer.is_alive():
+        if self.announcer is not None:
             self.announcer.join()
         workers, self.workers = self.workers, []
         for p, _ in workers:
