@@ -62,6 +62,22 @@ class Context:
             except sqlite3.Error as e:      # serving must not depend on writing (full disk)
                 log.warning("could not record the use of %s: %s", key, e)
 
+    def check_workers(self):
+        """503 before a new job is queued where no worker would run it. The runner's
+        alive(): this process's workers, or with --broker the `stbn worker`s heard
+        from within redis_store.WORKER_TTL_S. Else, without --broker, a `stbn serve`
+        with workers on this cache that said so within a lease (Store.worker_seen)."""
+        if self.runner.alive():
+            return
+        seen = self.store.last_worker_seen()
+        ago = None if seen is None else time.time() - seen
+        if self.cfg.broker or ago is None or ago > self.cfg.lease_s:
+            start = ("`stbn worker` with this service's --broker" if self.cfg.broker else
+                     "`stbn serve --workers N` on this cache")
+            raise HTTPException(503, f"workers: no worker has been seen"
+                                f"{'' if ago is None else f' for {ago:.0f} s'}: start {start}",
+                                {"Retry-After": "5"})
+
     def regenerate(self, key, why):
         """A ready entry is corrupt: make it again. The entry goes first, so that no
         worker can adopt it as a finished one; then the row is queued again."""

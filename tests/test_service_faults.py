@@ -231,6 +231,43 @@ def test_fetch_of_a_file_found_corrupt_waits_and_gets_the_mask_made_again(tmp_pa
 
 
 @pytest.mark.slow
+def test_fetch_of_a_mask_evicted_between_two_of_its_files_asks_for_it_again(tmp_path):
+    """`stbn fetch` (run here, to act between its requests) of a mask that another mask
+    evicts from a tiny cache after its first file: the spec is posted again, the mask
+    made again and fetched whole; no part of the first try is left."""
+    import argparse
+    import hashlib
+    from stbn.client import remote
+    s = Service(tmp_path / "cache", "--workers", "1", "--lease-seconds", "1", "--cache-max-bytes", "1")
+    try:
+        spec = {**TINY, "seed": 160}
+        key = s.http.post("/masks", json=spec).json()["key"]
+        first, second = (f["name"] for f in s.wait(key)["files"])       # mask.npy, mask.json
+        listed = {f["name"]: f["sha256"] for f in s.http.get(f"/masks/{key}").json()["files"]}
+        evicted = []
+
+        def evict_before_the_second_file(request):
+            if request.url.path.endswith(f"/files/{second}") and not evicted:
+                time.sleep(1.3)             # idle for a lease: the next mask made evicts it
+                other = s.http.post("/masks", json={**TINY, "seed": 161}).json()["key"]
+                s.wait(other)
+                assert s.http.get(f"/masks/{key}").status_code == 404
+                evicted.append(other)
+        out = tmp_path / "out" / "o"
+        args = argparse.Namespace(server=s.url, token=None, output=str(out), timeout=60.0, quiet=True, key=key)
+        with remote._client(args) as client:
+            client.event_hooks["request"].append(evict_before_the_second_file)
+            assert remote._cmd_fetch(client, args) == 0
+        assert evicted and s.generations(key) == 2
+        assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["o"]     # no staging left
+        assert sorted(p.name for p in out.iterdir()) == sorted([first, second])
+        assert hashlib.sha256((out / first).read_bytes()).hexdigest() == listed[first]   # the same bytes
+        assert json.loads((out / second).read_bytes())["key"] == key
+    finally:
+        s.stop()
+
+
+@pytest.mark.slow
 def test_a_port_out_of_range_is_a_malformed_url(tmp_path):
     for url in ("http://127.0.0.1:99999", "http://127.0.0.1:0", "https://h:65536/"):
         for args in (["status", "ab" * 32], ["fetch", "ab" * 32, "-o", str(tmp_path / "o")],
@@ -267,6 +304,75 @@ def test_an_unreachable_broker_names_its_url_and_exits_3(tmp_path):
     last = r.stderr.strip().splitlines()[-1]
     assert last.startswith(f"stbn: error: --broker: cannot reach {url.replace(':hidden@', '')} ("), r.stderr
     assert "hidden" not in r.stderr and "Traceback" not in r.stderr
+
+
+def test_workers_0_is_refused_unless_api_only_and_hostile_combinations_are_one_line(tmp_path):
+    port = str(_free_port())
+    for flags, line in (
+            (["--workers", "0"], "--workers: 0 runs no jobs; pass --api-only if another `stbn serve` on "
+                                 "the same --cache runs them"),
+            (["--api-only", "--workers", "2"], "--api-only: runs no workers here, so --workers must be 0 or "
+                                               "left out, got 2"),
+            (["--api-only", "--broker", "redis://127.0.0.1:1/0"],
+             "--api-only: with --broker no workers run here anyway (`stbn worker` runs the jobs)"),
+            (["--workers", "-1", "--api-only"], "--workers: must be >= 0, got -1")):
+        r = cli("serve", "--port", port, "--cache", str(tmp_path / "c"), *flags)
+        assert (r.returncode, r.stderr) == (2, f"stbn: error: {line}\n"), (flags, r.stderr)
+    r = cli("serve", "--api-only=yes", "--cache", str(tmp_path / "c"))
+    assert r.returncode == 2 and "--api-only" in r.stderr.splitlines()[-1]
+    assert "another `stbn serve` on the same --cache runs the jobs" in " ".join(cli("serve", "--help").stdout.split())
+
+
+@pytest.mark.slow
+def test_an_api_only_replica_refuses_new_jobs_until_a_worker_runs_on_its_cache(tmp_path):
+    lease = ("--lease-seconds", "2")
+    api = Service(tmp_path / "cache", "--api-only", *lease)
+    worker = None
+    try:
+        spec = {**TINY, "seed": 150}
+        for path, body in (("/masks", spec), ("/scenes", _manifest(150))):
+            r = api.http.post(path, json=body)
+            assert r.status_code == 503 and int(r.headers["retry-after"]) > 0, r.text
+            assert r.json()["detail"] == ("workers: no worker has been seen: start "
+                                          "`stbn serve --workers N` on this cache")
+        assert api.http.get("/masks").json()["total"] == 0 and api.http.get("/scenes").json()["total"] == 0
+        assert api.http.get("/healthz").json()["worker_seen_s"] is None
+
+        worker = Service(tmp_path / "cache", "--workers", "1", *lease)
+        assert 0 <= api.http.get("/healthz").json()["worker_seen_s"] < 2
+        r = api.http.post("/masks", json=spec)
+        assert r.status_code == 202, r.text
+        check_files(api, api.wait(spec_key(spec)))
+        assert api.http.post("/masks", json=spec).status_code == 200
+        assert api.http.post("/scenes", json=_manifest(150)).status_code in (200, 202)
+
+        worker.stop()
+        worker = None
+        time.sleep(2.5)                     # a lease without a word from any worker
+        r = api.http.post("/masks", json={**TINY, "seed": 151})
+        detail = r.json()["detail"]
+        assert r.status_code == 503 and re.fullmatch(r"workers: no worker has been seen for [2-9] s: "
+                                                     r"start `stbn serve --workers N` on this cache", detail)
+        assert api.http.post("/masks", json=spec).status_code == 200     # ready masks are still served
+        assert api.http.get(f"/masks/{spec_key({**TINY, 'seed': 151})}").status_code == 404
+    finally:
+        api.stop()
+        if worker is not None:
+            worker.stop()
+
+
+@pytest.mark.slow
+def test_with_a_broker_new_jobs_are_refused_until_a_stbn_worker_is_up(farm):
+    a = farm.api()
+    spec = {**TINY, "seed": 152}
+    r = a.http.post("/masks", json=spec)
+    assert r.status_code == 503 and int(r.headers["retry-after"]) > 0, r.text
+    assert r.json()["detail"] == "workers: no worker has been seen: start `stbn worker` with this service's --broker"
+    assert a.http.get(f"/masks/{spec_key(spec)}").status_code == 404
+    farm.worker()
+    assert a.http.post("/masks", json=spec).status_code == 202
+    check_files(a, a.wait(spec_key(spec), timeout=60))
+    assert a.http.post("/masks", json=spec).status_code == 200
 
 
 # -- 8 and 14: remote workers -----------------------------------------------------------
