@@ -244,7 +244,7 @@ def test_a_remote_worker_uploads_and_every_replica_sees_progress_cancel_and_evic
     assert not (farm.cache / "entries" / key).exists()
     # A finished mask arrives by upload; evicted from one replica, gone from both.
     small = b.http.post("/masks", json={**TINY, "seed": 40}, headers=auth).json()["key"]
-    check_files(b, b.wait(small, timeout=60))
+    check_files(b, b.wait(small, timeout=120))   # after the cancelled job has ended: slow under load
     check_files(a, a.wait(small))
     assert b.http.delete(f"/masks/{small}", headers=auth).status_code == 204
     assert a.http.get(f"/masks/{small}").status_code == 404

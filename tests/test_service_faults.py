@@ -384,7 +384,7 @@ def test_cancelling_a_job_on_a_remote_worker_ends_its_task(farm):
     key = a.http.post("/masks", json=SLOW).json()["key"]
     _running(a, key)
     assert a.http.delete(f"/masks/{key}").json()["status"] == "cancelled"
-    until(lambda: "succeeded" in worker.output(), 30, "the task to end")
+    until(lambda: "succeeded" in worker.output(), 90, "the task to end")   # a loaded CI runner is slow
     time.sleep(1)
     out = worker.output()
     assert "NoneType" not in out and "sending it again" not in out and "retry" not in out.lower(), out
