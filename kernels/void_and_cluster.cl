@@ -95,7 +95,18 @@
                                 (t) >= P_REACH[3] && (t) < P_T - P_REACH[3])
 
 // Buffers never alias (restrict): the plan's fields and pointers stay in registers
-// instead of being reloaded after every store to scores or trees.
+// instead of being reloaded after every store to scores or trees. Not so for the
+// buffers a work-group's items share at barriers (RESTRICT, where GROUP > 1): by
+// restrict's rule no call, barrier() included, touches them, so the compiler may keep
+// a value read before a barrier in a register after it. Clang did: the items but the
+// first kept reading reorganise's state[0] as 0 and looped on after it stopped, alone
+// at group_min's barriers (Oclgrind: "Only 31 out of 32 work-items executed barrier";
+// Intel's CPU runtime hung).
+#if GROUP == 1
+#define RESTRICT restrict
+#else
+#define RESTRICT
+#endif
 typedef __global const int *restrict plan_t;
 typedef __global const int *restrict layout_t;
 
@@ -134,8 +145,8 @@ ulong group_min(ulong v, __local ulong *scratch)
 
 // Minimum over the children of `node` at `level` (>= 1), shared by the work-group.
 // The tree of layout `lay` covers the voxels base, base + 1, ...
-ulong children_min(__global const uint *restrict scores, int set,
-                   __global const ulong *restrict tree, layout_t lay, uint base, int level,
+ulong children_min(__global const uint *RESTRICT scores, int set,
+                   __global const ulong *RESTRICT tree, layout_t lay, uint base, int level,
                    int node, __local ulong *scratch)
 {
     int first = node << FAN_BITS;
@@ -154,7 +165,7 @@ ulong children_min(__global const uint *restrict scores, int set,
 
 // Index of the voxel with the smallest key; the caller guarantees one is not NONE. The loop's exit
 // test sits at a uniform point so that every item meets every barrier.
-uint pop_min(__global const uint *restrict scores, int set, __global ulong *restrict tree,
+uint pop_min(__global const uint *RESTRICT scores, int set, __global ulong *RESTRICT tree,
              layout_t lay, uint base, __local ulong *scratch)
 {
     int levels = L_LEVELS(lay);
@@ -162,6 +173,9 @@ uint pop_min(__global const uint *restrict scores, int set, __global ulong *rest
     ulong top = children_min(scores, set, tree, lay, base, levels + 1, 0, scratch);
     int stale = pack(score_of(scores[(uint)top], set), (uint)top) != top;
     while (stale) {
+        // The scan's reads of the tree before the first item rewrites it (group_min's
+        // barriers fence local memory only: Oclgrind reported the race).
+        BARRIER(CLK_GLOBAL_MEM_FENCE);
         uint i = (uint)top - base;
         for (int level = 1; level <= levels; level++) {
             int node = i >> (FAN_BITS * level);
@@ -260,7 +274,7 @@ __kernel void build_level(plan_t plan, __global const uint *restrict scores, int
 }
 
 // Lower the bounds on the path of voxel q to cover its new key k.
-inline void lower_path(__global ulong *restrict tree, layout_t lay, uint base, uint q, ulong k)
+inline void lower_path(__global ulong *RESTRICT tree, layout_t lay, uint base, uint q, ulong k)
 {
     for (int level = 1; level <= L_LEVELS(lay); level++) {
         __global ulong *node = tree + L_OFFSET(lay, level) + ((q - base) >> (FAN_BITS * level));
@@ -275,13 +289,13 @@ inline void lower_path(__global ulong *restrict tree, layout_t lay, uint base, u
 // the ones' keys fall), a removed one lowers it; p's own key in the set it leaves
 // becomes OUT. Grown keys need no tree work (bounds may be low). Energies stay in
 // [0, 2^31), so adding to a word never touches its bit.
-void toggle(plan_t plan, uint p, __global uint *restrict field,
-            __global ulong *restrict tree_ones, __global ulong *restrict tree_zeros)
+void toggle(plan_t plan, uint p, __global uint *RESTRICT field,
+            __global ulong *RESTRICT tree_ones, __global ulong *RESTRICT tree_zeros)
 {
     uint was = field[p];
     int joins = was & ONE ? SET_ZEROS : SET_ONES;
     uint sign = joins == SET_ONES ? 1 : (uint)-1;
-    __global ulong *restrict falling = joins == SET_ONES ? tree_ones : tree_zeros;
+    __global ulong *RESTRICT falling = joins == SET_ONES ? tree_ones : tree_zeros;
     field[p] = was ^ ONE;
     FOR_TAPS(p, 1, 0, 1, 0, P_COUNT(0), {
         uint v = field[q] + sign * (uint)P_WEIGHT[k];
@@ -292,9 +306,9 @@ void toggle(plan_t plan, uint p, __global uint *restrict field,
 
 // Phase 0: move the tightest cluster to the largest void, up to `iterations` times or
 // until they coincide. state[0] = 1 once converged, state[1] counts iterations.
-__kernel void reorganise(plan_t plan, __global uint *restrict field,
-                         __global ulong *restrict tree_ones,
-                         __global ulong *restrict tree_zeros, __global int *restrict state,
+__kernel void reorganise(plan_t plan, __global uint *RESTRICT field,
+                         __global ulong *RESTRICT tree_ones,
+                         __global ulong *RESTRICT tree_zeros, __global int *RESTRICT state,
                          int iterations, __local ulong *scratch)
 {
     int lead = get_local_id(0) == 0;
@@ -317,8 +331,8 @@ __kernel void reorganise(plan_t plan, __global uint *restrict field,
 // Phases 1-3: `steps` times, take the smallest key, give its voxel the next rank and
 // add the taps to the scores of its neighbours. Removing a one lowers energy (raises
 // BIAS - energy); adding a one raises energy: either way the scores grow by the tap.
-__kernel void rank_steps(plan_t plan, __global uint *restrict scores,
-                         __global ulong *restrict tree, __global int *restrict ranks,
+__kernel void rank_steps(plan_t plan, __global uint *RESTRICT scores,
+                         __global ulong *RESTRICT tree, __global int *RESTRICT ranks,
                          int rank0, int rank_step, int steps,
                          __local ulong *scratch)
 {

@@ -24,6 +24,11 @@ SPECS = {
                  "iterations": 4},
 }
 GROUPS = {"group-32": 32, "group-64": 64}     # void and cluster as a GPU runs it
+# Its request: the smallest where every path of the group loops runs (a tree level above
+# the voxels, stale bounds rescanned, taps of interior points, rows that wrap and that
+# do not): 60 voxels, taps reaching one voxel along each axis. Device "numpy": the
+# NumPy reference's ranks.
+GROUP_REQUEST = {"size": (5, 4, 3), "sigma_xy": 0.5, "sigma_z": 0.5}
 # Bigger, for the CPU runtimes only: two cores by default (rank_batches).
 LARGE = {"scalar-large": {"size": [128, 64, 64]}}
 
@@ -34,8 +39,12 @@ def run(device, case):
     from stbn.kernels.device import find_device
     from stbn.kernels.void_and_cluster import void_and_cluster_ranks
     from stbn.spec import request
+    if case in GROUPS and device == "numpy":
+        from stbn.kernels.void_and_cluster_reference import void_and_cluster_ranks as numpy_ranks
+        return hashlib.sha256(numpy_ranks(**GROUP_REQUEST).tobytes()).hexdigest()
     if case in GROUPS:
-        ranks, facts = void_and_cluster_ranks((4, 4, 2), device=device, group_size=GROUPS[case])
+        ranks, facts = void_and_cluster_ranks(**GROUP_REQUEST, device=device,
+                                              group_size=GROUPS[case])
         assert facts["work_group_size"] == GROUPS[case]
         return hashlib.sha256(ranks.tobytes()).hexdigest()
     if case.startswith("temporal-"):

@@ -48,12 +48,16 @@ def _params(found, what):
 
 
 @pytest.mark.skipif(DEFAULT is None, reason="no default OpenCL device")
+def test_gpu_shaped_cases_match_the_numpy_reference(reference):
+    assert _run("numpy", list(cases.GROUPS))[0] == {c: reference[c] for c in cases.GROUPS}
+
+
+@pytest.mark.skipif(DEFAULT is None, reason="no default OpenCL device")
 @pytest.mark.parametrize("device", _params(CPU_RUNTIMES, "Intel's CPU OpenCL runtime"))
-@pytest.mark.parametrize("group", [pytest.param(c, marks=pytest.mark.skip(
-    "Intel's CPU runtime: reorganise never ends at 32 and 64 items (the divergence "
-    "Oclgrind reports, see GPU_SHAPED; to fix)")) for c in cases.GROUPS])
+@pytest.mark.parametrize("group", list(cases.GROUPS))
 def test_cpu_runtime_gpu_shaped(device, group, reference):
-    got, _ = _run(device, [group])
+    # Before the fix (kernels/void_and_cluster.cl, RESTRICT) reorganise never ended here.
+    got, _ = _run(device, [group], timeout=300)
     assert got[group] == reference[group]
 
 
@@ -75,18 +79,12 @@ CHECKS = {"OCLGRIND_CHECK_API": "1", "OCLGRIND_DATA_RACES": "1"}
 # makes a kernel; Oclgrind's API check reports that query, not one of the package's.
 PROBE = ("Oclgrind - OpenCL runtime error detected\n\tFunction: clGetDeviceInfo\n"
          "\tError:    CL_INVALID_VALUE\n\tFor argument 'param_name'\n")
-# Known: at 32 and 64 items Oclgrind reports "Work-group divergence detected (barrier)"
-# in reorganise ("Only 31 out of 32 work-items executed barrier", group_min's barriers),
-# and a diverged run takes minutes: skipped until the kernel is fixed (run it with
-# `python tests/implementation_cases.py oclgrind group-32` and the CHECKS below).
-GPU_SHAPED = "Oclgrind: barrier divergence in reorganise at 32 and 64 items (to fix)"
 
 
 @pytest.mark.slow
 @pytest.mark.skipif(DEFAULT is None, reason="no default OpenCL device")
 @pytest.mark.parametrize("device", _params(SIMULATORS, "Oclgrind"))
-@pytest.mark.parametrize("case", [pytest.param(c, marks=pytest.mark.skip(GPU_SHAPED))
-                                  if c in cases.GROUPS else c for c in SMALL] + [
+@pytest.mark.parametrize("case", SMALL + [
     pytest.param("two-cores", marks=pytest.mark.skip(
         "rank_batches: Oclgrind 21.10 cannot make the kernel (llvm.experimental.noalias."
         "scope.decl) and has one compute unit, so the engine never runs it there"))])
