@@ -61,9 +61,15 @@ def simulated(dev):
     return dev.platform.name.strip() == SIMULATOR
 
 
+def debian_pocl(dev):
+    """Debian's build of PoCL (pocl-opencl-icd, another LLVM), a checker too: its
+    platform has the name of PyPI's PoCL, its version says which."""
+    return "+debian" in dev.platform.version
+
+
 def checker(dev):
-    """One of the CHECKERS' devices (not picked by default)."""
-    return dev.platform.name.strip() in CHECKERS
+    """One of the CHECKERS' devices, or Debian's PoCL (not picked by default)."""
+    return dev.platform.name.strip() in CHECKERS or debian_pocl(dev)
 
 
 def _by_preference(devices):

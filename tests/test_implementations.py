@@ -1,6 +1,7 @@
 """The other OpenCL implementations of the devices extra (pip install '.[test]' brings
-them): Intel's CPU runtime gives the same bytes as the default device (PoCL) for a
-compact set of requests, and Oclgrind, a simulator, runs every kernel on the smallest
+them) and Debian's PoCL (apt-get install pocl-opencl-icd; .ci/run does): Intel's CPU
+runtime and Debian's PoCL give the same bytes as the default device (PyPI's PoCL) for
+a compact set of requests, and Oclgrind, a simulator, runs every kernel on the smallest
 of them, GPU-shaped work-groups included, with its checks on: any report fails.
 The whole per-device suite runs on the default device (conftest.DEVICES)."""
 import os
@@ -22,6 +23,11 @@ def _describe(spec):
     return describe(find_device(spec))
 
 
+def _debian(spec):
+    from stbn.kernels.device import debian_pocl, find_device
+    return debian_pocl(find_device(spec))
+
+
 def _run(device, names, env=None, timeout=600):
     """{case: sha256} from implementation_cases.py on device, and its stderr."""
     r = subprocess.run([sys.executable, str(HERE / "implementation_cases.py"), device, *names],
@@ -38,7 +44,6 @@ def reference():
 
 
 DEFAULT = DEVICES[0] if DEVICES else None
-CPU_RUNTIMES = [d for d in CHECKERS if "Oclgrind" not in _describe(d)]
 SIMULATORS = [d for d in CHECKERS if "Oclgrind" in _describe(d)]
 
 
@@ -47,22 +52,37 @@ def _params(found, what):
                                                                "(pip install '.[devices]')"))]
 
 
+DEBIAN = [d for d in CHECKERS if _debian(d)]
+NO_DEBIAN = "Debian's PoCL not installed (apt-get install pocl-opencl-icd)"
+CPU_RUNTIMES = (_params([d for d in CHECKERS if "Intel(R) OpenCL" in _describe(d)],
+                        "Intel's CPU OpenCL runtime")
+                + (DEBIAN or [pytest.param(None, marks=pytest.mark.skip(NO_DEBIAN))]))
+
+
+@pytest.mark.skipif(DEFAULT is None or not DEBIAN, reason=NO_DEBIAN)
+def test_debian_pocl_is_a_checker_never_the_default():
+    from stbn.kernels.device import debian_pocl, find_device
+    assert not debian_pocl(find_device()) and not debian_pocl(find_device("cpu"))
+    assert "+debian" not in find_device(DEFAULT).platform.version
+
+
 @pytest.mark.skipif(DEFAULT is None, reason="no default OpenCL device")
 def test_gpu_shaped_cases_match_the_numpy_reference(reference):
     assert _run("numpy", list(cases.GROUPS))[0] == {c: reference[c] for c in cases.GROUPS}
 
 
 @pytest.mark.skipif(DEFAULT is None, reason="no default OpenCL device")
-@pytest.mark.parametrize("device", _params(CPU_RUNTIMES, "Intel's CPU OpenCL runtime"))
+@pytest.mark.parametrize("device", CPU_RUNTIMES)
 @pytest.mark.parametrize("group", list(cases.GROUPS))
 def test_cpu_runtime_gpu_shaped(device, group, reference):
-    # Before the fix (kernels/void_and_cluster.cl, RESTRICT) reorganise never ended here.
+    # Before the fix (kernels/void_and_cluster.cl, RESTRICT) reorganise never ended on
+    # Intel's runtime.
     got, _ = _run(device, [group], timeout=300)
     assert got[group] == reference[group]
 
 
 @pytest.mark.skipif(DEFAULT is None, reason="no default OpenCL device")
-@pytest.mark.parametrize("device", _params(CPU_RUNTIMES, "Intel's CPU OpenCL runtime"))
+@pytest.mark.parametrize("device", CPU_RUNTIMES)
 def test_cpu_runtime_gives_the_same_bytes(device, reference):
     names = [c for c in SMALL if c not in cases.GROUPS] + list(cases.LARGE)
     got, _ = _run(device, names)
