@@ -10,12 +10,23 @@
 //   accept:  a candidate whose footprint holds no smaller claim swaps its two pixels;
 //            accepted swaps are pairwise independent, so they may run in any order.
 //
+// CACHE (accept checks every tap: CHECK not defined): `energy` holds each voxel's local
+// energy (local_energy's sum) all along, so a swap's old terms are read from it instead
+// of walked again, and propose walks the taps once for both sides of all K partners
+// (2K terms a tap instead of 3K + 1). No accepted swap's pixel lies within another's
+// taps (the taps are symmetric: each footprint would hold the other's claim, and only
+// the smaller key passes), so the values that an accepted swap's neighbours see are not
+// swapped in the same step, and accept adds each pair term's change to the neighbour's
+// energy; neighbours shared by two swaps take both additions (atom_add of integers: the
+// same sum in any order). The host leaves CACHE off (defines CHECK) on a device without
+// 64-bit atomics.
+//
 // Compile-time, all from the host (swap_optimizer.py): C (components), K (partners),
 // R (partner radius), L1 (1: L1 distance), SHIFT (of squared L2 distances), NONE (no
 // claim), INDEX_BITS (candidate bits of a key), GOLDEN (the counter step of stbn.rng),
 // STRATA (1: proposer g lies in voxels [g n / m, (g + 1) n / m) instead of anywhere),
 // LINEAR_TOP (optional, see TERM), CHECK (accept checks the claims of the first CHECK
-// taps of each pixel; all taps when not defined), VAL (the values' storage type: short
+// taps of each pixel; all taps, and CACHE, when not defined), VAL (the values' storage type: short
 // where they fit, which halves the memory traffic of the taps; int when not defined).
 // `geom`: [0..2] W, H, D, [3] tap count, then dx[T], dy[T], dz[T], weight[T], delta[T]
 // (the linear step of each tap from a voxel at least reach from every edge) and the
@@ -25,6 +36,10 @@
 #endif
 #ifndef CHECK
 #define CHECK G_TAPS
+#define CACHE 1
+#pragma OPENCL EXTENSION cl_khr_int64_base_atomics : enable
+#else
+#define CACHE 0
 #endif
 #ifndef VAL
 #define VAL int
@@ -144,8 +159,8 @@ inline uint improvement_key(long gain, uint g)
 }
 
 __kernel void propose(geom_t geom, __global const VAL *vals, __global const ushort *table,
-                      __global int *cand_p, __global int *cand_q, __global uint *cand_key,
-                      __global uint *claim, ulong key, int m)
+                      __global const long *energy, __global int *cand_p, __global int *cand_q,
+                      __global uint *cand_key, __global uint *claim, ulong key, int m)
 {
     int g = get_global_id(0);
     if (g >= m) return;
@@ -163,17 +178,48 @@ __kernel void propose(geom_t geom, __global const VAL *vals, __global const usho
 #endif
     COORDS(p);
     int zbase = z * w * h;
-    int q[K], vq[K][C], vp[C];
+    int q[K], vq[K][C], vp[C], xq[K], yq[K];
     long delta[K];
     load(vp, vals, p);
     for (int k = 0; k < K; k++) {
         ulong wk = splitmix64((counter + 1 + k) * GOLDEN + key);
         int ox = (int)(((wk & 0xFFFF) * (2 * R + 1)) >> 16) - R;
         int oy = (int)((((wk >> 16) & 0xFFFF) * (2 * R + 1)) >> 16) - R;
-        q[k] = zbase + wrap(y + oy, h) * w + wrap(x + ox, w);
+        xq[k] = wrap(x + ox, w);
+        yq[k] = wrap(y + oy, h);
+        q[k] = zbase + yq[k] * w + xq[k];
         load(vq[k], vals, q[k]);
-        delta[k] = side_delta(geom, vals, table, q[k], p);
     }
+#if CACHE
+    // Both sides of every partner in one walk over the taps: p's neighbours with q's
+    // value, q's with p's, less the cached old terms of p and q; the pair's own term
+    // (tap r == q from p, or r == p from q) stays what it was.
+    long ep = energy[p];
+    int pair[K], all_inside = inside;
+    for (int k = 0; k < K; k++) {
+        pair[k] = TERM(vp, vals + q[k] * C);
+        delta[k] = -ep - energy[q[k]];
+        all_inside &= xq[k] >= G_REACH[0] && xq[k] < w - G_REACH[0] &&
+                      yq[k] >= G_REACH[1] && yq[k] < h - G_REACH[1];     // z: p's
+    }
+#define BOTH_SIDES(RP, RQ) { \
+        int rp = (RP); \
+        __global const VAL *vr = vals + rp * C; \
+        long wt = G_WEIGHT[t]; \
+        _Pragma("unroll") \
+        for (int k = 0; k < K; k++) { \
+            int rq = (RQ); \
+            int a = TERM(vq[k], vr), b = TERM(vp, vals + rq * C); \
+            delta[k] += wt * ((rp == q[k] ? pair[k] : a) + (rq == p ? pair[k] : b)); \
+        } }
+    if (all_inside)          // no tap wraps: p + delta[t], q + delta[t]
+        for (int t = 0; t < G_TAPS; t++) BOTH_SIDES(p + G_DELTA[t], q[k] + G_DELTA[t])
+    else
+        for (int t = 0; t < G_TAPS; t++)
+            BOTH_SIDES(tap_from(geom, t, x, y, z), tap_from(geom, t, xq[k], yq[k], z))
+#undef BOTH_SIDES
+#else
+    for (int k = 0; k < K; k++) delta[k] = side_delta(geom, vals, table, q[k], p);
     // p's side for all partners at once: its neighbours' old terms are shared.
     for (int t = 0; t < G_TAPS; t++) {
         int r = TAP(t, p);
@@ -182,6 +228,7 @@ __kernel void propose(geom_t geom, __global const VAL *vals, __global const usho
         for (int k = 0; k < K; k++)
             if (r != q[k]) delta[k] += (long)G_WEIGHT[t] * (TERM(vq[k], vr) - old);
     }
+#endif
     long best = 0;
     int best_q = p;
     for (int k = 0; k < K; k++)
@@ -200,11 +247,32 @@ __kernel void claim(__global const int *cand_p, __global const int *cand_q,
     atomic_min(claim + cand_q[g], cand_key[g]);
 }
 
+#if CACHE
+// The energies of a's neighbours (not b) when a's value va becomes vb; returns a's own
+// change (the same terms seen from a).
+long move_energy(geom_t geom, __global const VAL *vals, __global const ushort *table,
+                 __global long *energy, int a, int b, const int *va, const int *vb)
+{
+    long sum = 0;
+    COORDS(a);
+    for (int k = 0; k < G_TAPS; k++) {
+        int r = TAP(k, a);
+        if (r == b) continue;
+        __global const VAL *vr = vals + r * C;
+        long change = (long)G_WEIGHT[k] * (TERM(vb, vr) - TERM(va, vr));
+        atom_add(energy + r, change);
+        sum += change;
+    }
+    return sum;
+}
+#endif
+
 // stats[0] counts accepted swaps.
 __kernel void accept(geom_t geom, __global VAL *vals, __global int *ids,
                      __global const int *cand_p, __global const int *cand_q,
                      __global const uint *cand_key, __global const uint *claim,
-                     __global uint *stats, int m)
+                     __global uint *stats, __global const ushort *table,
+                     __global long *energy, int m)
 {
     int g = get_global_id(0);
     if (g >= m) return;
@@ -218,6 +286,15 @@ __kernel void accept(geom_t geom, __global VAL *vals, __global int *ids,
     for (int k = 0; k < checked; k++)
         if (claim[tap_from(geom, k, xp, yp, zp)] < key || claim[tap_from(geom, k, xq, yq, zp)] < key)
             return;
+#if CACHE
+    int vp[C], vq[C];
+    load(vp, vals, p);
+    load(vq, vals, q);
+    long ep = move_energy(geom, vals, table, energy, p, q, vp, vq);
+    long eq = move_energy(geom, vals, table, energy, q, p, vq, vp);
+    energy[p] += ep;          // no other swap's taps reach p or q
+    energy[q] += eq;
+#endif
     for (int c = 0; c < C; c++) {
         VAL t = vals[p * C + c]; vals[p * C + c] = vals[q * C + c]; vals[q * C + c] = t;
     }

@@ -44,8 +44,13 @@ class SwapOptimizer:
                    ("L1", int(problem.metric == "l1")), ("SHIFT", problem.shift),
                    ("NONE", f"{NONE:#x}U"), ("INDEX_BITS", INDEX_BITS),
                    ("GOLDEN", f"{COUNTER_STEP:#x}UL"), ("STRATA", int(problem.strata)))
-        if problem.check is not None:
-            defines += (("CHECK", problem.check),)
+        # Each voxel's local energy kept up to date by the steps (CACHE in swap_optimizer.cl,
+        # propose 0.66x the CPU time, 64x64x32 unitvec3): where accept checks every tap and
+        # the device has 64-bit atomics.
+        self.cached = (problem.check is None
+                       and "cl_khr_int64_base_atomics" in self.dev.extensions.split())
+        if not self.cached:
+            defines += (("CHECK", len(problem.weight) if problem.check is None else problem.check),)
         if problem.linear_top is not None:
             defines += (("LINEAR_TOP", problem.linear_top),)
         fixed = np.asarray(fixed)
@@ -78,11 +83,11 @@ class SwapOptimizer:
         self.stats_b = cl.Buffer(self.ctx, rw, hostbuf=self.stats)
         self.energy_b = cl.Buffer(self.ctx, mf.READ_WRITE, 8 * n)
         cand = (self.cand_p_b, self.cand_q_b, self.cand_key_b)
-        self.k_propose.set_args(self.geom_b, self.vals_b, self.table_b, *cand, self.claim_b,
-                                np.uint64(0), np.int32(m))
+        self.k_propose.set_args(self.geom_b, self.vals_b, self.table_b, self.energy_b, *cand,
+                                self.claim_b, np.uint64(0), np.int32(m))
         self.k_claim.set_args(*cand, self.claim_b, np.int32(m))
         self.k_accept.set_args(self.geom_b, self.vals_b, self.ids_b, *cand, self.claim_b,
-                               self.stats_b, np.int32(m))
+                               self.stats_b, self.table_b, self.energy_b, np.int32(m))
         self.k_energy.set_args(self.geom_b, self.vals_b, self.table_b, self.energy_b)
         # On a CPU, work-groups of CPU_GROUP candidates: with the global size alone PoCL made
         # a few large groups, and one core waited out the other's last one. Items past m
@@ -92,7 +97,7 @@ class SwapOptimizer:
         self.global_m = (-(-m // group) * group if group else m,)
         # PoCL compiles a kernel at its first launch: do that now, as a no-op (m = 0),
         # so that it is not counted as optimisation time.
-        for kernel, m_arg in ((self.k_propose, 8), (self.k_claim, 4), (self.k_accept, 8)):
+        for kernel, m_arg in ((self.k_propose, 9), (self.k_claim, 4), (self.k_accept, 10)):
             kernel.set_arg(m_arg, np.int32(0))
             cl.enqueue_nd_range_kernel(self.queue, kernel, self.global_m, self.local_m)
             kernel.set_arg(m_arg, np.int32(m))
@@ -100,7 +105,7 @@ class SwapOptimizer:
 
     def step(self, seed, index):
         """Enqueue one step (no wait)."""
-        self.k_propose.set_arg(7, np.uint64(step_key(seed, index)))
+        self.k_propose.set_arg(8, np.uint64(step_key(seed, index)))
         for k in (self.k_propose, self.k_claim, self.k_accept):
             cl.enqueue_nd_range_kernel(self.queue, k, self.global_m, self.local_m)
 
@@ -108,11 +113,16 @@ class SwapOptimizer:
         cl.enqueue_copy(self.queue, self.stats, self.stats_b)
         return int(self.stats[0])
 
-    def energy(self):
+    def local_energy(self):
+        """int64 per voxel: the sum over its taps (the steps keep it where cached)."""
         local = np.empty(self.problem.n, dtype=np.int64)
-        cl.enqueue_nd_range_kernel(self.queue, self.k_energy, (self.problem.n,), None)
+        if not self.cached:
+            cl.enqueue_nd_range_kernel(self.queue, self.k_energy, (self.problem.n,), None)
         cl.enqueue_copy(self.queue, local, self.energy_b)
-        return exact_sum(local) // 2
+        return local
+
+    def energy(self):
+        return exact_sum(self.local_energy()) // 2
 
     def state(self):
         fixed = np.empty((self.problem.n, self.problem.components), dtype=self.val_dtype)

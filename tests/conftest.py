@@ -178,8 +178,9 @@ def request_and_build_agree(cli, manifest, out, url):
 
 def assert_steps_match(problem, fixed, ids, seed, steps, device=None, deltas_add_up=True):
     """Step the OpenCL swap optimiser beside the NumPy reference (which updates fixed and
-    ids in place): the same values, ids, energy and swaps after every step. deltas_add_up:
-    the energy also changes by exactly the sum of the accepted swaps' deltas (not so for
+    ids in place): the same values, ids, energy, swaps and local energy of every voxel
+    (which the OpenCL steps keep up to date where they cache it) after every step.
+    deltas_add_up: the energy also changes by exactly the sum of the accepted swaps' deltas (not so for
     a problem that checks only its first taps: its swaps may interact through the rest).
     Returns the swaps made."""
     from stbn.kernels.swap_optimizer import SwapOptimizer
@@ -192,6 +193,7 @@ def assert_steps_match(problem, fixed, ids, seed, steps, device=None, deltas_add
         optimiser.step(seed, step)
         got_fixed, got_ids = optimiser.state()
         assert (got_ids == ids).all() and (got_fixed == fixed).all(), f"step {step}"
+        assert (optimiser.local_energy() == problem.local_energy(fixed)).all(), f"step {step}"
         new = problem.energy(fixed)
         if deltas_add_up:
             assert new == energy + change and (change < 0 or len(accepted) == 0), f"step {step}"

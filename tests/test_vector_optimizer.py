@@ -26,8 +26,20 @@ def test_kernels_match_reference(size, c, metric, device):
     problem = Problem(size, c, metric=metric)
     fixed, ids = _start(size, c)
     swaps = assert_steps_match(problem, fixed, ids, seed=7, steps=6, device=device)
+    atomics = "cl_khr_int64_base_atomics" in SwapOptimizer(problem, fixed, ids, device).dev.extensions
+    assert SwapOptimizer(problem, fixed, ids, device).cached == atomics
     if size[0] * size[1] > 1:
         assert swaps > 0
+
+
+def test_uncached_steps_match_reference(device):
+    # Where accept's check names every tap (CHECK, as on a device without 64-bit
+    # atomics), the old terms are walked instead of cached: the same steps.
+    problem = Problem((12, 10, 6), 3)
+    problem.check = len(problem.weight)
+    fixed, ids = _start((12, 10, 6), 3)
+    assert not SwapOptimizer(problem, fixed, ids, device).cached
+    assert assert_steps_match(problem, fixed, ids, seed=7, steps=6, device=device) > 0
 
 
 def test_accepted_swaps_are_independent():
