@@ -21,31 +21,80 @@
 // next to values of ~0.5.
 #pragma OPENCL EXTENSION cl_khr_fp64 : enable
 
-// Vector path, on a band image of `n` pixels: rows y_first, y_first + 1, ... (wrapped)
-// of w-pixel rows, h of them in a frame of `values`. out[s][i] <- temporal filter of
-// (dot(value, normal[s]) < offset[s]) at frame z for band pixel i.
-// values (D, h * w, channels), normals (D, T, channels), offsets (D, T): every frame
-// (the host passes the band's rows of every frame, y_first 0).
-__kernel void binarize_filter(__global const float *values, int n, int w, int h, int y_first,
-                              int channels, __global const float *normals,
-                              __global const float *offsets, int z,
-                              __global const float *time_w, int time_taps,
-                              __global float *out, float alpha, int mode)
+// Vector path, one item per threshold s (its images stay in its core's cache), frame z
+// of a band: `values` holds the band's src_rows rows of w pixels of every frame
+// (frames, n = src_rows * w, channels); normals (frames, T, channels), offsets
+// (frames, T). Per pixel, the same float operations in the same order as one pass
+// would do (loops over pixels innermost, where they vectorize):
+//   binarize: (dot(value, normal[s]) < offset[s]) over the temporal taps, then the
+//             temporal filter (mode above) into state[s] (the EMA's state);
+//   rows:     the row taps (folded onto the row, so they wrap) into rows_done[s];
+//   columns:  band row y (< n_rows) reads rows_done rows (y + shift + col_off) mod h
+//             (a band and its halo, or the whole frame with shift 0), then the moments
+//             sum f and sum f^2 over the row, pixel after pixel, into
+//             moments[(s * n_rows + y) * 2 + {0, 1}].
+// line[s]: one row of scratch (w floats) per threshold.
+__kernel void vector_frame(__global const float *values, int n, int w, int channels,
+                           __global const float *normals, __global const float *offsets,
+                           int z, __global const float *time_w, int time_taps, float alpha,
+                           int mode, __global float *state, __global float *rows_done,
+                           __global float *line, __global const int *row_off,
+                           __global const float *row_w, int row_taps, int h, int src_rows,
+                           int n_rows, int shift, __global const int *col_off,
+                           __global const float *col_w, int col_taps, __global double *moments)
 {
-    int i = get_global_id(0), s = get_global_id(1);
-    if (i >= n) return;
-    size_t x = (size_t)((y_first + i / w) % h) * w + i % w;    // pixel of the frame
-    float acc = 0.0f;
-    for (int k = 0; k < time_taps; k++) {
-        size_t f = (size_t)(z - k);
-        __global const float *v = values + (f * h * w + x) * channels;
-        __global const float *m = normals + (f * THRESHOLDS + s) * channels;
-        float p = 0.0f;
-        for (int c = 0; c < channels; c++) p += v[c] * m[c];
-        acc += time_w[k] * (p < offsets[f * THRESHOLDS + s] ? 1.0f : 0.0f);
+    int s = get_global_id(0);
+    if (s >= THRESHOLDS) return;
+    __global float *f = state + (size_t)s * n, *r = rows_done + (size_t)s * n;
+    __global float *acc = line + (size_t)s * w;
+    for (int y = 0; y < src_rows; y++) {
+        __global float *fy = f + (size_t)y * w;
+        for (int x = 0; x < w; x++) acc[x] = 0.0f;
+        for (int k = 0; k < time_taps; k++) {
+            size_t fr = (size_t)(z - k);
+            __global const float *v = values + (fr * n + (size_t)y * w) * channels;
+            __global const float *m = normals + (fr * THRESHOLDS + s) * channels;
+            float o = offsets[fr * THRESHOLDS + s], tw = time_w[k];
+            for (int x = 0; x < w; x++) {
+                float p = 0.0f;
+                for (int c = 0; c < channels; c++) p += v[x * channels + c] * m[c];
+                acc[x] += tw * (p < o ? 1.0f : 0.0f);
+            }
+        }
+        if (mode == 2)
+            for (int x = 0; x < w; x++) fy[x] = fy[x] + alpha * (acc[x] - fy[x]);
+        else
+            for (int x = 0; x < w; x++) fy[x] = acc[x];
     }
-    size_t o = (size_t)s * n + i;
-    out[o] = mode == 2 ? out[o] + alpha * (acc - out[o]) : acc;
+    for (int y = 0; y < src_rows; y++) {
+        __global const float *fy = f + (size_t)y * w;
+        __global float *ry = r + (size_t)y * w;
+        for (int x = 0; x < w; x++) ry[x] = 0.0f;
+        for (int k = 0; k < row_taps; k++) {
+            int off = row_off[k];
+            float rw = row_w[k];
+            for (int x = 0; x < w - off; x++) ry[x] += rw * fy[x + off];
+            for (int x = w - off; x < w; x++) ry[x] += rw * fy[x + off - w];
+        }
+    }
+    for (int y = 0; y < n_rows; y++) {
+        for (int x = 0; x < w; x++) acc[x] = 0.0f;
+        for (int k = 0; k < col_taps; k++) {
+            int yy = y + shift + col_off[k];          // < 2h: y + shift < src_rows <= h
+            yy -= yy >= h ? h : 0;
+            __global const float *ry = r + (size_t)yy * w;
+            float cw = col_w[k];
+            for (int x = 0; x < w; x++) acc[x] += cw * ry[x];
+        }
+        double m1 = 0.0, m2 = 0.0;
+        for (int x = 0; x < w; x++) {
+            double fv = acc[x];
+            m1 += fv;
+            m2 += fv * fv;
+        }
+        moments[((size_t)s * n_rows + y) * 2] = m1;
+        moments[((size_t)s * n_rows + y) * 2 + 1] = m2;
+    }
 }
 
 // Scalar path, step 1: out[i] = the first threshold at which value i is on, i.e. the
@@ -168,49 +217,4 @@ __kernel void scalar_filter(__global const ushort *first_on, int frames, int w, 
             }
         }
     }
-}
-
-// Row blur: taps folded onto the row (offsets in [0, w)), so it wraps. One item per
-// pixel of images of w-pixel rows (`row` runs over all thresholds' images).
-__kernel void blur_rows(__global const float *src, __global float *dst, int w,
-                        __global const int *offset, __global const float *weight, int taps)
-{
-    int x = get_global_id(0), row = get_global_id(1);
-    if (x >= w) return;
-    size_t base = (size_t)row * w;
-    float acc = 0.0f;
-    for (int k = 0; k < taps; k++) {
-        int xx = x + offset[k];
-        acc += weight[k] * src[base + (xx >= w ? xx - w : xx)];
-    }
-    dst[base + x] = acc;
-}
-
-// Column blur and moments of band row y for threshold s: sum(f) and sum(f^2) over the
-// row into moments[(s * rows + y) * 2 + {0, 1}]. src holds src_rows rows per threshold
-// image, starting `shift` rows above the band's first row; a frame has h rows, and
-// band row y reads src rows (y + shift + offset) mod h (a band and its halo, or the
-// whole frame with shift 0). Taps are folded onto the column, so they wrap.
-__kernel void column_moments(__global const float *src, int w, int h, int src_rows, int rows,
-                             int shift, __global const int *offset,
-                             __global const float *weight, int taps,
-                             __global double *moments)
-{
-    int s = get_global_id(0), y = get_global_id(1);
-    if (s >= THRESHOLDS || y >= rows) return;
-    __global const float *image = src + (size_t)s * src_rows * w;
-    double m1 = 0.0, m2 = 0.0;
-    for (int x = 0; x < w; x++) {
-        float acc = 0.0f;
-        for (int k = 0; k < taps; k++) {
-            int yy = y + shift + offset[k];          // < 2h: y + shift < src_rows <= h
-            yy -= yy >= h ? h : 0;
-            acc += weight[k] * image[(size_t)yy * w + x];
-        }
-        double f = acc;
-        m1 += f;
-        m2 += f * f;
-    }
-    moments[((size_t)s * rows + y) * 2] = m1;
-    moments[((size_t)s * rows + y) * 2 + 1] = m2;
 }

@@ -131,18 +131,14 @@ def _scalar_sums(ctx, queue, k, values, spaces, row_taps, col_taps, taps, alpha,
             sums[..., 1] += m2.reshape(-1)[r * d * tp:(r + 1) * d * tp].reshape(d, tp)[:, :t]
 
 
-def _up(n, group):
-    return -(-n // group) * group
-
-
 def _vector_sums(ctx, queue, k, values, spaces, row_taps, col_taps, taps, alpha, sums):
     """sums[z, s] = (sum f, sum f^2) over the pixels of frame z for any half-spaces.
 
-    Per frame: binarize and filter over time (binarize_filter), blur the rows, then
-    the columns with the moments (column_moments). In bands of rows with a halo of the
-    column taps' reach (whole frames where they fit in BAND_BYTES): the band's values
-    of every frame, its filter state and row blur. Row moments are added row after row
-    in image order, so the sums do not depend on the band height.
+    Per frame, one item per threshold (vector_frame): binarize and filter over time,
+    blur the rows, then the columns with the moments. In bands of rows with a halo of
+    the column taps' reach (whole frames where they fit in BAND_BYTES): the band's
+    values of every frame, its filter state and row blur. Row moments are added row
+    after row in image order, so the sums do not depend on the band height.
     """
     d, h, w, c = values.shape
     t = len(spaces[0][1])
@@ -152,7 +148,7 @@ def _vector_sums(ctx, queue, k, values, spaces, row_taps, col_taps, taps, alpha,
     (row_off, row_w), (col_off, col_w) = row_taps, col_taps
     rows = (const(row_off), const(row_w), np.int32(len(row_off)))
     cols = (const(col_off), const(col_w), np.int32(len(col_off)))
-    times = [(const(wz), np.int32(len(wz)), np.int32(mode)) for wz, mode in taps]
+    times = [(const(wz), np.int32(len(wz)), alpha, np.int32(mode)) for wz, mode in taps]
     reach = int(np.max(np.minimum(col_off, h - col_off)))
     per_row = 8 * t * w + 4 * d * w * c             # a row's state, blur and values
     band = 0
@@ -163,6 +159,7 @@ def _vector_sums(ctx, queue, k, values, spaces, row_taps, col_taps, taps, alpha,
     halo = 0 if band >= h else reach
     ext = min(h, band + 2 * halo)
     filtered, rows_done = (cl.Buffer(ctx, mf.READ_WRITE, 4 * t * w * ext) for _ in range(2))
+    line = cl.Buffer(ctx, mf.READ_WRITE, 4 * t * w)
     band_values = cl.Buffer(ctx, mf.READ_ONLY, 4 * d * ext * w * c)
     moments = np.empty((t, band, 2))
     moments_b = cl.Buffer(ctx, mf.WRITE_ONLY, moments.nbytes)
@@ -174,17 +171,10 @@ def _vector_sums(ctx, queue, k, values, spaces, row_taps, col_taps, taps, alpha,
         src = np.arange(y0 - halo, y0 - halo + src_rows) % h
         cl.enqueue_copy(queue, band_values, np.ascontiguousarray(values[:, src], dtype=np.float32))
         for z in range(d):    # the band's values as frames of src_rows rows
-            # explicit work groups: PoCL's own choice made ~1 us groups by the thousand
-            k["binarize_filter"](queue, (_up(src_rows * w, 64), t), (64, 1), band_values,
-                                 np.int32(src_rows * w), np.int32(w), np.int32(src_rows),
-                                 np.int32(0), np.int32(c), all_normals, all_offsets,
-                                 np.int32(z), *times[z][:2], filtered, alpha, times[z][2])
-            k["blur_rows"](queue, (_up(w, 64), src_rows * t), (64, 1), filtered, rows_done,
-                           np.int32(w), *rows)
-            k["column_moments"](queue, (_up(t, 16), n_rows), (16, 1), rows_done, np.int32(w),
-                                np.int32(h),
-                                np.int32(src_rows), np.int32(n_rows), np.int32(halo), *cols,
-                                moments_b)
+            k["vector_frame"](queue, (t,), (1,), band_values, np.int32(src_rows * w), np.int32(w),
+                              np.int32(c), all_normals, all_offsets, np.int32(z), *times[z],
+                              filtered, rows_done, line, *rows, np.int32(h), np.int32(src_rows),
+                              np.int32(n_rows), np.int32(halo), *cols, moments_b)
             cl.enqueue_copy(queue, moments, moments_b)
             band_moments = moments.reshape(-1)[:t * n_rows * 2].reshape(t, n_rows, 2)
             for r in range(n_rows):
