@@ -44,6 +44,9 @@
 #ifndef VAL
 #define VAL int
 #endif
+#ifndef CS
+#define CS C
+#endif
 
 #define G_W (geom[0])
 #define G_H (geom[1])
@@ -89,7 +92,7 @@ inline int tap_from(geom_t geom, int k, int x, int y, int z)
 inline uint distance_index(const int *a, __global const VAL *b)
 {
     uint s = 0;
-    for (int c = 0; c < C; c++) {
+    for (int c = 0; c < CS; c++) {
         int diff = a[c] - b[c];
 #if L1 || C == 1
         s += (uint)abs(diff);
@@ -114,14 +117,14 @@ inline uint distance_index(const int *a, __global const VAL *b)
 
 inline void load(int *v, __global const VAL *vals, int p)
 {
-    for (int c = 0; c < C; c++) v[c] = vals[p * C + c];
+    for (int c = 0; c < CS; c++) v[c] = vals[p * CS + c];
 }
 
 // Energy change at a's neighbours when a's value becomes b's (the pair a-b itself
 // is unchanged by the swap and skipped).
 long side_delta(geom_t geom, __global const VAL *vals, __global const ushort *table, int a, int b)
 {
-    int va[C], vb[C];
+    int va[CS], vb[CS];
     load(va, vals, a);
     load(vb, vals, b);
     long sum = 0;
@@ -129,7 +132,7 @@ long side_delta(geom_t geom, __global const VAL *vals, __global const ushort *ta
     for (int k = 0; k < G_TAPS; k++) {
         int r = TAP(k, a);
         if (r == b) continue;
-        __global const VAL *vr = vals + r * C;
+        __global const VAL *vr = vals + r * CS;
         sum += (long)G_WEIGHT[k] * (TERM(vb, vr) - TERM(va, vr));
     }
     return sum;
@@ -141,12 +144,12 @@ __kernel void local_energy(geom_t geom, __global const VAL *vals, __global const
 {
     int p = get_global_id(0);
     if (p >= G_W * G_H * G_D) return;
-    int vp[C];
+    int vp[CS];
     load(vp, vals, p);
     long sum = 0;
     COORDS(p);
     for (int k = 0; k < G_TAPS; k++)
-        sum += (long)G_WEIGHT[k] * TERM(vp, vals + TAP(k, p) * C);
+        sum += (long)G_WEIGHT[k] * TERM(vp, vals + TAP(k, p) * CS);
     energy[p] = sum;
 }
 
@@ -178,7 +181,7 @@ __kernel void propose(geom_t geom, __global const VAL *vals, __global const usho
 #endif
     COORDS(p);
     int zbase = z * w * h;
-    int q[K], vq[K][C], vp[C], xq[K], yq[K];
+    int q[K], vq[K][CS], vp[CS], xq[K], yq[K];
     long delta[K];
     load(vp, vals, p);
     for (int k = 0; k < K; k++) {
@@ -197,19 +200,19 @@ __kernel void propose(geom_t geom, __global const VAL *vals, __global const usho
     long ep = energy[p];
     int pair[K], all_inside = inside;
     for (int k = 0; k < K; k++) {
-        pair[k] = TERM(vp, vals + q[k] * C);
+        pair[k] = TERM(vp, vals + q[k] * CS);
         delta[k] = -ep - energy[q[k]];
         all_inside &= xq[k] >= G_REACH[0] && xq[k] < w - G_REACH[0] &&
                       yq[k] >= G_REACH[1] && yq[k] < h - G_REACH[1];     // z: p's
     }
 #define BOTH_SIDES(RP, RQ) { \
         int rp = (RP); \
-        __global const VAL *vr = vals + rp * C; \
+        __global const VAL *vr = vals + rp * CS; \
         long wt = G_WEIGHT[t]; \
         _Pragma("unroll") \
         for (int k = 0; k < K; k++) { \
             int rq = (RQ); \
-            int a = TERM(vq[k], vr), b = TERM(vp, vals + rq * C); \
+            int a = TERM(vq[k], vr), b = TERM(vp, vals + rq * CS); \
             delta[k] += wt * ((rp == q[k] ? pair[k] : a) + (rq == p ? pair[k] : b)); \
         } }
     if (all_inside)          // no tap wraps: p + delta[t], q + delta[t]
@@ -223,7 +226,7 @@ __kernel void propose(geom_t geom, __global const VAL *vals, __global const usho
     // p's side for all partners at once: its neighbours' old terms are shared.
     for (int t = 0; t < G_TAPS; t++) {
         int r = TAP(t, p);
-        __global const VAL *vr = vals + r * C;
+        __global const VAL *vr = vals + r * CS;
         int old = TERM(vp, vr);
         for (int k = 0; k < K; k++)
             if (r != q[k]) delta[k] += (long)G_WEIGHT[t] * (TERM(vq[k], vr) - old);
@@ -258,7 +261,7 @@ long move_energy(geom_t geom, __global const VAL *vals, __global const ushort *t
     for (int k = 0; k < G_TAPS; k++) {
         int r = TAP(k, a);
         if (r == b) continue;
-        __global const VAL *vr = vals + r * C;
+        __global const VAL *vr = vals + r * CS;
         long change = (long)G_WEIGHT[k] * (TERM(vb, vr) - TERM(va, vr));
         atom_add(energy + r, change);
         sum += change;
@@ -287,7 +290,7 @@ __kernel void accept(geom_t geom, __global VAL *vals, __global int *ids,
         if (claim[tap_from(geom, k, xp, yp, zp)] < key || claim[tap_from(geom, k, xq, yq, zp)] < key)
             return;
 #if CACHE
-    int vp[C], vq[C];
+    int vp[CS], vq[CS];
     load(vp, vals, p);
     load(vq, vals, q);
     long ep = move_energy(geom, vals, table, energy, p, q, vp, vq);
@@ -295,8 +298,8 @@ __kernel void accept(geom_t geom, __global VAL *vals, __global int *ids,
     energy[p] += ep;          // no other swap's taps reach p or q
     energy[q] += eq;
 #endif
-    for (int c = 0; c < C; c++) {
-        VAL t = vals[p * C + c]; vals[p * C + c] = vals[q * C + c]; vals[q * C + c] = t;
+    for (int c = 0; c < CS; c++) {
+        VAL t = vals[p * CS + c]; vals[p * CS + c] = vals[q * CS + c]; vals[q * CS + c] = t;
     }
     int t = ids[p]; ids[p] = ids[q]; ids[q] = t;
     atomic_inc(stats);

@@ -56,7 +56,9 @@ class SwapOptimizer:
         fixed = np.asarray(fixed)
         fits = fixed.size == 0 or (fixed.min() >= -2**15 and fixed.max() < 2**15)
         self.val_dtype = np.int16 if fits else np.int32
-        defines += (("VAL", "short" if fits else "int"),)
+        # Three components stored as four (the fourth 0): one aligned load a voxel
+        self.stride = 4 if problem.components == 3 else problem.components
+        defines += (("VAL", "short" if fits else "int"), ("CS", self.stride))
         # Kernel objects of its own: their arguments are this optimiser's buffers, and two
         # optimisers of one problem may be alive at once.
         prg = program(self.ctx, "swap_optimizer", defines)
@@ -73,7 +75,9 @@ class SwapOptimizer:
         const = lambda a: cl.Buffer(self.ctx, mf.READ_ONLY | mf.COPY_HOST_PTR,  # noqa: E731
                                     hostbuf=np.ascontiguousarray(a))
         self.geom_b, self.table_b = const(geom), const(p.table)
-        self.vals_b = cl.Buffer(self.ctx, rw, hostbuf=np.ascontiguousarray(fixed, dtype=self.val_dtype))
+        stored = np.zeros((n, self.stride), dtype=self.val_dtype)
+        stored[:, :p.components] = fixed.reshape(n, p.components)
+        self.vals_b = cl.Buffer(self.ctx, rw, hostbuf=stored)
         self.ids_b = cl.Buffer(self.ctx, rw, hostbuf=np.ascontiguousarray(ids, dtype=np.int32))
         self.cand_p_b = cl.Buffer(self.ctx, mf.READ_WRITE, 4 * m)
         self.cand_q_b = cl.Buffer(self.ctx, mf.READ_WRITE, 4 * m)
@@ -125,11 +129,11 @@ class SwapOptimizer:
         return exact_sum(self.local_energy()) // 2
 
     def state(self):
-        fixed = np.empty((self.problem.n, self.problem.components), dtype=self.val_dtype)
+        fixed = np.empty((self.problem.n, self.stride), dtype=self.val_dtype)
         ids = np.empty(self.problem.n, dtype=np.int32)
         cl.enqueue_copy(self.queue, fixed, self.vals_b)
         cl.enqueue_copy(self.queue, ids, self.ids_b)
-        return fixed.astype(np.int32), ids
+        return fixed[:, :self.problem.components].astype(np.int32), ids
 
 
 def start_energy(problem, fixed, device=None):
