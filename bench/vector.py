@@ -7,8 +7,9 @@ the curve-inversion start alone.
 The 32x32x16 cases run with a 1 s optimisation budget (the issue's targets); the
 larger ones run their default schedule. The 128x128x64 cases also record the quality
 figures at the optimiser's checkpoints: an error-against-time table (issue 12: lf_z
-<= 0.015 and FAST error <= 1.1e-2 within 60 s of engine time). Writes the "vector"
-section of bench/RESULTS.md.
+<= 0.015 and FAST error <= 1.1e-2 within 60 s of engine time), and run once more as
+the whole command a user runs (`stbn generate KIND ... --format npy`, default threads;
+issue 20: <= 60 s). Writes the "vector" section of bench/RESULTS.md.
 """
 import argparse
 import pathlib
@@ -16,7 +17,7 @@ import sys
 import tempfile
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
-from results import peak_rss_mib, table, write_section  # noqa: E402
+from results import generate as whole_command, peak_rss_mib, table, write_section  # noqa: E402
 
 from stbn.generate import generate  # noqa: E402
 
@@ -36,6 +37,7 @@ LARGE = [
 ]
 CONVERGED = {"fast_error_last": 1.1e-2, "lf_z": 0.015}   # issue 12, within ENGINE_SECONDS
 ENGINE_SECONDS = 60.0
+WHOLE_SECONDS = 60.0      # issue 20: the whole command of the 128x128x64 cases
 
 
 def run(spec, report=False):
@@ -61,11 +63,24 @@ def convergence_rows(label, rec):
     return rows, reached
 
 
+def whole_rows(label, spec):
+    """The spec as one `stbn generate` process: wall and CPU s, peak RSS, figures."""
+    flags = [f for k, v in spec.items() if k not in ("kind", "size") for f in (f"--{k}", str(v))]
+    wall, usage, rec, _ = whole_command(spec["kind"], "x".join(map(str, spec["size"])), *flags)
+    q = rec["quality"]
+    met = (wall <= WHOLE_SECONDS and q["fast_error_last"] <= CONVERGED["fast_error_last"]
+           and q["lf_z"] <= CONVERGED["lf_z"])
+    return [label, f"{wall:.1f}", f"{usage.ru_utime + usage.ru_stime:.1f}",
+            f"{usage.ru_maxrss / 1024:.0f}", f"{rec['timings']['engine_wall']:.1f}",
+            rec["engine"]["steps"], f"{q['fast_error_last']:.3e}", f"{q['lf_z']:.4f}",
+            "yes" if met else "no"]
+
+
 def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--skip-large", action="store_true", help="leave out the 128x128x64 cases")
     args = parser.parse_args()
-    rows, curve, reached = [], [], []
+    rows, curve, reached, whole = [], [], [], []
     large = [] if args.skip_large else LARGE
     for label, spec, target in CASES + large:
         for suffix, extra in ((" white", {"iterations": 0, "start": "random"}),
@@ -86,6 +101,9 @@ def main():
                          f"{e['energy']:.5f}", f"{q['fast_error_last']:.3e}", f"{q['lf_xy']:.4f}",
                          f"{q['lf_z']:.4f}", met, f"{rec['timings']['engine_wall']:.1f}"])
             print(" | ".join(str(c) for c in rows[-1]), flush=True)
+    for label, spec, _ in large:
+        whole.append(whole_rows(label, spec))
+        print(" | ".join(str(c) for c in whole[-1]), flush=True)
     headers = ["case", "start s", "start + optimise s", "steps", "swaps", "stopped", "energy", "FAST err @last",
                "lf_xy", "lf_z", "targets met (FAST / lf_xy / lf_z)", "engine wall s"]
     body = (table(headers, rows) + "\n\n"
@@ -97,6 +115,13 @@ def main():
             "--time-budget 1, which covers the start (scalar masks + sorting) and the swaps; "
             "the step count reached is in the steps column. "
             f"Peak RSS {peak_rss_mib():.0f} MiB. Machine shared with other jobs: times are noisy.")
+    if whole:
+        body += ("\n\nWhole command (`stbn generate KIND --size 128x128x64 --format npy`, its own "
+                 "process, default threads: both cores); CPU s over all threads; peak RSS of that "
+                 f"process. Target (issue 20): <= {WHOLE_SECONDS:.0f} s with FAST err <= 1.1e-2 and "
+                 "lf_z <= 0.015.\n\n"
+                 + table(["case", "wall s", "CPU s", "peak RSS MiB", "engine wall s", "steps",
+                          "FAST err @last", "lf_z", "target met"], whole))
     if curve:
         body += ("\n\nError against time, 128x128x64 (default spec; figures at the optimiser's "
                  "checkpoints). engine s: draw + curve start + set-up + swaps so far, wall; swaps CPU s: "

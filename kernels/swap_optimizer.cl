@@ -26,8 +26,9 @@
 // claim), INDEX_BITS (candidate bits of a key), GOLDEN (the counter step of stbn.rng),
 // STRATA (1: proposer g lies in voxels [g n / m, (g + 1) n / m) instead of anywhere),
 // LINEAR_TOP (optional, see TERM), CHECK (accept checks the claims of the first CHECK
-// taps of each pixel; all taps, and CACHE, when not defined), VAL (the values' storage type: short
-// where they fit, which halves the memory traffic of the taps; int when not defined).
+// taps of each pixel; all taps, and CACHE, when not defined), VAL (the values' storage
+// type: short where they fit, which halves the memory traffic of the taps; int when not
+// defined), CS (components stored per voxel, C or more; the rest hold 0).
 // `geom`: [0..2] W, H, D, [3] tap count, then dx[T], dy[T], dz[T], weight[T], delta[T]
 // (the linear step of each tap from a voxel at least reach from every edge) and the
 // reach along x, y, z (the axis length where the taps wrap it).

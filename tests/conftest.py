@@ -180,9 +180,9 @@ def assert_steps_match(problem, fixed, ids, seed, steps, device=None, deltas_add
     """Step the OpenCL swap optimiser beside the NumPy reference (which updates fixed and
     ids in place): the same values, ids, energy, swaps and local energy of every voxel
     (which the OpenCL steps keep up to date where they cache it) after every step.
-    deltas_add_up: the energy also changes by exactly the sum of the accepted swaps' deltas (not so for
-    a problem that checks only its first taps: its swaps may interact through the rest).
-    Returns the swaps made."""
+    deltas_add_up: the energy also changes by exactly the sum of the accepted swaps'
+    deltas (not so for a problem that checks only its first taps: its swaps may interact
+    through the rest). Returns the swaps made."""
     from stbn.kernels.swap_optimizer import SwapOptimizer
     optimiser = SwapOptimizer(problem, fixed, ids, device)
     energy = problem.energy(fixed)

@@ -26,8 +26,8 @@ def test_kernels_match_reference(size, c, metric, device):
     problem = Problem(size, c, metric=metric)
     fixed, ids = _start(size, c)
     swaps = assert_steps_match(problem, fixed, ids, seed=7, steps=6, device=device)
-    atomics = "cl_khr_int64_base_atomics" in SwapOptimizer(problem, fixed, ids, device).dev.extensions
-    assert SwapOptimizer(problem, fixed, ids, device).cached == atomics
+    opt = SwapOptimizer(problem, fixed, ids, device)
+    assert opt.cached == ("cl_khr_int64_base_atomics" in opt.dev.extensions)
     if size[0] * size[1] > 1:
         assert swaps > 0
 
