@@ -227,3 +227,15 @@ def test_unitvec_energy_defaults_widen_the_gaussian_over_the_same_taps():
     for bad in (0, -0.0, 0.6, float("nan"), "x", True):     # no taps, or not a share
         with pytest.raises(SpecError, match=r"^tap_cut: must be (in \(0, 0.5\]|a number)"):
             normalize({"kind": "vector", "tap_cut": bad})
+
+
+def test_timings_split_the_engine_time():
+    # draw, start (the curve start alone), set-up and swaps are disjoint parts of the
+    # engine's time (bench/vector.py adds them up against the 60 s target).
+    import time
+    from stbn.engines import vector_engine
+    t0 = time.perf_counter()
+    t = vector_engine(normalize({"kind": "unitvec", "dim": 3, "size": [16, 16, 16],
+                                 "iterations": 256}))["timings"]
+    wall = time.perf_counter() - t0
+    assert t["optimise"] > 0 and t["draw"] + t["start"] + t["setup"] + t["optimise"] <= wall

@@ -214,7 +214,8 @@ def vector_engine(spec, device=None, progress=None, report=False):
                                      spec["seed"], spec["iterations"], budget, device,
                                      progress, figures if report else None)
         start, order, plain_facts = fixed, ids, facts
-        t_start = time.perf_counter() - t0 - t_draw
+        if filtered:      # the filter swaps' start: the curve start and these swaps
+            t_start = time.perf_counter() - t0 - t_draw
     else:
         start = to_fixed(start.reshape(-1, c))
     if filtered:
