@@ -41,6 +41,7 @@ CHECK_TAPS = 64          # accepted swaps leave no claimed pixel on their larges
 WEIGHT_ONE = 1 << 20     # the largest tap
 TABLE_TOP = (1 << 16) - 1
 PARTNERS = 4             # partners tried per proposer, within +-RADIUS pixels in x and
+RANKED = 4               # scalars: partners of rank +-1..2^(RANKED-1) in the frame, not
 RADIUS = 10              # y: under EMA the error is mostly the low frequencies of each
 # pixel's running mean, and far partners move values across them (cosine 64x64x32, 512
 # steps: radius 3 / 6 / 10 / 20 left 0.81 / 0.78 / 0.76 / 0.76 of today's error at the
@@ -177,7 +178,8 @@ def vector_table(components, metric, angle=False):
 class FilterProblem(Problem):
     """A swap optimiser problem whose energy is the filter loss (same reference step)."""
 
-    def __init__(self, size, components, taps, table, shift=0, metric="l2", check=CHECK_TAPS):
+    def __init__(self, size, components, taps, table, shift=0, metric="l2", check=CHECK_TAPS,
+                 ranked=0):
         self.size = tuple(size)
         self.n = size[0] * size[1] * size[2]
         self.components = components
@@ -192,6 +194,7 @@ class FilterProblem(Problem):
         linear = components == 1 and np.array_equal(table, top - np.arange(len(table)))
         self.linear_top = top if linear else None
         self.strata = True
+        self.ranked = ranked
         assert self.proposers < (1 << INDEX_BITS)
 
     def normalised(self, total):
@@ -205,7 +208,7 @@ def scalar_problem(spec, top):
     """The problem of a scalar spec whose values are the integers 0..top."""
     shift, table = scalar_table(top)
     taps = loss_taps(spec["size"], spec["filter_xy"], spec["filter_z"], spec["combine"])
-    return FilterProblem(spec["size"], 1, taps, table, shift, "l1")
+    return FilterProblem(spec["size"], 1, taps, table, shift, "l1", ranked=RANKED)
 
 
 def vector_problem(spec, components):

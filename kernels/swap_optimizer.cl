@@ -14,7 +14,7 @@
 // R (partner radius), L1 (1: L1 distance), SHIFT (of squared L2 distances), NONE (no
 // claim), INDEX_BITS (candidate bits of a key), GOLDEN (the counter step of stbn.rng),
 // STRATA (1: proposer g lies in voxels [g n / m, (g + 1) n / m) instead of anywhere),
-// LINEAR_TOP (optional, see TERM), CHECK (accept checks the claims of the first CHECK
+// RANKED (optional: partners of nearby rank, see propose), LINEAR_TOP (optional, see TERM), CHECK (accept checks the claims of the first CHECK
 // taps of each pixel; all taps when not defined), VAL (the values' storage type: short
 // where they fit, which halves the memory traffic of the taps; int when not defined).
 // `geom`: [0..2] W, H, D, [3] tap count, then dx[T], dy[T], dz[T], weight[T], delta[T]
@@ -143,9 +143,35 @@ inline uint improvement_key(long gain, uint g)
     return ((uint)(127 - bucket) << INDEX_BITS) | g;
 }
 
+// RANKED: scalar losses. A partner is the pixel of p's frame whose rank is that of p
+// +-1..RANKED (order: each frame's voxels by rank, slot: each voxel's index there;
+// reflected at the ends): of random pixels in a blue frame nearly none improves
+// (32x32x16 gauss:1.3435 + ema:0.1: 0.4%), of rank neighbours 19-40%.
+#ifndef RANKED
+#define RANKED 0
+#endif
+
+inline int partner(int p, int zbase, int x, int y, int w, int h, ulong wk,
+                   __global const int *order, __global const int *slot)
+{
+#if RANKED
+    int s = slot[p], hw = w * h;
+    int e = (int)((((wk >> 17) & 0xFFFF) * RANKED) >> 16);     // log-uniform
+    int off = 1 + (int)(((wk & 0xFFFF) << e) >> 16);
+    off = (wk >> 16) & 1 ? off : -off;
+    if (s + off < 0 || s + off >= hw) off = -off;
+    return s + off < 0 || s + off >= hw ? p : order[zbase + s + off];
+#else
+    int ox = (int)(((wk & 0xFFFF) * (2 * R + 1)) >> 16) - R;
+    int oy = (int)((((wk >> 16) & 0xFFFF) * (2 * R + 1)) >> 16) - R;
+    return zbase + wrap(y + oy, h) * w + wrap(x + ox, w);
+#endif
+}
+
 __kernel void propose(geom_t geom, __global const VAL *vals, __global const ushort *table,
                       __global int *cand_p, __global int *cand_q, __global uint *cand_key,
-                      __global uint *claim, ulong key, int m)
+                      __global uint *claim, ulong key, int m,
+                      __global const int *order, __global const int *slot)
 {
     int g = get_global_id(0);
     if (g >= m) return;
@@ -168,9 +194,7 @@ __kernel void propose(geom_t geom, __global const VAL *vals, __global const usho
     load(vp, vals, p);
     for (int k = 0; k < K; k++) {
         ulong wk = splitmix64((counter + 1 + k) * GOLDEN + key);
-        int ox = (int)(((wk & 0xFFFF) * (2 * R + 1)) >> 16) - R;
-        int oy = (int)((((wk >> 16) & 0xFFFF) * (2 * R + 1)) >> 16) - R;
-        q[k] = zbase + wrap(y + oy, h) * w + wrap(x + ox, w);
+        q[k] = partner(p, zbase, x, y, w, h, wk, order, slot);
         load(vq[k], vals, q[k]);
         delta[k] = side_delta(geom, vals, table, q[k], p);
     }
@@ -204,7 +228,7 @@ __kernel void claim(__global const int *cand_p, __global const int *cand_q,
 __kernel void accept(geom_t geom, __global VAL *vals, __global int *ids,
                      __global const int *cand_p, __global const int *cand_q,
                      __global const uint *cand_key, __global const uint *claim,
-                     __global uint *stats, int m)
+                     __global uint *stats, int m, __global int *order, __global int *slot)
 {
     int g = get_global_id(0);
     if (g >= m) return;
@@ -222,5 +246,11 @@ __kernel void accept(geom_t geom, __global VAL *vals, __global int *ids,
         VAL t = vals[p * C + c]; vals[p * C + c] = vals[q * C + c]; vals[q * C + c] = t;
     }
     int t = ids[p]; ids[p] = ids[q]; ids[q] = t;
+#if RANKED   // each takes the other's rank
+    int zbase = zp * G_W * G_H;
+    t = slot[p]; slot[p] = slot[q]; slot[q] = t;
+    order[zbase + slot[p]] = p;
+    order[zbase + slot[q]] = q;
+#endif
     atomic_inc(stats);
 }

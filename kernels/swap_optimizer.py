@@ -12,7 +12,7 @@ import pyopencl as cl
 
 from stbn.kernels.device import context_for, describe, find_device, program
 from stbn.kernels.swap_optimizer_reference import (
-    CHECK_EVERY, INDEX_BITS, NONE, exact_sum, step_key)
+    CHECK_EVERY, INDEX_BITS, NONE, exact_sum, rank_order, step_key)
 from stbn.kernels.taps import interior_steps
 from stbn.rng import COUNTER_STEP
 
@@ -48,6 +48,8 @@ class SwapOptimizer:
             defines += (("CHECK", problem.check),)
         if problem.linear_top is not None:
             defines += (("LINEAR_TOP", problem.linear_top),)
+        if problem.ranked:
+            defines += (("RANKED", problem.ranked),)
         fixed = np.asarray(fixed)
         fits = fixed.size == 0 or (fixed.min() >= -2**15 and fixed.max() < 2**15)
         self.val_dtype = np.int16 if fits else np.int32
@@ -70,6 +72,12 @@ class SwapOptimizer:
         self.geom_b, self.table_b = const(geom), const(p.table)
         self.vals_b = cl.Buffer(self.ctx, rw, hostbuf=np.ascontiguousarray(fixed, dtype=self.val_dtype))
         self.ids_b = cl.Buffer(self.ctx, rw, hostbuf=np.ascontiguousarray(ids, dtype=np.int32))
+        if problem.ranked:         # each frame's voxels by rank (ids) and their places there
+            order, slot = rank_order(problem, ids)
+            self.order_b = cl.Buffer(self.ctx, rw, hostbuf=order)
+            self.slot_b = cl.Buffer(self.ctx, rw, hostbuf=slot)
+        else:                      # not read
+            self.order_b = self.slot_b = self.ids_b
         self.cand_p_b = cl.Buffer(self.ctx, mf.READ_WRITE, 4 * m)
         self.cand_q_b = cl.Buffer(self.ctx, mf.READ_WRITE, 4 * m)
         self.cand_key_b = cl.Buffer(self.ctx, rw, hostbuf=np.full(m, NONE, dtype=np.uint32))
@@ -79,10 +87,10 @@ class SwapOptimizer:
         self.energy_b = cl.Buffer(self.ctx, mf.READ_WRITE, 8 * n)
         cand = (self.cand_p_b, self.cand_q_b, self.cand_key_b)
         self.k_propose.set_args(self.geom_b, self.vals_b, self.table_b, *cand, self.claim_b,
-                                np.uint64(0), np.int32(m))
+                                np.uint64(0), np.int32(m), self.order_b, self.slot_b)
         self.k_claim.set_args(*cand, self.claim_b, np.int32(m))
         self.k_accept.set_args(self.geom_b, self.vals_b, self.ids_b, *cand, self.claim_b,
-                               self.stats_b, np.int32(m))
+                               self.stats_b, np.int32(m), self.order_b, self.slot_b)
         self.k_energy.set_args(self.geom_b, self.vals_b, self.table_b, self.energy_b)
         # On a CPU, work-groups of CPU_GROUP candidates: with the global size alone PoCL made
         # a few large groups, and one core waited out the other's last one. Items past m
@@ -91,12 +99,13 @@ class SwapOptimizer:
         self.local_m = (group,) if group else None
         self.global_m = (-(-m // group) * group if group else m,)
         # PoCL compiles a kernel at its first launch: do that now, as a no-op (m = 0),
-        # so that it is not counted as optimisation time.
+        # so that it is not counted as optimisation time. local_energy on one voxel: on
+        # all of them it cost as much as 6 steps (128x128x64, 832 taps: 2.3 s of CPU).
         for kernel, m_arg in ((self.k_propose, 8), (self.k_claim, 4), (self.k_accept, 8)):
             kernel.set_arg(m_arg, np.int32(0))
             cl.enqueue_nd_range_kernel(self.queue, kernel, self.global_m, self.local_m)
             kernel.set_arg(m_arg, np.int32(m))
-        cl.enqueue_nd_range_kernel(self.queue, self.k_energy, (n,), None)
+        cl.enqueue_nd_range_kernel(self.queue, self.k_energy, (1,), None)
 
     def step(self, seed, index):
         """Enqueue one step (no wait)."""
@@ -124,7 +133,7 @@ class SwapOptimizer:
 
 def start_energy(problem, fixed, device=None):
     """The problem's exact energy (an int) of the values `fixed`."""
-    opt = SwapOptimizer(problem, fixed, np.zeros(problem.n, dtype=np.int32), device)
+    opt = SwapOptimizer(problem, fixed, np.arange(problem.n, dtype=np.int32), device)
     return opt.energy()
 
 

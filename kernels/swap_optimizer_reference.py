@@ -132,6 +132,7 @@ class Problem:
         self.linear_top = None     # table[i] = linear_top - i: the kernel skips lookups
         self.strata = True         # proposer g in voxels [g n / M, (g + 1) n / M), else anywhere
         self.radius = ENERGY_RADIUS
+        self.ranked = 0            # > 0: partners of rank +-1..ranked (scalar ids, see candidates)
         assert self.proposers < (1 << INDEX_BITS)
 
     def neighbours(self, p, taps=None):
@@ -160,8 +161,11 @@ class Problem:
         scale = self.n * VALUE_ONE * float(self.weight.sum())
         return 2.0 * total / scale if scale else 0.0
 
-    def candidates(self, seed, step):
-        """Proposers p (M,) and partners q (M, K) of a step."""
+    def candidates(self, seed, step, ids=None):
+        """Proposers p (M,) and partners q (M, K) of a step. Ranked problems draw
+        partners of nearby rank in p's frame (ranks: the order of ids, distinct in a
+        frame): rank +-1..ranked, reflected at the frame's ends, p itself where both
+        ends are passed."""
         w, h, _ = self.size
         k = self.partners
         words = random_bits(seed, STREAMS["swap_step"] + step, self.proposers * (k + 1))
@@ -177,6 +181,15 @@ class Problem:
         oy = ((((wk >> np.uint64(16)) & np.uint64(0xFFFF)) * span) >> np.uint64(16)).astype(np.int64) - self.radius
         x, y, z = p % w, (p // w) % h, p // (w * h)
         q = (z[:, None] * h + (y[:, None] + oy) % h) * w + (x[:, None] + ox) % w
+        if self.ranked:
+            order, slot = rank_order(self, ids)
+            e = (((wk >> np.uint64(17)) & np.uint64(0xFFFF)) * np.uint64(self.ranked)) >> np.uint64(16)
+            off = 1 + (((wk & np.uint64(0xFFFF)) << e) >> np.uint64(16)).astype(np.int64)
+            off = np.where((wk >> np.uint64(16)) & np.uint64(1), off, -off)
+            s = slot[p][:, None]
+            off = np.where((s + off < 0) | (s + off >= w * h), -off, off)
+            inside = (s + off >= 0) & (s + off < w * h)
+            q = np.where(inside, order[np.clip(z[:, None] * w * h + s + off, 0, self.n - 1)], p[:, None])
         return p, q
 
     def deltas(self, fixed, p, q):
@@ -194,7 +207,7 @@ class Problem:
     def step(self, fixed, ids, seed, step):
         """One step in place on fixed (N, C) and ids (N,). Returns the accepted
         candidate indices and the energy change."""
-        p, q_all = self.candidates(seed, step)
+        p, q_all = self.candidates(seed, step, ids)
         m = len(p)
         k = self.partners
         d_all = self.deltas(fixed, np.repeat(p, k), q_all.ravel()).reshape(m, k)
@@ -217,6 +230,19 @@ class Problem:
             fixed[[a, b]] = fixed[[b, a]]
             ids[[a, b]] = ids[[b, a]]
         return np.array(accepted, dtype=np.int64), int(delta[accepted].sum())
+
+
+def rank_order(problem, ids):
+    """int32 (order, slot) of a ranked problem: each frame's voxels by their ids
+    (distinct in a frame) and each voxel's index in its frame's order."""
+    w, h, d = problem.size
+    frames = np.asarray(ids, dtype=np.int64).reshape(d, w * h)
+    local = np.argsort(frames, axis=1)
+    assert (np.diff(np.take_along_axis(frames, local, axis=1), axis=1) > 0).all(), "ids repeat in a frame"
+    order = (local + np.arange(d)[:, None] * (w * h)).astype(np.int32).ravel()
+    slot = np.empty(problem.n, dtype=np.int32)
+    slot[order] = np.tile(np.arange(w * h, dtype=np.int32), d)
+    return order, slot
 
 
 def exact_sum(values):

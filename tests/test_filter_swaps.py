@@ -9,7 +9,7 @@ from conftest import assert_steps_match
 
 from stbn import filters
 from stbn.kernels.filter_loss import (
-    FilterProblem, energy_taps, loss_taps, scalar_table, vector_table)
+    RANKED, FilterProblem, energy_taps, loss_taps, scalar_table, vector_table)
 from stbn.kernels.taps import ENERGY_BUDGET, MAX_TAPS
 from stbn.kernels.swap_optimizer_reference import to_fixed
 from stbn.rng import random_bits, uniform
@@ -17,14 +17,17 @@ from stbn.rng import random_bits, uniform
 PRODUCT = ("gauss:1.3435", "ema:0.1", "product")
 
 
-def _scalar(size, loss=PRODUCT, seed=1):
-    """A problem and a start whose frames are permutations of 0..W*H-1."""
+def _scalar(size, loss=PRODUCT, seed=1, ranked=RANKED, volume=False):
+    """A problem and a start whose frames are permutations of 0..W*H-1 (volume: the
+    ranks of the whole volume, shifted as scalar_problem does), partners as
+    scalar_problem draws them (ranked) or within the radius (ranked 0)."""
     w, h, d = size
-    shift, table = scalar_table(w * h - 1)
-    problem = FilterProblem(size, 1, loss_taps(size, *loss), table, shift, "l1")
-    bits = random_bits(seed, 9, w * h * d).reshape(d, w * h)
-    ranks = np.argsort(np.argsort(bits, axis=1, kind="stable"), axis=1).astype(np.int32)
-    return problem, ranks.reshape(-1, 1), ranks.reshape(-1).copy()
+    top = w * h * d - 1 if volume else w * h - 1
+    shift, table = scalar_table(top)
+    problem = FilterProblem(size, 1, loss_taps(size, *loss), table, shift, "l1", ranked=ranked)
+    bits = random_bits(seed, 9, w * h * d).reshape(1 if volume else d, -1)
+    ranks = np.argsort(np.argsort(bits, axis=1, kind="stable"), axis=1).astype(np.int32).reshape(-1)
+    return problem, (ranks >> shift).reshape(-1, 1), ranks.copy()
 
 
 def _vector(size, c, loss=PRODUCT, metric="l2", seed=1):
@@ -84,6 +87,8 @@ def test_swap_delta_equals_full_loss_difference(make):
     lambda: _scalar((1, 1, 1)), lambda: _scalar((7, 5, 3)), lambda: _scalar((16, 16, 1)),
     lambda: _scalar((13, 11, 4)), lambda: _scalar((5, 1, 4), ("box:9", "ema:0.5", "product")),
     lambda: _scalar((6, 7, 5), ("gauss:64", "box:255", "separate:0.7")),      # wider than the size
+    lambda: _scalar((13, 11, 4), ranked=0), lambda: _scalar((2, 1, 3), ranked=1),
+    lambda: _scalar((64, 64, 17), ("box:3", "ema:0.3", "product"), volume=True),   # shifted: ties
     lambda: _vector((7, 5, 3), 3), lambda: _vector((1, 9, 2), 2), lambda: _vector((6, 5, 1), 4),
     lambda: _vector((11, 9, 4), 1, ("binomial:3", "gauss:1", "product")),
 ])
@@ -92,6 +97,36 @@ def test_opencl_matches_reference(make):
     swaps = assert_steps_match(problem, fixed, ids, seed=11, steps=5, deltas_add_up=False)
     if problem.size[0] * problem.size[1] > 4 and len(problem.weight):
         assert swaps > 0
+
+
+def test_ranked_partners_are_nearby_ranks_of_the_frame_and_follow_the_swaps():
+    # Scalar losses draw partners of rank +-1..2^(RANKED-1) in p's frame (of random
+    # pixels of a blue frame nearly none improves); the order they come from is
+    # each frame's voxels by their ids, kept up to date by the swaps.
+    from stbn.kernels.swap_optimizer_reference import rank_order
+    problem, fixed, ids = _scalar((16, 12, 3))
+    w, h, d = problem.size
+    for step in range(3):
+        p, q = problem.candidates(7, step, ids)
+        assert (q // (w * h) == (p // (w * h))[:, None]).all()
+        gap = np.abs(ids[q] - ids[p][:, None])
+        assert ((gap >= 1) & (gap <= 1 << (RANKED - 1))).all() and len(np.unique(gap)) > 2
+        assert len(problem.step(fixed, ids, 7, step)[0]) > 0
+        order, slot = rank_order(problem, ids)
+        assert (np.diff(ids[order].reshape(d, -1), axis=1) > 0).all()
+        assert (order[slot + np.repeat(np.arange(d), w * h) * (w * h)] == np.arange(problem.n)).all()
+    # at an end of the frame the offset is reflected: from rank 0 of 8 every offset
+    # of 1..4 reaches a partner inside
+    problem, fixed, ids = _scalar((8, 1, 1), ranked=3)
+    ends = 0
+    for step in range(100):
+        p, q = problem.candidates(1, step, ids)
+        assert (q != p[:, None]).all()
+        ends += int(ids[p[0]] in (0, 7))
+        assert ((ids[q] - ids[p][:, None]) * (1 if ids[p[0]] == 0 else -1) > 0).all() or ids[p[0]] not in (0, 7)
+    assert ends > 10
+    with pytest.raises(AssertionError, match="ids repeat"):
+        rank_order(problem, np.zeros(8, dtype=np.int32))
 
 
 def test_taps_are_symmetric_largest_first_and_fit_any_size():
