@@ -170,6 +170,24 @@ def test_optimisation_keeps_every_frame_and_lowers_the_loss():
     assert (frames(out_ids) == frames(ids)).all()
 
 
+def test_ranked_partners_lower_a_void_and_cluster_start_further():
+    # From the scalar start (void and cluster with the loss's energy) partners of nearby
+    # rank find far more than random pixels within the radius, in the same steps.
+    from stbn.engines import slice_ranks
+    from stbn.kernels.swap_optimizer import optimise
+    from stbn.kernels.void_and_cluster import void_and_cluster_ranks
+    size = (24, 20, 8)
+    ranks, _ = void_and_cluster_ranks(size, seed=2, taps=energy_taps(size, *PRODUCT))
+    ranks = slice_ranks(ranks).reshape(-1)
+    gains = {}
+    for ranked in (RANKED, 0):
+        problem = _scalar(size, ranked=ranked)[0]
+        fixed = ranks.reshape(-1, 1) >> problem.shift
+        out, _, facts = optimise(problem, fixed.copy(), ranks.copy(), 5, 96)
+        gains[ranked] = problem.energy(fixed) - problem.energy(out)
+    assert gains[RANKED] > 4 * max(gains[0], 1), gains
+
+
 def _digests(folder):
     return {p.name: hashlib.sha256(p.read_bytes()).hexdigest()
             for p in sorted(folder.iterdir()) if p.name != "mask.json"}
