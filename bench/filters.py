@@ -196,12 +196,14 @@ def main():
     print("load:", load, flush=True)
     targets = target_rows(quick)
     load_end = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
+    threads = os.environ.get("POCL_MAX_PTHREAD_COUNT")
+    threads = f"POCL_MAX_PTHREAD_COUNT={threads}" if threads else "PoCL's default threads"
     write_section("filter-targets", "Filter-adapted masks: targets (issue 21)", "\n\n".join([
         "Error at the last frame under each row's own filter pair (`stbn analyze`); ours = "
         "`stbn generate KIND --filter-xy F --filter-z G` with the default schedule, plain "
         "STBN = the same command without filters, white = white noise; wall and CPU "
-        "seconds of the whole command (2 shared cores: wall times are noisy). `uptime` "
-        f"at the start: `{load}`; at the end: `{load_end}`.",
+        f"seconds of the whole command ({threads}; 2 shared cores: wall times are noisy). "
+        f"`uptime` at the start: `{load}`; at the end: `{load_end}`.",
         table(TARGET_HEADERS, targets)]))
     if "--targets" in sys.argv:
         return

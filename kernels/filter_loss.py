@@ -41,11 +41,14 @@ CHECK_TAPS = 64          # accepted swaps leave no claimed pixel on their larges
 WEIGHT_ONE = 1 << 20     # the largest tap
 TABLE_TOP = (1 << 16) - 1
 PARTNERS = 4             # partners tried per proposer, within +-RADIUS pixels in x and
-RANKED = 4               # scalars: partners of rank +-1..2^(RANKED-1) in the frame, not
 RADIUS = 10              # y: under EMA the error is mostly the low frequencies of each
 # pixel's running mean, and far partners move values across them (cosine 64x64x32, 512
 # steps: radius 3 / 6 / 10 / 20 left 0.81 / 0.78 / 0.76 / 0.76 of today's error at the
 # same cost; 8 partners 0.75 at 1.6x; REACH_Z 15 0.77 at 1.8x; unitvec: a 3x slice worse)
+RANKED = 4               # scalars: partners of rank +-1..2^(RANKED-1) in the frame instead
+# (swap_optimizer.cl, partner). 32x32x16 gauss:1.3435 + ema:0.1 with the steady state's
+# EMA weights, from 5.34e-3 (void and cluster), 256 steps: 5.23e-3 at log-uniform 1..8,
+# 5.22e-3 at uniform 1..8, 5.24e-3 at log-uniform 1..64, 5.32e-3 within +-10 px.
 
 
 def _axis(f, n, reach, cut=None):

@@ -14,8 +14,8 @@
 // R (partner radius), L1 (1: L1 distance), SHIFT (of squared L2 distances), NONE (no
 // claim), INDEX_BITS (candidate bits of a key), GOLDEN (the counter step of stbn.rng),
 // STRATA (1: proposer g lies in voxels [g n / m, (g + 1) n / m) instead of anywhere),
-// RANKED (optional: partners of nearby rank, see propose), LINEAR_TOP (optional, see TERM), CHECK (accept checks the claims of the first CHECK
-// taps of each pixel; all taps when not defined), VAL (the values' storage type: short
+// RANKED (optional: partners of nearby rank, see partner), LINEAR_TOP (optional, see
+// TERM), CHECK (accept checks the claims of the first CHECK taps of each pixel; all taps when not defined), VAL (the values' storage type: short
 // where they fit, which halves the memory traffic of the taps; int when not defined).
 // `geom`: [0..2] W, H, D, [3] tap count, then dx[T], dy[T], dz[T], weight[T], delta[T]
 // (the linear step of each tap from a voxel at least reach from every edge) and the
@@ -28,6 +28,9 @@
 #endif
 #ifndef VAL
 #define VAL int
+#endif
+#ifndef RANKED
+#define RANKED 0
 #endif
 
 #define G_W (geom[0])
@@ -143,14 +146,12 @@ inline uint improvement_key(long gain, uint g)
     return ((uint)(127 - bucket) << INDEX_BITS) | g;
 }
 
-// RANKED: scalar losses. A partner is the pixel of p's frame whose rank is that of p
-// +-1..RANKED (order: each frame's voxels by rank, slot: each voxel's index there;
-// reflected at the ends): of random pixels in a blue frame nearly none improves
-// (32x32x16 gauss:1.3435 + ema:0.1: 0.4%), of rank neighbours 19-40%.
-#ifndef RANKED
-#define RANKED 0
-#endif
-
+// Partner of proposer p (frame base zbase, at x, y) from the random word wk: within
+// +-R pixels; with RANKED (scalar losses) the pixel of p's frame whose rank is p's
+// +-1..2^e, e uniform in 0..RANKED-1, reflected at the frame's ends (order: each
+// frame's voxels by rank, slot: each voxel's index there). Of random pixels of a blue
+// frame nearly none improves (32x32x16 gauss:1.3435 + ema:0.1: 0.4%), of rank
+// neighbours 19-40%.
 inline int partner(int p, int zbase, int x, int y, int w, int h, ulong wk,
                    __global const int *order, __global const int *slot)
 {
