@@ -37,6 +37,11 @@ REACH_Z = 8              # frames: the whole ring where it is at most 2 REACH_Z 
                          # else tapered to REACH_Z (wider, 5 x 16: 3% error at 4x the time)
 SPACE_SHARE = 0.1        # of a W that does not see space (energy_taps): 64x64x16 ema:0.1,
                          # start 0.94x plain STBN at 0.05, 0.94x at 0.15, 0.95x at 0.3
+FRAME_WEIGHT = 1.3       # the start's energy: pairs within a frame, against W's. Greedy,
+# void and cluster with W itself left the frames behind: its loss (W) was higher than at
+# 1.3 (32x32x16 gauss:1.3435 + ema:0.1: error at the last frame 5.34e-3 -> 4.50e-3, with
+# the mask played twice 4.53e-3 -> 3.93e-3; 64x64x32: 2.55e-3 -> 2.59e-3 and 2.93e-3 ->
+# 2.87e-3); at 1.6 the loss was higher again (64x64x32: 2.70e-3, 2.94e-3)
 CHECK_TAPS = 64          # accepted swaps leave no claimed pixel on their largest taps
 WEIGHT_ONE = 1 << 20     # the largest tap
 TABLE_TOP = (1 << 16) - 1
@@ -133,9 +138,12 @@ def energy_taps(size, filter_xy, filter_z, combine, sigma_xy=1.9):
     A W that weighs no two pixels of a frame (filter_xy none, separate:0) cannot tell a
     blue frame from a ramp, and void and cluster broke its spatial ties by index
     (64x64x16 ema:0.1: lf_xy 0.139, white noise 0.047): such a W gets STBN's spatial
-    Gaussian (sigma_xy) as SPACE_SHARE of the energy, so the frames are blue."""
+    Gaussian (sigma_xy) as SPACE_SHARE of the energy, so the frames are blue. One that
+    does weighs pairs within a frame FRAME_WEIGHT times more (see there)."""
     dx, dy, dz, weight = _weights(size, filter_xy, filter_z, combine)
-    if not ((dx != 0) | (dy != 0)).any():
+    if ((dx != 0) | (dy != 0)).any():
+        weight = np.where(dz == 0, FRAME_WEIGHT * weight, weight)
+    else:
         t = stbn_taps(size, sigma_xy, sigma_xy)
         frame = (t.dz == 0) & (t.dt == 0)
         w, h = size[:2]

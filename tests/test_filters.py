@@ -53,19 +53,15 @@ def test_autocorrelation_is_the_filter_against_itself_wrapped(text, n):
     assert np.allclose(got[1:], got[1:][::-1])          # symmetric on the ring
 
 
-@pytest.mark.parametrize("alpha,n", [(0.1, 64), (0.1, 16), (0.5, 1), (0.3, 3), (1.0, 8), (0.9, 5)])
-def test_ema_autocorrelation_is_the_weights_after_a_reset_around_the_ring(alpha, n):
-    # The analysis's EMA at the last of n frames (y_0 = x_0): frame age k weighs
-    # alpha (1 - alpha)^k, the reset frame (1 - alpha)^(n - 1); R is their circular
-    # autocorrelation, so it sums to 1 and sum_pq R x_p x_q averages the error one
-    # period after a reset over the frame the reset falls on.
-    from stbn.kernels.temporal_error import time_weights
-    c = alpha * (1 - alpha) ** np.arange(n)
-    c[-1] = (1 - alpha) ** (n - 1)
-    assert time_weights(filters.parse_z(f"ema:{alpha}"), n - 1)[1] == (1 if n == 1 else 2)
-    want = np.array([np.dot(c, np.roll(c, -d)) for d in range(n)])
+@pytest.mark.parametrize("alpha,n", [(0.1, 64), (0.5, 1), (0.3, 3), (1.0, 8)])
+def test_ema_autocorrelation_is_its_steady_state_wrapped(alpha, n):
+    k = np.arange(4000)
+    h = alpha * (1 - alpha) ** k                     # causal weights, long enough
+    folded = np.zeros(n)
+    np.add.at(folded, k % n, h)
+    want = np.real(np.fft.ifft(np.abs(np.fft.fft(folded)) ** 2))
     got = np.array([float(v) for v in filters.parse_z(f"ema:{alpha}").autocorrelation(n)])
-    assert np.allclose(got, want, atol=1e-12) and abs(got.sum() - 1) < 1e-12
+    assert np.allclose(got, want, atol=1e-12)
 
 
 def test_binomial_and_causal_windows():
@@ -77,12 +73,11 @@ def test_binomial_and_causal_windows():
 # Tiny valid widths (issue 21): the weights stay defined where Decimal's precision or
 # range would run out.
 @pytest.mark.parametrize("alpha", [1e-17, 1e-41, 1e-300, 5e-324])
-def test_tiny_ema_autocorrelation_is_the_reset_frame_alone(alpha):
-    # 1 - alpha must not round to 1 (40 digits): a very long EMA one period after a
-    # reset still shows the reset frame, R = 1 at d = 0 and 2 alpha elsewhere.
+def test_tiny_ema_autocorrelation_is_the_flat_limit(alpha):
+    # 1 - alpha must not round to 1 (40 digits): the limit of a very long EMA wrapped on
+    # the ring is the mean of all frames, R = 1 / n everywhere.
     got = np.array([float(v) for v in filters.parse_z(f"ema:{alpha!r}").autocorrelation(16)])
-    assert np.isfinite(got).all() and abs(got[0] - 1) < 1e-12
-    assert np.allclose(got[1:], 2 * alpha, rtol=1e-9, atol=0)
+    assert np.isfinite(got).all() and np.allclose(got, 1 / 16, rtol=1e-12, atol=0)
 
 
 @pytest.mark.parametrize("sigma", ["0.0004", "1e-300", "5e-324"])

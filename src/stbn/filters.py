@@ -107,19 +107,12 @@ class Filter:
         """R[d], d = 0..n-1: the filter convolved with its mirror image, wrapped onto a
         ring of n samples. sum_pq R(p - q) x_p x_q is the energy of the filtered signal
         x, which is what a loss over pairs weighs (FAST: "the filter convolved with
-        itself"). Symmetric: R[d] = R[n - d].
-
-        EMA: the weights c_k of the frames of age k = 0..n-1 at the last of n frames
-        after a history reset (y_0 = x_0, as the analysis filters: c_k = a b^k, b =
-        1 - a, and the reset frame keeps b^(n-1)), correlated around the ring: the
-        energy of the error one period after a reset, averaged over the frame it
-        falls on. The steady state's wrapped weights a b^k / (1 - b^n) gave the same
-        scalar steady-state error and a worse one after a reset (32x32x16, gauss:1.3435
-        + ema:0.1, void and cluster: 5.34e-3 against 4.58e-3 at the last frame; 3.03e-3
-        against 2.86e-3 with the mask played twice)."""
+        itself"). Symmetric: R[d] = R[n - d]."""
         with localcontext() as ctx:
             ctx.prec = PRECISION
             if self.name == "ema":
+                # Steady state, closed form: sum_k h_k h_(k+d) = a^2 b^d / (1 - b^2), b = 1 - a,
+                # then summed over the images d + m n of the ring.
                 a = Decimal(repr(self.param))
                 # 1 - a must not round to 1: an ALPHA below 10^-PRECISION (down to
                 # 5e-324) needs as many more digits.
@@ -127,13 +120,8 @@ class Filter:
                 b = 1 - a
                 if b == 0:
                     return [Decimal(1)] + [Decimal(0)] * (n - 1)
-                # c = a g + b^n e_(n-1), g_k = b^k: closed forms of g's circular
-                # autocorrelation, (b^d + b^(n-d)) (1 - b^n) / (1 - b^2), and the cross terms.
-                bn = b ** n
-                c = a * a * (1 - bn) / (1 - b * b)
-                return [c * (1 + bn) + 2 * a * bn * b ** (n - 1) + bn * bn if d == 0 else
-                        c * (b ** d + b ** (n - d)) + a * bn * (b ** (d - 1) + b ** (n - 1 - d))
-                        for d in range(n)]
+                c = a * a / (1 - b * b) / (1 - b ** n)
+                return [c * (b ** d + b ** (n - d)) if d else c * (1 + b ** n) for d in range(n)]
             folded = [Decimal(0)] * n
             taps = self.taps()
             r = len(taps) // 2
