@@ -39,8 +39,8 @@ SPACE_SHARE = 0.1        # of a W that does not see space (energy_taps): 64x64x1
                          # start 0.94x plain STBN at 0.05, 0.94x at 0.15, 0.95x at 0.3
 FRAME_WEIGHT = 1.3       # the start's energy: pairs within a frame, against W's. Greedy,
 # void and cluster with W itself left the frames behind: its loss (W) was higher than at
-# 1.3 (32x32x16 gauss:1.3435 + ema:0.1: error at the last frame 5.34e-3 -> 4.50e-3, with
-# the mask played twice 4.53e-3 -> 3.93e-3; 64x64x32: 2.55e-3 -> 2.59e-3 and 2.93e-3 ->
+# 1.3 (32x32x16 gauss:1.3435 + ema:0.1: error at the last frame 5.34e-3 -> 4.50e-3, mean
+# of a second play 4.53e-3 -> 3.93e-3; 64x64x32: 2.55e-3 -> 2.59e-3 and 2.93e-3 ->
 # 2.87e-3); at 1.6 the loss was higher again (64x64x32: 2.70e-3, 2.94e-3)
 CHECK_TAPS = 64          # accepted swaps leave no claimed pixel on their largest taps
 WEIGHT_ONE = 1 << 20     # the largest tap
