@@ -411,3 +411,20 @@ def test_scalar_time_budget_stops_the_swaps(tmp_path, cli):
     assert engine["stopped"] in ("time_budget", "converged") and engine["steps"] < 100000
     assert timings["start"] + timings["optimise"] < 3 + 60         # a window of steps at most
     assert [c["steps"] for c in engine["checkpoints"]][0] == 0
+
+
+def test_start_energy_weighs_the_pairs_of_a_frame_more():
+    # Void and cluster's energy: W with the pairs within a frame FRAME_WEIGHT times
+    # heavier (with W itself the greedy ends at a higher loss); a W that does not see
+    # space keeps its own recipe (STBN's spatial Gaussian as SPACE_SHARE).
+    from stbn.kernels.filter_loss import FRAME_WEIGHT, _weights
+    size = (16, 16, 8)
+    weights = lambda t: {(int(a), int(b), int(c)): float(v) for a, b, c, v in zip(*t)}  # noqa: E731
+    taps = lambda *loss: (lambda t: (t.dx, t.dy, t.dz, t.weight))(energy_taps(size, *loss))  # noqa: E731
+    start = weights(taps(*PRODUCT))
+    loss = weights(_weights(size, *PRODUCT))
+    ratio = (start[1, 0, 0] / start[1, 0, 1]) / (loss[1, 0, 0] / loss[1, 0, 1])
+    assert abs(ratio - FRAME_WEIGHT) < 1e-3
+    assert abs((start[0, 0, 1] / start[0, 0, 2]) / (loss[0, 0, 1] / loss[0, 0, 2]) - 1) < 1e-3
+    column = weights(taps("none", "ema:0.1", "product"))
+    assert not any(dz for (dx, dy, dz) in column if dx or dy)      # space: STBN's, in the frame
