@@ -37,6 +37,11 @@ REACH_Z = 8              # frames: the whole ring where it is at most 2 REACH_Z 
                          # else tapered to REACH_Z (wider, 5 x 16: 3% error at 4x the time)
 SPACE_SHARE = 0.1        # of a W that does not see space (energy_taps): 64x64x16 ema:0.1,
                          # start 0.94x plain STBN at 0.05, 0.94x at 0.15, 0.95x at 0.3
+FRAME_WEIGHT = 1.3       # the start's energy: pairs within a frame, against W's. Greedy,
+# void and cluster with W itself left the frames behind: its loss (W) was higher than at
+# 1.3 (32x32x16 gauss:1.3435 + ema:0.1: error at the last frame 5.34e-3 -> 4.50e-3, mean
+# of a second play 4.53e-3 -> 3.93e-3; 64x64x32: 2.55e-3 -> 2.59e-3 and 2.93e-3 ->
+# 2.87e-3); at 1.6 the loss was higher again (64x64x32: 2.70e-3, 2.94e-3)
 CHECK_TAPS = 64          # accepted swaps leave no claimed pixel on their largest taps
 WEIGHT_ONE = 1 << 20     # the largest tap
 TABLE_TOP = (1 << 16) - 1
@@ -45,6 +50,10 @@ RADIUS = 10              # y: under EMA the error is mostly the low frequencies 
 # pixel's running mean, and far partners move values across them (cosine 64x64x32, 512
 # steps: radius 3 / 6 / 10 / 20 left 0.81 / 0.78 / 0.76 / 0.76 of today's error at the
 # same cost; 8 partners 0.75 at 1.6x; REACH_Z 15 0.77 at 1.8x; unitvec: a 3x slice worse)
+RANKED = 4               # scalars: partners of rank +-1..2^(RANKED-1) in the frame instead
+# (swap_optimizer.cl, partner). 32x32x16 gauss:1.3435 + ema:0.1 with the steady state's
+# EMA weights, from 5.34e-3 (void and cluster), 256 steps: 5.23e-3 at log-uniform 1..8,
+# 5.22e-3 at uniform 1..8, 5.24e-3 at log-uniform 1..64, 5.32e-3 within +-10 px.
 
 
 def _axis(f, n, reach, cut=None):
@@ -129,9 +138,12 @@ def energy_taps(size, filter_xy, filter_z, combine, sigma_xy=1.9):
     A W that weighs no two pixels of a frame (filter_xy none, separate:0) cannot tell a
     blue frame from a ramp, and void and cluster broke its spatial ties by index
     (64x64x16 ema:0.1: lf_xy 0.139, white noise 0.047): such a W gets STBN's spatial
-    Gaussian (sigma_xy) as SPACE_SHARE of the energy, so the frames are blue."""
+    Gaussian (sigma_xy) as SPACE_SHARE of the energy, so the frames are blue. One that
+    does weighs pairs within a frame FRAME_WEIGHT times more (see there)."""
     dx, dy, dz, weight = _weights(size, filter_xy, filter_z, combine)
-    if not ((dx != 0) | (dy != 0)).any():
+    if ((dx != 0) | (dy != 0)).any():
+        weight = np.where(dz == 0, FRAME_WEIGHT * weight, weight)
+    else:
         t = stbn_taps(size, sigma_xy, sigma_xy)
         frame = (t.dz == 0) & (t.dt == 0)
         w, h = size[:2]
@@ -177,7 +189,8 @@ def vector_table(components, metric, angle=False):
 class FilterProblem(Problem):
     """A swap optimiser problem whose energy is the filter loss (same reference step)."""
 
-    def __init__(self, size, components, taps, table, shift=0, metric="l2", check=CHECK_TAPS):
+    def __init__(self, size, components, taps, table, shift=0, metric="l2", check=CHECK_TAPS,
+                 ranked=0):
         self.size = tuple(size)
         self.n = size[0] * size[1] * size[2]
         self.components = components
@@ -192,6 +205,7 @@ class FilterProblem(Problem):
         linear = components == 1 and np.array_equal(table, top - np.arange(len(table)))
         self.linear_top = top if linear else None
         self.strata = True
+        self.ranked = ranked
         assert self.proposers < (1 << INDEX_BITS)
 
     def normalised(self, total):
@@ -205,7 +219,7 @@ def scalar_problem(spec, top):
     """The problem of a scalar spec whose values are the integers 0..top."""
     shift, table = scalar_table(top)
     taps = loss_taps(spec["size"], spec["filter_xy"], spec["filter_z"], spec["combine"])
-    return FilterProblem(spec["size"], 1, taps, table, shift, "l1")
+    return FilterProblem(spec["size"], 1, taps, table, shift, "l1", ranked=RANKED)
 
 
 def vector_problem(spec, components):

@@ -9,7 +9,7 @@ __version__ = "0.1.0"
 
 # Bumped whenever an engine's output bytes change for the same request: it is part of
 # every cache key, so old cached masks are never served for a new engine.
-ENGINE_VERSION = "vc-4"   # vc-2: [0, 1) values stay below 1 in float files, half clamps at
+ENGINE_VERSION = "vc-5"   # vc-2: [0, 1) values stay below 1 in float files, half clamps at
 # 65504, EXR/TIFF files carry a fixed DateTime; vc-3: stratified masks by stratum-wise void
 # filling (stbn.stratified), vector swaps draw proposers per stratum, partners within 16 px
 # and drop taps below 2% of the largest, the vector temporal error keeps the same
@@ -18,4 +18,5 @@ ENGINE_VERSION = "vc-4"   # vc-2: [0, 1) values stay below 1 in float files, hal
 # their grid (exr-half), filter-adapted scalars start from the better of the filter's
 # void and cluster and plain STBN and take swap steps by default, filter losses keep
 # up to 17 frames exact, vector losses that do not see space start from plain STBN
-# swaps
+# swaps; vc-5: filter-adapted scalars swap with partners of nearby rank in the frame,
+# and their void and cluster start weighs a frame's own pairs 1.3x
