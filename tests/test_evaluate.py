@@ -115,6 +115,7 @@ def test_evaluate_bad_input_is_one_line(cli, tmp_path):
     assert r.returncode == 2 and "smaller than the mask" in r.stderr
 
 
+@pytest.mark.slow
 def test_evaluate_dither_takes_an_image_file(cli, tmp_path):
     import OpenImageIO as oiio
     y, x = np.mgrid[0:40, 0:48]

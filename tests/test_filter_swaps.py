@@ -90,7 +90,8 @@ def test_swap_delta_equals_full_loss_difference(make):
     lambda: _scalar((13, 11, 4)), lambda: _scalar((5, 1, 4), ("box:9", "ema:0.5", "product")),
     lambda: _scalar((6, 7, 5), ("gauss:64", "box:255", "separate:0.7")),      # wider than the size
     lambda: _scalar((13, 11, 4), ranked=0), lambda: _scalar((2, 1, 3), ranked=1),
-    lambda: _scalar((64, 64, 17), ("box:3", "ema:0.3", "product"), volume=True),   # shifted: ties
+    pytest.param(lambda: _scalar((64, 64, 17), ("box:3", "ema:0.3", "product"), volume=True),
+                 marks=pytest.mark.slow),                                  # shifted: ties
     lambda: _vector((7, 5, 3), 3), lambda: _vector((1, 9, 2), 2), lambda: _vector((6, 5, 1), 4),
     lambda: _vector((11, 9, 4), 1, ("binomial:3", "gauss:1", "product")),
 ])
@@ -173,6 +174,7 @@ def test_optimisation_keeps_every_frame_and_lowers_the_loss():
     assert (frames(out_ids) == frames(ids)).all()
 
 
+@pytest.mark.slow
 def test_ranked_partners_lower_a_void_and_cluster_start_further():
     # From the scalar start (void and cluster with the loss's energy) partners of nearby
     # rank find far more than random pixels within the radius, in the same steps.

@@ -100,6 +100,7 @@ def test_hostile_names(raw, field, words):
     assert "\n" not in str(e.value)
 
 
+@pytest.mark.slow
 def test_cli_names(tmp_path, cli):
     r = cli("generate", "scalar", "--size", "8x8x2", "--names", "nvidia", "-o", tmp_path / "n", "-q")
     assert r.returncode == 0, r.stderr

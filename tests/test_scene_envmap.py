@@ -143,6 +143,7 @@ def test_build_reads_back_with_the_pdf(made, tmp_path, layout):
     assert tex["format"] == "R32F" and tex["channels"] == {"r": "env.pdf"}
 
 
+@pytest.mark.slow
 def test_cli_build_reads_images_relative_to_the_manifest(made, tmp_path):
     folder, plan, values = made
     path = folder / "scene.toml"

@@ -306,6 +306,7 @@ def test_an_unreachable_broker_names_its_url_and_exits_3(tmp_path):
     assert "hidden" not in r.stderr and "Traceback" not in r.stderr
 
 
+@pytest.mark.slow
 def test_workers_0_is_refused_unless_api_only_and_hostile_combinations_are_one_line(tmp_path):
     port = str(_free_port())
     for flags, line in (

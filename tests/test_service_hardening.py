@@ -357,6 +357,7 @@ def test_a_server_error_is_one_json_line_and_closes_the_connection(tmp_path):
         s.stop()
 
 
+@pytest.mark.slow
 def test_a_bit_flip_in_mask_json_is_never_adopted(svc):
     spec = {**TINY, "seed": 3}
     key = spec_key(spec)

@@ -128,6 +128,7 @@ def test_a_file_changed_behind_the_stores_back_is_noticed_on_the_next_check(tmp_
         s.stop()
 
 
+@pytest.mark.slow
 def test_after_check_s_one_caller_takes_the_full_path_and_the_rest_keep_the_answer():
     hits = Hits()
     hits.keep("a", ("ready", "x", 1.0), b"answer")
