@@ -17,11 +17,8 @@ One `stbn worker` runs one job at a time (Celery's solo pool: the OpenCL engine 
 every core of its machine anyway); run one per machine, or `--scale worker=N`.
 """
 import logging
-import os
-import socket
 import threading
 import time
-import uuid
 
 QUEUE = "stbn"
 TASK = "stbn.make_mask"
@@ -149,7 +146,8 @@ def run_worker(broker, visibility_timeout, lease_s, cache=None, upload=None, max
     import stbn.generate  # noqa: F401 -- load the engine before the first job
     w = WorkerState
     w.store, w.cache, w.upload, w.lease_s, w.max_bytes = RedisStore(broker), cache, upload, lease_s, max_bytes
-    w.owner = f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
+    from stbn.service.worker import instance_name
+    w.owner = instance_name()
     if upload is not None:
         from stbn.service.worker import clean_orphans
         clean_orphans()                       # job folders of --server workers killed here

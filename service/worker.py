@@ -137,6 +137,12 @@ def run_job(store, cache, key, spec, owner, lease_s, stopping, parent_pid, max_b
         beat.join()
 
 
+def instance_name():
+    """host:pid:random: names a worker (a job's owner) or a service in the store, unique
+    even where a pid is reused or a container's host name repeats."""
+    return f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
+
+
 def job_prefix(pid=None):
     """The start of the name of a --server worker's job folder in TMPDIR: it names its
     process, so that a later worker can tell the folders of dead ones."""
@@ -194,7 +200,7 @@ def _worker_main(cache_dir, lease_s, max_bytes, parent_pid, wake):
     signal.signal(signal.SIGINT, signal.SIG_IGN)     # Ctrl-C is the parent's to handle
     cache = Cache(cache_dir)
     store = Store(cache.root / "queue.sqlite3")
-    owner = f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
+    owner = instance_name()
     import stbn.generate  # noqa: F401 -- load the engine before the first job
     log.info("worker %d: ready", os.getpid())
     wake.settimeout(POLL_S)
@@ -232,7 +238,7 @@ class LocalRunner:
     def __init__(self, cache_dir, workers, lease_s, max_bytes=None, store=None):
         self.args = (str(pathlib.Path(cache_dir).resolve()), lease_s, max_bytes, os.getpid())
         self.count, self.lease_s, self.store = workers, lease_s, store
-        self.name = f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
+        self.name = instance_name()
         self.ctx = multiprocessing.get_context("spawn")   # no OpenCL or threads inherited
         self.workers, self.stopping = [], threading.Event()   # [(process, our socket end)]
         self.watcher = threading.Thread(target=self._watch, daemon=True)
