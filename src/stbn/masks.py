@@ -7,6 +7,7 @@ levels of 1 and 2 pixels). Float formats store the values as they are, except th
 values in [0, 1) stay below 1 in the file's precision (below_one: half rounds them
 down) and exr-half clamps to its largest finite value (HALF_MAX).
 """
+import contextlib
 import json
 import math
 import os
@@ -156,17 +157,10 @@ def write_files(folder, channels, fmt, layout, npy_values, stem=None):
 
 def write_image(path, frame, fmt="png8"):
     """One (H, W, C) frame of values in [0, 1] as an image file at path, written as
-    mask files are (linear: a PNG has no colour chunks) and atomically (a temporary
-    file beside it, renamed into place)."""
+    mask files are (linear: a PNG has no colour chunks) and atomically."""
     path = pathlib.Path(path)
-    fd, tmp = temp_file(path.parent, f".{path.name}.", path.suffix)
-    os.close(fd)
-    try:
+    with atomic_path(path, path.suffix) as tmp:
         _write_image(tmp, [np.asarray(frame)], fmt, FILE_ATTRIBUTES)
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
     return path
 
 
@@ -220,6 +214,22 @@ def temp_file(parent, prefix, suffix=""):
     """(fd, path) of a new file in parent open for writing, mode 0666 less the umask."""
     flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0) | getattr(os, "O_BINARY", 0)
     return _fresh(parent, prefix, suffix, lambda path: (os.open(path, flags, 0o666), path))
+
+
+@contextlib.contextmanager
+def atomic_path(path, suffix=""):
+    """The path of a new temporary file beside path (mode 0666 less the umask) for the
+    block to write; renamed onto path when the block ends, removed if it fails, so no
+    reader ever sees half a file."""
+    path = pathlib.Path(path)
+    fd, tmp = temp_file(path.parent, f".{path.name}.", suffix)
+    os.close(fd)
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    except BaseException:
+        pathlib.Path(tmp).unlink(missing_ok=True)
+        raise
 
 
 def staging_dir(out_dir):

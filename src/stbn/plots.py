@@ -6,7 +6,6 @@ point set that should look evenly spread, one pixel per point), the XY power spe
 the radially averaged XY spectrum beside white noise's and the histogram of values;
 and error curves against frames or run time. Every PNG is written atomically.
 """
-import os
 import pathlib
 
 import numpy as np
@@ -34,14 +33,9 @@ def save(fig, path):
     """fig as a PNG at path, atomically (a temporary file renamed into place)."""
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = masks.temp_file(path.parent, f".{path.name}.", ".png")
     try:
-        with os.fdopen(fd, "wb") as f:
-            fig.savefig(f, format="png", dpi=100)
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
+        with masks.atomic_path(path, ".png") as tmp:
+            fig.savefig(tmp, format="png", dpi=100)
     finally:
         pyplot().close(fig)
     return path

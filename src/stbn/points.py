@@ -7,7 +7,6 @@ Frames are the mask's frames in file order; a 4-D mask's (z, w) frames are group
 and the temporal figures run along z within each group.
 """
 import json
-import os
 import pathlib
 
 import numpy as np
@@ -119,20 +118,14 @@ def write_atomic(path, fmt, on, record):
     """Write the point lists (and, for json, the figures) to path atomically."""
     path = pathlib.Path(path).absolute()
     rows = point_lists(on)
-    fd, tmp = masks.temp_file(path.parent, f".{path.name}.")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            if fmt == "npy":
-                np.save(f, rows)
-            elif fmt == "csv":
-                f.write(b"frame,x,y\n")
-                np.savetxt(f, rows, fmt="%d", delimiter=",")
-            else:
-                frames = [[] for _ in range(on.shape[0])]
-                for z, x, y in rows.tolist():
-                    frames[z].append([x, y])
-                f.write((json.dumps({**record, "frames": frames}) + "\n").encode())
-        os.replace(tmp, path)
-    except BaseException:
-        pathlib.Path(tmp).unlink(missing_ok=True)
-        raise
+    with masks.atomic_path(path) as tmp, open(tmp, "wb") as f:
+        if fmt == "npy":
+            np.save(f, rows)
+        elif fmt == "csv":
+            f.write(b"frame,x,y\n")
+            np.savetxt(f, rows, fmt="%d", delimiter=",")
+        else:
+            frames = [[] for _ in range(on.shape[0])]
+            for z, x, y in rows.tolist():
+                frames[z].append([x, y])
+            f.write((json.dumps({**record, "frames": frames}) + "\n").encode())
